@@ -1,0 +1,3 @@
+from msapr.cli.app import main
+
+main()

@@ -1,0 +1,57 @@
+"""The `msapr` command line: one small module per command, each calling library functions."""
+
+from __future__ import annotations
+
+import sys
+
+import typer
+from msapr.cli import (
+    attention,
+    demo,
+    eval_cmd,
+    export,
+    inspect_cmd,
+    pack,
+    predict,
+    synth,
+    train,
+    verify,
+)
+from msapr.cli import config as config_cmd
+from msapr.config.errors import MsaprError
+
+app = typer.Typer(
+    name="msapr",
+    help="Multi-scene absolute camera pose regression: pack datasets into shards, train one "
+    "MS-Transformer for many scenes, evaluate it per scene.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+app.command("synth")(synth.command)
+app.command("pack")(pack.command)
+app.command("inspect")(inspect_cmd.command)
+app.command("verify")(verify.command)
+app.command("train")(train.command)
+app.command("eval")(eval_cmd.command)
+app.command("predict")(predict.command)
+app.command("export")(export.command)
+app.command("attention")(attention.command)
+app.command("config")(config_cmd.command)
+app.command("demo")(demo.command)
+
+
+def main() -> None:
+    try:
+        app()
+    except MsaprError as e:
+        typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        typer.secho("interrupted", err=True)
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,68 @@
+"""The Parquet schemas of a pack: per-split manifests and the scene registry.
+
+A pack directory holds::
+
+    DIR/shards/<dataset>/<scene>/<split>-NNNNNN.tar   webdataset shards, one set per scene
+    DIR/manifests/<dataset>-<split>.parquet           one row per sample (MANIFEST_SCHEMA)
+    DIR/scenes.parquet                                 the scene registry (SCENES_SCHEMA)
+    DIR/rejects/<dataset>.parquet                      samples skipped with --on-error skip
+
+Every file's schema metadata carries the pose convention and the msapr version.
+"""
+
+from __future__ import annotations
+
+from importlib.metadata import PackageNotFoundError, version
+
+import pyarrow as pa
+from msapr.model.pose import POSE_CONVENTION
+
+SCHEMA_VERSION = "1"
+SPLITS = ("train", "test")
+
+try:
+    MSAPR_VERSION = version("msapr")
+except PackageNotFoundError:  # running from a source tree that is not installed
+    MSAPR_VERSION = "0+unknown"
+
+
+def metadata() -> dict[bytes, bytes]:
+    return {
+        b"msapr.pose_convention": POSE_CONVENTION.encode(),
+        b"msapr.version": MSAPR_VERSION.encode(),
+        b"msapr.schema_version": SCHEMA_VERSION.encode(),
+    }
+
+
+MANIFEST_SCHEMA = pa.schema(
+    [
+        pa.field("key", pa.string(), nullable=False),  # webdataset key, no dot, unique in pack
+        pa.field("shard", pa.string(), nullable=False),  # path relative to the pack root
+        pa.field("dataset", pa.string(), nullable=False),
+        pa.field("scene", pa.string(), nullable=False),
+        pa.field("scene_id", pa.int32(), nullable=False),  # stable number within this pack
+        pa.field("split", pa.string(), nullable=False),  # train | test
+        pa.field("seq", pa.string(), nullable=False),
+        pa.field("position", pa.list_(pa.float64(), 3), nullable=False),  # camera centre, world
+        pa.field("orientation", pa.list_(pa.float64(), 4), nullable=False),  # w,x,y,z c2w
+        pa.field("width", pa.int32(), nullable=False),  # stored image size
+        pa.field("height", pa.int32(), nullable=False),
+        pa.field("sha256", pa.string(), nullable=False),  # of the stored image bytes
+        pa.field("source", pa.string(), nullable=False),  # original path, relative to its root
+    ],
+    metadata=metadata(),
+)
+
+SCENES_SCHEMA = pa.schema(
+    [
+        pa.field("scene_id", pa.int32(), nullable=False),
+        pa.field("dataset", pa.string(), nullable=False),
+        pa.field("scene", pa.string(), nullable=False),
+        pa.field("n_train", pa.int64(), nullable=False),
+        pa.field("n_test", pa.int64(), nullable=False),
+        pa.field("position_min", pa.list_(pa.float64(), 3), nullable=False),
+        pa.field("position_max", pa.list_(pa.float64(), 3), nullable=False),
+        pa.field("position_mean", pa.list_(pa.float64(), 3), nullable=False),
+    ],
+    metadata=metadata(),
+)
