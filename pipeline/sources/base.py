@@ -1,0 +1,69 @@
+"""What every dataset reader returns: records in the project's pose convention.
+
+A reader parses a dataset's own files (labels, poses, split lists) and converts poses at the
+edge (see :mod:`msapr.model.pose`). It does not decode images: packing does that in parallel
+and reports unreadable images itself.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from msapr.config.errors import MsaprError
+
+OnError = Literal["fail", "skip"]
+
+
+class SourceError(MsaprError):
+    """A dataset file that cannot be read as its format says; names the file and line."""
+
+
+@dataclass(frozen=True)
+class Record:
+    """One image with its pose.
+
+    ``position``: camera centre in world coordinates (m). ``orientation``: unit quaternion
+    (w, x, y, z), w >= 0, of the camera-to-world rotation. ``path`` is the file to read the
+    image bytes from; when ``member`` is set, ``path`` is a zip archive and ``member`` the
+    entry inside it. ``source`` is the image's path relative to the dataset root, as the
+    user knows it (it maps a shard key back to the file).
+    """
+
+    dataset: str
+    scene: str
+    split: Literal["train", "test"]
+    seq: str
+    frame: str
+    position: tuple[float, float, float]
+    orientation: tuple[float, float, float, float]
+    source: str
+    path: Path
+    member: str | None = None
+
+    def read_bytes(self) -> bytes:
+        if self.member is None:
+            return self.path.read_bytes()
+        import zipfile
+
+        with zipfile.ZipFile(self.path) as z:
+            return z.read(self.member)
+
+
+@dataclass(frozen=True)
+class Reject:
+    """A sample that was skipped (``--on-error skip``), with the reason."""
+
+    dataset: str
+    source: str
+    reason: str
+
+
+@dataclass
+class SourceResult:
+    dataset: str
+    format: str  # the format that was detected or forced
+    root: Path
+    records: list[Record] = field(default_factory=list)
+    rejects: list[Reject] = field(default_factory=list)
