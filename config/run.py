@@ -86,6 +86,10 @@ class AugmentConfig:
     """
 
     crop: int = 224  # square crop side, train (random) and test (centre)
+    # Short side the training images had (`msapr pack --resize-short`, never upscaled; 0 =
+    # originals kept): `msapr predict/attention` resize a user's image the same way before the
+    # centre crop, since the checkpoint is all they have.
+    resize_short: int = 256
     brightness: float = 0.5
     contrast: float = 0.5
     saturation: float = 0.5

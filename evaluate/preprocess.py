@@ -1,0 +1,151 @@
+"""The model's test-time preprocessing, for arbitrary image files.
+
+Training sees images the way ``msapr pack`` stored them (short side resized down to
+``--resize-short``, never up) and crops them to ``augment.crop``; at test time the crop is
+the centre one (paper sec. 4, reference ``Resize(256), CenterCrop(224)``). A user's photo
+of any size must go through the same two steps before it reaches the model:
+
+1. resize so that the short side is ``resize_short`` when it is larger (the pack's rule;
+   ``0`` keeps the size), and up to ``crop`` when it is smaller than the crop (training could
+   never have seen such an image, so this is the least-bad choice);
+2. take the centre ``crop x crop`` square.
+
+The result is a uint8 tensor ``(3, crop, crop)``, RGB; the model converts to float and
+normalises itself. :class:`Preprocessed` also keeps where the crop lies in the original
+image, so attention maps can be drawn back onto the photo the user gave.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from msapr.config.errors import MsaprError
+from PIL import Image, ImageOps, UnidentifiedImageError
+
+# Suffixes `expand_inputs` picks from a directory (lower case). Files named explicitly are
+# tried whatever their suffix.
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp", ".bmp", ".tif", ".tiff")
+
+
+class ImageReadError(MsaprError):
+    """An image file that cannot be read; the message names the file and the reason."""
+
+
+@dataclass(frozen=True)
+class Preprocessed:
+    """One image ready for the model.
+
+    ``image``: uint8 ``(3, crop, crop)`` RGB. ``size``: the original ``(width, height)``
+    after EXIF orientation. ``box``: the crop in original pixel coordinates as
+    ``(left, top, right, bottom)`` floats (the crop is square in the resized image, so in the
+    original it is a square of side ``crop / scale``).
+    """
+
+    image: torch.Tensor
+    size: tuple[int, int]
+    box: tuple[float, float, float, float]
+
+
+def resized_size(width: int, height: int, resize_short: int, crop: int) -> tuple[int, int]:
+    """Size ``(w, h)`` after step 1 above (aspect ratio kept, rounded to whole pixels)."""
+    short = min(width, height)
+    target = short
+    if resize_short > 0 and short > resize_short:
+        target = resize_short
+    target = max(target, crop)
+    if target == short:
+        return width, height
+    scale = target / short
+    # The short side gets exactly `target`; the long side is rounded (as PIL-based resizes do).
+    if width <= height:
+        return target, max(target, round(height * scale))
+    return max(target, round(width * scale)), target
+
+
+def load_rgb(path: str | Path, min_short: int = 0) -> Image.Image:
+    """Open an image file as 8-bit RGB, EXIF orientation applied.
+
+    ``min_short > 0`` lets a JPEG decode at a reduced scale (1/2, 1/4, 1/8, in the DCT) as
+    long as its short side stays at least ``min_short``: a 12-megapixel photo headed for a
+    256-pixel resize then decodes several times faster, and the resize that follows still
+    only shrinks. Raises :class:`ImageReadError` naming the file for anything PIL cannot
+    decode (missing file, not an image, truncated data).
+    """
+    path = Path(path)
+    try:
+        with warnings.catch_warnings():
+            # A decompression-bomb warning is not a reason to refuse a user's own photo.
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            img = Image.open(path)
+            if min_short > 0 and img.format == "JPEG":
+                img.draft("RGB", (min_short, min_short))
+            img.load()
+    except FileNotFoundError:
+        raise ImageReadError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise ImageReadError(f"{path}: is a directory, not an image") from None
+    except UnidentifiedImageError:
+        raise ImageReadError(f"{path}: not an image PIL can read") from None
+    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as e:
+        raise ImageReadError(f"{path}: cannot decode the image ({e})") from None
+    img = ImageOps.exif_transpose(img)
+    if img.mode in ("I;16", "I;16B", "I;16L", "I"):
+        # 16-bit greyscale: PIL's convert("RGB") clips at 255; keep the top 8 bits instead.
+        a = np.asarray(img, dtype=np.uint32)
+        a = (a >> 8) if a.max() > 255 else a
+        img = Image.fromarray(a.astype(np.uint8), mode="L")
+    if img.mode != "RGB":
+        if img.mode in ("RGBA", "LA", "PA") or (img.mode == "P" and "transparency" in img.info):
+            # Transparent pixels become black, not whatever colour the file left under them.
+            img = img.convert("RGBA")
+            bg = Image.new("RGB", img.size)
+            bg.paste(img, mask=img.getchannel("A"))
+            img = bg
+        else:
+            img = img.convert("RGB")
+    return img
+
+
+def preprocess_pil(img: Image.Image, crop: int, resize_short: int) -> Preprocessed:
+    """Steps 1 and 2 above on an RGB PIL image."""
+    width, height = img.size
+    new_w, new_h = resized_size(width, height, resize_short, crop)
+    if (new_w, new_h) != (width, height):
+        img = img.resize((new_w, new_h), Image.Resampling.BILINEAR, reducing_gap=None)
+    left, top = (new_w - crop) // 2, (new_h - crop) // 2
+    img = img.crop((left, top, left + crop, top + crop))
+    image = torch.from_numpy(np.asarray(img, dtype=np.uint8).copy()).permute(2, 0, 1)
+    sx, sy = width / new_w, height / new_h
+    box = (left * sx, top * sy, (left + crop) * sx, (top + crop) * sy)
+    return Preprocessed(image=image.contiguous(), size=(width, height), box=box)
+
+
+def preprocess_file(path: str | Path, crop: int, resize_short: int) -> Preprocessed:
+    """Load ``path`` and apply the test preprocessing (see the module docstring)."""
+    min_short = max(resize_short, crop) if resize_short > 0 else 0
+    return preprocess_pil(load_rgb(path, min_short=min_short), crop, resize_short)
+
+
+def expand_inputs(inputs: list[str | Path]) -> list[Path]:
+    """Files named on the command line, with each directory replaced by its image files.
+
+    A directory contributes the files directly inside it whose suffix is in
+    ``IMAGE_SUFFIXES``, sorted by name; explicit files are kept as given (in order), so an
+    unreadable one is reported later rather than silently dropped. A path that does not exist
+    is kept too and reported by the reader.
+    """
+    out: list[Path] = []
+    for item in inputs:
+        p = Path(item)
+        if p.is_dir():
+            files = sorted(
+                f for f in p.iterdir() if f.is_file() and f.suffix.lower() in IMAGE_SUFFIXES
+            )
+            out.extend(files)
+        else:
+            out.append(p)
+    return out
