@@ -1,0 +1,130 @@
+"""Data-parallel training across processes: torchrun's environment, the process group, helpers.
+
+``torchrun --nproc-per-node N --no-python msapr train ...`` starts N processes and sets
+``RANK``, ``WORLD_SIZE`` and ``LOCAL_RANK`` in each; without them the run is a single process.
+The backend is NCCL when the run uses CUDA and gloo on the CPU. Every rank runs the same number
+of optimiser steps on its own part of the stream; only rank 0 writes files.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from datetime import timedelta
+from typing import Any
+
+import torch
+import torch.distributed as dist
+from msapr.config.errors import MsaprError
+
+# Validation runs on rank 0 while the other ranks wait in the next collective, so the group's
+# timeout must outlast a validation pass on a large dataset.
+_TIMEOUT = timedelta(minutes=60)
+
+
+@dataclass(frozen=True)
+class DistEnv:
+    """Where this process sits in the job. ``world_size == 1`` means no process group."""
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def distributed(self) -> bool:
+        return self.world_size > 1
+
+
+def _env_int(name: str, default: int) -> int:
+    text = os.environ.get(name)
+    if text is None or text == "":
+        return default
+    try:
+        return int(text)
+    except ValueError:
+        raise MsaprError(f"environment variable {name}={text!r} is not an integer") from None
+
+
+def detect() -> DistEnv:
+    """The job layout from torchrun's environment variables (a single process without them)."""
+    world = _env_int("WORLD_SIZE", 1)
+    rank = _env_int("RANK", 0)
+    local = _env_int("LOCAL_RANK", rank)
+    if world < 1 or not 0 <= rank < world:
+        raise MsaprError(f"RANK={rank} and WORLD_SIZE={world} from the environment do not fit")
+    return DistEnv(rank=rank, world_size=world, local_rank=local)
+
+
+def pick_device(setting: str, env: DistEnv) -> torch.device:
+    """``train.device``: "auto" picks this rank's GPU when CUDA is present, else the CPU."""
+    if setting == "auto":
+        if torch.cuda.is_available():
+            return torch.device("cuda", env.local_rank % torch.cuda.device_count())
+        return torch.device("cpu")
+    try:
+        device = torch.device(setting)
+    except RuntimeError:
+        raise MsaprError(
+            f"train.device={setting!r} is not a device; use auto, cpu or cuda") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise MsaprError("train.device=cuda but this machine has no usable CUDA GPU; "
+                             "use --set train.device=cpu")
+        if device.index is None:
+            device = torch.device("cuda", env.local_rank % torch.cuda.device_count())
+    return device
+
+
+def init(env: DistEnv, device: torch.device) -> None:
+    """Join the process group (NCCL for CUDA, gloo for the CPU) when the job has several ranks."""
+    if not env.distributed or dist.is_initialized():
+        return
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    backend = "nccl" if device.type == "cuda" else "gloo"
+    dist.init_process_group(backend=backend, rank=env.rank, world_size=env.world_size,
+                            timeout=_TIMEOUT)
+
+
+def shutdown() -> None:
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
+
+
+def barrier() -> None:
+    if dist.is_available() and dist.is_initialized():
+        dist.barrier()
+
+
+def all_mean(values: torch.Tensor) -> torch.Tensor:
+    """The mean over ranks of a small tensor (the tensor itself in a single process)."""
+    if dist.is_available() and dist.is_initialized():
+        values = values.clone()
+        dist.all_reduce(values, op=dist.ReduceOp.SUM)
+        values /= dist.get_world_size()
+    return values
+
+
+def gather_objects(obj: Any) -> list[Any]:
+    """Every rank's ``obj`` in rank order (``[obj]`` in a single process).
+
+    Used for per-rank state (RNG, stream position) that rank 0 writes into a checkpoint.
+    """
+    if dist.is_available() and dist.is_initialized():
+        out: list[Any] = [None] * dist.get_world_size()
+        dist.all_gather_object(out, obj)
+        return out
+    return [obj]
+
+
+def broadcast_object(obj: Any, src: int = 0) -> Any:
+    """Rank ``src``'s ``obj`` on every rank."""
+    if dist.is_available() and dist.is_initialized():
+        box = [obj]
+        dist.broadcast_object_list(box, src=src)
+        return box[0]
+    return obj

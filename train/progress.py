@@ -1,0 +1,137 @@
+"""What a run reports while it trains: ``RUN/metrics.jsonl`` and a progress display.
+
+``metrics.jsonl`` holds one JSON object per line, every value the loop logs: training records
+``{"kind": "train", "step", "loss", <loss terms>, "s_x", "s_q", "lr", "position_error",
+"orientation_error", "images_per_s", "time"}`` and validation records ``{"kind": "val",
+"step", "score", "scene_accuracy", "scenes": {"dataset/scene": {...medians...}}}``. Each line
+is flushed when written, so a killed run leaves a readable log; a resumed run first drops the
+lines after the checkpoint's step so the file reads as one uninterrupted run.
+
+The display is a tqdm bar on a terminal and one plain line per log step otherwise (log files,
+CI), both with step, loss, position/orientation error, images/s and the time left.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any, TextIO
+
+
+class MetricsLog:
+    """Append-only JSON-lines log, one flushed line per record."""
+
+    def __init__(self, path: Path, *, resume_step: int | None = None):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if resume_step is None:
+            self.path.write_text("")
+        else:
+            self._truncate_after(resume_step)
+        self._file: TextIO = open(self.path, "a", encoding="utf-8")
+
+    def _truncate_after(self, step: int) -> None:
+        """Keep the records up to ``step`` (a killed run may have logged beyond its checkpoint
+        and may have left a half-written last line)."""
+        kept = []
+        if self.path.exists():
+            for line in self.path.read_text(encoding="utf-8").splitlines():
+                try:
+                    record = json.loads(line)
+                except json.JSONDecodeError:
+                    continue
+                if isinstance(record, dict) and record.get("step", math.inf) <= step:
+                    kept.append(line)
+        tmp = self.path.with_name(f".{self.path.name}.tmp")
+        tmp.write_text("".join(f"{line}\n" for line in kept), encoding="utf-8")
+        os.replace(tmp, self.path)
+
+    def write(self, record: dict[str, Any]) -> None:
+        self._file.write(json.dumps(record, allow_nan=True) + "\n")
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def read_metrics(path: Path, kind: str | None = None) -> list[dict[str, Any]]:
+    """The records of a ``metrics.jsonl`` (optionally only one ``kind``)."""
+    out = []
+    for line in Path(path).read_text(encoding="utf-8").splitlines():
+        if line.strip():
+            record = json.loads(line)
+            if kind is None or record.get("kind") == kind:
+                out.append(record)
+    return out
+
+
+def _clock(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "?"
+    seconds = int(seconds)
+    h, rem = divmod(seconds, 3600)
+    m, s = divmod(rem, 60)
+    return f"{h}:{m:02d}:{s:02d}" if h else f"{m}:{s:02d}"
+
+
+class Progress:
+    """Step counter with a rate and an ETA; silent when ``enabled`` is false (ranks > 0)."""
+
+    def __init__(self, total: int, start: int = 0, *, enabled: bool = True,
+                 stream: TextIO | None = None):
+        self.total, self.start, self.enabled = total, start, enabled
+        self.stream = stream or sys.stderr
+        self.t0 = time.perf_counter()
+        self._bar = None
+        if enabled and self.stream.isatty():
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=total, initial=start, file=self.stream, unit="step",
+                             dynamic_ncols=True, smoothing=0.1)
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.t0
+
+    def update(self, step: int, summary: dict[str, Any] | None = None) -> None:
+        """Advance to ``step``; with ``summary`` (a log step) show its values."""
+        if not self.enabled:
+            return
+        if self._bar is not None:
+            self._bar.update(step - self._bar.n)
+            if summary:
+                self._bar.set_postfix_str(self._format(summary), refresh=False)
+            return
+        if summary:
+            done = step - self.start
+            eta = self.elapsed() / done * (self.total - step) if done else math.inf
+            self.stream.write(f"step {step}/{self.total} {self._format(summary)} "
+                              f"eta {_clock(eta)}\n")
+            self.stream.flush()
+
+    def message(self, text: str) -> None:
+        if not self.enabled:
+            return
+        if self._bar is not None:
+            self._bar.write(text, file=self.stream)
+        else:
+            self.stream.write(text + "\n")
+            self.stream.flush()
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+
+    @staticmethod
+    def _format(s: dict[str, Any]) -> str:
+        parts = [f"loss {s['loss']:.4g}"]
+        if "position_error" in s:
+            parts.append(f"pos {s['position_error']:.3g} m")
+        if "orientation_error" in s:
+            parts.append(f"ori {s['orientation_error']:.3g} deg")
+        if "images_per_s" in s:
+            parts.append(f"{s['images_per_s']:.0f} img/s")
+        return " ".join(parts)
