@@ -130,6 +130,9 @@ class TrainConfig:
     lr_step: int = 0  # StepLR step size in optimiser steps; 0 disables (reference: per epoch)
     lr_gamma: float = 0.1
     steps: int = 1000
+    # When > 0, replaces steps: this many passes over the training part, at the global batch
+    # size (so a torchrun job with more ranks takes fewer steps per epoch).
+    epochs: float = 0.0
     grad_clip: float = 0.0  # max gradient norm; 0 disables
     amp: Literal["none", "bf16"] = "none"
     device: str = "auto"  # auto: cuda when present, else cpu
