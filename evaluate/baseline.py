@@ -1,0 +1,108 @@
+"""The do-nothing baseline every report carries: one constant pose per scene.
+
+For each scene the baseline predicts the mean of its training camera centres and the
+**chordal L2 mean** of its training rotations: the rotation nearest (Frobenius norm) to the
+sum of the rotation matrices, i.e. its SVD projection onto SO(3). Unlike averaging
+quaternions it needs no sign alignment (``q`` and ``-q`` give the same matrix). A model
+whose median errors are not well below this baseline's has learned nothing about the images.
+
+The training poses come from the pack's manifests (``DIR/manifests/<dataset>-train.parquet``),
+all of the train split (the validation frames carved out during training included).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from msapr.config.errors import MsaprError
+from msapr.evaluate.metrics import orientation_errors_deg, position_errors
+from msapr.model import pose
+
+
+@dataclass(frozen=True)
+class SceneBaseline:
+    """The constant pose predicted for one scene: camera centre (3,) in metres and the
+    camera-to-world orientation (4,) as a canonical w-first quaternion."""
+
+    position: np.ndarray
+    orientation: np.ndarray
+    n_train: int
+
+    def errors(self, position_gt: np.ndarray, orientation_gt: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """Per-image (position m, orientation deg) errors of this constant prediction."""
+        n = len(position_gt)
+        return (
+            position_errors(np.tile(self.position, (n, 1)), position_gt),
+            orientation_errors_deg(np.tile(self.orientation, (n, 1)), orientation_gt),
+        )
+
+
+def chordal_mean_quat(q: np.ndarray) -> np.ndarray:
+    """Chordal L2 mean of rotations given as w-first quaternions ``(N, 4)`` -> ``(4,)``.
+
+    ``argmin_R sum_i ||R - R_i||_F^2`` over SO(3) = SVD projection of ``sum_i R_i``.
+    """
+    q = np.asarray(q, np.float64)
+    if q.ndim != 2 or q.shape[1] != 4 or not len(q):
+        raise ValueError(f"need a non-empty (N, 4) quaternion array, got shape {q.shape}")
+    summed = pose.np_quat_to_matrix(q).sum(axis=0)
+    return pose.np_matrix_to_quat(pose.orthonormalize(summed))
+
+
+def fit_baseline(position: np.ndarray, orientation: np.ndarray) -> SceneBaseline:
+    """The baseline of one scene from its training poses ``(N, 3)``, ``(N, 4)``."""
+    position = np.asarray(position, np.float64)
+    return SceneBaseline(position.mean(axis=0), chordal_mean_quat(orientation), len(position))
+
+
+def baselines_from_packs(
+    packs: Sequence[Path], scenes: Iterable[tuple[str, str]]
+) -> dict[tuple[str, str], SceneBaseline]:
+    """Fit the baseline of each ``(dataset, scene)`` from the packs' training manifests.
+
+    A scene is looked up in every pack that has a train manifest for its dataset; a scene with
+    no training rows anywhere is an error (a report without its baseline would mislead).
+    """
+    import pyarrow.parquet as pq
+
+    wanted = set(scenes)
+    rows: dict[tuple[str, str], tuple[list, list]] = {s: ([], []) for s in wanted}
+    datasets = sorted({d for d, _ in wanted})
+    looked: list[str] = []
+    for pack in packs:
+        for dataset in datasets:
+            path = Path(pack) / "manifests" / f"{dataset}-train.parquet"
+            if not path.exists():
+                continue
+            looked.append(str(path))
+            table = pq.read_table(path, columns=["scene", "position", "orientation"])
+            names = table.column("scene").to_pylist()
+            pos = _fixed_list(table.column("position"), 3)
+            ori = _fixed_list(table.column("orientation"), 4)
+            for scene in sorted(set(names)):
+                if (dataset, scene) not in wanted:
+                    continue
+                mask = np.array([n == scene for n in names])
+                rows[(dataset, scene)][0].append(pos[mask])
+                rows[(dataset, scene)][1].append(ori[mask])
+    missing = sorted(s for s, (p, _) in rows.items() if not p)
+    if missing:
+        where = ", ".join(looked) if looked else "no <dataset>-train.parquet in any --data pack"
+        raise MsaprError(
+            "no training poses for the baseline of "
+            + ", ".join(f"{d}/{s}" for d, s in missing)
+            + f" (looked in: {where}); pass the pack that holds the scenes' train split"
+        )
+    return {
+        s: fit_baseline(np.concatenate(p), np.concatenate(q)) for s, (p, q) in rows.items()
+    }
+
+
+def _fixed_list(column, width: int) -> np.ndarray:
+    """A pyarrow fixed-size-list column of float64 as an ``(N, width)`` array."""
+    flat = column.combine_chunks().flatten().to_numpy(zero_copy_only=False)
+    return np.asarray(flat, np.float64).reshape(-1, width)

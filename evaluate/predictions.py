@@ -1,0 +1,160 @@
+"""One row per evaluated image: ground truth, prediction, errors, scene probabilities.
+
+:class:`Predictions` is what the runner collects from the model; :func:`to_table` adds the
+per-image errors (model and baseline) and gives the Arrow table that is written as
+``predictions.parquet`` and from which every number of the report is computed, so a reader
+can recompute any report value from the file.
+
+Columns of ``predictions.parquet`` (poses in the project convention: camera centre in world
+metres, quaternion w, x, y, z of the camera-to-world rotation):
+
+=============================  ==================  =============================================
+column                         type                meaning
+=============================  ==================  =============================================
+key                            string              the sample's key in the pack
+dataset, scene, seq            string              ground-truth scene and sequence
+scene_index                    int64               model's index of the true scene
+position_gt, orientation_gt    list<f64>[3], [4]   ground-truth pose
+position, orientation          list<f64>[3], [4]   predicted pose (of the predicted scene's query)
+position_error_m               float64             ``||x - x_gt||``
+orientation_error_deg          float64             ``2 acos(|<q, q_gt>|)``, clamped
+pred_scene_index               int64               the scene the model chose (argmax)
+pred_dataset, pred_scene       string              its name
+scene_correct                  bool                ``pred_scene_index == scene_index``
+scene_probs                    list<f32>[S]        softmax over the model's S scenes
+baseline_position_error_m      float64             error of the scene's mean-pose baseline
+baseline_orientation_error_deg float64
+=============================  ==================  =============================================
+
+The schema metadata ``msapr.model_scenes`` holds the JSON list ``[[dataset, scene], ...]``
+naming the entries of ``scene_probs`` (index = the model's scene index).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from msapr.evaluate.baseline import SceneBaseline
+from msapr.evaluate.metrics import orientation_errors_deg, position_errors
+from msapr.model.pose import POSE_CONVENTION
+
+
+@dataclass
+class Predictions:
+    """Model outputs for N images of a model with S scenes (shapes in brackets)."""
+
+    model_scenes: list[tuple[str, str]]  # [S] (dataset, scene), index = model's scene index
+    key: list[str]  # [N]
+    dataset: list[str]  # [N] true scene's dataset
+    scene: list[str]  # [N] true scene's name
+    scene_index: np.ndarray  # (N,) int64, model's index of the true scene
+    position_gt: np.ndarray  # (N, 3)
+    orientation_gt: np.ndarray  # (N, 4) w-first c2w
+    position: np.ndarray  # (N, 3)
+    orientation: np.ndarray  # (N, 4) w-first c2w
+    pred_scene_index: np.ndarray  # (N,) int64
+    scene_probs: np.ndarray  # (N, S)
+    seq: list[str] = field(default_factory=list)  # [N] or empty when unknown
+
+    def __post_init__(self) -> None:
+        n = len(self.key)
+        if not self.seq:
+            self.seq = [""] * n
+        for name in ("dataset", "scene", "seq"):
+            if len(getattr(self, name)) != n:
+                raise ValueError(f"Predictions.{name} has {len(getattr(self, name))} rows, not {n}")
+        shapes = {"scene_index": (n,), "pred_scene_index": (n,), "position_gt": (n, 3),
+                  "orientation_gt": (n, 4), "position": (n, 3), "orientation": (n, 4),
+                  "scene_probs": (n, len(self.model_scenes))}
+        for name, shape in shapes.items():
+            a = np.asarray(getattr(self, name))
+            if a.shape != shape:
+                raise ValueError(f"Predictions.{name} has shape {a.shape}, expected {shape}")
+            setattr(self, name, a)
+
+    @classmethod
+    def concatenate(cls, parts: list[Predictions]) -> Predictions:
+        """Join per-batch parts (all of the same model) into one."""
+        if not parts:
+            raise ValueError("no predictions to join")
+        lists = ("key", "dataset", "scene", "seq")
+        arrays = ("scene_index", "position_gt", "orientation_gt", "position", "orientation",
+                  "pred_scene_index", "scene_probs")
+        kw = {n: [v for p in parts for v in getattr(p, n)] for n in lists}
+        kw |= {n: np.concatenate([getattr(p, n) for p in parts]) for n in arrays}
+        return cls(model_scenes=parts[0].model_scenes, **kw)
+
+
+def to_table(pred: Predictions, baselines: dict[tuple[str, str], SceneBaseline]) -> pa.Table:
+    """The full per-image table (columns in the module docstring), rows in input order."""
+    n = len(pred.key)
+    pos_err = position_errors(pred.position, pred.position_gt)
+    ori_err = orientation_errors_deg(pred.orientation, pred.orientation_gt)
+    b_pos = np.full(n, np.nan)
+    b_ori = np.full(n, np.nan)
+    for scene in sorted(set(zip(pred.dataset, pred.scene, strict=True))):
+        mask = np.array([(d, s) == scene for d, s in zip(pred.dataset, pred.scene, strict=True)])
+        b_pos[mask], b_ori[mask] = baselines[scene].errors(
+            pred.position_gt[mask], pred.orientation_gt[mask]
+        )
+    names = pred.model_scenes
+    probs = np.asarray(pred.scene_probs, np.float32)
+    columns = {
+        "key": pa.array(pred.key, pa.string()),
+        "dataset": pa.array(pred.dataset, pa.string()),
+        "scene": pa.array(pred.scene, pa.string()),
+        "seq": pa.array(pred.seq, pa.string()),
+        "scene_index": pa.array(pred.scene_index.astype(np.int64)),
+        "position_gt": _fixed(pred.position_gt, 3),
+        "orientation_gt": _fixed(pred.orientation_gt, 4),
+        "position": _fixed(pred.position, 3),
+        "orientation": _fixed(pred.orientation, 4),
+        "position_error_m": pa.array(pos_err),
+        "orientation_error_deg": pa.array(ori_err),
+        "pred_scene_index": pa.array(pred.pred_scene_index.astype(np.int64)),
+        "pred_dataset": pa.array([names[i][0] for i in pred.pred_scene_index], pa.string()),
+        "pred_scene": pa.array([names[i][1] for i in pred.pred_scene_index], pa.string()),
+        "scene_correct": pa.array(pred.pred_scene_index == pred.scene_index),
+        "scene_probs": pa.FixedSizeListArray.from_arrays(
+            pa.array(probs.reshape(-1), pa.float32()), len(names)
+        ),
+        "baseline_position_error_m": pa.array(b_pos),
+        "baseline_orientation_error_deg": pa.array(b_ori),
+    }
+    meta = {
+        b"msapr.model_scenes": json.dumps([list(s) for s in names]).encode(),
+        b"msapr.pose_convention": POSE_CONVENTION.encode(),
+    }
+    return pa.table(columns).replace_schema_metadata(meta)
+
+
+def _fixed(a: np.ndarray, width: int) -> pa.FixedSizeListArray:
+    return pa.FixedSizeListArray.from_arrays(
+        pa.array(np.asarray(a, np.float64).reshape(-1)), width
+    )
+
+
+def column_array(table: pa.Table, name: str) -> np.ndarray:
+    """A column as numpy; fixed-size-list columns become ``(N, width)`` arrays."""
+    col = table.column(name).combine_chunks()
+    if pa.types.is_fixed_size_list(col.type):
+        width = col.type.list_size
+        return col.flatten().to_numpy(zero_copy_only=False).reshape(-1, width)
+    return col.to_numpy(zero_copy_only=False)
+
+
+def write_parquet(table: pa.Table, path: Path) -> None:
+    """Write ``table`` to ``path`` atomically (temporary name, then rename)."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        pq.write_table(table, tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)

@@ -1,0 +1,275 @@
+"""``report.json`` and ``report.md``: the per-scene, per-dataset and overall numbers.
+
+Every number is computed from the per-image table of :mod:`msapr.evaluate.predictions`
+(the rows written as ``predictions.parquet``), so any value can be recomputed from that file.
+The markdown is rendered from the JSON report alone. The schema is documented in
+``docs/eval.md``; :data:`SCHEMA_VERSION` changes whenever a key changes meaning or goes away.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Sequence
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+from msapr.evaluate.baseline import SceneBaseline
+from msapr.evaluate.metrics import (
+    RECALL_THRESHOLDS,
+    average_of_medians,
+    error_summary,
+    recalls,
+    scene_summary,
+)
+from msapr.evaluate.predictions import column_array
+from msapr.model.pose import POSE_CONVENTION
+
+SCHEMA_VERSION = 1
+
+# Keys of each per-scene entry, in the order they are written (docs/eval.md explains them).
+SCENE_KEYS = (
+    "dataset", "scene", "scene_id", "n",
+    "median_position_m", "median_orientation_deg",
+    "mean_position_m", "mean_orientation_deg",
+    "p90_position_m", "p90_orientation_deg",
+    "scene_accuracy", "recall", "scene_right", "scene_wrong",
+    "baseline_median_position_m", "baseline_median_orientation_deg",
+    "baseline_position", "baseline_orientation", "baseline_n_train",
+)
+
+
+def build_report(
+    table: pa.Table,
+    model_scenes: Sequence[tuple[str, str]],
+    baselines: dict[tuple[str, str], SceneBaseline],
+    *,
+    meta: dict[str, Any] | None = None,
+    runtime: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The report as plain JSON-safe data.
+
+    ``table``: the per-image table (:func:`msapr.evaluate.predictions.to_table`);
+    ``model_scenes``: the checkpoint's scene list (index = ``scene_id``); ``baselines``: one per
+    evaluated scene; ``meta`` (checkpoint, packs, split, ...) and ``runtime`` are copied in.
+    Scenes appear in the model's scene order; only scenes with at least one image are listed.
+    """
+    dataset = np.asarray(column_array(table, "dataset"), dtype=object)
+    scene = np.asarray(column_array(table, "scene"), dtype=object)
+    pos = column_array(table, "position_error_m")
+    ori = column_array(table, "orientation_error_deg")
+    correct = column_array(table, "scene_correct").astype(bool)
+    b_pos = column_array(table, "baseline_position_error_m")
+    b_ori = column_array(table, "baseline_orientation_error_deg")
+
+    scenes = []
+    for scene_id, (d, s) in enumerate(model_scenes):
+        mask = (dataset == d) & (scene == s)
+        if not mask.any():
+            continue
+        summary = scene_summary(pos[mask], ori[mask], correct[mask])
+        base = error_summary(b_pos[mask], b_ori[mask])
+        bl = baselines[(d, s)]
+        entry = {"dataset": d, "scene": s, "scene_id": scene_id, **summary,
+                 "baseline_median_position_m": base["median_position_m"],
+                 "baseline_median_orientation_deg": base["median_orientation_deg"],
+                 "baseline_position": [float(v) for v in bl.position],
+                 "baseline_orientation": [float(v) for v in bl.orientation],
+                 "baseline_n_train": bl.n_train}
+        scenes.append({k: entry[k] for k in SCENE_KEYS})
+
+    evaluated = {(e["dataset"], e["scene"]) for e in scenes}
+    unknown = sorted(set(zip(dataset, scene, strict=True)) - evaluated)
+    if unknown:
+        raise ValueError(f"rows of scenes the model does not know: {unknown}")
+
+    datasets = [
+        _group(d, [e for e in scenes if e["dataset"] == d], dataset == d, pos, ori, correct)
+        for d in sorted({e["dataset"] for e in scenes})
+    ]
+    overall = _group(None, scenes, np.ones(len(pos), bool), pos, ori, correct)
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "created_utc": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        **(meta or {}),
+        "pose_convention": POSE_CONVENTION,
+        "model_scenes": [
+            {"scene_id": i, "dataset": d, "scene": s} for i, (d, s) in enumerate(model_scenes)
+        ],
+        "recall_thresholds": [
+            {"name": n, "position_m": m, "orientation_deg": deg} for n, m, deg in RECALL_THRESHOLDS
+        ],
+        "scenes": scenes,
+        "datasets": datasets,
+        "overall": overall,
+        "runtime": runtime or {},
+    }
+
+
+def _group(name, entries, mask, pos, ori, correct) -> dict[str, Any]:
+    """A dataset's (or all scenes') numbers: averages over scenes of per-scene values (the
+    paper's tables), plus the scene accuracy and recalls pooled over its images."""
+    out: dict[str, Any] = {} if name is None else {"dataset": name}
+    out |= {
+        "n_scenes": len(entries),
+        "n": int(mask.sum()),
+        "scenes": [f"{e['dataset']}/{e['scene']}" for e in entries],
+        **average_of_medians(entries, ("median_position_m", "median_orientation_deg",
+                                       "baseline_median_position_m",
+                                       "baseline_median_orientation_deg")),
+        "scene_accuracy": float(correct[mask].mean()) if mask.any() else None,
+        "recall": recalls(pos[mask], ori[mask]),
+    }
+    return out
+
+
+# ----------------------------------------------------------------------------- writing
+
+
+def write_atomic(path: Path, data: bytes | str) -> None:
+    """Write ``data`` to ``path`` under a temporary name, then rename it into place."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        tmp.write_bytes(data.encode() if isinstance(data, str) else data)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_json(report: dict[str, Any], path: Path) -> None:
+    """``report.json``: strict JSON (no NaN), two-space indented."""
+    write_atomic(path, json.dumps(report, indent=2, allow_nan=False) + "\n")
+
+
+# ----------------------------------------------------------------------------- markdown
+
+
+def fmt_m(v: float | None) -> str:
+    """Metres as the paper prints them (two decimals; three below 0.1 m so that indoor
+    errors of a few centimetres stay readable)."""
+    if v is None or not math.isfinite(v):
+        return "-"
+    return f"{v:.2f}m" if v >= 0.095 else f"{v:.3f}m"
+
+
+def fmt_deg(v: float | None) -> str:
+    return "-" if v is None or not math.isfinite(v) else f"{v:.2f}°"
+
+
+def fmt_pose(p: float | None, o: float | None) -> str:
+    """A paper-style cell: ``0.11m/4.48°``."""
+    return f"{fmt_m(p)}/{fmt_deg(o)}"
+
+
+def fmt_pct(v: float | None) -> str:
+    return "-" if v is None else f"{100 * v:.1f}%"
+
+
+def method_name(report: dict[str, Any]) -> str:
+    step = (report.get("checkpoint") or {}).get("step")
+    return "MS-Transformer" + (f" (step {step})" if step is not None else "")
+
+
+def _table(header: list[str], rows: list[list[str]], align: str) -> list[str]:
+    out = ["| " + " | ".join(header) + " |",
+           "|" + "|".join(":--" if a == "l" else "--:" for a in align) + "|"]
+    out += ["| " + " | ".join(r) + " |" for r in rows]
+    return [*out, ""]
+
+
+def render_markdown(report: dict[str, Any]) -> str:
+    """``report.md`` from the JSON report: per dataset a paper-style table (scene columns,
+    ``pos/orient`` median cells, the average of the medians last), then the details."""
+    ck = report.get("checkpoint") or {}
+    lines = [f"# Evaluation of {Path(str(ck.get('path', 'model'))).name}", ""]
+    lines += [
+        f"- checkpoint: `{ck.get('path', '?')}` (step {ck.get('step', '?')})",
+        f"- data: {', '.join(f'`{p}`' for p in report.get('packs', []))}, "
+        f"split `{report.get('split', '?')}`",
+        f"- {report['overall']['n']} images, {report['overall']['n_scenes']} scenes; "
+        f"msapr {report.get('msapr_version', '?')}, {report.get('created_utc', '')}",
+        "",
+        "Median position/orientation error per scene; *Average* is the mean of the per-scene "
+        "medians, as the MS-Transformer paper reports it. The baseline predicts each scene's "
+        "mean training position and chordal-mean training rotation.",
+        "",
+    ]
+    method = method_name(report)
+    for ds in report["datasets"]:
+        entries = [e for e in report["scenes"] if e["dataset"] == ds["dataset"]]
+        header = ["Method", *[e["scene"] for e in entries], "Average"]
+        rows = [
+            [method, *[fmt_pose(e["median_position_m"], e["median_orientation_deg"])
+                       for e in entries],
+             fmt_pose(ds["avg_median_position_m"], ds["avg_median_orientation_deg"])],
+            ["Mean-pose baseline",
+             *[fmt_pose(e["baseline_median_position_m"], e["baseline_median_orientation_deg"])
+               for e in entries],
+             fmt_pose(ds["avg_baseline_median_position_m"],
+                      ds["avg_baseline_median_orientation_deg"])],
+            ["Scene accuracy", *[fmt_pct(e["scene_accuracy"]) for e in entries],
+             fmt_pct(ds["scene_accuracy"])],
+        ]
+        lines += [f"## {ds['dataset']}", ""]
+        lines += _table(header, rows, "l" + "r" * (len(header) - 1))
+
+    if len(report["datasets"]) > 1:
+        ov = report["overall"]
+        lines += ["## All datasets", ""]
+        rows = [[d["dataset"], str(d["n_scenes"]),
+                 fmt_pose(d["avg_median_position_m"], d["avg_median_orientation_deg"]),
+                 fmt_pose(d["avg_baseline_median_position_m"],
+                          d["avg_baseline_median_orientation_deg"]),
+                 fmt_pct(d["scene_accuracy"])] for d in report["datasets"]]
+        rows.append(["all", str(ov["n_scenes"]),
+                     fmt_pose(ov["avg_median_position_m"], ov["avg_median_orientation_deg"]),
+                     fmt_pose(ov["avg_baseline_median_position_m"],
+                              ov["avg_baseline_median_orientation_deg"]),
+                     fmt_pct(ov["scene_accuracy"])])
+        lines += _table(["Dataset", "Scenes", method, "Mean-pose baseline", "Scene accuracy"],
+                        rows, "lrrrr")
+
+    names = [t["name"] for t in report["recall_thresholds"]]
+    lines += ["## Per-scene details", "",
+              "Errors as position/orientation. *Right*/*wrong*: median over the images whose "
+              "scene the model classified right/wrong (count in brackets). Recall: share of "
+              "images within both thresholds.", ""]
+    header = ["Scene", "n", "Median", "Mean", "P90", "Right", "Wrong", *names]
+    rows = []
+    for e in report["scenes"]:
+        r, w = e["scene_right"], e["scene_wrong"]
+        rows.append([
+            f"{e['dataset']}/{e['scene']}", str(e["n"]),
+            fmt_pose(e["median_position_m"], e["median_orientation_deg"]),
+            fmt_pose(e["mean_position_m"], e["mean_orientation_deg"]),
+            fmt_pose(e["p90_position_m"], e["p90_orientation_deg"]),
+            f"{fmt_pose(r['median_position_m'], r['median_orientation_deg'])} ({r['n']})",
+            f"{fmt_pose(w['median_position_m'], w['median_orientation_deg'])} ({w['n']})"
+            if w["n"] else "- (0)",
+            *[fmt_pct(e["recall"][n]) for n in names],
+        ])
+    lines += _table(header, rows, "l" + "r" * (len(header) - 1))
+
+    rt = report.get("runtime") or {}
+    if rt:
+        lines += ["## Inference time", ""]
+        rows = []
+        if rt.get("ms_per_image_batch1") is not None:
+            rows.append(["1", f"{rt['ms_per_image_batch1']:.1f}",
+                         f"{rt.get('n_timed_batch1', '?')} images"])
+        if rt.get("ms_per_image_batch") is not None:
+            rows.append([str(rt.get("batch_size", "?")), f"{rt['ms_per_image_batch']:.1f}",
+                         f"{rt.get('n_timed_batch', '?')} images"])
+        lines += [f"Model forward pass only (after the crop), on {rt.get('device_name', '?')}"
+                  f"{' with device synchronisation' if rt.get('synchronized') else ''}.", ""]
+        lines += _table(["Batch", "ms / image", "measured on"], rows, "rrl")
+    files = report.get("files") or {}
+    if files.get("plots"):
+        lines += ["## Plots", ""]
+        lines += [f"![{Path(p).stem}]({p})" for p in files["plots"]] + [""]
+    return "\n".join(lines)

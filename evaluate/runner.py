@@ -1,0 +1,364 @@
+"""``evaluate``: a checkpoint on packed data, to a report directory.
+
+Steps, in order: rebuild the model from the checkpoint alone; select the data's scenes and
+match them to the model's by ``(dataset, scene)``; stream every test image once through the
+test-time centre crop and the model (the scene it predicts selects the pose, as in the paper);
+check every image came exactly once; fit the mean-pose baseline from the training manifests;
+time the model at batch 1 and at the eval batch; write ``predictions.parquet``, the plots,
+``report.md`` and ``report.json``.
+
+The report directory is built under a temporary name beside ``out`` and renamed into place,
+so ``out`` holds either the previous complete report or the new one, never half of one.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from msapr.config.errors import MsaprError
+from msapr.evaluate import plots
+from msapr.evaluate.baseline import SceneBaseline, baselines_from_packs
+from msapr.evaluate.metrics import confusion_matrix
+from msapr.evaluate.predictions import Predictions, column_array, to_table, write_parquet
+from msapr.evaluate.report import build_report, render_markdown, write_atomic, write_json
+
+REPORT_FILES = ("report.json", "report.md", "predictions.parquet")
+
+
+def resolve_device(device: str) -> torch.device:
+    """``auto``: the first CUDA device when there is one, else the CPU."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        return torch.device(device)
+    except RuntimeError:
+        raise MsaprError(f"--device {device!r} is not a torch device (try cpu, cuda, cuda:1)"
+                         ) from None
+
+
+def match_scenes(data_scenes: Sequence[tuple[str, str]],
+                 model_scenes: Sequence[tuple[str, str]], checkpoint: Path | str = "checkpoint"
+                 ) -> np.ndarray:
+    """The model's index of each data scene, ``(len(data_scenes),)`` int64.
+
+    Raises :class:`MsaprError` naming every data scene the model was not trained on. Model
+    scenes missing from the data are fine (a subset can be evaluated).
+    """
+    index = {tuple(s): i for i, s in enumerate(model_scenes)}
+    unknown = [f"{d}/{s}" for d, s in data_scenes if (d, s) not in index]
+    if unknown:
+        known = ", ".join(f"{d}/{s}" for d, s in model_scenes)
+        raise MsaprError(
+            f"the data has {len(unknown)} scene(s) that {checkpoint} was not trained on: "
+            f"{', '.join(unknown)}. The model knows: {known}. Select the scenes to evaluate "
+            "with --scene DATASET/SCENE (repeatable), or pass the packs the model was trained on"
+        )
+    return np.array([index[(d, s)] for d, s in data_scenes], dtype=np.int64)
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+@torch.inference_mode()
+def predict_batches(
+    model: torch.nn.Module,
+    batches: Iterable[dict[str, Any]],
+    *,
+    model_scenes: Sequence[tuple[str, str]],
+    data_scenes: Sequence[tuple[str, str]],
+    to_model_index: np.ndarray,
+    prepare: Callable[[torch.Tensor], torch.Tensor],
+    device: torch.device,
+    keep_for_timing: int = 0,
+) -> tuple[Predictions, dict[str, Any], torch.Tensor | None]:
+    """Run ``model`` over stream batches ``{image uint8 (B,3,H,W), position (B,3),
+    orientation (B,4), scene (B,) = index into data_scenes, key [B]}``.
+
+    ``prepare`` turns the uint8 batch (on ``device``) into the model's float ``[0, 1]`` input.
+    The model picks the scene itself (argmax). Returns the predictions, the eval-batch timing
+    (the model's forward only, synchronised on GPU, the first batch left out as warm-up when
+    there are more), and up to ``keep_for_timing`` prepared images for the batch-1 timing.
+    """
+    parts: list[Predictions] = []
+    kept: list[torch.Tensor] = []
+    n_kept = 0
+    times: list[tuple[float, int]] = []
+    for batch in batches:
+        images = prepare(batch["image"].to(device, non_blocking=True))
+        if n_kept < keep_for_timing:
+            kept.append(images[: keep_for_timing - n_kept].clone())
+            n_kept += len(kept[-1])
+        _sync(device)
+        t0 = time.perf_counter()
+        out = model(images)
+        _sync(device)
+        times.append((time.perf_counter() - t0, len(images)))
+        data_index = batch["scene"].cpu().numpy().astype(np.int64)
+        pairs = [data_scenes[i] for i in data_index]
+        parts.append(Predictions(
+            model_scenes=list(model_scenes),
+            key=list(batch["key"]),
+            dataset=[d for d, _ in pairs],
+            scene=[s for _, s in pairs],
+            scene_index=to_model_index[data_index],
+            position_gt=batch["position"].double().cpu().numpy(),
+            orientation_gt=batch["orientation"].double().cpu().numpy(),
+            position=out["position"].double().cpu().numpy(),
+            orientation=out["orientation"].double().cpu().numpy(),
+            pred_scene_index=out["scene"].cpu().numpy().astype(np.int64),
+            scene_probs=out["scene_log_probs"].float().exp().cpu().numpy(),
+        ))
+    if not parts:
+        raise MsaprError("the stream delivered no images for the selected scenes and split")
+    timed = times[1:] if len(times) > 1 else times
+    n = sum(k for _, k in timed)
+    timing = {"ms_per_image_batch": 1000 * sum(t for t, _ in timed) / n, "n_timed_batch": n}
+    return Predictions.concatenate(parts), timing, torch.cat(kept) if kept else None
+
+
+@torch.inference_mode()
+def time_batch1(model: torch.nn.Module, images: torch.Tensor, device: torch.device,
+                warmup: int = 3) -> dict[str, Any]:
+    """Milliseconds per image feeding ``images`` (N, 3, H, W) one at a time, synchronised."""
+    for i in range(min(warmup, len(images))):
+        model(images[i : i + 1])
+    ms = []
+    for i in range(len(images)):
+        _sync(device)
+        t0 = time.perf_counter()
+        model(images[i : i + 1])
+        _sync(device)
+        ms.append(1000 * (time.perf_counter() - t0))
+    return {"ms_per_image_batch1": float(np.mean(ms)),
+            "ms_per_image_batch1_median": float(np.median(ms)), "n_timed_batch1": len(ms)}
+
+
+def device_description(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return f"CPU ({torch.get_num_threads()} threads)"
+
+
+# ----------------------------------------------------------------------------- outputs
+
+
+def write_outputs(
+    out: Path,
+    pred: Predictions,
+    baselines: dict[tuple[str, str], SceneBaseline],
+    *,
+    meta: dict[str, Any],
+    runtime: dict[str, Any],
+    train_positions: dict[tuple[str, str], np.ndarray] | None = None,
+    make_plots: bool = True,
+) -> dict[str, Any]:
+    """Write the report directory ``out`` (replacing an earlier report there) and return the
+    report. ``train_positions`` (per scene, (M, 3)) draws the training cameras behind the
+    trajectories."""
+    out = Path(out)
+    if out.exists() and any(out.iterdir()) and not (out / "report.json").exists():
+        raise MsaprError(
+            f"--out {out} is a non-empty folder without an earlier report.json; give a new or "
+            "empty folder (msapr replaces a report folder as a whole)"
+        )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    (tmp / "plots").mkdir(parents=True)
+    try:
+        table = to_table(pred, baselines)
+        write_parquet(table, tmp / "predictions.parquet")
+        report = build_report(table, pred.model_scenes, baselines, meta=meta, runtime=runtime)
+        plot_files = (_write_plots(tmp, table, report, pred.model_scenes, train_positions or {})
+                      if make_plots else [])
+        report["files"] = {"predictions": "predictions.parquet", "markdown": "report.md",
+                           "plots": plot_files}
+        write_atomic(tmp / "report.md", render_markdown(report))
+        write_json(report, tmp / "report.json")
+        _publish(tmp, out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return report
+
+
+def _write_plots(root: Path, table, report, model_scenes, train_positions) -> list[str]:
+    files = []
+    for ds in report["datasets"]:
+        names = [e["scene"] for e in report["scenes"] if e["dataset"] == ds["dataset"]]
+        rel = f"plots/cdf_{plots.safe_name(ds['dataset'])}.png"
+        plots.plot_error_cdf(table, ds["dataset"], names, root / rel)
+        files.append(rel)
+    for e in report["scenes"]:
+        rel = (f"plots/trajectory_{plots.safe_name(e['dataset'])}_"
+               f"{plots.safe_name(e['scene'])}.png")
+        plots.plot_trajectory(table, e["dataset"], e["scene"], root / rel,
+                              train_positions.get((e["dataset"], e["scene"])))
+        files.append(rel)
+    rows = [e["scene_id"] for e in report["scenes"]]
+    counts = confusion_matrix(column_array(table, "scene_index"),
+                              column_array(table, "pred_scene_index"), rows, len(model_scenes))
+    plots.plot_confusion(counts, [f"{e['dataset']}/{e['scene']}" for e in report["scenes"]],
+                         [f"{d}/{s}" for d, s in model_scenes], root / "plots/confusion.png", rows)
+    files.append("plots/confusion.png")
+    return files
+
+
+def _publish(tmp: Path, out: Path) -> None:
+    """Swap the finished ``tmp`` folder in for ``out`` (two renames; the old report is removed
+    only after the new one is in place)."""
+    old = out.with_name(f".{out.name}.old-{os.getpid()}")
+    if out.exists():
+        os.replace(out, old)
+    os.replace(tmp, out)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+# ----------------------------------------------------------------------------- evaluate
+
+
+def evaluate(
+    checkpoint: Path,
+    packs: list[Path],
+    out: Path,
+    *,
+    split: str = "test",
+    scenes: Sequence[str] | None = None,
+    batch_size: int = 32,
+    device: str = "auto",
+    timing_images: int = 32,
+    workers: int | None = None,
+    make_plots: bool = True,
+) -> dict[str, Any]:
+    """Evaluate ``checkpoint`` on ``packs`` and write the report folder ``out``; returns the
+    report (the content of ``report.json``).
+
+    ``scenes``: ``DATASET/SCENE`` or ``SCENE`` names to evaluate (default: every scene in the
+    packs, each of which the model must know). ``timing_images``: how many images to time at
+    batch 1 (0 skips it). ``workers``: stream workers (default: the checkpoint's setting).
+    """
+    from msapr.pipeline.augment import Augmenter
+    from msapr.pipeline.stream import SceneStream
+    from msapr.train.checkpoint import load_model
+
+    checkpoint = Path(checkpoint)
+    packs = [Path(p) for p in packs]
+    if batch_size < 1:
+        raise MsaprError(f"--batch-size must be at least 1, got {batch_size}")
+    dev = resolve_device(device)
+    model, cfg, model_scenes = load_model(checkpoint, dev)
+    data_cfg = replace(cfg.data, datasets=[], scenes=list(scenes or []),
+                       workers=cfg.data.workers if workers is None else workers)
+    stream = SceneStream(packs, data_cfg, split=split, part="all", batch_size=batch_size,
+                         mode="once")
+    data_scenes = [tuple(s) for s in stream.scenes]
+    to_model = match_scenes(data_scenes, model_scenes, checkpoint)
+    augment = Augmenter(cfg.augment, train=False)
+
+    t0 = time.perf_counter()
+    pred, timing, kept = predict_batches(
+        model, stream.loader(), model_scenes=model_scenes, data_scenes=data_scenes,
+        to_model_index=to_model, prepare=lambda x: _centre_crop(augment, x), device=dev,
+        keep_for_timing=timing_images)
+    wall = time.perf_counter() - t0
+    expected = _manifest_rows(packs, split, data_scenes)
+    pred.seq = _check_complete(pred, expected, split)
+
+    runtime = {"device": str(dev), "device_name": device_description(dev),
+               "synchronized": dev.type == "cuda", "batch_size": batch_size,
+               "torch_version": torch.__version__, **timing,
+               "ms_per_image_batch1": None, "ms_per_image_batch1_median": None,
+               "n_timed_batch1": 0, "eval_seconds": wall,
+               "images_per_second": len(pred.key) / wall if wall > 0 else None}
+    if kept is not None and timing_images > 0:
+        runtime |= time_batch1(model, kept, dev)
+
+    baselines = baselines_from_packs(packs, data_scenes)
+    train_pos = _train_positions(packs, data_scenes) if make_plots else None
+    step, ck_version = _checkpoint_info(checkpoint)
+    from msapr.manifests.schema import MSAPR_VERSION
+
+    meta = {
+        "msapr_version": MSAPR_VERSION,
+        "checkpoint": {"path": str(checkpoint), "step": step, "msapr_version": ck_version},
+        "packs": [str(p) for p in packs],
+        "split": split,
+        "scenes_requested": list(scenes or []),
+        "crop": cfg.augment.crop,
+    }
+    return write_outputs(out, pred, baselines, meta=meta, runtime=runtime,
+                         train_positions=train_pos, make_plots=make_plots)
+
+
+def _centre_crop(augment, images: torch.Tensor) -> torch.Tensor:
+    """uint8 (B, 3, H, W) -> float [0, 1] centre crops, via the training pipeline's test mode."""
+    return augment(images)
+
+
+def _checkpoint_info(path: Path) -> tuple[int | None, str | None]:
+    # mmap: only the two small fields are read from the file, not the weights.
+    ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    return int(ckpt.get("step", -1)), ckpt.get("msapr_version")
+
+
+def _manifest_rows(packs: Sequence[Path], split: str, scenes: Sequence[tuple[str, str]]
+                   ) -> dict[str, str]:
+    """``key -> seq`` of every manifest row of the selected scenes in ``split``."""
+    import pyarrow.parquet as pq
+
+    wanted = set(scenes)
+    rows: dict[str, str] = {}
+    for pack in packs:
+        for dataset in sorted({d for d, _ in wanted}):
+            path = pack / "manifests" / f"{dataset}-{split}.parquet"
+            if not path.exists():
+                continue
+            t = pq.read_table(path, columns=["key", "scene", "seq"]).to_pydict()
+            for k, s, q in zip(t["key"], t["scene"], t["seq"], strict=True):
+                if (dataset, s) in wanted:
+                    rows[k] = q
+    return rows
+
+
+def _check_complete(pred: Predictions, expected: dict[str, str], split: str) -> list[str]:
+    """Every manifest row of the selection exactly once, or an error; returns seq per row."""
+    seen = set(pred.key)
+    dup = len(pred.key) - len(seen)
+    missing = len(set(expected) - seen)
+    extra = sorted(seen - set(expected))
+    if dup or missing or extra:
+        raise MsaprError(
+            f"the {split} stream did not deliver each manifest row exactly once ({dup} "
+            f"duplicates, {missing} missing, {len(extra)} not in the manifests"
+            f"{', e.g. ' + extra[0] if extra else ''}); run `msapr verify` on the packs"
+        )
+    return [expected[k] for k in pred.key]
+
+
+def _train_positions(packs: Sequence[Path], scenes: Sequence[tuple[str, str]]
+                     ) -> dict[tuple[str, str], np.ndarray]:
+    import pyarrow.parquet as pq
+
+    wanted = set(scenes)
+    acc: dict[tuple[str, str], list[np.ndarray]] = {}
+    for pack in packs:
+        for dataset in sorted({d for d, _ in wanted}):
+            path = pack / "manifests" / f"{dataset}-train.parquet"
+            if not path.exists():
+                continue
+            t = pq.read_table(path, columns=["scene", "position"])
+            pos = column_array(t, "position")
+            names = np.asarray(t.column("scene").to_pylist(), dtype=object)
+            for d, s in wanted:
+                if d == dataset and (names == s).any():
+                    acc.setdefault((d, s), []).append(pos[names == s])
+    return {k: np.concatenate(v) for k, v in acc.items()}
