@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 import math
 import random
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -215,13 +215,17 @@ def _write_json(path: Path, data: dict[str, Any]) -> None:
 
 
 def train(run_cfg: RunConfig | None, packs: Sequence[Path], out: Path, *, resume: bool = False,
-          init_from: Path | None = None, progress: bool = True) -> Path:
+          init_from: Path | None = None, progress: bool = True,
+          on_batch: Callable[[int, dict[str, Any]], None] | None = None,
+          on_finish: Callable[[PoseTask], None] | None = None) -> Path:
     """Train (or resume) a run in ``out`` on the packs; returns ``out/last.pt``.
 
     ``run_cfg`` is the resolved config (``None`` with ``resume``: the saved one). With
     ``resume`` the run continues from ``out/last.pt`` exactly; with ``init_from`` a new run
     starts from another checkpoint's weights, adding queries for scenes it did not know.
-    Under torchrun every rank calls this; only rank 0 writes.
+    Under torchrun every rank calls this; only rank 0 writes. ``on_batch(step, batch)`` sees
+    each rank's uint8 batch before augmentation and ``on_finish(task)`` the trained
+    :class:`PoseTask` (model and loss) on every rank: hooks for tests and tools.
     """
     env = distributed.detect()
     cfg_device = (run_cfg.train.device if run_cfg is not None else "auto")
@@ -233,15 +237,17 @@ def train(run_cfg: RunConfig | None, packs: Sequence[Path], out: Path, *, resume
     distributed.init(env, device)
     try:
         return _train(run_cfg, [Path(p) for p in packs], Path(out), env, device,
-                      resume=resume, init_from=init_from, progress=progress)
+                      resume=resume, init_from=init_from, progress=progress,
+                      on_batch=on_batch, on_finish=on_finish)
     finally:
         if owns_group:
             distributed.shutdown()
 
 
 def _train(run_cfg: RunConfig | None, packs: list[Path], out: Path, env: distributed.DistEnv,
-           device: torch.device, *, resume: bool, init_from: Path | None,
-           progress: bool) -> Path:
+           device: torch.device, *, resume: bool, init_from: Path | None, progress: bool,
+           on_batch: Callable[[int, dict[str, Any]], None] | None,
+           on_finish: Callable[[PoseTask], None] | None) -> Path:
     from msapr.evaluate.baseline import baselines_from_packs
     from msapr.model import PoseLoss, build_model
     from msapr.pipeline.augment import Augmenter
@@ -364,6 +370,8 @@ def _train(run_cfg: RunConfig | None, packs: list[Path], out: Path, env: distrib
         while step < total:
             step += 1
             raw = next(batches)
+            if on_batch is not None:
+                on_batch(step, raw)
             raw = to_device(raw, device)
             raw["scene"] = lut[raw["scene"]]
             batch = augment.augment(raw, step=step, seed=tc.seed * 7919 + env.rank)
@@ -426,6 +434,8 @@ def _train(run_cfg: RunConfig | None, packs: list[Path], out: Path, env: distrib
         bar.close()
         if log is not None:
             log.close()
+    if on_finish is not None:
+        on_finish(task)
     distributed.barrier()
     return last
 
@@ -439,7 +449,7 @@ def _val_line(step: int, r: dict[str, Any], improved: bool) -> str:
     text = (f"val step {step}: score {r['score']:.3f} (1 = mean-pose baseline), scene acc "
             f"{r['scene_accuracy']:.3f}, median {r['median_position_m']:.3g} m "
             f"{r['median_orientation_deg']:.3g} deg")
-    if worst:
+    if "position_ratio" in worst:
         text += (f", worst scene x{worst.get('position_ratio', math.nan):.2f} pos "
                  f"x{worst.get('orientation_ratio', math.nan):.2f} ori of baseline")
     return text + (" (best)" if improved else "")
