@@ -75,12 +75,19 @@ def load_rgb(path: str | Path, min_short: int = 0) -> Image.Image:
     only shrinks. Raises :class:`ImageReadError` naming the file for anything PIL cannot
     decode (missing file, not an image, truncated data).
     """
+    return _load(path, min_short)[0]
+
+
+def _load(path: str | Path, min_short: int) -> tuple[Image.Image, tuple[int, int]]:
+    """:func:`load_rgb` and the full-resolution ``(width, height)`` after EXIF orientation
+    (which a reduced-scale decode does not have)."""
     path = Path(path)
     try:
         with warnings.catch_warnings():
             # A decompression-bomb warning is not a reason to refuse a user's own photo.
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             img = Image.open(path)
+            full = img.size
             if min_short > 0 and img.format == "JPEG":
                 img.draft("RGB", (min_short, min_short))
             img.load()
@@ -92,6 +99,8 @@ def load_rgb(path: str | Path, min_short: int = 0) -> Image.Image:
         raise ImageReadError(f"{path}: not an image PIL can read") from None
     except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as e:
         raise ImageReadError(f"{path}: cannot decode the image ({e})") from None
+    if img.getexif().get(0x0112, 1) in (5, 6, 7, 8):  # EXIF orientations that swap the axes
+        full = (full[1], full[0])
     img = ImageOps.exif_transpose(img)
     if img.mode in ("I;16", "I;16B", "I;16L", "I"):
         # 16-bit greyscale: PIL's convert("RGB") clips at 255; keep the top 8 bits instead.
@@ -107,11 +116,13 @@ def load_rgb(path: str | Path, min_short: int = 0) -> Image.Image:
             img = bg
         else:
             img = img.convert("RGB")
-    return img
+    return img, full
 
 
-def preprocess_pil(img: Image.Image, crop: int, resize_short: int) -> Preprocessed:
-    """Steps 1 and 2 above on an RGB PIL image."""
+def preprocess_pil(img: Image.Image, crop: int, resize_short: int,
+                   full_size: tuple[int, int] | None = None) -> Preprocessed:
+    """Steps 1 and 2 above on an RGB PIL image. ``full_size``: the original's size when
+    ``img`` was decoded at a reduced scale (the box is reported in the original's pixels)."""
     width, height = img.size
     new_w, new_h = resized_size(width, height, resize_short, crop)
     if (new_w, new_h) != (width, height):
@@ -119,15 +130,17 @@ def preprocess_pil(img: Image.Image, crop: int, resize_short: int) -> Preprocess
     left, top = (new_w - crop) // 2, (new_h - crop) // 2
     img = img.crop((left, top, left + crop, top + crop))
     image = torch.from_numpy(np.asarray(img, dtype=np.uint8).copy()).permute(2, 0, 1)
-    sx, sy = width / new_w, height / new_h
+    full_w, full_h = full_size or (width, height)
+    sx, sy = full_w / new_w, full_h / new_h
     box = (left * sx, top * sy, (left + crop) * sx, (top + crop) * sy)
-    return Preprocessed(image=image.contiguous(), size=(width, height), box=box)
+    return Preprocessed(image=image.contiguous(), size=(full_w, full_h), box=box)
 
 
 def preprocess_file(path: str | Path, crop: int, resize_short: int) -> Preprocessed:
     """Load ``path`` and apply the test preprocessing (see the module docstring)."""
     min_short = max(resize_short, crop) if resize_short > 0 else 0
-    return preprocess_pil(load_rgb(path, min_short=min_short), crop, resize_short)
+    img, full = _load(path, min_short)
+    return preprocess_pil(img, crop, resize_short, full_size=full)
 
 
 def expand_inputs(inputs: list[str | Path]) -> list[Path]:
