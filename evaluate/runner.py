@@ -77,14 +77,15 @@ def predict_batches(
     model_scenes: Sequence[tuple[str, str]],
     data_scenes: Sequence[tuple[str, str]],
     to_model_index: np.ndarray,
-    prepare: Callable[[torch.Tensor], torch.Tensor],
+    prepare: Callable[[dict[str, Any]], dict[str, Any]],
     device: torch.device,
     keep_for_timing: int = 0,
 ) -> tuple[Predictions, dict[str, Any], torch.Tensor | None]:
     """Run ``model`` over stream batches ``{image uint8 (B,3,H,W), position (B,3),
     orientation (B,4), scene (B,) = index into data_scenes, key [B]}``.
 
-    ``prepare`` turns the uint8 batch (on ``device``) into the model's float ``[0, 1]`` input.
+    ``prepare`` turns a stream batch into one whose ``image`` is the model's float ``[0, 1]``
+    input on ``device`` (the test-time centre crop).
     The model picks the scene itself (argmax). Returns the predictions, the eval-batch timing
     (the model's forward only, synchronised on GPU, the first batch left out as warm-up when
     there are more), and up to ``keep_for_timing`` prepared images for the batch-1 timing.
@@ -94,7 +95,7 @@ def predict_batches(
     n_kept = 0
     times: list[tuple[float, int]] = []
     for batch in batches:
-        images = prepare(batch["image"].to(device, non_blocking=True))
+        images = prepare(batch)["image"]
         if n_kept < keep_for_timing:
             kept.append(images[: keep_for_timing - n_kept].clone())
             n_kept += len(kept[-1])
@@ -267,11 +268,11 @@ def evaluate(
     t0 = time.perf_counter()
     pred, timing, kept = predict_batches(
         model, stream.loader(), model_scenes=model_scenes, data_scenes=data_scenes,
-        to_model_index=to_model, prepare=lambda x: _centre_crop(augment, x), device=dev,
+        to_model_index=to_model, prepare=lambda b: _centre_crop(augment, b, dev), device=dev,
         keep_for_timing=timing_images)
     wall = time.perf_counter() - t0
     expected = _manifest_rows(packs, split, data_scenes)
-    pred.seq = _check_complete(pred, expected, split)
+    _check_complete(pred, expected, split)
 
     runtime = {"device": str(dev), "device_name": device_description(dev),
                "synchronized": dev.type == "cuda", "batch_size": batch_size,
@@ -299,9 +300,12 @@ def evaluate(
                          train_positions=train_pos, make_plots=make_plots)
 
 
-def _centre_crop(augment, images: torch.Tensor) -> torch.Tensor:
-    """uint8 (B, 3, H, W) -> float [0, 1] centre crops, via the training pipeline's test mode."""
-    return augment(images)
+def _centre_crop(augment, batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
+    """The stream batch on ``device`` with ``image`` as float [0, 1] centre crops: the training
+    pipeline's own test view, so evaluation sees images exactly as validation did."""
+    moved = {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v
+             for k, v in batch.items()}
+    return augment.augment(moved, step=0, seed=0)
 
 
 def _checkpoint_info(path: Path) -> tuple[int | None, str | None]:
@@ -311,26 +315,33 @@ def _checkpoint_info(path: Path) -> tuple[int | None, str | None]:
 
 
 def _manifest_rows(packs: Sequence[Path], split: str, scenes: Sequence[tuple[str, str]]
-                   ) -> dict[str, str]:
-    """``key -> seq`` of every manifest row of the selected scenes in ``split``."""
+                   ) -> dict[str, tuple[str, np.ndarray, np.ndarray]]:
+    """``key -> (seq, position (3,), orientation (4,))`` (float64, as packed) of every
+    manifest row of the selected scenes in ``split``."""
     import pyarrow.parquet as pq
 
     wanted = set(scenes)
-    rows: dict[str, str] = {}
+    rows: dict[str, tuple[str, np.ndarray, np.ndarray]] = {}
     for pack in packs:
         for dataset in sorted({d for d, _ in wanted}):
             path = pack / "manifests" / f"{dataset}-{split}.parquet"
             if not path.exists():
                 continue
-            t = pq.read_table(path, columns=["key", "scene", "seq"]).to_pydict()
-            for k, s, q in zip(t["key"], t["scene"], t["seq"], strict=True):
+            t = pq.read_table(path, columns=["key", "scene", "seq", "position", "orientation"])
+            pos, ori = column_array(t, "position"), column_array(t, "orientation")
+            cols = t.select(["key", "scene", "seq"]).to_pydict()
+            for i, (k, s, q) in enumerate(zip(cols["key"], cols["scene"], cols["seq"],
+                                              strict=True)):
                 if (dataset, s) in wanted:
-                    rows[k] = q
+                    rows[k] = (q, pos[i], ori[i])
     return rows
 
 
-def _check_complete(pred: Predictions, expected: dict[str, str], split: str) -> list[str]:
-    """Every manifest row of the selection exactly once, or an error; returns seq per row."""
+def _check_complete(pred: Predictions, expected: dict[str, tuple[str, np.ndarray, np.ndarray]],
+                    split: str) -> None:
+    """Every manifest row of the selection exactly once, or an error. Then takes each row's
+    sequence and its float64 ground truth from the manifest (the stream's labels are float32;
+    the report's errors are those of the packed poses, exactly)."""
     seen = set(pred.key)
     dup = len(pred.key) - len(seen)
     missing = len(set(expected) - seen)
@@ -341,7 +352,10 @@ def _check_complete(pred: Predictions, expected: dict[str, str], split: str) -> 
             f"duplicates, {missing} missing, {len(extra)} not in the manifests"
             f"{', e.g. ' + extra[0] if extra else ''}); run `msapr verify` on the packs"
         )
-    return [expected[k] for k in pred.key]
+    rows = [expected[k] for k in pred.key]
+    pred.seq = [r[0] for r in rows]
+    pred.position_gt = np.stack([r[1] for r in rows])
+    pred.orientation_gt = np.stack([r[2] for r in rows])
 
 
 def _train_positions(packs: Sequence[Path], scenes: Sequence[tuple[str, str]]

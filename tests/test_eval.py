@@ -1,0 +1,285 @@
+"""msapr eval: error functions, baseline, report pipeline and outputs."""
+
+import json
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+import torch
+from msapr.config.errors import MsaprError
+from msapr.evaluate import metrics
+from msapr.evaluate.baseline import baselines_from_packs, chordal_mean_quat, fit_baseline
+from msapr.evaluate.plots import horizontal_basis
+from msapr.evaluate.predictions import column_array
+from msapr.evaluate.report import SCENE_KEYS, fmt_pose
+from msapr.evaluate.runner import match_scenes, predict_batches, write_outputs
+from msapr.manifests.schema import MANIFEST_SCHEMA
+from msapr.model import pose
+
+
+def _qz(deg):
+    """w-first quaternion of a rotation by ``deg`` about z."""
+    a = np.deg2rad(deg) / 2
+    return np.array([np.cos(a), 0.0, 0.0, np.sin(a)])
+
+
+# ----------------------------------------------------------------------------- errors
+
+
+def test_orientation_error_hand_values():
+    q = np.stack([_qz(0), _qz(90), _qz(30)])
+    q_gt = np.stack([_qz(0), _qz(0), _qz(-30)])
+    np.testing.assert_allclose(metrics.orientation_errors_deg(q, q_gt), [0, 90, 60], atol=1e-9)
+    # q and -q are the same rotation; the norm of the inputs does not matter.
+    np.testing.assert_allclose(metrics.orientation_errors_deg(-3 * q, q), 0, atol=1e-6)
+    # 350 deg about z is 10 deg the other way.
+    assert metrics.orientation_errors_deg(_qz(350)[None], _qz(0)[None])[0] == pytest.approx(10)
+
+
+def test_orientation_error_nearly_equal_quaternions_is_finite():
+    q = np.array([[0.5, 0.5, 0.5, 0.5]])
+    for eps in (0.0, 1e-16, 1e-12, 1e-8):
+        e = metrics.orientation_errors_deg(q + eps, q)
+        assert np.isfinite(e).all() and 0 <= e[0] < 1e-3
+    # float32 inputs whose dot product rounds above 1 (the reference's NaN)
+    t = torch.tensor([[0.9999999, 1e-4, 0.0, 0.0]], dtype=torch.float32)
+    assert torch.isfinite(pose.orientation_error_deg(t, t)).all()
+
+
+def test_position_error_is_euclidean_distance_of_centres():
+    np.testing.assert_allclose(
+        metrics.position_errors([[0, 0, 0], [1, 1, 1]], [[3, 4, 0], [1, 1, 1]]), [5, 0])
+
+
+def test_error_summary_and_recalls_by_hand():
+    pos = np.array([0.01, 0.2, 0.4, 6.0])
+    ori = np.array([1.0, 1.0, 4.0, 1.0])
+    s = metrics.error_summary(pos, ori)
+    assert s["n"] == 4
+    assert s["median_position_m"] == pytest.approx(0.3)
+    assert s["mean_position_m"] == pytest.approx(6.61 / 4)
+    assert s["p90_position_m"] == pytest.approx(0.4 + 0.7 * 5.6)  # linear interpolation
+    assert s["median_orientation_deg"] == pytest.approx(1.0)
+    assert s["recall"] == {"5cm/5deg": 0.25, "25cm/2deg": 0.5, "50cm/5deg": 0.75,
+                           "5m/10deg": 0.75}
+    empty = metrics.error_summary(np.zeros(0), np.zeros(0))
+    assert empty["median_position_m"] is None and empty["recall"]["5m/10deg"] is None
+
+
+def test_scene_summary_splits_by_scene_correctness():
+    s = metrics.scene_summary([1.0, 2.0, 30.0], [1.0, 2.0, 90.0], [True, True, False])
+    assert s["scene_accuracy"] == pytest.approx(2 / 3)
+    assert s["scene_right"] == {"n": 2, "median_position_m": 1.5, "median_orientation_deg": 1.5}
+    assert s["scene_wrong"] == {"n": 1, "median_position_m": 30.0,
+                                "median_orientation_deg": 90.0}
+
+
+def test_dataset_number_is_mean_of_per_scene_medians():
+    scenes = [{"median_position_m": 0.1, "median_orientation_deg": 4.0},
+              {"median_position_m": 0.3, "median_orientation_deg": 8.0},
+              {"median_position_m": None, "median_orientation_deg": None}]
+    assert metrics.average_of_medians(scenes) == {
+        "avg_median_position_m": pytest.approx(0.2), "avg_median_orientation_deg": 6.0}
+
+
+def test_paper_cell_format():
+    assert fmt_pose(0.11, 4.476) == "0.11m/4.48°"
+    assert fmt_pose(0.012, 1.0) == "0.012m/1.00°"
+    assert fmt_pose(None, None) == "-/-"
+
+
+# ----------------------------------------------------------------------------- baseline
+
+
+def test_chordal_mean_hand_cases():
+    # +-30 deg about z average to the identity, whatever the quaternions' signs.
+    q = np.stack([_qz(30), -_qz(-30)])
+    np.testing.assert_allclose(chordal_mean_quat(q), [1, 0, 0, 0], atol=1e-12)
+    # 0 and 90 deg about z: 45 deg about z.
+    np.testing.assert_allclose(chordal_mean_quat(np.stack([_qz(0), _qz(90)])), _qz(45),
+                               atol=1e-12)
+    b = fit_baseline(np.array([[0, 0, 0], [2, 4, 6.0]]), np.stack([_qz(10), _qz(10)]))
+    np.testing.assert_allclose(b.position, [1, 2, 3])
+    pe, oe = b.errors(np.array([[1, 2, 3.0]]), _qz(40)[None])
+    assert pe[0] == pytest.approx(0) and oe[0] == pytest.approx(30)
+
+
+def _write_manifest(path, rows):
+    cols = {f.name: [] for f in MANIFEST_SCHEMA}
+    for i, r in enumerate(rows):
+        full = {"key": f"{r['dataset']}_{r['scene']}_s_{i:06d}", "shard": "x.tar",
+                "scene_id": 0, "split": "train", "seq": "s", "width": 8, "height": 8,
+                "sha256": "0", "source": "x.png", **r}
+        for k in cols:
+            cols[k].append(full[k])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(pa.table(cols, schema=MANIFEST_SCHEMA), path)
+
+
+def test_baselines_from_manifests_and_missing_scene_error(tmp_path):
+    rows = [{"dataset": "d", "scene": "a", "position": [0.0, 0.0, 0.0],
+             "orientation": list(_qz(30))},
+            {"dataset": "d", "scene": "a", "position": [2.0, 0.0, 0.0],
+             "orientation": list(_qz(-30))},
+            {"dataset": "d", "scene": "b", "position": [5.0, 5.0, 5.0],
+             "orientation": list(_qz(90))}]
+    _write_manifest(tmp_path / "manifests" / "d-train.parquet", rows)
+    got = baselines_from_packs([tmp_path], [("d", "a"), ("d", "b")])
+    np.testing.assert_allclose(got[("d", "a")].position, [1, 0, 0])
+    np.testing.assert_allclose(got[("d", "a")].orientation, [1, 0, 0, 0], atol=1e-12)
+    assert got[("d", "b")].n_train == 1
+    with pytest.raises(MsaprError, match="d/zzz"):
+        baselines_from_packs([tmp_path], [("d", "a"), ("d", "zzz")])
+
+
+# ----------------------------------------------------------------------------- plots
+
+
+def test_horizontal_plane_from_camera_up():
+    # Cameras looking along +x with world z up (Cambridge-like): c2w columns x_c, y_c, z_c.
+    r = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0.0]])
+    q = np.repeat(pose.np_matrix_to_quat(r)[None], 50, 0)
+    rng = np.random.default_rng(0)
+    p = np.c_[rng.normal(0, 10, 50), rng.normal(0, 3, 50), rng.normal(0, 0.1, 50)]
+    basis = horizontal_basis(p, q)
+    np.testing.assert_allclose(basis @ [0, 0, 1], 0, atol=1e-9)  # both axes horizontal
+    np.testing.assert_allclose(np.cross(basis[0], basis[1]), [0, 0, 1], atol=1e-9)  # from above
+    assert abs(basis[0][0]) > 0.99  # main direction of travel first
+
+
+# ----------------------------------------------------------------------------- pipeline
+
+MODEL_SCENES = [("cam", "Kings"), ("cam", "Shop"), ("sev", "chess"), ("sev", "fire")]
+DATA_SCENES = [("cam", "Kings"), ("sev", "chess"), ("sev", "fire")]  # stream's order
+
+
+class FakeModel(torch.nn.Module):
+    """Reads its answer from the image: pixel (0, 0) channel 0 = scene index, channel 1 = 255
+    when it should pick the wrong scene; position = three pixels of row 1 / 10."""
+
+    def forward(self, images):
+        scene = (images[:, 0, 0, 0] * 255).round().long()
+        wrong = images[:, 1, 0, 0] > 0.5
+        scene = torch.where(wrong, (scene + 1) % len(MODEL_SCENES), scene)
+        pos = images[:, 0, 1, :3] * 25.5
+        q = torch.nn.functional.normalize(images[:, 1, 1, :4] + 0.1, dim=-1)
+        logp = torch.full((len(images), len(MODEL_SCENES)), -5.0)
+        logp[torch.arange(len(images)), scene] = 0.0
+        return {"position": pos, "orientation": q, "scene_log_probs": logp.log_softmax(-1),
+                "scene": scene}
+
+
+def _batches(rng, n_batches=4, bs=5):
+    to_model = match_scenes(DATA_SCENES, MODEL_SCENES)
+    out = []
+    for b in range(n_batches):
+        data_idx = rng.integers(0, len(DATA_SCENES), bs)
+        img = torch.from_numpy(rng.integers(0, 255, (bs, 3, 6, 6), dtype=np.uint8))
+        img[:, 0, 0, 0] = torch.from_numpy(to_model[data_idx].astype(np.uint8))
+        img[:, 1, 0, 0] = torch.from_numpy(np.where(rng.random(bs) < 0.2, 255, 0)
+                                           .astype(np.uint8))
+        out.append({"image": img, "scene": torch.from_numpy(data_idx),
+                    "position": torch.from_numpy(rng.normal(0, 5, (bs, 3)).astype(np.float32)),
+                    "orientation": torch.from_numpy(
+                        pose.np_canonical_quat(rng.normal(size=(bs, 4))).astype(np.float32)),
+                    "key": [f"k{b:02d}_{i}" for i in range(bs)]})
+    return out, to_model
+
+
+@pytest.fixture(scope="module")
+def fake_report(tmp_path_factory):
+    rng = np.random.default_rng(0)
+    batches, to_model = _batches(rng)
+    pred, timing, kept = predict_batches(
+        FakeModel(), batches, model_scenes=MODEL_SCENES, data_scenes=DATA_SCENES,
+        to_model_index=to_model, prepare=lambda b: {**b, "image": b["image"].float() / 255},
+        device=torch.device("cpu"), keep_for_timing=3)
+    assert kept.shape == (3, 3, 6, 6) and timing["n_timed_batch"] == 15
+    baselines = {s: fit_baseline(rng.normal(0, 5, (10, 3)), rng.normal(size=(10, 4)))
+                 for s in DATA_SCENES}
+    out = tmp_path_factory.mktemp("eval") / "report"
+    meta = {"checkpoint": {"path": "run/best.pt", "step": 7}, "packs": ["p"], "split": "test"}
+    report = write_outputs(out, pred, baselines, meta=meta, runtime=timing)
+    return out, report, pred
+
+
+def test_report_lists_every_scene_with_documented_keys(fake_report):
+    out, report, pred = fake_report
+    on_disk = json.loads((out / "report.json").read_text())
+    assert on_disk == json.loads(json.dumps(report))
+    assert [(e["dataset"], e["scene"]) for e in on_disk["scenes"]] == sorted(
+        set(zip(pred.dataset, pred.scene, strict=True)))
+    for e in on_disk["scenes"]:
+        assert tuple(e) == SCENE_KEYS
+        assert MODEL_SCENES[e["scene_id"]] == (e["dataset"], e["scene"])
+        assert set(e["recall"]) == {"5cm/5deg", "25cm/2deg", "50cm/5deg", "5m/10deg"}
+    assert [d["dataset"] for d in on_disk["datasets"]] == ["cam", "sev"]
+    assert on_disk["overall"]["n"] == len(pred.key) == 20
+    assert {"avg_median_position_m", "avg_median_orientation_deg", "scene_accuracy"} <= set(
+        on_disk["datasets"][0])
+
+
+def test_report_medians_recomputed_from_predictions_parquet(fake_report):
+    out, report, _ = fake_report
+    t = pq.read_table(out / "predictions.parquet")
+    names = json.loads(t.schema.metadata[b"msapr.model_scenes"])
+    assert names == [list(s) for s in MODEL_SCENES]
+    d = np.asarray(column_array(t, "dataset"), dtype=object)
+    s = np.asarray(column_array(t, "scene"), dtype=object)
+    probs = column_array(t, "scene_probs")
+    np.testing.assert_allclose(probs.sum(1), 1, rtol=1e-3)
+    pos = metrics.position_errors(column_array(t, "position"), column_array(t, "position_gt"))
+    np.testing.assert_allclose(pos, column_array(t, "position_error_m"))
+    for e in report["scenes"]:
+        m = (d == e["dataset"]) & (s == e["scene"])
+        assert e["n"] == m.sum()
+        assert e["median_position_m"] == np.median(column_array(t, "position_error_m")[m])
+        assert e["median_orientation_deg"] == np.median(
+            column_array(t, "orientation_error_deg")[m])
+        assert e["baseline_median_position_m"] == np.median(
+            column_array(t, "baseline_position_error_m")[m])
+        assert e["scene_accuracy"] == column_array(t, "scene_correct")[m].mean()
+    for ds in report["datasets"]:
+        entries = [e for e in report["scenes"] if e["dataset"] == ds["dataset"]]
+        assert ds["avg_median_position_m"] == pytest.approx(
+            np.mean([e["median_position_m"] for e in entries]))
+
+
+def test_markdown_and_plots_written(fake_report):
+    out, report, _ = fake_report
+    md = (out / "report.md").read_text()
+    assert "| Method | Kings | Average |" in md and "| Method | chess | fire | Average |" in md
+    assert "Mean-pose baseline" in md and "m/" in md and "°" in md
+    for rel in report["files"]["plots"]:
+        assert (out / rel).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    names = {p.split("/")[-1] for p in report["files"]["plots"]}
+    assert {"confusion.png", "cdf_cam.png", "trajectory_sev_fire.png"} <= names
+
+
+def test_report_folder_is_replaced_whole_and_foreign_folders_refused(fake_report, tmp_path):
+    pred = fake_report[2]
+    baselines = {s: fit_baseline(np.zeros((1, 3)), np.array([[1.0, 0, 0, 0]]))
+                 for s in DATA_SCENES}
+    out = tmp_path / "report"
+    write_outputs(out, pred, baselines, meta={}, runtime={}, make_plots=False)
+    stale = out / "plots" / "trajectory_old_scene.png"
+    stale.write_bytes(b"x")
+    write_outputs(out, pred, baselines, meta={}, runtime={}, make_plots=False)
+    assert not stale.exists() and (out / "report.json").exists()
+    assert not list(out.parent.glob(".*tmp*")) and not list(out.parent.glob(".*old*"))
+    foreign = tmp_path / "mine"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("keep me")
+    with pytest.raises(MsaprError, match="non-empty folder"):
+        write_outputs(foreign, pred, baselines, meta={}, runtime={}, make_plots=False)
+    assert (foreign / "notes.txt").read_text() == "keep me"
+
+
+def test_scene_mismatch_names_the_unknown_scenes():
+    with pytest.raises(MsaprError) as e:
+        match_scenes([("sev", "chess"), ("sev", "stairs"), ("x", "y")], MODEL_SCENES, "ck.pt")
+    msg = str(e.value)
+    assert "sev/stairs" in msg and "x/y" in msg and "ck.pt" in msg and "--scene" in msg
+    assert "sev/chess," not in msg.split("knows:")[0]
+    np.testing.assert_array_equal(match_scenes(DATA_SCENES, MODEL_SCENES), [0, 2, 3])
