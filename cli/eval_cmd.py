@@ -1,8 +1,92 @@
-"""`msapr eval` (not implemented yet)."""
+"""`msapr eval`: per-scene report of a checkpoint on packed data (report.json, report.md,
+predictions.parquet, plots)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
 
 import typer
 
 
-def command() -> None:
-    """Not implemented yet."""
-    raise typer.Exit(1)
+def command(
+    checkpoint: Path = typer.Argument(..., help="Checkpoint written by `msapr train` "
+                                      "(RUN/best.pt or RUN/last.pt); it alone rebuilds the "
+                                      "model."),
+    data: list[Path] = typer.Option(..., "--data", help="Pack directory (msapr pack); repeat "
+                                    "for several packs."),
+    out: Path = typer.Option(..., "--out", help="Report folder to create (or an earlier "
+                             "report folder to replace)."),
+    split: str = typer.Option("test", help="Split to evaluate: test, or train."),
+    scene: list[str] = typer.Option([], "--scene", metavar="DATASET/SCENE",
+                                    help="Evaluate only this scene (a bare SCENE works when "
+                                    "unique). Repeatable; default: every scene of the packs, "
+                                    "each of which the model must know."),
+    batch_size: int = typer.Option(32, min=1, help="Images per forward pass."),
+    device: str = typer.Option("auto", help="auto (CUDA when present), cpu, cuda, cuda:N."),
+    timing_images: int = typer.Option(32, min=0, help="Images timed one by one for the "
+                                      "batch-1 inference time (0 skips it)."),
+    workers: int = typer.Option(None, min=0, help="Stream worker processes (default: the "
+                                "checkpoint's data.workers)."),
+    plots: bool = typer.Option(True, "--plots/--no-plots", help="Draw the PNG plots."),
+) -> None:
+    """Evaluate a checkpoint per scene, the way the MS-Transformer paper reports it.
+
+    For every scene: median, mean and 90th-percentile position error (m, camera centres) and
+    orientation error (deg), scene accuracy, recall at 5cm/5deg, 25cm/2deg, 50cm/5deg and
+    5m/10deg, and the same medians for a do-nothing baseline (the scene's mean training pose).
+    Per dataset: the average of the per-scene medians. Writes OUT/report.json, OUT/report.md,
+    OUT/predictions.parquet (one row per image) and OUT/plots/*.png.
+    """
+    from msapr.config.errors import MsaprError
+    from msapr.evaluate.runner import evaluate
+
+    if split not in ("test", "train"):
+        raise MsaprError(f"--split {split!r}: choose test or train")
+    for d in data:
+        if not d.is_dir():
+            raise MsaprError(f"--data {d}: no such directory; pass a pack made by msapr pack")
+    report = evaluate(checkpoint, list(data), out, split=split, scenes=list(scene) or None,
+                      batch_size=batch_size, device=device, timing_images=timing_images,
+                      workers=workers, make_plots=plots)
+    _print(report, out)
+
+
+def _print(report: dict[str, Any], out: Path) -> None:
+    from msapr.evaluate.report import fmt_pct, fmt_pose, method_name
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    method = method_name(report)
+    for ds in report["datasets"]:
+        entries = [e for e in report["scenes"] if e["dataset"] == ds["dataset"]]
+        table = Table(title=f"{ds['dataset']}: median position/orientation error "
+                      f"({ds['n']} images)", title_justify="left")
+        table.add_column("")
+        for e in entries:
+            table.add_column(e["scene"], justify="right")
+        table.add_column("Average", justify="right", style="bold")
+        table.add_row(method, *[fmt_pose(e["median_position_m"], e["median_orientation_deg"])
+                                for e in entries],
+                      fmt_pose(ds["avg_median_position_m"], ds["avg_median_orientation_deg"]))
+        table.add_row("Mean-pose baseline",
+                      *[fmt_pose(e["baseline_median_position_m"],
+                                 e["baseline_median_orientation_deg"]) for e in entries],
+                      fmt_pose(ds["avg_baseline_median_position_m"],
+                               ds["avg_baseline_median_orientation_deg"]), style="dim")
+        table.add_row("Scene accuracy", *[fmt_pct(e["scene_accuracy"]) for e in entries],
+                      fmt_pct(ds["scene_accuracy"]))
+        console.print(table)
+    rt = report.get("runtime") or {}
+    if rt.get("ms_per_image_batch") is not None:
+        b1 = rt.get("ms_per_image_batch1")
+        console.print(
+            f"inference on {rt.get('device_name')}: "
+            + (f"{b1:.1f} ms/image at batch 1, " if b1 is not None else "")
+            + f"{rt['ms_per_image_batch']:.1f} ms/image at batch {rt.get('batch_size')}")
+    files = report.get("files") or {}
+    console.print(f"wrote {out / 'report.json'}, {out / 'report.md'}, "
+                  f"{out / 'predictions.parquet'}"
+                  + (f" and {len(files['plots'])} plots in {out / 'plots'}"
+                     if files.get("plots") else ""))

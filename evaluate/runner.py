@@ -247,8 +247,6 @@ def evaluate(
     packs, each of which the model must know). ``timing_images``: how many images to time at
     batch 1 (0 skips it). ``workers``: stream workers (default: the checkpoint's setting).
     """
-    from msapr.pipeline.augment import Augmenter
-    from msapr.pipeline.stream import SceneStream
     from msapr.train.checkpoint import load_model
 
     checkpoint = Path(checkpoint)
@@ -257,6 +255,9 @@ def evaluate(
         raise MsaprError(f"--batch-size must be at least 1, got {batch_size}")
     dev = resolve_device(device)
     model, cfg, model_scenes = load_model(checkpoint, dev)
+    from msapr.pipeline.augment import Augmenter
+    from msapr.pipeline.stream import SceneStream
+
     data_cfg = replace(cfg.data, datasets=[], scenes=list(scenes or []),
                        workers=cfg.data.workers if workers is None else workers)
     stream = SceneStream(packs, data_cfg, split=split, part="all", batch_size=batch_size,

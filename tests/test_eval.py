@@ -283,3 +283,28 @@ def test_scene_mismatch_names_the_unknown_scenes():
     assert "sev/stairs" in msg and "x/y" in msg and "ck.pt" in msg and "--scene" in msg
     assert "sev/chess," not in msg.split("knows:")[0]
     np.testing.assert_array_equal(match_scenes(DATA_SCENES, MODEL_SCENES), [0, 2, 3])
+
+
+def test_cli_prints_tables_and_file_locations(fake_report, capsys):
+    from msapr.cli.eval_cmd import _print
+
+    out, report, _ = fake_report
+    _print(report, out)
+    text = capsys.readouterr().out
+    assert "Mean-pose baseline" in text and "Average" in text and "chess" in text
+    assert str(out / "report.json") in text.replace("\n", "")
+
+
+@pytest.mark.skipif(not hasattr(__import__("msapr.model").model, "build_model"),
+                    reason="msapr.model.build_model not landed yet")
+def test_cli_bad_checkpoint_is_a_clear_error(tmp_path):
+    from msapr.cli.app import app
+    from typer.testing import CliRunner
+
+    (tmp_path / "pack").mkdir()
+    bogus = tmp_path / "x.pt"
+    bogus.write_bytes(b"not a checkpoint")
+    r = CliRunner().invoke(app, ["eval", str(bogus), "--data", str(tmp_path / "pack"),
+                                 "--out", str(tmp_path / "r")])
+    assert isinstance(r.exception, MsaprError) and "x.pt" in str(r.exception)
+    assert not (tmp_path / "r").exists()
