@@ -1,8 +1,48 @@
-"""`msapr export` (not implemented yet)."""
+"""`msapr export`: a self-contained model file (ONNX or torch.export .pt2) for thin clients."""
+
+from __future__ import annotations
+
+from pathlib import Path
 
 import typer
 
 
-def command() -> None:
-    """Not implemented yet."""
-    raise typer.Exit(1)
+def command(
+    checkpoint: Path = typer.Argument(..., help="Checkpoint written by `msapr train`."),
+    fmt: str = typer.Option(..., "--format", "-f", help="onnx (needs `pip install "
+                            "\"msapr[export]\"`) or pt2 (torch.export, loads with "
+                            "torch.export.load)."),
+    out: Path = typer.Option(..., "--out", "-o", help="File to write (.onnx or .pt2)."),
+    check: bool = typer.Option(True, help="Run the written file once on random images and "
+                               "compare it with the PyTorch model."),
+) -> None:
+    """Export a trained model that takes a uint8 image batch and returns scene
+    log-probabilities, position and quaternion.
+
+    Input `images`: uint8 (B, 3, S, S) RGB, already resized and centre-cropped to the model's
+    crop S (the file's metadata says S and the resize); the conversion to float and the
+    normalisation happen inside. Outputs: `scene_log_probs` (B, N), `position` (B, 3, camera
+    centre in world coordinates), `orientation` (B, 4, unit quaternion w,x,y,z, camera to
+    world). The batch size is dynamic. Scene names (index order) and the run config travel in
+    the file: ONNX metadata_props `scenes` / `msapr`, or the .pt2 extra file `msapr.json`.
+    """
+    import importlib.util
+
+    from msapr.config.errors import MsaprError
+    from msapr.evaluate.export import check_export, export_model
+    from msapr.train.checkpoint import load_model
+
+    if fmt not in ("onnx", "pt2"):
+        raise MsaprError(f"--format {fmt!r}: choose onnx or pt2")
+    if out.suffix != f".{fmt}":
+        raise MsaprError(f"--out {out}: name the file with the .{fmt} suffix for --format {fmt}")
+    model, cfg, scenes = load_model(checkpoint, device="cpu")
+    export_model(model, cfg, scenes, fmt, out)  # type: ignore[arg-type]
+    size_mb = out.stat().st_size / 2**20
+    typer.echo(f"wrote {out} ({size_mb:.1f} MiB, {len(scenes)} scenes, input uint8 "
+               f"(B, 3, {cfg.augment.crop}, {cfg.augment.crop}))")
+    if check and fmt == "onnx" and importlib.util.find_spec("onnxruntime") is None:
+        typer.echo("not checked: onnxruntime is not installed (pip install \"msapr[export]\")")
+    elif check:
+        diff = check_export(model, out)
+        typer.echo(f"checked: max |difference| to PyTorch {diff:.2e}")

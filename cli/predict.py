@@ -1,8 +1,56 @@
-"""`msapr predict` (not implemented yet)."""
+"""`msapr predict`: scene, position and orientation for image files, from a checkpoint."""
+
+from __future__ import annotations
+
+from pathlib import Path
 
 import typer
 
 
-def command() -> None:
-    """Not implemented yet."""
-    raise typer.Exit(1)
+def command(
+    checkpoint: Path = typer.Argument(..., help="Checkpoint written by `msapr train` "
+                                      "(RUN/best.pt or RUN/last.pt)."),
+    inputs: list[Path] = typer.Argument(..., metavar="IMAGE_OR_DIR...",
+                                        help="Image files and/or directories of images "
+                                        "(a directory's .jpg/.png/.webp/... files, sorted)."),
+    scene: str | None = typer.Option(
+        None, "--scene", metavar="DATASET/SCENE",
+        help="Force the scene instead of taking the classifier's choice (a bare SCENE works "
+        "when it is unique); scene_prob is then the classifier's probability of it."),
+    out_csv: Path | None = typer.Option(None, "--csv", help="Write the predictions as CSV: "
+                                        "file,dataset,scene,scene_prob,x,y,z,qw,qx,qy,qz."),
+    out_json: Path | None = typer.Option(None, "--json", help="Write predictions, scenes, "
+                                         "preprocessing and skipped files as JSON."),
+    batch_size: int = typer.Option(16, min=1, help="Images per forward pass."),
+    device: str = typer.Option("auto", help="auto (CUDA when present), cpu, cuda, cuda:N."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="Do not print one line per image."),
+) -> None:
+    """Predict the scene and camera pose of each image with a trained model.
+
+    Each image gets the model's test preprocessing (short side resized as in training, centre
+    crop), so any size works. Poses: position = camera centre in world coordinates (metres);
+    orientation = unit quaternion w,x,y,z of the camera-to-world rotation. Unreadable files
+    are reported on stderr and skipped; the exit status is 1 only when no image could be read.
+    """
+    from msapr.evaluate.predict import predict
+
+    skipped: list[str] = []
+
+    def on_skip(path: Path, reason: str) -> None:
+        skipped.append(str(path))
+        typer.secho(f"skipped {reason}", fg=typer.colors.YELLOW, err=True)
+
+    rows = predict(checkpoint, list(inputs), scene=scene, out_csv=out_csv, out_json=out_json,
+                   batch_size=batch_size, device=device, on_skip=on_skip)
+    if not quiet:
+        for r in rows:
+            x, y, z = r["position"]
+            qw, qx, qy, qz = r["orientation"]
+            typer.echo(f"{r['file']}\t{r['dataset']}/{r['scene']}\tp={r['scene_prob']:.3f}"
+                       f"\tx,y,z={x:.4f},{y:.4f},{z:.4f}"
+                       f"\tq(w,x,y,z)={qw:.5f},{qx:.5f},{qy:.5f},{qz:.5f}")
+    written = [str(p) for p in (out_csv, out_json) if p is not None]
+    typer.echo(f"{len(rows)} predicted, {len(skipped)} skipped"
+               + (f"; wrote {', '.join(written)}" if written else ""), err=True)
+    if not rows:
+        raise typer.Exit(1)

@@ -1,0 +1,223 @@
+"""Self-contained exports of a trained model for thin clients: ``.pt2`` and ONNX.
+
+The exported program takes what a client has, a uint8 RGB batch ``images (B, 3, S, S)``
+already resized and centre-cropped to the model's crop ``S`` (see
+:mod:`msapr.evaluate.preprocess`; the resize and crop are image-size dependent and stay on
+the client), and does the rest inside: to float, ``/ 255``, the model's own normalisation,
+the forward pass. It returns, in this order:
+
+* ``scene_log_probs (B, N)``: log-probabilities over the checkpoint's scenes;
+* ``position (B, 3)``: camera centre in world coordinates (metres) for the argmax scene;
+* ``orientation (B, 4)``: unit quaternion ``(w, x, y, z)`` of the camera-to-world rotation.
+
+The batch size is dynamic. Each file carries a JSON description (:func:`export_metadata`:
+scene names in index order, input spec, preprocessing, pose convention, the run config):
+in a ``.pt2`` as the extra file ``msapr.json``; in ONNX as the model's ``metadata_props``
+``msapr`` (the JSON) and ``scenes`` (a JSON list of ``dataset/scene``).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+from dataclasses import dataclass
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from msapr.config.errors import MsaprError
+from msapr.config.structured import to_dict
+from msapr.evaluate.predict import Scenes, scene_names
+from msapr.model.pose import POSE_CONVENTION
+from torch import nn
+
+OUTPUT_NAMES = ("scene_log_probs", "position", "orientation")
+METADATA_FILE = "msapr.json"  # the .pt2 extra file holding export_metadata()
+FORMAT_VERSION = 1
+INSTALL_HINT = 'pip install "msapr[export]"'
+
+
+class UInt8Model(nn.Module):
+    """The MS-Transformer behind a uint8 interface: ``images (B, 3, S, S)`` uint8 RGB in,
+    ``(scene_log_probs (B, N), position (B, 3), orientation (B, 4))`` out (w-first c2w
+    quaternion), the scene chosen by the classifier's argmax."""
+
+    def __init__(self, model: nn.Module) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        out = self.model(images.to(torch.float32) / 255.0)
+        return out["scene_log_probs"], out["position"], out["orientation"]
+
+
+def _msapr_version() -> str:
+    try:
+        return version("msapr")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def export_metadata(cfg: Any, scenes: Scenes) -> dict[str, Any]:
+    """The description stored in every exported file (plain JSON data)."""
+    crop = cfg.augment.crop
+    return {
+        "format_version": FORMAT_VERSION,
+        "msapr_version": _msapr_version(),
+        "scenes": scene_names(scenes),
+        "input": {"name": "images", "dtype": "uint8", "shape": ["batch", 3, crop, crop],
+                  "layout": "RGB, channels first, 0..255"},
+        "outputs": list(OUTPUT_NAMES),
+        "preprocess": {
+            "resize_short": cfg.augment.resize_short,
+            "crop": crop,
+            "rule": "resize the short side down to resize_short (never up, 0 = keep; up to "
+                    "crop if smaller than crop), then take the centre crop x crop square",
+        },
+        "pose_convention": POSE_CONVENTION,
+        "config": to_dict(cfg),
+    }
+
+
+def _example(crop: int, batch: int = 2) -> torch.Tensor:
+    # Batch 2, not 1: torch.export specialises a dimension whose example size is 0 or 1.
+    g = torch.Generator().manual_seed(0)
+    return torch.randint(0, 256, (batch, 3, crop, crop), dtype=torch.uint8, generator=g)
+
+
+def export_program(model: nn.Module, crop: int) -> torch.export.ExportedProgram:
+    """``torch.export`` of :class:`UInt8Model` around an eval-mode ``model``, batch dynamic."""
+    wrapper = UInt8Model(model).eval()
+    batch = torch.export.Dim("batch", min=1, max=4096)
+    with torch.no_grad():
+        return torch.export.export(wrapper, (_example(crop),),
+                                   dynamic_shapes={"images": {0: batch}}, strict=False)
+
+
+def _tmp_name(out: Path) -> Path:
+    # Keep the suffix: torch.export.save warns about archive names not ending in .pt2.
+    return out.with_name(f".{out.stem}.tmp-{os.getpid()}{out.suffix}")
+
+
+def save_pt2(program: torch.export.ExportedProgram, meta: dict[str, Any], out: Path) -> None:
+    tmp = _tmp_name(out)
+    try:
+        torch.export.save(program, tmp, extra_files={METADATA_FILE: json.dumps(meta)})
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def require_onnx(run: bool = False) -> None:
+    """A clear error when the optional ONNX packages are missing."""
+    needed = ["onnx", "onnxscript"] + (["onnxruntime"] if run else [])
+    missing = [m for m in needed if importlib.util.find_spec(m) is None]
+    if missing:
+        raise MsaprError(f"ONNX {'inference' if run else 'export'} needs the package(s) "
+                         f"{', '.join(missing)}: {INSTALL_HINT}")
+
+
+def save_onnx(program: torch.export.ExportedProgram, meta: dict[str, Any], out: Path) -> None:
+    require_onnx()
+    onnx_program = torch.onnx.export(
+        program, input_names=["images"], output_names=list(OUTPUT_NAMES), dynamo=True,
+        verbose=False,
+    )
+    onnx_program.model.metadata_props["msapr"] = json.dumps(meta)
+    onnx_program.model.metadata_props["scenes"] = json.dumps(meta["scenes"])
+    tmp = _tmp_name(out)
+    try:
+        # Weights inline: one file a client can copy (ONNX allows that up to 2 GB).
+        onnx_program.save(tmp, external_data=False)
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def export_model(model: nn.Module, cfg: Any, scenes: Scenes,
+                 fmt: Literal["onnx", "pt2"], out: str | Path) -> Path:
+    """Export a loaded, eval-mode model to ``out`` in format ``fmt``; returns ``out``."""
+    out = Path(out)
+    if fmt not in ("onnx", "pt2"):
+        raise MsaprError(f"--format {fmt!r}: choose onnx or pt2")
+    if fmt == "onnx":
+        require_onnx()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    model = model.to("cpu").eval()
+    meta = export_metadata(cfg, scenes)
+    program = export_program(model, cfg.augment.crop)
+    (save_onnx if fmt == "onnx" else save_pt2)(program, meta, out)
+    return out
+
+
+def export(checkpoint: str | Path, fmt: Literal["onnx", "pt2"], out: str | Path) -> Path:
+    """Export the model of a checkpoint (``msapr export``); returns the written path."""
+    from msapr.train.checkpoint import load_model
+
+    model, cfg, scenes = load_model(checkpoint, device="cpu")
+    return export_model(model, cfg, scenes, fmt, out)
+
+
+@dataclass
+class ExportedModel:
+    """An exported file loaded for inference: ``run(images)`` takes a uint8 ``(B, 3, S, S)``
+    array or tensor and returns numpy arrays keyed by ``OUTPUT_NAMES``."""
+
+    path: Path
+    metadata: dict[str, Any]
+    _run: Any
+
+    def run(self, images: np.ndarray | torch.Tensor) -> dict[str, np.ndarray]:
+        return dict(zip(OUTPUT_NAMES, self._run(images), strict=True))
+
+
+def load_exported(path: str | Path) -> ExportedModel:
+    """Load a ``.pt2`` (``torch.export.load``) or ``.onnx`` (onnxruntime, CPU) export."""
+    path = Path(path)
+    if not path.is_file():
+        raise MsaprError(f"{path}: no such exported model")
+    if path.suffix == ".onnx":
+        require_onnx(run=True)
+        import onnxruntime as ort
+
+        sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        props = sess.get_modelmeta().custom_metadata_map
+        if "msapr" not in props:
+            raise MsaprError(f"{path}: not an msapr export (no 'msapr' metadata)")
+
+        def run_onnx(images: np.ndarray | torch.Tensor) -> list[np.ndarray]:
+            x = images.numpy() if isinstance(images, torch.Tensor) else np.asarray(images)
+            return sess.run(list(OUTPUT_NAMES), {"images": x.astype(np.uint8, copy=False)})
+
+        return ExportedModel(path, json.loads(props["msapr"]), run_onnx)
+    extra = {METADATA_FILE: ""}
+    try:
+        program = torch.export.load(path, extra_files=extra)
+    except Exception as e:
+        raise MsaprError(f"{path}: cannot load as a torch.export program ({e})") from None
+    if not extra[METADATA_FILE]:
+        raise MsaprError(f"{path}: not an msapr export (no {METADATA_FILE} inside)")
+    module = program.module()
+
+    def run_pt2(images: np.ndarray | torch.Tensor) -> list[np.ndarray]:
+        x = images if isinstance(images, torch.Tensor) else torch.from_numpy(np.asarray(images))
+        with torch.no_grad():
+            return [t.numpy() for t in module(x.to(torch.uint8))]
+
+    return ExportedModel(path, json.loads(extra[METADATA_FILE]), run_pt2)
+
+
+def check_export(model: nn.Module, path: str | Path, batch: int = 2, seed: int = 0) -> float:
+    """Largest absolute difference between an exported file and ``model`` (eval mode, CPU)
+    over all outputs, on a random uint8 batch at the file's crop size."""
+    exported = load_exported(path)
+    crop = int(exported.metadata["input"]["shape"][2])
+    g = torch.Generator().manual_seed(seed)
+    images = torch.randint(0, 256, (batch, 3, crop, crop), dtype=torch.uint8, generator=g)
+    with torch.no_grad():
+        want = [t.numpy() for t in UInt8Model(model.to("cpu").eval())(images)]
+    got = exported.run(images)
+    return max(float(np.abs(got[n] - w).max()) for n, w in zip(OUTPUT_NAMES, want, strict=True))

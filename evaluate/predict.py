@@ -1,0 +1,204 @@
+"""Run a trained checkpoint on a user's image files: scene, position and orientation each.
+
+Every image goes through the model's own test preprocessing
+(:mod:`msapr.evaluate.preprocess`: the training resize, then the centre crop), so images of
+any size work. A file that cannot be read is reported (``on_skip``) and skipped; the run
+goes on. Output poses follow the project's convention: position = camera centre in world
+coordinates (metres), orientation = unit quaternion ``(w, x, y, z)``, ``w >= 0``, of the
+camera-to-world rotation.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import sys
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any
+
+import torch
+from msapr.config.errors import MsaprError
+from msapr.evaluate.preprocess import ImageReadError, expand_inputs, preprocess_file
+from msapr.model.pose import POSE_CONVENTION, canonical_quat
+
+CSV_COLUMNS = ("file", "dataset", "scene", "scene_prob", "x", "y", "z", "qw", "qx", "qy", "qz")
+
+
+def resolve_device(device: str) -> torch.device:
+    """``auto`` is CUDA when present, else the CPU; anything else is passed to torch."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        return torch.device(device)
+    except RuntimeError:
+        raise MsaprError(
+            f"--device {device!r} is not a torch device (try cpu, cuda, cuda:1)") from None
+
+
+Scenes = list[tuple[str, str]] | list[dict[str, str]]
+
+
+def scene_pairs(scenes: Scenes) -> list[tuple[str, str]]:
+    """``(dataset, scene)`` pairs in the model's index order, from ``load_model``'s tuples or
+    a checkpoint file's ``{"dataset", "scene"}`` dicts."""
+    return [(s["dataset"], s["scene"]) if isinstance(s, dict) else (s[0], s[1]) for s in scenes]
+
+
+def scene_names(scenes: Scenes) -> list[str]:
+    """``dataset/scene`` for each of a checkpoint's scenes, in the model's index order."""
+    return [f"{d}/{s}" for d, s in scene_pairs(scenes)]
+
+
+def scene_index(scenes: Scenes, name: str) -> int:
+    """The model's index of ``name`` (``DATASET/SCENE``, or ``SCENE`` when that is unique)."""
+    names = scene_names(scenes)
+    if name in names:
+        return names.index(name)
+    matches = [i for i, (_, s) in enumerate(scene_pairs(scenes)) if s == name]
+    if len(matches) == 1:
+        return matches[0]
+    listed = ", ".join(names)
+    if matches:
+        raise MsaprError(f"--scene {name!r} is ambiguous; name it as DATASET/SCENE: {listed}")
+    raise MsaprError(f"--scene {name!r} is not a scene of this checkpoint; it has: {listed}")
+
+
+def _sig(v: float) -> float:
+    # float32 carries ~7 significant digits; printing more only adds noise to the files.
+    return float(f"{v:.7g}")
+
+
+@torch.inference_mode()
+def run_model(model: torch.nn.Module, images: torch.Tensor,
+              scene: int | None = None) -> dict[str, torch.Tensor]:
+    """The model on a uint8 batch ``(B, 3, S, S)``: its output dict, on the CPU.
+
+    ``scene`` forces the model's scene selection (and so the regression heads' inputs) to
+    that index for the whole batch; otherwise each image uses its argmax scene.
+    """
+    device = next(model.parameters()).device
+    x = images.to(device, non_blocking=True).float().div_(255.0)
+    sel = None if scene is None else torch.full((x.shape[0],), scene, dtype=torch.long,
+                                                device=device)
+    out = model(x, scene=sel)
+    return {k: v.detach().cpu() for k, v in out.items() if isinstance(v, torch.Tensor)}
+
+
+def _batches(files: list[Path], batch_size: int, crop: int, resize_short: int,
+             on_skip: Callable[[Path, str], None]
+             ) -> Iterable[tuple[list[Path], torch.Tensor]]:
+    paths: list[Path] = []
+    images: list[torch.Tensor] = []
+    for f in files:
+        try:
+            images.append(preprocess_file(f, crop, resize_short).image)
+            paths.append(f)
+        except ImageReadError as e:
+            on_skip(f, str(e))
+            continue
+        if len(images) == batch_size:
+            yield paths, torch.stack(images)
+            paths, images = [], []
+    if images:
+        yield paths, torch.stack(images)
+
+
+def _default_on_skip(path: Path, reason: str) -> None:
+    print(f"skipped {reason}", file=sys.stderr)
+
+
+def predict_files(model: torch.nn.Module, scenes: Scenes, files: list[Path], *,
+                  crop: int, resize_short: int, scene: int | None = None, batch_size: int = 16,
+                  on_skip: Callable[[Path, str], None] = _default_on_skip) -> list[dict]:
+    """Predictions for ``files`` with a loaded model (see :func:`predict` for the rows)."""
+    pairs = scene_pairs(scenes)
+    rows: list[dict] = []
+    for paths, images in _batches(files, batch_size, crop, resize_short, on_skip):
+        out = run_model(model, images, scene)
+        probs = out["scene_log_probs"].exp()
+        chosen = out["scene"].long()
+        quats = canonical_quat(out["orientation"].double())  # the convention: unit, w >= 0
+        for i, path in enumerate(paths):
+            k = int(chosen[i])
+            rows.append({
+                "file": str(path),
+                "dataset": pairs[k][0],
+                "scene": pairs[k][1],
+                "scene_index": k,
+                "scene_prob": _sig(float(probs[i, k])),
+                "scene_forced": scene is not None,
+                "position": [_sig(float(v)) for v in out["position"][i]],
+                "orientation": [_sig(float(v)) for v in quats[i]],
+            })
+    return rows
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def rows_to_csv(rows: list[dict]) -> str:
+    """The CSV text of prediction rows: one line per image, columns ``CSV_COLUMNS``."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(CSV_COLUMNS)
+    for r in rows:
+        w.writerow([r["file"], r["dataset"], r["scene"], r["scene_prob"], *r["position"],
+                    *r["orientation"]])
+    return buf.getvalue()
+
+
+def predict(checkpoint: str | Path, inputs: list[str | Path], scene: str | None = None,
+            out_csv: str | Path | None = None, out_json: str | Path | None = None, *,
+            batch_size: int = 16, device: str = "auto",
+            on_skip: Callable[[Path, str], None] = _default_on_skip) -> list[dict]:
+    """Predict scene and pose for image files and directories of images.
+
+    ``inputs``: files and directories (a directory stands for its image files, sorted by
+    name). ``scene``: ``DATASET/SCENE`` (or a unique ``SCENE``) forces the scene selection;
+    ``scene_prob`` is then the classifier's probability of that scene.
+
+    Returns one dict per readable image, in input order::
+
+        {"file", "dataset", "scene", "scene_index", "scene_prob", "scene_forced",
+         "position": [x, y, z], "orientation": [w, x, y, z]}
+
+    Unreadable files are passed to ``on_skip(path, reason)`` and left out. ``out_csv`` gets
+    the columns ``CSV_COLUMNS``; ``out_json`` gets the rows together with the scenes, the
+    preprocessing used and the skipped files. Both are written atomically.
+    """
+    from msapr.train.checkpoint import load_model
+
+    files = expand_inputs(inputs)
+    if not files:
+        raise MsaprError("no input images: name image files or directories that hold some")
+    model, cfg, scenes = load_model(checkpoint, device=str(resolve_device(device)))
+    forced = None if scene is None else scene_index(scenes, scene)
+    skipped: list[dict[str, str]] = []
+
+    def skip(path: Path, reason: str) -> None:
+        skipped.append({"file": str(path), "error": reason})
+        on_skip(path, reason)
+
+    crop, resize_short = cfg.augment.crop, cfg.augment.resize_short
+    rows = predict_files(model, scenes, files, crop=crop, resize_short=resize_short,
+                         scene=forced, batch_size=batch_size, on_skip=skip)
+    if out_csv is not None:
+        _write_atomic(Path(out_csv), rows_to_csv(rows))
+    if out_json is not None:
+        doc: dict[str, Any] = {
+            "checkpoint": str(checkpoint),
+            "scenes": scene_names(scenes),
+            "preprocess": {"resize_short": resize_short, "crop": crop},
+            "pose_convention": POSE_CONVENTION,
+            "predictions": rows,
+            "skipped": skipped,
+        }
+        _write_atomic(Path(out_json), json.dumps(doc, indent=2) + "\n")
+    return rows
