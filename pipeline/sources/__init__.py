@@ -1,0 +1,58 @@
+"""Dataset readers: native files -> :class:`Record` lists in the project's pose convention.
+
+``load_source(spec, options)`` is the one entry point. ``spec`` is a dataset root, a single
+scene (folder or zip; ``options.name`` then names the dataset), or ``FORMAT:PATH`` to force
+a format (``7scenes``, ``cambridge``, ``csv``, ``colmap``, ``table``). The format is
+detected from the files (:mod:`.detect`) and reported in :attr:`SourceResult.format`.
+
+Records come sorted by ``(scene, seq, frame)``; ``source`` is the image's path relative
+to the dataset root (``SourceResult.root``), the same whether the dataset is unpacked or
+still in its official zips. Images are not decoded here (the packer does that); their
+presence is checked. Bad samples follow ``options.on_error``: ``fail`` raises
+:class:`SourceError` at the first, ``skip`` lists them in ``SourceResult.rejects``.
+"""
+
+from __future__ import annotations
+
+from msapr.pipeline.sources import cambridge, colmap, csvref, sevenscenes, table
+from msapr.pipeline.sources.base import Record, Reject, SourceError, SourceResult
+from msapr.pipeline.sources.detect import Layout, detect, parse_spec, resolve
+from msapr.pipeline.sources.options import FORMATS, SourceOptions
+
+READERS = {
+    "7scenes": sevenscenes.load,
+    "cambridge": cambridge.load,
+    "csv": csvref.load,
+    "colmap": colmap.load,
+    "table": table.load,
+}
+
+__all__ = [
+    "FORMATS",
+    "Layout",
+    "Record",
+    "Reject",
+    "SourceError",
+    "SourceOptions",
+    "SourceResult",
+    "detect",
+    "load_source",
+]
+
+
+def load_source(spec: str, options: SourceOptions | None = None) -> SourceResult:
+    """Read one dataset: every usable image with its pose, plus the rejects (``skip``).
+
+    ``options.format`` forces a format like the ``FORMAT:`` prefix does (they must agree
+    when both are given).
+    """
+    options = options or SourceOptions()
+    fmt, path = parse_spec(str(spec))
+    if options.format is not None:
+        if options.format not in FORMATS:
+            raise SourceError(f"--format: {options.format!r} is not one of {', '.join(FORMATS)}")
+        if fmt is not None and fmt != options.format:
+            raise SourceError(f"{spec}: says format {fmt!r} but --format is {options.format!r}")
+        fmt = options.format
+    layout = resolve(fmt, path)
+    return READERS[layout.format](layout, options)

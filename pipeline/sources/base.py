@@ -27,8 +27,9 @@ class Record:
     ``position``: camera centre in world coordinates (m). ``orientation``: unit quaternion
     (w, x, y, z), w >= 0, of the camera-to-world rotation. ``path`` is the file to read the
     image bytes from; when ``member`` is set, ``path`` is a zip archive and ``member`` the
-    entry inside it. ``source`` is the image's path relative to the dataset root, as the
-    user knows it (it maps a shard key back to the file).
+    entry inside it (``"inner.zip!/entry"`` for a zip inside that zip, see
+    :mod:`msapr.pipeline.sources.archives`). ``source`` is the image's path relative to the
+    dataset root, as the user knows it (it maps a shard key back to the file).
     """
 
     dataset: str
@@ -45,10 +46,10 @@ class Record:
     def read_bytes(self) -> bytes:
         if self.member is None:
             return self.path.read_bytes()
-        import zipfile
+        # Archives stay open per process: reopening one per record re-parses its directory.
+        from msapr.pipeline.sources.archives import read_member
 
-        with zipfile.ZipFile(self.path) as z:
-            return z.read(self.member)
+        return read_member(self.path, self.member)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,135 @@
+"""Cambridge Landmarks, unpacked or as the official zip per scene.
+
+Layout (REFERENCE sec. 3)::
+
+    <Scene>/dataset_train.txt, dataset_test.txt
+        Visual Landmark Dataset V1
+        ImageFile, Camera Position [X Y Z W P Q R]
+        <blank>
+        seq1/frame00001.png X Y Z W P Q R
+    <Scene>/seq1/frame00001.png
+
+``X Y Z`` is the camera centre in world coordinates; ``W P Q R`` the world-to-camera
+rotation as a quaternion, scalar first. The reader keeps the centre and inverts the
+rotation (camera-to-world, ``w >= 0``).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import PurePosixPath
+
+import numpy as np
+from msapr.model.pose import quat_c2w_from_w2c
+from msapr.pipeline.sources.base import Record, SourceError, SourceResult
+from msapr.pipeline.sources.detect import Layout, open_scene, root_scenes
+from msapr.pipeline.sources.faults import Faults, at
+from msapr.pipeline.sources.options import SourceOptions
+from msapr.pipeline.sources.records import (
+    Row,
+    dataset_name,
+    finish,
+    keep_good,
+    select_scenes,
+    to_records,
+)
+from msapr.pipeline.sources.tree import Tree
+from msapr.pipeline.sources.validate import check_quaternions
+
+SPLIT_FILES = {"train": "dataset_train.txt", "test": "dataset_test.txt"}
+HEADER_LINES = 3
+
+
+def load(layout: Layout, options: SourceOptions) -> SourceResult:
+    path = layout.path
+    if layout.single_scene:
+        tree = open_scene(path)
+        assert tree is not None
+        root, scenes = path.parent, {tree.name: tree}
+    else:
+        root, scenes = path, root_scenes("cambridge", path)
+    name = dataset_name(options.name, root, layout.single_scene, "cambridge", path)
+    faults = Faults(name, options.on_error)
+    records: list[Record] = []
+    chosen = select_scenes(list(scenes), options.scenes, str(path))
+    for scene in chosen:
+        records += read_scene(scenes[scene], name, faults)
+    return finish(name, "cambridge", root, records, faults, {s: scenes[s].where() for s in chosen})
+
+
+def _parse_line(tokens: list[str]) -> list[float] | None:
+    if len(tokens) != 8:
+        return None
+    try:
+        values = [float(t) for t in tokens[1:]]
+    except ValueError:
+        return None
+    return values if all(map(math.isfinite, values)) else None
+
+
+def _diagnose_line(tokens: list[str]) -> str:
+    if len(tokens) != 8:
+        return f"expected an image path and 7 numbers (X Y Z W P Q R), found {len(tokens)} fields"
+    for t in tokens[1:]:
+        try:
+            v = float(t)
+        except ValueError:
+            return f"{t!r} is not a number"
+        if not math.isfinite(v):
+            return f"{t} in the pose: not a finite number"
+    return "malformed line"
+
+
+def read_scene(tree: Tree, dataset: str, faults: Faults) -> list[Record]:
+    """All usable images of one scene; each split file's poses converted in one batch."""
+    scene = tree.name
+    seen: dict[str, str] = {}
+    records: list[Record] = []
+    for split, fname in SPLIT_FILES.items():
+        if not tree.is_file(fname):
+            raise SourceError(
+                f"{tree.where(fname)}: missing; a Cambridge Landmarks scene lists its images "
+                f"and poses in {' and '.join(SPLIT_FILES.values())}"
+            )
+        rows: list[Row] = []
+        values: list[list[float]] = []
+        lines = tree.read(fname).decode("utf-8", "replace").splitlines()
+        for n, line in enumerate(lines, 1):
+            tokens = line.split()
+            if not tokens:
+                continue
+            parsed = _parse_line(tokens)
+            if parsed is None and n <= HEADER_LINES:
+                continue  # the header ("Visual Landmark Dataset V1", column names)
+            where = at(tree.where(fname), n)
+            image = tokens[0].removeprefix("./")
+            source = f"{scene}/{image}"
+            if parsed is None:
+                faults.sample(where, _diagnose_line(tokens), source, scene)
+                continue
+            if image in seen:
+                faults.sample(
+                    where, f"{image} is listed again (first at {seen[image]})", source, scene
+                )
+                continue
+            seen[image] = f"{fname}:{n}"
+            if not tree.is_file(image):
+                faults.sample(where, f"image {tree.where(image)} is missing", source, scene)
+                continue
+            p = PurePosixPath(image)
+            seq = p.parent.as_posix() if p.parent.name else "main"
+            path, member = tree.locate(image)
+            rows.append(
+                Row(scene, split, seq.replace("/", "-"), p.stem, source, path, member, where)
+            )
+            values.append(parsed)
+        if not rows:
+            continue
+        arr = np.asarray(values, dtype=np.float64)
+        quats, reasons = check_quaternions(arr[:, 3:])
+        keep = keep_good(rows, reasons, faults)
+        if not keep.any():
+            continue
+        rows = [r for r, k in zip(rows, keep, strict=True) if k]
+        records += to_records(dataset, rows, arr[keep, :3], quat_c2w_from_w2c(quats[keep]))
+    return records

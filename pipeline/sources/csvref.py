@@ -1,0 +1,79 @@
+"""The reference implementation's labels CSV (REFERENCE sec. 2).
+
+Header ``scene,split,seq,img_path,t1,t2,t3,q1,q2,q3,q4``; ``img_path`` relative to a
+dataset root (``--root``; default: the CSV's folder); ``t1..t3`` the camera centre;
+``q1..q4`` a quaternion, scalar first. The files do not say which rotation the quaternion
+is (its Cambridge files copy the dataset's world-to-camera ones; its 7Scenes files are
+undocumented), so ``--convention c2w|w2c`` is required. ``t`` is read as the camera centre
+under either convention: that is what the reference trains on and evaluates against.
+
+``PATH`` is one CSV or a folder whose CSVs with that header are read together (e.g. the
+train and test files of one dataset).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from msapr.pipeline.sources.base import SourceError, SourceResult
+from msapr.pipeline.sources.detect import REFERENCE_COLUMNS, Layout, is_reference_csv
+from msapr.pipeline.sources.options import SourceOptions
+from msapr.pipeline.sources.records import dataset_name
+from msapr.pipeline.sources.table import load_tables
+
+MAPPING = {
+    "scene": "scene",
+    "split": "split",
+    "seq": "seq",
+    "image": "img_path",
+    "x": "t1",
+    "y": "t2",
+    "z": "t3",
+    "q1": "q1",
+    "q2": "q2",
+    "q3": "q3",
+    "q4": "q4",
+}
+
+
+def _files(path: Path) -> list[Path]:
+    if path.is_file():
+        return [path]
+    files = [p for p in sorted(path.glob("*.csv")) if is_reference_csv(p)]
+    if not files:
+        raise SourceError(f"{path}: no CSV with the header {','.join(REFERENCE_COLUMNS)}")
+    return files
+
+
+def _mapping(header: list[str], file: Path) -> dict[str, str]:
+    missing = [c for c in REFERENCE_COLUMNS if c not in header]
+    if missing:
+        raise SourceError(
+            f"{file}:1: header lacks {', '.join(missing)}; the reference CSV's header is "
+            f"{','.join(REFERENCE_COLUMNS)} (for other columns use the table format, table:PATH)"
+        )
+    return MAPPING
+
+
+def load(layout: Layout, options: SourceOptions) -> SourceResult:
+    files = _files(layout.path)
+    if options.convention not in ("c2w", "w2c"):
+        raise SourceError(
+            f"{layout.path}: the reference CSV does not say which rotation its quaternions "
+            "are; pass --convention c2w|w2c (c2w: camera-to-world; w2c: world-to-camera, as "
+            "in the reference's Cambridge files)"
+        )
+    folder = layout.path if layout.path.is_dir() else layout.path.parent
+    root = (options.root or folder).expanduser()
+    name = dataset_name(options.name, root, False, "csv", layout.path)
+    return load_tables(
+        files,
+        root=root,
+        dataset=name,
+        fmt="csv",
+        mapping_for=_mapping,
+        convention=options.convention,
+        position="centre",
+        quat_order="wxyz",
+        options=options,
+    )

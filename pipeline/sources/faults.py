@@ -1,0 +1,50 @@
+"""The ``on_error`` policy for bad samples: fail at the first one, or record it and go on."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+from msapr.pipeline.sources.base import OnError, Reject, SourceError
+
+SKIP_HINT = "fix the file, or pass --on-error skip to leave such samples out"
+
+
+def at(where: str, line: int | None = None) -> str:
+    """``file:line`` (the form editors and terminals link to), or just ``file``."""
+    return where if line is None else f"{where}:{line}"
+
+
+def earlier(first: str, now: str) -> str:
+    """Name the location ``first`` briefly when it is in the same file as ``now``."""
+    for sep, word in ((":", "line"), (", row ", "row")):
+        head, found, tail = first.rpartition(sep)
+        if found and now.startswith(head + sep) and tail.isdigit():
+            return f"{word} {tail}"
+    return first
+
+
+class Faults:
+    """Collects per-sample problems of one dataset according to its ``on_error`` policy.
+
+    ``fail`` raises :class:`SourceError` at the first problem; ``skip`` keeps a
+    :class:`Reject` for each and lets the reader continue. Structural problems that leave
+    nothing to skip to (a missing split file, an empty scene) are raised by the readers
+    directly, whatever the policy.
+    """
+
+    def __init__(self, dataset: str, on_error: OnError):
+        if on_error not in ("fail", "skip"):
+            raise SourceError(f"--on-error: {on_error!r} is not one of 'fail', 'skip'")
+        self.dataset = dataset
+        self.on_error = on_error
+        self.rejects: list[Reject] = []
+        self.per_scene: Counter[str] = Counter()
+
+    def sample(self, location: str, reason: str, source: str, scene: str | None = None) -> None:
+        """Report that the sample ``source`` (or the line at ``location``) is unusable."""
+        message = f"{location}: {reason}"
+        if self.on_error == "fail":
+            raise SourceError(f"{message} ({SKIP_HINT})")
+        self.rejects.append(Reject(self.dataset, source, message))
+        if scene is not None:
+            self.per_scene[scene] += 1

@@ -1,0 +1,32 @@
+"""What a user can tell a dataset reader (``msapr pack`` passes its options through)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+FORMATS = ("7scenes", "cambridge", "csv", "colmap", "table")
+
+
+@dataclass
+class SourceOptions:
+    """Options of :func:`msapr.pipeline.sources.load_source`; each says which format uses it."""
+
+    format: str | None = None  # one of FORMATS; None: detect from the files
+    name: str | None = None  # dataset name; default: the dataset root folder's name
+    root: Path | None = None  # csv/table: the folder img_path is relative to (default: its own)
+    # csv/table: which rotation the quaternions are. csv: required (the reference
+    # implementation's files do not say); table: default c2w, the project convention.
+    convention: Literal["c2w", "w2c"] | None = None
+    # table: the x, y, z columns are the camera centre, or the translation t of the
+    # world-to-camera transform X_cam = R_w2c X_world + t (COLMAP's tvec).
+    position: Literal["centre", "translation"] = "centre"
+    quat_order: Literal["wxyz", "xyzw"] = "wxyz"  # table: order of the q1..q4 columns
+    columns: dict[str, str] = field(default_factory=dict)  # table: logical -> actual name
+    test_every: int = 0  # colmap: image i (0-based, sorted by name) is test when i % k == 0
+    train_list: Path | None = None  # colmap: files listing image names per split
+    test_list: Path | None = None
+    images: Path | None = None  # colmap: the image folder (default: found beside the model)
+    scenes: list[str] = field(default_factory=list)  # read only these scenes (empty: all)
+    on_error: Literal["fail", "skip"] = "fail"

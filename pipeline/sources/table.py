@@ -1,0 +1,345 @@
+"""A generic table of images and poses (CSV or Parquet), for users' own captures.
+
+One row per image. Logical columns (``--column LOGICAL=ACTUAL`` renames any of them):
+
+===========  ========  ============================================================
+logical      needed    found by default under (case-insensitive)
+===========  ========  ============================================================
+``image``    yes       image, img_path, image_path, path, file, filename
+``split``    yes       split (values ``train`` / ``test``)
+``x y z``    yes       x/tx/t1, y/ty/t2, z/tz/t3
+``q1..q4``   yes       q1..q4, or q + the letters of ``--quat-order`` (qw qx qy qz)
+``scene``    no        scene (default: one scene named after the dataset)
+``seq``      no        seq, sequence (default: the image's folder, else ``main``)
+``frame``    no        frame (default: the image's file name without extension)
+===========  ========  ============================================================
+
+Conventions are explicit options: ``--quat-order`` (the order of q1..q4: ``wxyz`` or
+``xyzw``), ``--convention`` (the quaternion's rotation: ``c2w``, the default, or ``w2c``)
+and ``--position`` (``x y z`` is the camera ``centre``, the default, or the
+``translation`` t of the world-to-camera transform ``X_cam = R_w2c X_world + t``).
+Image paths are relative to ``--root`` (default: the table's folder).
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+
+import numpy as np
+from msapr.model.pose import np_canonical_quat, pose_from_w2c, quat_c2w_from_w2c
+from msapr.pipeline.sources.base import Record, SourceError, SourceResult
+from msapr.pipeline.sources.detect import Layout
+from msapr.pipeline.sources.faults import Faults, earlier
+from msapr.pipeline.sources.options import SourceOptions
+from msapr.pipeline.sources.records import (
+    Row,
+    dataset_name,
+    finish,
+    frame_names,
+    keep_good,
+    merge_reasons,
+    select_scenes,
+    to_records,
+)
+from msapr.pipeline.sources.tree import DirTree
+from msapr.pipeline.sources.validate import check_finite, check_quaternions
+
+LOGICAL = ("image", "scene", "split", "seq", "frame", "x", "y", "z", "q1", "q2", "q3", "q4")
+REQUIRED = ("image", "split", "x", "y", "z", "q1", "q2", "q3", "q4")
+NUMERIC = ("x", "y", "z", "q1", "q2", "q3", "q4")
+ALIASES = {
+    "image": ("image", "img_path", "image_path", "path", "file", "filename"),
+    "scene": ("scene",),
+    "split": ("split",),
+    "seq": ("seq", "sequence"),
+    "frame": ("frame",),
+    "x": ("x", "tx", "t1"),
+    "y": ("y", "ty", "t2"),
+    "z": ("z", "tz", "t3"),
+}
+
+
+@dataclass
+class Table:
+    """A table's cells by logical column, with each row's location for messages."""
+
+    file: Path
+    cells: dict[str, list]  # logical column -> one value per row (str, number or None)
+    locations: list[str]
+    widths: list[int] | None = None  # CSV: fields per row, to report short or long lines
+    width: int = 0  # CSV: fields in the header
+
+
+def default_mapping(header: list[str], quat_order: str, overrides: dict[str, str], file: Path):
+    """Logical column -> actual column name, from the aliases and ``--column`` overrides."""
+    unknown = sorted(set(overrides) - set(LOGICAL))
+    if unknown:
+        raise SourceError(
+            f"--column: {', '.join(unknown)} not a logical column (one of {', '.join(LOGICAL)})"
+        )
+    by_lower = {h.strip().lower(): h for h in header}
+    mapping: dict[str, str] = {}
+    for logical in LOGICAL:
+        if logical in overrides:
+            actual = overrides[logical]
+            if actual not in header:
+                raise SourceError(
+                    f"--column {logical}={actual}: {file} has no column {actual!r} (it has: "
+                    f"{', '.join(header)})"
+                )
+            mapping[logical] = actual
+            continue
+        if logical.startswith("q"):
+            i = int(logical[1]) - 1
+            names: tuple[str, ...] = (logical, "q" + quat_order[i])
+        else:
+            names = ALIASES[logical]
+        found = next((by_lower[n] for n in names if n in by_lower), None)
+        if found is not None:
+            mapping[logical] = found
+        elif logical in REQUIRED:
+            raise SourceError(
+                f"{file}: no column for {logical!r} (looked for {', '.join(names)}; it has: "
+                f"{', '.join(header)}); name it with --column {logical}=COLUMN"
+            )
+    return mapping
+
+
+def read_csv(file: Path, mapping_for) -> Table:
+    """A CSV table; ``mapping_for(header, file)`` picks the columns. Locations: ``file:line``."""
+    try:
+        f = open(file, newline="", encoding="utf-8-sig")
+    except OSError as e:
+        raise SourceError(f"{file}: cannot read ({e})") from e
+    with f:
+        reader = csv.reader(f)
+        header = next(reader, None)
+        if header is None:
+            raise SourceError(f"{file}: empty file; expected a header line")
+        mapping = mapping_for([h.strip() for h in header], file)
+        index = {h.strip(): i for i, h in enumerate(header)}
+        cols = {logical: index[actual] for logical, actual in mapping.items()}
+        cells: dict[str, list] = {logical: [] for logical in cols}
+        locations: list[str] = []
+        widths: list[int] = []
+        width = len(header)
+        try:
+            for fields in reader:
+                if not fields or (len(fields) == 1 and not fields[0].strip()):
+                    continue
+                locations.append(f"{file}:{reader.line_num}")
+                widths.append(len(fields))
+                # A short or long line keeps its place (as Nones) and is reported later.
+                ok = len(fields) == width
+                for logical, i in cols.items():
+                    cells[logical].append(fields[i].strip() if ok else None)
+        except (csv.Error, UnicodeDecodeError) as e:
+            raise SourceError(f"{file}:{reader.line_num}: not readable as CSV ({e})") from e
+    return Table(file, cells, locations, widths, width)
+
+
+def read_parquet(file: Path, mapping_for) -> Table:
+    """A Parquet table. Locations are ``file, row N`` (1-based)."""
+    import pyarrow.parquet as pq
+
+    try:
+        schema = pq.read_schema(file)
+        mapping = mapping_for(list(schema.names), file)
+        table = pq.read_table(file, columns=sorted(set(mapping.values())))
+    except (OSError, ValueError) as e:  # pyarrow's errors derive from these
+        raise SourceError(f"{file}: cannot read as Parquet ({e})") from e
+    cells = {logical: table.column(actual).to_pylist() for logical, actual in mapping.items()}
+    n = table.num_rows
+    return Table(file, cells, [f"{file}, row {i}" for i in range(1, n + 1)])
+
+
+def read_table(file: Path, mapping_for) -> Table:
+    if file.suffix.lower() == ".csv":
+        return read_csv(file, mapping_for)
+    return read_parquet(file, mapping_for)
+
+
+def _number(value) -> float | None:
+    if value is None or isinstance(value, bool):
+        return None
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return None
+
+
+def convert_poses(
+    t: np.ndarray, q: np.ndarray, convention: str, position: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """Project-convention poses from (N, 3) ``t`` and unit (N, 4) w-first quaternions ``q``.
+
+    ``convention``: ``q`` is the camera-to-world (``c2w``) or world-to-camera (``w2c``)
+    rotation. ``position``: ``t`` is the camera ``centre`` or the ``translation`` of
+    ``X_cam = R_w2c X_world + t``.
+    """
+    # Inverting a rotation is its own inverse: the same call turns c2w into w2c.
+    q_w2c = q if convention == "w2c" else quat_c2w_from_w2c(q)
+    if position == "translation":
+        return pose_from_w2c(q_w2c, t)
+    q_c2w = np_canonical_quat(q) if convention == "c2w" else quat_c2w_from_w2c(q)
+    return np.asarray(t, np.float64), q_c2w
+
+
+def _source(image: str, root: Path) -> str:
+    """The image path relative to the dataset root (an absolute path outside it stays so)."""
+    p = Path(image)
+    if not p.is_absolute():
+        return PurePosixPath(image).as_posix()
+    try:
+        return p.relative_to(root).as_posix()
+    except ValueError:
+        return p.as_posix()
+
+
+def _text(cells: dict[str, list], column: str, i: int) -> str:
+    value = cells[column][i] if column in cells else None
+    return "" if value is None else str(value).strip()
+
+
+@dataclass
+class _Candidate:
+    scene: str
+    split: str
+    seq: str
+    frame: str  # "" until derived from the image path
+    source: str
+    path: Path
+    location: str
+    numbers: list[float]
+
+
+def _row_candidate(table: Table, i: int, dataset: str, root: Path, images: DirTree, faults):
+    """The sample of row ``i``, or ``None`` after reporting why it is unusable."""
+    cells, location = table.cells, table.locations[i]
+    if table.widths is not None and table.widths[i] != table.width:
+        reason = f"expected {table.width} fields, found {table.widths[i]}"
+        faults.sample(location, reason, location)
+        return None
+    image = _text(cells, "image", i).replace("\\", "/").removeprefix("./")
+    if not image:
+        faults.sample(location, "no image path", location)
+        return None
+    source = _source(image, root)
+    scene = _text(cells, "scene", i) if "scene" in cells else dataset
+    if not scene:
+        faults.sample(location, "no scene name", source)
+        return None
+    split = _text(cells, "split", i).lower()
+    if split not in ("train", "test"):
+        reason = f"split {cells['split'][i]!r} is neither 'train' nor 'test'"
+        faults.sample(location, reason, source, scene)
+        return None
+    numbers = [_number(cells[c][i]) for c in NUMERIC]
+    if None in numbers:
+        bad = NUMERIC[numbers.index(None)]
+        reason = f"column {bad!r}: {cells[bad][i]!r} is not a number"
+        faults.sample(location, reason, source, scene)
+        return None
+    path = Path(image) if Path(image).is_absolute() else root / image
+    exists = path.is_file() if Path(image).is_absolute() else images.is_file(image)
+    if not exists:
+        faults.sample(location, f"image {path} is missing", source, scene)
+        return None
+    seq = _text(cells, "seq", i) or (PurePosixPath(source).parent.name or "main")
+    frame = _text(cells, "frame", i)
+    return _Candidate(scene, split, seq, frame, source, path, location, numbers)  # type: ignore[arg-type]
+
+
+def load_tables(
+    files: list[Path],
+    *,
+    root: Path,
+    dataset: str,
+    fmt: str,
+    mapping_for,
+    convention: str,
+    position: str,
+    quat_order: str,
+    options: SourceOptions,
+) -> SourceResult:
+    """Records from one or more tables read with the same column mapping and conventions."""
+    faults = Faults(dataset, options.on_error)
+    images = DirTree(root)
+    scenes: dict[str, str] = {}  # scene -> the first file naming it
+    seen: dict[str, str] = {}  # source -> location of its first row
+    found: list[_Candidate] = []
+    for file in files:
+        table = read_table(file, mapping_for)
+        for i in range(len(table.locations)):
+            c = _row_candidate(table, i, dataset, root, images, faults)
+            if c is None:
+                continue
+            scenes.setdefault(c.scene, str(file))
+            if options.scenes and c.scene not in options.scenes:
+                continue
+            if c.source in seen:
+                first = earlier(seen[c.source], c.location)
+                reason = f"{c.source} is listed again (first at {first})"
+                faults.sample(c.location, reason, c.source, c.scene)
+                continue
+            seen[c.source] = c.location
+            found.append(c)
+    chosen = select_scenes(list(scenes), options.scenes, ", ".join(map(str, files)))
+    derived = frame_names([c.source for c in found], [(c.scene, c.seq) for c in found])
+    rows: list[Row] = []
+    numbers: list[list[float]] = []
+    frames: dict[tuple[str, str, str], str] = {}
+    for c, frame in zip(found, derived, strict=True):
+        key = (c.scene, c.seq, c.frame or frame)
+        if key in frames:
+            first = earlier(frames[key], c.location)
+            reason = f"frame {key[2]!r} of {c.scene}/{c.seq} is used already (at {first})"
+            faults.sample(c.location, reason, c.source, c.scene)
+            continue
+        frames[key] = c.location
+        rows.append(Row(c.scene, c.split, c.seq, key[2], c.source, c.path, None, c.location))
+        numbers.append(c.numbers)
+    records: list[Record] = []
+    if rows:
+        arr = np.asarray(numbers, dtype=np.float64)
+        q = arr[:, 3:] if quat_order == "wxyz" else arr[:, [6, 3, 4, 5]]
+        quats, q_reasons = check_quaternions(q)
+        keep = keep_good(
+            rows, merge_reasons(check_finite(arr[:, :3], "position"), q_reasons), faults
+        )
+        if keep.any():
+            kept = [r for r, k in zip(rows, keep, strict=True) if k]
+            positions, orientations = convert_poses(
+                arr[keep, :3], quats[keep], convention, position
+            )
+            records = to_records(dataset, kept, positions, orientations)
+    return finish(dataset, fmt, root, records, faults, {s: scenes[s] for s in chosen})
+
+
+def load(layout: Layout, options: SourceOptions) -> SourceResult:
+    """A generic table; see the module docstring for its columns and conventions."""
+    file = layout.path
+    root = (options.root or file.parent).expanduser()
+    name = dataset_name(options.name, root, False, "table", file)
+    if options.quat_order not in ("wxyz", "xyzw"):
+        raise SourceError(f"--quat-order: {options.quat_order!r} is not 'wxyz' or 'xyzw'")
+    if options.position not in ("centre", "translation"):
+        raise SourceError(f"--position: {options.position!r} is not 'centre' or 'translation'")
+    convention = options.convention or "c2w"
+    if convention not in ("c2w", "w2c"):
+        raise SourceError(f"--convention: {convention!r} is not 'c2w' or 'w2c'")
+    return load_tables(
+        [file],
+        root=root,
+        dataset=name,
+        fmt="table",
+        mapping_for=lambda header, f: default_mapping(
+            header, options.quat_order, options.columns, f
+        ),
+        convention=convention,
+        position=options.position,
+        quat_order=options.quat_order,
+        options=options,
+    )

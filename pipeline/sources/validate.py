@@ -1,0 +1,87 @@
+"""Batched sanity checks on the numbers a dataset's pose files hold.
+
+Each check takes a whole file's (or sequence's) values at once and returns, per row, ``None``
+for a usable pose or the reason it is not; readers turn the reasons into faults and convert
+the usable rows in one batched call to :mod:`msapr.model.pose`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# A stored unit quaternion printed with 6+ digits is within ~1e-6 of norm 1; anything
+# beyond 1e-2 is not rounding but a wrong column, a wrong order or a corrupt line.
+QUAT_NORM_TOL = 1e-2
+# Singular values of a stored rotation block: 7Scenes' matrices drift from orthonormal by
+# far less than this; a block further off is not a rotation (a scale, a shear, garbage).
+ROTATION_TOL = 1e-2
+
+
+def _fmt(values: np.ndarray) -> str:
+    return " ".join(f"{v:.6g}" for v in values)
+
+
+def check_quaternions(q: np.ndarray) -> tuple[np.ndarray, list[str | None]]:
+    """Normalise quaternions (N, 4) whose norm is within ``QUAT_NORM_TOL`` of 1.
+
+    Returns the normalised array (bad rows left as they were) and one reason or ``None``
+    per row. The component order does not matter here.
+    """
+    q = np.asarray(q, dtype=np.float64).reshape(-1, 4)
+    reasons: list[str | None] = [None] * len(q)
+    finite = np.isfinite(q).all(axis=1)
+    norm = np.linalg.norm(np.where(finite[:, None], q, 0.0), axis=1)
+    far = finite & (np.abs(norm - 1.0) > QUAT_NORM_TOL)
+    for i in np.flatnonzero(~finite):
+        reasons[i] = f"quaternion is not finite ({_fmt(q[i])})"
+    for i in np.flatnonzero(far):
+        reasons[i] = (
+            f"quaternion ({_fmt(q[i])}) has norm {norm[i]:.6g}, more than {QUAT_NORM_TOL:g} "
+            "from 1: not a rotation (wrong columns or order?)"
+        )
+    ok = finite & ~far
+    out = q.copy()
+    out[ok] = q[ok] / norm[ok, None]
+    return out, reasons
+
+
+def check_finite(values: np.ndarray, what: str) -> list[str | None]:
+    """Reject rows (N, ...) holding NaN or inf."""
+    values = np.asarray(values, dtype=np.float64).reshape(len(values), -1)
+    reasons: list[str | None] = [None] * len(values)
+    for i in np.flatnonzero(~np.isfinite(values).all(axis=1)):
+        reasons[i] = f"{what} is not finite ({_fmt(values[i])})"
+    return reasons
+
+
+def check_c2w_matrices(m: np.ndarray) -> list[str | None]:
+    """Reject 4x4 matrices (N, 4, 4) that are not finite rigid transforms.
+
+    The rotation block may be slightly off orthonormal (it is projected later); its
+    singular values must be within ``ROTATION_TOL`` of 1 and its determinant positive, and
+    the last row must be ``0 0 0 1``.
+    """
+    m = np.asarray(m, dtype=np.float64).reshape(-1, 4, 4)
+    reasons: list[str | None] = [None] * len(m)
+    finite = np.isfinite(m).reshape(len(m), -1).all(axis=1)
+    for i in np.flatnonzero(~finite):
+        reasons[i] = "matrix holds NaN or inf"
+    good = np.flatnonzero(finite)
+    if len(good) == 0:
+        return reasons
+    r = m[good, :3, :3]
+    sv = np.linalg.svd(r, compute_uv=False)
+    det = np.linalg.det(r)
+    last = np.abs(m[good, 3] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1)
+    bad_last = last > 1e-6
+    bad_rot = (np.abs(sv - 1.0).max(axis=1) > ROTATION_TOL) | (det <= 0)
+    for j in np.flatnonzero(bad_last | bad_rot):
+        i = good[j]
+        if bad_last[j]:
+            reasons[i] = f"last row is {_fmt(m[i, 3])}, not 0 0 0 1: not a rigid transform"
+        else:
+            reasons[i] = (
+                f"rotation block is not a rotation (singular values {_fmt(sv[j])}, "
+                f"determinant {det[j]:.6g}; tolerance {ROTATION_TOL:g})"
+            )
+    return reasons

@@ -1,0 +1,641 @@
+"""Dataset readers: hand-computed poses per format, detection, zips, every fault, both policies.
+
+Fixtures write each format's native files by hand (tiny PNGs, pose files, split lists), so
+the expected values are known exactly.
+"""
+
+from __future__ import annotations
+
+import io
+import re
+import shutil
+import struct
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+from msapr.pipeline.sources import SourceError, SourceOptions, load_source
+from msapr.pipeline.sources.archives import CACHE_SUFFIX
+from PIL import Image
+
+S = np.sqrt(0.5)
+# The camera turned 90 degrees about its world z axis, centre (1, 2, 3):
+R_C2W = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+CENTRE = np.array([1.0, 2.0, 3.0])
+Q_C2W = (S, 0.0, 0.0, S)  # w, x, y, z of R_C2W
+Q_W2C = (S, 0.0, 0.0, -S)  # its inverse
+T_W2C = -(R_C2W.T @ CENTRE)  # X_cam = R_w2c X_world + t  ->  (-2, 1, -3)
+
+
+def _shift(dx: float) -> np.ndarray:
+    return CENTRE + np.array([dx, 0.0, 0.0])
+
+
+def _png(value: int = 0) -> bytes:
+    buf = io.BytesIO()
+    Image.new("RGB", (4, 3), (value, 0, 0)).save(buf, "PNG")
+    return buf.getvalue()
+
+
+PNG = _png()
+
+
+def _matrix_text(r=R_C2W, c=CENTRE) -> str:
+    m = np.eye(4)
+    m[:3, :3], m[:3, 3] = r, c
+    return "\n".join(" ".join(f"{v:.9e}" for v in row) for row in m) + "\n"
+
+
+def _assert_pose(rec, centre=CENTRE, q=Q_C2W):
+    np.testing.assert_allclose(rec.position, centre, atol=1e-9)
+    np.testing.assert_allclose(rec.orientation, q, atol=1e-9)
+    assert rec.orientation[0] >= 0
+
+
+# ----------------------------------------------------------------------------- writers
+
+
+def write_7scenes(root: Path, scenes=("chess", "fire"), frames=3) -> Path:
+    """Scenes with seq-01 (train), seq-02 (test); frame i's pose is R_C2W, centre + (i, 0, 0)."""
+    for scene in scenes:
+        d = root / scene
+        d.mkdir(parents=True)
+        (d / "TrainSplit.txt").write_text("sequence1\n")
+        (d / "TestSplit.txt").write_text("sequence2\n")
+        for seq in ("seq-01", "seq-02"):
+            (d / seq).mkdir()
+            for i in range(frames):
+                (d / seq / f"frame-{i:06d}.color.png").write_bytes(PNG)
+                (d / seq / f"frame-{i:06d}.depth.png").write_bytes(PNG)
+                text = _matrix_text(c=_shift(i))
+                (d / seq / f"frame-{i:06d}.pose.txt").write_text(text)
+    return root
+
+
+def write_cambridge(root: Path, scenes=("KingsCollege", "ShopFacade"), frames=3) -> Path:
+    header = "Visual Landmark Dataset V1\nImageFile, Camera Position [X Y Z W P Q R]\n\n"
+    for scene in scenes:
+        d = root / scene
+        for split, seq in (("train", "seq1"), ("test", "seq2")):
+            (d / seq).mkdir(parents=True)
+            lines = []
+            for i in range(1, frames + 1):
+                (d / seq / f"frame{i:05d}.png").write_bytes(PNG)
+                x, y, z = _shift(i)
+                lines.append(f"{seq}/frame{i:05d}.png {x} {y} {z} {' '.join(map(str, Q_W2C))}")
+            (d / f"dataset_{split}.txt").write_text(header + "\n".join(lines) + "\n")
+    return root
+
+
+def write_csv(root: Path, q=Q_C2W, rows=3) -> Path:
+    """A reference-implementation CSV over a 7Scenes-like image tree at ``root``."""
+    lines = ["scene,split,seq,img_path,t1,t2,t3,q1,q2,q3,q4"]
+    for i in range(rows):
+        split, seq = ("train", "seq-01") if i % 2 == 0 else ("test", "seq-02")
+        img = f"chess/{seq}/frame-{i:06d}.color.png"
+        (root / img).parent.mkdir(parents=True, exist_ok=True)
+        (root / img).write_bytes(PNG)
+        lines.append(f"chess,{split},{seq},{img},1,2,3,{','.join(map(str, q))}")
+    f = root / "labels.csv"
+    f.write_text("\n".join(lines) + "\n")
+    return f
+
+
+def _colmap_images(n):
+    return [(i + 1, Q_W2C, T_W2C, f"db/img{i:03d}.jpg") for i in range(n)]
+
+
+def write_colmap(project: Path, n=4, binary=False, images=None) -> Path:
+    images = _colmap_images(n) if images is None else images
+    model = project / "sparse" / "0"
+    model.mkdir(parents=True)
+    for _, _, _, name in images:
+        (project / "images" / name).parent.mkdir(parents=True, exist_ok=True)
+        (project / "images" / name).write_bytes(PNG)
+    if binary:
+        data = struct.pack("<Q", len(images))
+        for image_id, q, t, name in images:
+            data += struct.pack("<i4d3di", image_id, *q, *t, 1) + name.encode() + b"\0"
+            data += struct.pack("<Q", 1) + struct.pack("<ddq", 1.0, 2.0, -1)
+        (model / "images.bin").write_bytes(data)
+    else:
+        lines = ["# Image list with two lines of data per image:", "# comment"]
+        for image_id, q, t, name in images:
+            lines.append(f"{image_id} {' '.join(map(str, q))} {' '.join(map(str, t))} 1 {name}")
+            lines.append("")  # no 2D points: an empty line, as COLMAP writes it
+        (model / "images.txt").write_text("\n".join(lines) + "\n")
+    return project
+
+
+def zip_folder(folder: Path, target: Path, arcroot: str, nested_seqs=False, compress=False):
+    """Zip ``folder`` as ``arcroot/...``; with ``nested_seqs`` each seq-* becomes its own zip."""
+    method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
+    with zipfile.ZipFile(target, "w", method) as z:
+        for p in sorted(folder.iterdir()):
+            if p.is_dir() and nested_seqs:
+                buf = io.BytesIO()
+                with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as inner:
+                    for f in sorted(p.iterdir()):
+                        inner.write(f, f"{p.name}/{f.name}")
+                z.writestr(f"{arcroot}/{p.name}.zip", buf.getvalue())
+            elif p.is_dir():
+                for f in sorted(p.rglob("*")):
+                    z.write(f, f"{arcroot}/{f.relative_to(folder).as_posix()}")
+            else:
+                z.write(p, f"{arcroot}/{p.name}")
+    return target
+
+
+# ----------------------------------------------------------------------------- poses
+
+
+def test_7scenes_pose_is_orthonormalised_c2w(tmp_path):
+    root = write_7scenes(tmp_path / "7Scenes", scenes=("chess",), frames=2)
+    # A slightly scaled rotation, as 7Scenes stores them: projected back to R_C2W.
+    (root / "chess/seq-01/frame-000000.pose.txt").write_text(_matrix_text(r=R_C2W * 1.003))
+    res = load_source(str(root))
+    assert (res.format, res.dataset, res.root) == ("7scenes", "7Scenes", root)
+    assert len(res.records) == 4 and not res.rejects
+    r = res.records[0]
+    assert (r.scene, r.split, r.seq, r.frame) == ("chess", "train", "seq-01", "frame-000000")
+    assert r.source == "chess/seq-01/frame-000000.color.png"
+    assert r.path == root / r.source and r.member is None
+    _assert_pose(r)
+    _assert_pose(res.records[1], centre=_shift(1))
+    assert {r.split for r in res.records if r.seq == "seq-02"} == {"test"}
+
+
+def test_cambridge_w2c_quaternion_becomes_c2w(tmp_path):
+    root = write_cambridge(tmp_path / "Cambridge", scenes=("KingsCollege",), frames=2)
+    f = root / "KingsCollege/dataset_train.txt"
+    # The same rotation written with its sign flipped (w < 0) must give the same pose.
+    f.write_text(f.read_text().replace(f"{S} 0.0 0.0 {-S}", f"{-S} -0.0 -0.0 {S}", 1))
+    res = load_source(str(root))
+    assert res.format == "cambridge" and len(res.records) == 4
+    r = res.records[0]
+    assert (r.scene, r.split, r.seq, r.frame) == ("KingsCollege", "train", "seq1", "frame00001")
+    assert r.source == "KingsCollege/seq1/frame00001.png"
+    _assert_pose(r, centre=_shift(1))
+    _assert_pose(res.records[1], centre=_shift(2))
+
+
+@pytest.mark.parametrize("binary", [False, True])
+def test_colmap_centre_is_minus_rt_t(tmp_path, binary):
+    project = write_colmap(tmp_path / "office", n=4, binary=binary)
+    res = load_source(str(project), SourceOptions(test_every=2))
+    assert (res.format, res.dataset, res.root) == ("colmap", "office", tmp_path)
+    assert [r.split for r in res.records] == ["test", "train", "test", "train"]
+    r = res.records[0]
+    assert (r.scene, r.seq, r.frame, r.source) == (
+        "office",
+        "db",
+        "img000",
+        "office/images/db/img000.jpg",
+    )
+    for r in res.records:
+        _assert_pose(r)
+
+
+@pytest.mark.parametrize("convention, q", [("c2w", Q_C2W), ("w2c", Q_W2C)])
+def test_reference_csv_conventions(tmp_path, convention, q):
+    f = write_csv(tmp_path / "data", q=q)
+    res = load_source(str(f), SourceOptions(convention=convention))
+    assert (res.format, res.dataset, len(res.records)) == ("csv", "data", 3)
+    assert res.records[0].source == "chess/seq-01/frame-000000.color.png"
+    for r in res.records:
+        _assert_pose(r)  # t is the camera centre under both conventions
+
+
+def test_table_xyzw_translation_w2c(tmp_path):
+    (tmp_path / "imgs").mkdir()
+    lines = ["file,tx,ty,tz,qx,qy,qz,qw,split,scene"]
+    for i in range(2):
+        (tmp_path / "imgs" / f"a{i}.png").write_bytes(PNG)
+        t, q = T_W2C, (Q_W2C[1], Q_W2C[2], Q_W2C[3], Q_W2C[0])
+        lines.append(f"imgs/a{i}.png,{','.join(map(str, t))},{','.join(map(str, q))},train,room")
+    (tmp_path / "poses.csv").write_text("\n".join(lines) + "\n")
+    opts = SourceOptions(convention="w2c", position="translation", quat_order="xyzw")
+    res = load_source(str(tmp_path / "poses.csv"), opts)
+    assert res.format == "table" and [r.frame for r in res.records] == ["a0", "a1"]
+    assert (res.records[0].scene, res.records[0].seq) == ("room", "imgs")
+    for r in res.records:
+        _assert_pose(r)
+
+
+def test_table_parquet_defaults_and_column_override(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    (tmp_path / "p.png").write_bytes(PNG)
+    cols = {"IMG": ["p.png"], "split": ["test"], "x": [1.0], "y": [2.0], "z": [3.0]}
+    cols |= {f"q{k}": [v] for k, v in zip("wxyz", Q_C2W, strict=True)}
+    pq.write_table(pa.table(cols), tmp_path / "t.parquet")
+    res = load_source(str(tmp_path / "t.parquet"), SourceOptions(columns={"image": "IMG"}))
+    (r,) = res.records
+    assert (r.scene, r.seq, r.frame, r.split) == (tmp_path.name, "main", "p", "test")
+    _assert_pose(r)
+    with pytest.raises(SourceError, match=r"no column for 'image'.*--column image=COLUMN"):
+        load_source(str(tmp_path / "t.parquet"))
+
+
+# ----------------------------------------------------------------------------- detection
+
+
+def test_detection_of_each_format_and_forced_format(tmp_path):
+    seven = write_7scenes(tmp_path / "seven", scenes=("chess",), frames=1)
+    camb = write_cambridge(tmp_path / "camb", scenes=("KingsCollege",), frames=1)
+    col = write_colmap(tmp_path / "col", n=2)
+    ref = write_csv(tmp_path / "ref")
+    opts = SourceOptions(convention="c2w", test_every=2)
+    assert load_source(str(seven), opts).format == "7scenes"
+    assert load_source(str(camb), opts).format == "cambridge"
+    assert load_source(str(col), opts).format == "colmap"
+    assert load_source(str(col / "sparse/0/images.txt"), opts).dataset == "col"
+    assert load_source(str(ref), opts).format == "csv"
+    assert load_source(str(tmp_path / "ref"), opts).format == "csv"  # folder of CSVs
+    assert load_source(f"table:{ref}", opts).format == "table"
+    assert load_source(f"7scenes:{seven}", opts).format == "7scenes"
+    with pytest.raises(SourceError, match="not a cambridge scene folder"):
+        load_source(f"cambridge:{ref}", opts)
+    (tmp_path / "nothing").mkdir()
+    with pytest.raises(SourceError, match=r"nothing: cannot tell its format.*FORMAT:PATH"):
+        load_source(str(tmp_path / "nothing"))
+    with pytest.raises(SourceError, match="no such file or folder"):
+        load_source(str(tmp_path / "missing"))
+
+
+def test_mixed_root_is_refused(tmp_path):
+    write_7scenes(tmp_path / "mix", scenes=("chess",), frames=1)
+    write_cambridge(tmp_path / "mix", scenes=("KingsCollege",), frames=1)
+    with pytest.raises(SourceError, match=r"several formats \(7scenes: chess; cambridge: King"):
+        load_source(str(tmp_path / "mix"))
+
+
+@pytest.mark.parametrize("writer", [write_7scenes, write_cambridge])
+def test_single_scene_folder_needs_a_name(tmp_path, writer):
+    root = writer(tmp_path / "ds", frames=1)
+    scene = sorted(p for p in root.iterdir())[0]
+    with pytest.raises(SourceError, match=rf"single .* scene \('{scene.name}'\); pass --name"):
+        load_source(str(scene))
+    res = load_source(str(scene), SourceOptions(name="mine"))
+    assert res.dataset == "mine" and {r.scene for r in res.records} == {scene.name}
+    assert res.root == root and res.records[0].source.startswith(f"{scene.name}/")
+    whole = load_source(str(root))
+    assert [r.source for r in res.records] == [
+        r.source for r in whole.records if r.scene == scene.name
+    ]
+
+
+def test_scenes_option_restricts_and_checks(tmp_path):
+    root = write_7scenes(tmp_path / "ds", frames=1)
+    res = load_source(str(root), SourceOptions(scenes=["fire"]))
+    assert {r.scene for r in res.records} == {"fire"}
+    with pytest.raises(SourceError, match=r"--scenes: office not found .*chess, fire"):
+        load_source(str(root), SourceOptions(scenes=["office"]))
+
+
+def test_records_sorted_and_deterministic(tmp_path):
+    root = write_7scenes(tmp_path / "ds", frames=12)
+    a, b = load_source(str(root)), load_source(str(root))
+    assert a.records == b.records
+    keys = [(r.scene, r.seq, r.frame) for r in a.records]
+    assert keys == sorted(keys) and len(set(keys)) == len(keys) == 48
+
+
+# ----------------------------------------------------------------------------- official zips
+
+
+@pytest.mark.parametrize("compress", [False, True])
+def test_7scenes_official_zips_match_unpacked(tmp_path, compress):
+    """Zip per scene holding a zip per sequence; the nested zip stored or deflated."""
+    unpacked = write_7scenes(tmp_path / "unpacked", frames=2)
+    zipped = tmp_path / "zipped"
+    zipped.mkdir()
+    for scene in ("chess", "fire"):
+        zip_folder(unpacked / scene, zipped / f"{scene}.zip", scene, True, compress)
+    a, b = load_source(str(unpacked)), load_source(str(zipped))
+    assert b.format == "7scenes" and b.dataset == "zipped"
+    strip = [
+        (r.scene, r.split, r.seq, r.frame, r.source, r.position, r.orientation) for r in a.records
+    ]
+    assert strip == [
+        (r.scene, r.split, r.seq, r.frame, r.source, r.position, r.orientation) for r in b.records
+    ]
+    r = b.records[0]
+    assert r.path == zipped / "chess.zip"
+    assert r.member == "chess/seq-01.zip!/seq-01/frame-000000.color.png"
+    assert all(rec.read_bytes() == PNG for rec in b.records)
+    # Only a compressed nested zip is extracted (once) next to the outer one.
+    assert (zipped / f"chess.zip{CACHE_SUFFIX}").exists() == compress
+    single = load_source(str(zipped / "fire.zip"), SourceOptions(name="7s"))
+    assert {r.scene for r in single.records} == {"fire"} and single.root == zipped
+
+
+def test_cambridge_zip_read_in_place_and_beside_unpacked(tmp_path):
+    unpacked = write_cambridge(tmp_path / "c", scenes=("KingsCollege",), frames=2)
+    zipped = tmp_path / "z"
+    zipped.mkdir()
+    zip_folder(
+        unpacked / "KingsCollege", zipped / "KingsCollege.zip", "KingsCollege", compress=True
+    )
+    res = load_source(str(zipped))
+    assert res.format == "cambridge" and len(res.records) == 4
+    assert res.records[0].member == "KingsCollege/seq1/frame00001.png"
+    assert res.records[0].read_bytes() == PNG
+    # Unpacked beside its zip: the folder is read, the zip ignored.
+    shutil.copytree(unpacked / "KingsCollege", zipped / "KingsCollege")
+    again = load_source(str(zipped))
+    assert [r.member for r in again.records] == [None] * 4
+
+
+# ----------------------------------------------------------------------------- faults
+
+
+def _rewrite(path: Path, old: str, new: str, count: int = 1):
+    text = path.read_text()
+    assert old in text
+    path.write_text(text.replace(old, new, count))
+
+
+def _fault_7s_missing_image(root):
+    (root / "chess/seq-01/frame-000001.color.png").unlink()
+    return r"seq-01/frame-000001.color.png: image is missing", 1
+
+
+def _fault_7s_missing_pose(root):
+    (root / "chess/seq-01/frame-000001.pose.txt").unlink()
+    return r"seq-01/frame-000001.pose.txt: pose file is missing", 1
+
+
+def _fault_7s_short_line(root):
+    f = root / "chess/seq-01/frame-000001.pose.txt"
+    lines = f.read_text().splitlines()
+    lines[1] = " ".join(lines[1].split()[:3])
+    f.write_text("\n".join(lines))
+    return r"frame-000001.pose.txt:2: expected 4 numbers \(a row of the 4x4 matrix\), found 3", 1
+
+
+def _fault_7s_not_a_number(root):
+    f = root / "chess/seq-01/frame-000001.pose.txt"
+    lines = f.read_text().splitlines()
+    lines[2] = "0 0 1 x3"
+    f.write_text("\n".join(lines))
+    return r"frame-000001.pose.txt:3: 'x3' is not a number", 1
+
+
+def _fault_7s_nan(root):
+    f = root / "chess/seq-01/frame-000001.pose.txt"
+    lines = f.read_text().splitlines()
+    lines[0] = "nan 0 0 0"
+    f.write_text("\n".join(lines))
+    return r"frame-000001.pose.txt:1: nan in the pose: not a finite number", 1
+
+
+def _fault_7s_not_rotation(root):
+    (root / "chess/seq-01/frame-000001.pose.txt").write_text(_matrix_text(r=R_C2W * 2))
+    return r"frame-000001.pose.txt: rotation block is not a rotation \(singular values 2 2 2", 1
+
+
+def _fault_7s_empty_pose(root):
+    (root / "chess/seq-01/frame-000001.pose.txt").write_text("")
+    return r"frame-000001.pose.txt: pose file is empty", 1
+
+
+def _fault_7s_split_names_missing_seq(root):
+    (root / "chess/TrainSplit.txt").write_text("sequence1\nsequence7\n")
+    return r"chess/TrainSplit.txt:2: names sequence7, but the scene has no seq-07/ folder", 0
+
+
+def _fault_7s_duplicate_seq(root):
+    (root / "chess/TestSplit.txt").write_text("sequence2\nsequence1\n")
+    return r"TestSplit.txt:2: sequence1 is listed again \(first at TrainSplit.txt:1\)", 0
+
+
+def _fault_7s_bad_split_line(root):
+    (root / "chess/TrainSplit.txt").write_text("sequence1\nseq one\n")
+    return r"TrainSplit.txt:2: 'seq one' is not a sequence name", 0
+
+
+def _fault_camb_fields(root):
+    _rewrite(root / "KingsCollege/dataset_train.txt", f" {-S}\n", "\n")
+    return r"dataset_train.txt:4: expected an image path and 7 numbers .*found 7 fields", 1
+
+
+def _fault_camb_not_number(root):
+    _rewrite(root / "KingsCollege/dataset_train.txt", "png 2.0", "png two")
+    return r"dataset_train.txt:4: 'two' is not a number", 1
+
+
+def _fault_camb_inf(root):
+    _rewrite(root / "KingsCollege/dataset_train.txt", "png 2.0", "png inf")
+    return r"dataset_train.txt:4: inf in the pose: not a finite number", 1
+
+
+def _fault_camb_quat_norm(root):
+    _rewrite(root / "KingsCollege/dataset_train.txt", f"{S} 0.0 0.0", "1.0 1.0 0.0")
+    return r"dataset_train.txt:4: quaternion \(1 1 0 -0.707107\) has norm 1.58114", 1
+
+
+def _fault_camb_duplicate(root):
+    f = root / "KingsCollege/dataset_train.txt"
+    lines = f.read_text().splitlines()
+    f.write_text("\n".join([*lines, lines[3]]) + "\n")
+    return r"dataset_train.txt:7: seq1/frame00001.png is listed again \(first at dataset_train", 0
+
+
+def _fault_camb_missing_image(root):
+    (root / "KingsCollege/seq2/frame00002.png").unlink()
+    return r"dataset_test.txt:5: image .*KingsCollege/seq2/frame00002.png is missing", 1
+
+
+def _fault_csv_nan(root):
+    _rewrite(root / "labels.csv", "color.png,1,2,3", "color.png,1,nan,3")
+    return r"labels.csv:2: position is not finite \(1 nan 3\)", 1
+
+
+def _fault_csv_fields(root):
+    _rewrite(root / "labels.csv", "color.png,1,2,3,", "color.png,1,2,")
+    return r"labels.csv:2: expected 11 fields, found 10", 1
+
+
+def _fault_csv_text(root):
+    _rewrite(root / "labels.csv", "color.png,1,2,3", "color.png,1,two,3")
+    return r"labels.csv:2: column 'y': 'two' is not a number", 1
+
+
+def _fault_csv_missing_image(root):
+    (root / "chess/seq-02/frame-000001.color.png").unlink()
+    return r"labels.csv:3: image .*frame-000001.color.png is missing", 1
+
+
+def _fault_csv_duplicate(root):
+    f = root / "labels.csv"
+    lines = f.read_text().splitlines()
+    f.write_text("\n".join([*lines, lines[1]]) + "\n")
+    return (
+        r"labels.csv:6: chess/seq-01/frame-000000.color.png is listed again \(first at line 2\)",
+        0,
+    )
+
+
+def _fault_csv_split(root):
+    _rewrite(root / "labels.csv", "chess,train", "chess,val")
+    return r"labels.csv:2: split 'val' is neither 'train' nor 'test'", 1
+
+
+def _fault_colmap_quat(root):
+    _rewrite(root / "office/sparse/0/images.txt", f"2 {S}", "2 3.0")
+    return r"images.txt:5: quaternion \(3 0 0 -0.707107\) has norm 3.08", 1
+
+
+def _fault_colmap_missing_image(root):
+    (root / "office/images/db/img002.jpg").unlink()
+    return r"images.txt:7: image .*img002.jpg is missing", 1
+
+
+def _fault_colmap_duplicate(root):
+    _rewrite(root / "office/sparse/0/images.txt", "db/img003.jpg", "db/img002.jpg")
+    return r"images.txt:9: db/img002.jpg is registered again \(first at line 7\)", 1
+
+
+def _fault_colmap_fields(root):
+    _rewrite(root / "office/sparse/0/images.txt", " 1 db/img001.jpg", " db/img001.jpg")
+    return r"images.txt:5: expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, found 9", 1
+
+
+FAULTS = {
+    "7scenes": (
+        write_7scenes,
+        [
+            _fault_7s_missing_image,
+            _fault_7s_missing_pose,
+            _fault_7s_short_line,
+            _fault_7s_not_a_number,
+            _fault_7s_nan,
+            _fault_7s_not_rotation,
+            _fault_7s_empty_pose,
+            _fault_7s_split_names_missing_seq,
+            _fault_7s_duplicate_seq,
+            _fault_7s_bad_split_line,
+        ],
+    ),
+    "cambridge": (
+        write_cambridge,
+        [
+            _fault_camb_fields,
+            _fault_camb_not_number,
+            _fault_camb_inf,
+            _fault_camb_quat_norm,
+            _fault_camb_duplicate,
+            _fault_camb_missing_image,
+        ],
+    ),
+    "csv": (
+        write_csv,
+        [
+            _fault_csv_nan,
+            _fault_csv_fields,
+            _fault_csv_text,
+            _fault_csv_missing_image,
+            _fault_csv_duplicate,
+            _fault_csv_split,
+        ],
+    ),
+    "colmap": (
+        write_colmap,
+        [
+            _fault_colmap_quat,
+            _fault_colmap_missing_image,
+            _fault_colmap_duplicate,
+            _fault_colmap_fields,
+        ],
+    ),
+}
+CASES = [(fmt, fault) for fmt, (_, faults) in FAULTS.items() for fault in faults]
+
+
+def _build(fmt: str, base: Path) -> tuple[str, SourceOptions]:
+    root = base / "ds"
+    root.mkdir()
+    if fmt == "colmap":
+        write_colmap(root / "office", n=4)
+        return str(root / "office"), SourceOptions(test_every=2)
+    if fmt == "csv":
+        write_csv(root, rows=4)
+        return str(root / "labels.csv"), SourceOptions(convention="w2c")
+    FAULTS[fmt][0](root, frames=3)
+    return str(root), SourceOptions()
+
+
+@pytest.mark.parametrize("fmt, fault", CASES, ids=[f.__name__[7:] for _, f in CASES])
+def test_fault_fails_or_is_skipped_with_file_and_line(tmp_path, fmt, fault):
+    spec, opts = _build(fmt, tmp_path)
+    clean = load_source(spec, opts)
+    pattern, expected_lost = fault(tmp_path / "ds")
+    with pytest.raises(SourceError, match=pattern) as err:
+        load_source(spec, opts)
+    assert "--on-error skip" in str(err.value)
+    opts.on_error = "skip"
+    res = load_source(spec, opts)
+    assert res.rejects, "skip must list the bad sample"
+    assert any(re.search(pattern, r.reason) for r in res.rejects)
+    # One bad sample costs itself; a line listing something again or naming nothing, none.
+    assert len(clean.records) - len(res.records) == expected_lost
+    assert res.dataset == clean.dataset
+    assert {r.source for r in res.records} <= {r.source for r in clean.records}
+
+
+def test_quaternion_within_tolerance_is_normalised(tmp_path):
+    root = write_cambridge(tmp_path / "c", scenes=("KingsCollege",), frames=1)
+    _rewrite(
+        root / "KingsCollege/dataset_train.txt",
+        f"{S} 0.0 0.0 {-S}",
+        f"{S * 1.008} 0 0 {-S * 1.008}",
+    )
+    res = load_source(str(root))
+    _assert_pose(res.records[0], centre=_shift(1))
+
+
+def test_empty_scene_fails_even_with_skip(tmp_path):
+    root = write_7scenes(tmp_path / "ds", frames=1)
+    for f in (root / "chess").rglob("*.pose.txt"):
+        f.write_text("garbage\n")
+    with pytest.raises(SourceError, match=r"scene 'chess' \(.*chess\) has no samples: all 2 of"):
+        load_source(str(root), SourceOptions(on_error="skip"))
+    ok = load_source(str(root), SourceOptions(on_error="skip", scenes=["fire"]))
+    assert {r.scene for r in ok.records} == {"fire"}
+
+
+def test_missing_split_file_fails_whatever_the_policy(tmp_path):
+    root = write_7scenes(tmp_path / "ds", frames=1)
+    (root / "chess/TestSplit.txt").unlink()
+    with pytest.raises(SourceError, match=r"chess/TestSplit.txt: missing"):
+        load_source(str(root), SourceOptions(on_error="skip"))
+
+
+def test_csv_requires_a_convention(tmp_path):
+    f = write_csv(tmp_path / "d")
+    with pytest.raises(SourceError, match=r"labels.csv: .*pass --convention c2w\|w2c"):
+        load_source(str(f))
+
+
+def test_colmap_needs_a_split_rule_and_checks_lists(tmp_path):
+    project = write_colmap(tmp_path / "office", n=3)
+    with pytest.raises(SourceError, match=r"pass --test-every K .* or --train-list/--test-list"):
+        load_source(str(project))
+    test_list = tmp_path / "test.txt"
+    test_list.write_text("# held out\ndb/img001.jpg\n")
+    res = load_source(str(project), SourceOptions(test_list=test_list))
+    assert [r.split for r in res.records] == ["train", "test", "train"]
+    test_list.write_text("db/img001.jpg\ndb/nope.jpg\n")
+    with pytest.raises(SourceError, match=r"test.txt:2: db/nope.jpg is not an image of the COLMAP"):
+        load_source(str(project), SourceOptions(test_list=test_list))
+
+
+def test_colmap_truncated_binary(tmp_path):
+    project = write_colmap(tmp_path / "office", n=3, binary=True)
+    f = project / "sparse/0/images.bin"
+    f.write_bytes(f.read_bytes()[:-30])
+    with pytest.raises(SourceError, match=r"images.bin: truncated or damaged at byte"):
+        load_source(str(project), SourceOptions(test_every=2, on_error="skip"))
