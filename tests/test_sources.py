@@ -330,6 +330,16 @@ def test_7scenes_official_zips_match_unpacked(tmp_path, compress):
     assert (zipped / f"chess.zip{CACHE_SUFFIX}").exists() == compress
     single = load_source(str(zipped / "fire.zip"), SourceOptions(name="7s"))
     assert {r.scene for r in single.records} == {"fire"} and single.root == zipped
+    # The scene zips unpacked, the sequence zips not: read from seq-XX.zip on disk.
+    half = tmp_path / "half"
+    for scene in ("chess", "fire"):
+        with zipfile.ZipFile(zipped / f"{scene}.zip") as z:
+            z.extractall(half)
+    c = load_source(str(half))
+    assert [r.source for r in c.records] == [r.source for r in a.records]
+    assert c.records[0].path == half / "chess/seq-01.zip"
+    assert c.records[0].member == "seq-01/frame-000000.color.png"
+    assert c.records[0].read_bytes() == PNG
 
 
 def test_cambridge_zip_read_in_place_and_beside_unpacked(tmp_path):
@@ -639,3 +649,42 @@ def test_colmap_truncated_binary(tmp_path):
     f.write_bytes(f.read_bytes()[:-30])
     with pytest.raises(SourceError, match=r"images.bin: truncated or damaged at byte"):
         load_source(str(project), SourceOptions(test_every=2, on_error="skip"))
+
+
+def test_fault_inside_nested_zip_names_every_level(tmp_path):
+    unpacked = write_7scenes(tmp_path / "u", scenes=("chess",), frames=2)
+    (unpacked / "chess/seq-02/frame-000001.pose.txt").write_text("1 2 3\n")
+    zipped = tmp_path / "z"
+    zipped.mkdir()
+    zip_folder(unpacked / "chess", zipped / "chess.zip", "chess", nested_seqs=True)
+    where = re.escape(f"{zipped}/chess.zip!/chess/seq-02.zip!/seq-02/frame-000001.pose.txt:1")
+    with pytest.raises(SourceError, match=where + ": expected 4 numbers"):
+        load_source(str(zipped))
+    res = load_source(str(zipped), SourceOptions(on_error="skip"))
+    assert [r.source for r in res.rejects] == ["chess/seq-02/frame-000001.color.png"]
+    assert len(res.records) == 3
+
+
+def test_parquet_faults_name_the_row(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    for i in range(3):
+        (tmp_path / f"p{i}.png").write_bytes(PNG)
+    cols = {
+        "image": ["p0.png", "p1.png", "p2.png"],
+        "split": ["train", "test", "train"],
+        "x": [1.0, float("nan"), 1.0],
+        "y": [2.0, 2.0, 2.0],
+        "z": [3.0, 3.0, None],
+    }
+    cols |= {f"q{k}": [v] * 3 for k, v in zip("wxyz", Q_C2W, strict=True)}
+    pq.write_table(pa.table(cols), tmp_path / "t.parquet")
+    # Cells are checked row by row first, then the poses of all rows at once.
+    with pytest.raises(SourceError, match=r"t.parquet, row 3: column 'z' is empty"):
+        load_source(str(tmp_path / "t.parquet"))
+    res = load_source(str(tmp_path / "t.parquet"), SourceOptions(on_error="skip"))
+    assert [r.source for r in res.records] == ["p0.png"]
+    reasons = sorted(r.reason for r in res.rejects)
+    assert re.search(r"row 2: position is not finite", reasons[0])
+    assert re.search(r"row 3: column 'z' is empty", reasons[1])

@@ -101,7 +101,7 @@ def finish(
     ``scenes`` maps each scene that was read to where it lives, for the message.
     """
     if not scenes:
-        raise SourceError(f"{root}: no scenes found for dataset {dataset!r}")
+        raise SourceError(f"{root}: no {fmt} scenes found (dataset {dataset!r})")
     counts = Counter(r.scene for r in records)
     for scene, where in sorted(scenes.items()):
         if counts[scene] == 0:

@@ -239,7 +239,11 @@ def _row_candidate(table: Table, i: int, dataset: str, root: Path, images: DirTr
     numbers = [_number(cells[c][i]) for c in NUMERIC]
     if None in numbers:
         bad = NUMERIC[numbers.index(None)]
-        reason = f"column {bad!r}: {cells[bad][i]!r} is not a number"
+        value = cells[bad][i]
+        empty = value is None or (isinstance(value, str) and not value)
+        reason = (
+            f"column {bad!r} is empty" if empty else f"column {bad!r}: {value!r} is not a number"
+        )
         faults.sample(location, reason, source, scene)
         return None
     path = Path(image) if Path(image).is_absolute() else root / image

@@ -51,16 +51,21 @@ class Tree:
 
 
 class DirTree(Tree):
+    # Paths are joined as strings: pathlib's parsing costs more than reading a pose file.
     def __init__(self, root: Path):
         self.root = Path(root)
         self.name = self.root.name
+        self._root = str(self.root)
         self._listings: dict[str, dict[str, bool]] = {}
+
+    def _join(self, rel: str) -> str:
+        return os.path.join(self._root, rel) if rel else self._root
 
     def entries(self, rel: str = "") -> dict[str, bool]:
         got = self._listings.get(rel)
         if got is None:
             try:
-                with os.scandir(self.root / rel) as it:
+                with os.scandir(self._join(rel)) as it:
                     got = {e.name: e.is_dir() for e in it}
             except (FileNotFoundError, NotADirectoryError):
                 got = {}
@@ -68,13 +73,14 @@ class DirTree(Tree):
         return got
 
     def read(self, rel: str) -> bytes:
-        return (self.root / rel).read_bytes()
+        with open(self._join(rel), "rb") as f:
+            return f.read()
 
     def where(self, rel: str = "") -> str:
-        return str(self.root / rel) if rel else str(self.root)
+        return self._join(rel)
 
     def locate(self, rel: str) -> tuple[Path, str | None]:
-        return self.root / rel, None
+        return Path(self._join(rel)), None
 
     def sub(self, rel: str) -> Tree:
         return DirTree(self.root / rel)
