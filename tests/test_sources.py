@@ -202,7 +202,12 @@ def test_reference_csv_conventions(tmp_path, convention, q):
     f = write_csv(tmp_path / "data", q=q)
     res = load_source(str(f), SourceOptions(convention=convention))
     assert (res.format, res.dataset, len(res.records)) == ("csv", "data", 3)
-    assert res.records[0].source == "chess/seq-01/frame-000000.color.png"
+    r = res.records[0]
+    assert (r.source, r.seq, r.frame) == (
+        "chess/seq-01/frame-000000.color.png",
+        "seq-01",
+        "frame-000000",
+    )
     for r in res.records:
         _assert_pose(r)  # t is the camera centre under both conventions
 
@@ -417,6 +422,12 @@ def _fault_7s_split_names_missing_seq(root):
     return r"chess/TrainSplit.txt:2: names sequence7, but the scene has no seq-07/ folder", 0
 
 
+def _fault_7s_empty_sequence(root):
+    for f in (root / "chess/seq-02").iterdir():
+        f.unlink()
+    return r"chess/TestSplit.txt:1: names sequence2, but seq-02 holds no frames", 3
+
+
 def _fault_7s_duplicate_seq(root):
     (root / "chess/TestSplit.txt").write_text("sequence2\nsequence1\n")
     return r"TestSplit.txt:2: sequence1 is listed again \(first at TrainSplit.txt:1\)", 0
@@ -526,6 +537,7 @@ FAULTS = {
             _fault_7s_not_rotation,
             _fault_7s_empty_pose,
             _fault_7s_split_names_missing_seq,
+            _fault_7s_empty_sequence,
             _fault_7s_duplicate_seq,
             _fault_7s_bad_split_line,
         ],
@@ -615,6 +627,14 @@ def test_empty_scene_fails_even_with_skip(tmp_path):
         load_source(str(root), SourceOptions(on_error="skip"))
     ok = load_source(str(root), SourceOptions(on_error="skip", scenes=["fire"]))
     assert {r.scene for r in ok.records} == {"fire"}
+
+
+def test_table_scene_with_only_bad_rows_is_an_empty_scene(tmp_path):
+    f = write_csv(tmp_path / "d", rows=2)
+    _rewrite(f, "chess,test", "fire,test")
+    (tmp_path / "d/chess/seq-02/frame-000001.color.png").unlink()
+    with pytest.raises(SourceError, match=r"scene 'fire' .* all 1 of its samples were rejected"):
+        load_source(str(f), SourceOptions(convention="c2w", on_error="skip"))
 
 
 def test_missing_split_file_fails_whatever_the_policy(tmp_path):

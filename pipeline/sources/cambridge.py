@@ -22,17 +22,11 @@ from pathlib import PurePosixPath
 import numpy as np
 from msapr.model.pose import quat_c2w_from_w2c
 from msapr.pipeline.sources.base import Record, SourceError, SourceResult
-from msapr.pipeline.sources.detect import Layout, open_scene, root_scenes
+from msapr.pipeline.sources.detect import Layout
 from msapr.pipeline.sources.faults import Faults, at
 from msapr.pipeline.sources.options import SourceOptions
-from msapr.pipeline.sources.records import (
-    Row,
-    dataset_name,
-    finish,
-    keep_good,
-    select_scenes,
-    to_records,
-)
+from msapr.pipeline.sources.records import Row, keep_good, to_records
+from msapr.pipeline.sources.scenefolders import load_scenes
 from msapr.pipeline.sources.tree import Tree
 from msapr.pipeline.sources.validate import check_quaternions
 
@@ -41,20 +35,7 @@ HEADER_LINES = 3
 
 
 def load(layout: Layout, options: SourceOptions) -> SourceResult:
-    path = layout.path
-    if layout.single_scene:
-        tree = open_scene(path)
-        assert tree is not None
-        root, scenes = path.parent, {tree.name: tree}
-    else:
-        root, scenes = path, root_scenes("cambridge", path)
-    name = dataset_name(options.name, root, layout.single_scene, "cambridge", path)
-    faults = Faults(name, options.on_error)
-    records: list[Record] = []
-    chosen = select_scenes(list(scenes), options.scenes, str(path))
-    for scene in chosen:
-        records += read_scene(scenes[scene], name, faults)
-    return finish(name, "cambridge", root, records, faults, {s: scenes[s].where() for s in chosen})
+    return load_scenes(layout, options, "cambridge", read_scene)
 
 
 def _parse_line(tokens: list[str]) -> list[float] | None:

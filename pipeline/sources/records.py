@@ -64,10 +64,11 @@ def to_records(
 def frame_names(image_paths: list[str], groups: list[tuple[str, str]]) -> list[str]:
     """A frame name per image, unique within its ``(scene, seq)`` group.
 
-    The file name without its extension, where that is unique in the group; otherwise the
-    whole relative path without extension, ``/`` replaced by ``-``.
+    The file name up to its first dot (``frame-000000.color.png`` -> ``frame-000000``, as
+    the native 7Scenes reader names it), where that is unique in the group; otherwise the
+    whole relative path without its extension, ``/`` replaced by ``-``.
     """
-    stems = [PurePosixPath(p).stem for p in image_paths]
+    stems = [PurePosixPath(p).name.split(".")[0] or PurePosixPath(p).stem for p in image_paths]
     counts = Counter(zip(groups, stems, strict=True))
     return [
         s if counts[(g, s)] == 1 else str(PurePosixPath(p).with_suffix("")).replace("/", "-")

@@ -20,17 +20,11 @@ import re
 import numpy as np
 from msapr.model.pose import pose_from_c2w_matrix
 from msapr.pipeline.sources.base import Record, SourceError, SourceResult
-from msapr.pipeline.sources.detect import Layout, open_scene, root_scenes
+from msapr.pipeline.sources.detect import Layout
 from msapr.pipeline.sources.faults import Faults, at
 from msapr.pipeline.sources.options import SourceOptions
-from msapr.pipeline.sources.records import (
-    Row,
-    dataset_name,
-    finish,
-    keep_good,
-    select_scenes,
-    to_records,
-)
+from msapr.pipeline.sources.records import Row, keep_good, to_records
+from msapr.pipeline.sources.scenefolders import load_scenes
 from msapr.pipeline.sources.tree import Tree
 from msapr.pipeline.sources.validate import check_c2w_matrices
 
@@ -40,20 +34,7 @@ _FRAME_FILE = re.compile(r"^(frame-\d+)\.(color\.png|pose\.txt)$")
 
 
 def load(layout: Layout, options: SourceOptions) -> SourceResult:
-    path = layout.path
-    if layout.single_scene:
-        tree = open_scene(path)
-        assert tree is not None
-        root, scenes = path.parent, {tree.name: tree}
-    else:
-        root, scenes = path, root_scenes("7scenes", path)
-    name = dataset_name(options.name, root, layout.single_scene, "7scenes", path)
-    faults = Faults(name, options.on_error)
-    records: list[Record] = []
-    chosen = select_scenes(list(scenes), options.scenes, str(path))
-    for scene in chosen:
-        records += read_scene(scenes[scene], name, faults)
-    return finish(name, "7scenes", root, records, faults, {s: scenes[s].where() for s in chosen})
+    return load_scenes(layout, options, "7scenes", read_scene)
 
 
 def _split_sequences(tree: Tree, faults: Faults) -> list[tuple[str, str]]:
@@ -96,6 +77,9 @@ def _split_sequences(tree: Tree, faults: Faults) -> list[tuple[str, str]]:
                     scene,
                 )
                 continue
+            if not _frame_ids(_sequence_tree(tree, seq)):
+                faults.sample(where, f"names {text}, but {seq} holds no frames", source, scene)
+                continue
             seen[seq] = f"{fname}:{n}"
             out.append((split, seq))
     return out
@@ -107,6 +91,16 @@ def _sequence_tree(tree: Tree, seq: str) -> Tree:
     inner = tree.zip(f"{seq}.zip")
     # The sequence zip holds seq-XX/frame-*, or the frames at its top.
     return inner.sub(seq) if inner.entries().get(seq) is True else inner
+
+
+def _frame_ids(seq_tree: Tree) -> dict[str, set[str]]:
+    """``frame-NNNNNN`` -> which of its ``color.png`` / ``pose.txt`` files exist."""
+    kinds: dict[str, set[str]] = {}
+    for fname, is_dir in seq_tree.entries().items():
+        m = None if is_dir else _FRAME_FILE.match(fname)
+        if m:
+            kinds.setdefault(m.group(1), set()).add(m.group(2))
+    return kinds
 
 
 def _parse_pose(text: str) -> list[float] | None:
@@ -146,11 +140,7 @@ def read_scene(tree: Tree, dataset: str, faults: Faults) -> list[Record]:
     values: list[list[float]] = []
     for split, seq in _split_sequences(tree, faults):
         seq_tree = _sequence_tree(tree, seq)
-        kinds: dict[str, set[str]] = {}
-        for fname, is_dir in seq_tree.entries().items():
-            m = None if is_dir else _FRAME_FILE.match(fname)
-            if m:
-                kinds.setdefault(m.group(1), set()).add(m.group(2))
+        kinds = _frame_ids(seq_tree)
         for frame in sorted(kinds):
             image, pose = f"{frame}.color.png", f"{frame}.pose.txt"
             source = f"{scene}/{seq}/{image}"

@@ -215,8 +215,14 @@ class _Candidate:
     numbers: list[float]
 
 
-def _row_candidate(table: Table, i: int, dataset: str, root: Path, images: DirTree, faults):
-    """The sample of row ``i``, or ``None`` after reporting why it is unusable."""
+def _row_candidate(
+    table: Table, i: int, dataset: str, root: Path, images: DirTree, faults, scenes: dict
+):
+    """The sample of row ``i``, or ``None`` after reporting why it is unusable.
+
+    Each scene named is entered in ``scenes`` (so one whose every row is bad is reported
+    as empty rather than silently missing).
+    """
     cells, location = table.cells, table.locations[i]
     if table.widths is not None and table.widths[i] != table.width:
         reason = f"expected {table.width} fields, found {table.widths[i]}"
@@ -231,6 +237,7 @@ def _row_candidate(table: Table, i: int, dataset: str, root: Path, images: DirTr
     if not scene:
         faults.sample(location, "no scene name", source)
         return None
+    scenes.setdefault(scene, str(table.file))
     split = _text(cells, "split", i).lower()
     if split not in ("train", "test"):
         reason = f"split {cells['split'][i]!r} is neither 'train' nor 'test'"
@@ -253,7 +260,7 @@ def _row_candidate(table: Table, i: int, dataset: str, root: Path, images: DirTr
         return None
     seq = _text(cells, "seq", i) or (PurePosixPath(source).parent.name or "main")
     frame = _text(cells, "frame", i)
-    return _Candidate(scene, split, seq, frame, source, path, location, numbers)  # type: ignore[arg-type]
+    return _Candidate(scene, split, seq, frame, source, path, location, numbers)
 
 
 def load_tables(
@@ -277,10 +284,9 @@ def load_tables(
     for file in files:
         table = read_table(file, mapping_for)
         for i in range(len(table.locations)):
-            c = _row_candidate(table, i, dataset, root, images, faults)
+            c = _row_candidate(table, i, dataset, root, images, faults, scenes)
             if c is None:
                 continue
-            scenes.setdefault(c.scene, str(file))
             if options.scenes and c.scene not in options.scenes:
                 continue
             if c.source in seen:
