@@ -127,6 +127,12 @@ class TrainConfig:
     beta2: float = 0.999
     eps: float = 1e-10
     weight_decay: float = 0.0  # reference: 1e-4
+    # Draws per epoch; 0: the smallest count in which every scene is drawn, in expectation,
+    # at least as often as it has samples (max_s n_s / p_s; natural: the sample count).
+    epoch_samples: int = 0
+    # Malformed samples in a shard: "fail" stops with an error naming shard and key; "skip"
+    # drops them from their batch and counts them (the stream's `skipped`).
+    on_error: Literal["fail", "skip"] = "fail"
     lr_step: int = 0  # StepLR step size in optimiser steps; 0 disables (reference: per epoch)
     lr_gamma: float = 0.1
     steps: int = 1000

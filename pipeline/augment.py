@@ -1,0 +1,157 @@
+"""Augmentation on the training device: uint8 stream batches in, float ``[0, 1]`` crops out.
+
+Recipes (``AugmentConfig``, paper sec. 4 / the reference implementation):
+
+* train: random ``crop x crop`` window per sample, then kornia's ``ColorJiggle`` with
+  ``brightness``, ``contrast``, ``saturation``, ``hue`` (per sample with probability
+  ``color_p``); optionally an in-plane rotation first (``rotate_deg``);
+* test: the centre ``crop x crop`` window (``(H - crop) // 2``, ``(W - crop) // 2``, as
+  :mod:`msapr.evaluate.preprocess` does for single images).
+
+Normalisation is not part of either: the model normalises with its backbone's statistics.
+
+Poses. A crop is treated as pose-preserving, as the paper does (it moves the principal point
+off centre, which an absolute-pose regressor is asked to ignore). Flips and zoom/rescale have
+no correct label for an absolute pose (a mirrored image is no view of the scene; a zoom is a
+change of focal length, not of pose), so they are not offered (``AugmentConfig`` has no such
+setting; unknown settings are errors). An in-plane rotation by ``theta`` about the image
+centre (counter-clockwise as displayed) is the view of the same camera rolled about its
+optical axis: the camera-to-world orientation becomes ``q * q_z(theta)`` (w-first,
+``q_z = (cos theta/2, 0, 0, sin theta/2)``), the position is unchanged. It is exact for a
+camera whose principal point is the image centre; corners without data are black.
+
+ColorJiggle, not ColorJitter: kornia maintains ColorJiggle; its brightness is additive (a
+shift of up to ``brightness`` of the full range) where torchvision's ColorJitter multiplies,
+so the same numbers give somewhat stronger brightness changes than the reference had.
+
+Determinism: kornia draws its random parameters from torch's global CPU generator whatever
+the image's device. Each call seeds that generator from ``(seed, step)`` inside
+``torch.random.fork_rng`` (the caller's RNG state is left as it was), so a resumed run
+augments step ``k`` exactly as the uninterrupted run did.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+from kornia.augmentation import ColorJiggle
+from kornia.geometry.transform import rotate
+from msapr.config.errors import MsaprError
+from msapr.config.run import AugmentConfig
+from msapr.model.pose import canonical_quat, quat_multiply
+
+
+class AugmentError(MsaprError):
+    """An augmentation setting or input that cannot work; names the option."""
+
+
+def _check(cfg: AugmentConfig) -> None:
+    if cfg.crop < 1:
+        raise AugmentError(f"augment.crop={cfg.crop} must be at least 1")
+    if not 0 <= cfg.brightness <= 1:
+        raise AugmentError(f"augment.brightness={cfg.brightness} must be in [0, 1] "
+                           "(ColorJiggle's brightness factor range [1 - b, 1 + b] within [0, 2])")
+    for name in ("contrast", "saturation"):
+        if getattr(cfg, name) < 0:
+            raise AugmentError(f"augment.{name}={getattr(cfg, name)} must be >= 0")
+    if not 0 <= cfg.hue <= 0.5:
+        raise AugmentError(f"augment.hue={cfg.hue} must be in [0, 0.5]")
+    if not 0 <= cfg.color_p <= 1:
+        raise AugmentError(f"augment.color_p={cfg.color_p} must be in [0, 1]")
+    if not 0 <= cfg.rotate_deg <= 180:
+        raise AugmentError(f"augment.rotate_deg={cfg.rotate_deg} must be in [0, 180]")
+
+
+def step_seed(seed: int, step: int) -> int:
+    """The torch seed of one batch's augmentation, from the run's seed and the step."""
+    words = np.random.SeedSequence([int(seed) & (2**64 - 1), int(step) & (2**64 - 1), 0xA6])
+    return int(words.generate_state(1, dtype=np.uint64)[0] >> 1)
+
+
+def rotate_in_plane(image: torch.Tensor, orientation: torch.Tensor,
+                    angle_deg: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rotate float images ``(B, C, H, W)`` about their centre by ``angle_deg`` ``(B,)``
+    (counter-clockwise as displayed) and update the camera-to-world orientations ``(B, 4)``
+    (w, x, y, z) to match: ``q' = q * q_z(angle)``, canonical (``w >= 0``)."""
+    angle = angle_deg.to(image.device, image.dtype)
+    out = rotate(image, angle, mode="bilinear", padding_mode="zeros", align_corners=True)
+    half = torch.deg2rad(angle_deg.to(orientation.device, torch.float64)) / 2
+    zero = torch.zeros_like(half)
+    q_z = torch.stack((half.cos(), zero, zero, half.sin()), dim=-1)
+    q = canonical_quat(quat_multiply(orientation.to(torch.float64), q_z))
+    return out, q.to(orientation.dtype)
+
+
+def crop_batch(image: torch.Tensor, top: torch.Tensor, left: torch.Tensor,
+               size: int) -> torch.Tensor:
+    """Per-sample ``size x size`` windows of ``image (B, C, H, W)`` at ``top``/``left``
+    ``(B,)`` integer offsets: exact pixel copies (no resampling)."""
+    b = image.shape[0]
+    rows = (top.to(image.device)[:, None] + torch.arange(size, device=image.device))  # (B, S)
+    cols = (left.to(image.device)[:, None] + torch.arange(size, device=image.device))  # (B, S)
+    idx = torch.arange(b, device=image.device)[:, None, None]
+    # (B, S, S, C) gathered with advanced indexing, back to (B, C, S, S)
+    return image.permute(0, 2, 3, 1)[idx, rows[:, :, None], cols[:, None, :]].permute(0, 3, 1, 2)
+
+
+class Augmenter:
+    """``augment(batch, step, seed)``: a stream batch made ready for the model.
+
+    ``batch["image"]`` uint8 ``(B, 3, H, W)`` on any device becomes float32
+    ``(B, 3, crop, crop)`` in ``[0, 1]`` on that device; ``orientation`` is updated when a
+    rotation is applied; other entries pass through. ``train=False`` gives the test recipe
+    (centre crop, nothing random). The parameters used last are in :attr:`last_params`
+    (``top``, ``left``, ``angle_deg``, CPU tensors).
+    """
+
+    def __init__(self, cfg: AugmentConfig, train: bool):
+        _check(cfg)
+        self.cfg, self.train = cfg, train
+        self.jiggle = None
+        if train and (cfg.brightness or cfg.contrast or cfg.saturation or cfg.hue):
+            self.jiggle = ColorJiggle(brightness=cfg.brightness, contrast=cfg.contrast,
+                                      saturation=cfg.saturation, hue=cfg.hue, p=cfg.color_p)
+        self.last_params: dict[str, torch.Tensor] = {}
+
+    def check(self, height: int, width: int) -> None:
+        """Refuse images the crop does not fit (call at start-up with the stream's
+        ``image_hw``); a crop is never made by silently resizing."""
+        if self.cfg.crop > min(height, width):
+            raise AugmentError(
+                f"augment.crop={self.cfg.crop} is larger than the images ({width}x{height}); "
+                "use a smaller crop or re-pack with a larger --resize-short")
+
+    def __call__(self, batch: dict[str, Any], step: int, seed: int) -> dict[str, Any]:
+        image = batch["image"]
+        if image.dtype != torch.uint8 or image.dim() != 4 or image.shape[1] != 3:
+            raise AugmentError(f"expected a uint8 (B, 3, H, W) image batch, got {image.dtype} "
+                               f"{tuple(image.shape)}")
+        b, _, h, w = image.shape
+        self.check(h, w)
+        c = self.cfg.crop
+        out = dict(batch)
+        x = image.float().div_(255.0)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(step_seed(seed, step))
+            angle = torch.zeros(b)
+            if self.train and self.cfg.rotate_deg > 0:
+                angle = (torch.rand(b) * 2 - 1) * self.cfg.rotate_deg
+                x, out["orientation"] = rotate_in_plane(x, batch["orientation"], angle)
+            if self.train:
+                top = (torch.rand(b) * (h - c + 1)).floor().long().clamp_(max=h - c)
+                left = (torch.rand(b) * (w - c + 1)).floor().long().clamp_(max=w - c)
+            else:
+                top = torch.full((b,), (h - c) // 2, dtype=torch.long)
+                left = torch.full((b,), (w - c) // 2, dtype=torch.long)
+            if (h, w) != (c, c):
+                x = crop_batch(x, top, left, c)
+            if self.jiggle is not None and b:
+                x = self.jiggle(x)
+        self.last_params = {"top": top, "left": left, "angle_deg": angle}
+        out["image"] = x.clamp_(0.0, 1.0).contiguous()
+        return out
+
+    augment = __call__
+

@@ -1,0 +1,463 @@
+"""The training and evaluation data stream: uint8 batches from one or more packs.
+
+```python
+stream = SceneStream([Path("data/7scenes")], run_cfg.data, split="train", part="train",
+                     batch_size=8, seed=0, rank=rank, world_size=world, mode="infinite",
+                     image_size=run_cfg.augment.crop)
+for batch in stream.loader():       # endless in "infinite" mode
+    ...                             # batch["image"]: uint8 (B, 3, H, W), see SceneStream
+    state = stream.state_dict()     # plain data, for the checkpoint
+```
+
+Stages, in order (each in its own module): select scenes and shards from the packs'
+manifests (:mod:`~msapr.pipeline.selection`), mix scenes (:mod:`~msapr.pipeline.mixing`),
+schedule shards over ranks and DataLoader workers and shuffle
+(:mod:`~msapr.pipeline.schedule`), read and decode safely (:mod:`~msapr.pipeline.decode`),
+crop to a common size where image sizes differ, collate uint8 batches, pin them. Augmentation
+and the conversion to float happen on the training device
+(:mod:`msapr.pipeline.augment`).
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from msapr.config.errors import MsaprError
+from msapr.config.run import DataConfig
+from msapr.pipeline.decode import RawSample, ShardError, _resized, decode_sample, read_shard
+from msapr.pipeline.mixing import SceneDraws, epoch_samples, scene_probabilities
+from msapr.pipeline.schedule import MODES, OnceIndex, Schedule, make_schedule
+from msapr.pipeline.selection import Selection, select
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+
+STATE_FORMAT = 1
+_STATE_CHECKED = ("mode", "seed", "batch_size", "world_size", "workers", "shuffle_buffer",
+                  "image_size", "crop", "resize_short", "split", "part", "selection")
+
+
+class StreamError(MsaprError):
+    """A stream that cannot be built or resumed as asked; the message says which option."""
+
+
+class SceneStream:
+    """Batches of the selected scenes, deterministic, resumable, the same count on every rank.
+
+    Args:
+        packs: pack folders made by ``msapr pack`` (``--data DIR``, repeatable).
+        cfg: what to select and how to mix (``DataConfig``; ``cfg.workers`` DataLoader workers).
+        split: ``"train"`` or ``"test"``.
+        part: ``"train"`` / ``"val"`` (the held-out part of the train split) / ``"all"``;
+            default ``"train"`` for the train split, ``"all"`` for test.
+        batch_size: samples per batch on this rank.
+        seed: the data order's seed (shard passes, mixing, shuffle, crops).
+        rank, world_size: this process's place among the data-parallel ranks.
+        mode: ``"infinite"`` (endless, step-based training), ``"epoch"`` (``loader()`` yields
+            the rest of the current epoch, ``batches_per_epoch`` batches on every rank) or
+            ``"once"`` (every selected sample exactly once over all ranks, in a fixed order,
+            no mixing or shuffling; the last batch may be smaller; for evaluation).
+        image_size: when set, every image is cropped to ``image_size x image_size`` in the
+            worker (after ``resize_short``): at a random place in the shuffled modes, in the
+            centre in ``once`` mode (``crop`` overrides). Needed when the selected images do
+            not all have one size; pass the augmentation's crop (``augment.crop``) for the
+            paper's recipe, whose random crop is then done here. ``None``: images come at
+            their stored size, which must then be the same for all selected samples, and
+            the augmenter crops them on the device.
+        crop: ``"auto"``, ``"random"`` or ``"center"``: where the ``image_size`` crop lies.
+        resize_short: shrink each image's short side to this size first (``0``: as stored;
+            never enlarges). Pass ``augment.resize_short`` when the pack keeps larger images
+            than training should see; JPEGs then decode at a reduced DCT scale where the
+            ratio allows (``data.decode_scale``).
+        pin_memory: pin batches for fast copies to the GPU (default: when CUDA is available).
+
+    Batches are dicts: ``image`` uint8 ``(B, 3, H, W)`` RGB, ``position`` float32 ``(B, 3)``
+    (camera centre, world), ``orientation`` float32 ``(B, 4)`` (w, x, y, z, camera-to-world),
+    ``scene`` int64 ``(B,)`` (the index into :attr:`scenes`), ``key`` list[str]. Under
+    ``data.on_error="skip"`` a batch loses its malformed samples (it may be smaller, even
+    empty); :attr:`skipped` lists them.
+
+    Resuming: :meth:`state_dict` after ``k`` batches, then :meth:`load_state_dict` on a new
+    stream built with the same arguments, and its loader yields exactly the batches the first
+    would have yielded next. The state is the same on every rank (rank 0's can be loaded by
+    all) and needs the same packs, seed, world size, workers, batch size and shuffle buffer.
+    """
+
+    def __init__(self, packs: Sequence[Path | str], cfg: DataConfig, *, split: str = "train",
+                 part: str | None = None, batch_size: int = 8, seed: int = 0, rank: int = 0,
+                 world_size: int = 1, mode: str = "infinite", image_size: int | None = None,
+                 crop: str = "auto", resize_short: int = 0, pin_memory: bool | None = None):
+        if mode not in MODES:
+            raise StreamError(f"mode={mode!r} is not one of {', '.join(MODES)}")
+        if batch_size < 1:
+            raise StreamError(f"batch_size={batch_size} must be at least 1")
+        if not 0 <= rank < world_size:
+            raise StreamError(f"rank={rank} is not in 0..world_size-1 (world_size={world_size})")
+        if cfg.workers < 0:
+            raise StreamError(f"data.workers={cfg.workers} must be >= 0")
+        if cfg.on_error not in ("fail", "skip"):
+            raise StreamError(f"data.on_error={cfg.on_error!r} must be 'fail' or 'skip'")
+        if crop not in ("auto", "random", "center"):
+            raise StreamError(f"crop={crop!r} must be 'auto', 'random' or 'center'")
+        self.cfg = cfg
+        self.mode = mode
+        self.batch_size = batch_size
+        self.seed = int(seed)
+        self.rank, self.world_size = rank, world_size
+        self.image_size = image_size
+        self.crop = ("center" if mode == "once" else "random") if crop == "auto" else crop
+        self.resize_short = int(resize_short)
+        self.pin_memory = torch.cuda.is_available() if pin_memory is None else pin_memory
+        self.selection: Selection = select([Path(p) for p in packs], cfg, split, part)
+        sizes = [s.n for s in self.selection.scenes]
+        if mode == "once":
+            self.probs = [n / sum(sizes) for n in sizes]
+        else:
+            self.probs = scene_probabilities(cfg, self.selection.identities, sizes)
+        self.epoch_samples = epoch_samples(self.probs, sizes, cfg.epoch_samples)
+        self.schedule: Schedule = make_schedule(
+            mode=mode, seed=self.seed, batch_size=batch_size, rank=rank, world_size=world_size,
+            workers=cfg.workers, block=cfg.shuffle_buffer, probs=self.probs,
+            scenes=self.selection.identities,
+            scene_shards=[s.shards for s in self.selection.scenes],
+            shard_sizes=[sh.n for sh in self.selection.shards],
+            epoch_samples=self.epoch_samples)
+        self.image_hw = self._check_geometry()
+        self._batches = 0  # batches handed out since the stream's start
+        self.skipped: list[str] = []
+
+    # ------------------------------------------------------------------ public API
+
+    @property
+    def scenes(self) -> list[tuple[str, str]]:
+        """The ``(dataset, scene)`` identities; position = the ``scene`` index in batches."""
+        return self.selection.identities
+
+    def num_samples(self) -> int:
+        """Samples in the selected part (all ranks together)."""
+        return self.selection.num_samples
+
+    @property
+    def batches_per_epoch(self) -> int:
+        """Batches per rank in an epoch (shuffled modes) or in the whole pass (``once``)."""
+        return self.schedule.epoch_batches
+
+    @property
+    def epoch(self) -> int:
+        """The current epoch (0-based): completed epochs, in ``epoch`` and ``infinite`` mode."""
+        return self._batches // self.schedule.epoch_batches
+
+    def loader(self) -> _Loader:
+        """An iterable over the next batches, made by ``data.workers`` DataLoader workers:
+        endless (``infinite``), to the end of the current epoch (``epoch``), or the rest of
+        the pass, a new pass once one is complete (``once``). ``len()`` of it: the batches
+        it will yield (``infinite``: a very large number)."""
+        start = self._batches
+        if self.mode == "infinite":
+            return _Loader(self, start, None)
+        if self.mode == "once" and start >= self.schedule.epoch_batches:
+            start = self._batches = 0
+        end = (start // self.schedule.epoch_batches + 1) * self.schedule.epoch_batches
+        return _Loader(self, start, end)
+
+    def state_dict(self) -> dict[str, Any]:
+        """Where the stream is, as plain data (``torch.load(weights_only=True)`` accepts it)."""
+        return {"format": STATE_FORMAT, "batches": self._batches, "epoch": self.epoch,
+                **self._identity()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Continue from a :meth:`state_dict`; refuses one made by a different stream."""
+        got = state.get("format") if isinstance(state, dict) else state
+        if got != STATE_FORMAT:
+            raise StreamError(f"the saved stream state (format {got!r}) is not one this msapr "
+                              f"version writes (format {STATE_FORMAT})")
+        mine = self._identity()
+        diff = [f"{k}: saved {state.get(k)!r}, now {mine[k]!r}" for k in _STATE_CHECKED
+                if state.get(k) != mine[k]]
+        if diff:
+            raise StreamError(
+                "cannot resume the data stream exactly, it differs from the saved one ("
+                + "; ".join(diff) + "). Resume with the same packs, data settings, seed, "
+                "world size and batch size, or start the data order afresh")
+        self._batches = int(state["batches"])
+
+    # ------------------------------------------------------------------ internals
+
+    def _identity(self) -> dict[str, Any]:
+        sel = self.selection
+        digest = hashlib.blake2b(digest_size=16)
+        for info in sel.scenes:
+            digest.update(f"{info.dataset}/{info.scene}\n".encode())
+            for i in info.shards:
+                sh = sel.shards[i]
+                rel = Path(sh.path).relative_to(info.pack).as_posix()
+                digest.update(f"{rel} {sh.n}\n".encode())
+        digest.update(json.dumps([round(p, 12) for p in self.probs]).encode())
+        digest.update(str(self.epoch_samples).encode())
+        return {"mode": self.mode, "seed": self.seed, "batch_size": self.batch_size,
+                "world_size": self.world_size, "workers": self.schedule.workers,
+                "shuffle_buffer": self.schedule.block, "image_size": self.image_size,
+                "crop": self.crop, "resize_short": self.resize_short, "split": sel.split,
+                "part": sel.part, "selection": digest.hexdigest()}
+
+    def _check_geometry(self) -> tuple[int, int]:
+        """The delivered ``(H, W)``; a clear error now rather than a bad batch later."""
+        delivered: dict[tuple[int, int], str] = {}
+        for info in self.selection.scenes:
+            if info.n == 0:
+                continue
+            for w, h in info.sizes:
+                delivered.setdefault(_resized(w, h, self.resize_short),
+                                     f"{info.dataset}/{info.scene}")
+        if self.image_size is not None:
+            (w, h), where = min(delivered.items(), key=lambda kv: min(kv[0]))
+            if self.image_size > min(w, h) or self.image_size < 1:
+                raise StreamError(
+                    f"image_size={self.image_size} does not fit the selected images: the "
+                    f"smallest is {w}x{h} (scene {where}" + (
+                        f", after resize_short={self.resize_short}" if self.resize_short else "")
+                    + "). Use a crop no larger than the images' short side, or re-pack with a "
+                    "larger --resize-short")
+            return self.image_size, self.image_size
+        if len(delivered) > 1:
+            shown = ", ".join(f"{w}x{h} ({where})" for (w, h), where in sorted(delivered.items()))
+            raise StreamError(
+                f"the selected images do not all have one size ({shown}); pass image_size "
+                "(the crop, e.g. augment.crop) so that each image is cropped to a square in "
+                "the loader")
+        (w, h), = delivered
+        return h, w
+
+    def _dataset(self, start: int, end: int | None) -> _StreamDataset:
+        return _StreamDataset(self.selection, self.schedule, start, end, self.image_size,
+                              self.crop, self.resize_short, self.cfg.decode_scale,
+                              self.cfg.on_error)
+
+
+class _Loader:
+    """What :meth:`SceneStream.loader` returns: iterating it runs a DataLoader."""
+
+    def __init__(self, stream: SceneStream, start: int, end: int | None):
+        self._stream, self._start, self._end = stream, start, end
+
+    def __len__(self) -> int:
+        return (self._end - self._start) if self._end is not None else (1 << 62)
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        s = self._stream
+        if s._batches != self._start:
+            raise StreamError("this loader was already used; call stream.loader() again")
+        workers = s.cfg.workers
+        loader = DataLoader(
+            s._dataset(self._start, self._end), batch_size=None, num_workers=workers,
+            pin_memory=s.pin_memory, prefetch_factor=2 if workers else None,
+            # Its own generator: iterating never draws from (and shifts) the global RNG.
+            generator=torch.Generator().manual_seed(s.seed))
+        for batch in loader:
+            error = batch.pop("_error", None)
+            if error is not None:
+                raise ShardError(error)
+            s.skipped.extend(batch.pop("_skipped"))
+            s._batches += 1
+            yield batch
+
+
+class _StreamDataset(IterableDataset):
+    """The per-worker batch maker; plain data, so DataLoader workers get a copy."""
+
+    def __init__(self, selection: Selection, schedule: Schedule, start: int, end: int | None,
+                 image_size: int | None, crop: str, resize_short: int, draft: bool,
+                 on_error: str):
+        super().__init__()
+        self.sel, self.sched = selection, schedule
+        self.start, self.end = start, end
+        self.image_size, self.crop = image_size, crop
+        self.resize_short, self.draft, self.on_error = resize_short, draft, on_error
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        info = get_worker_info()
+        worker = info.id if info is not None else 0
+        try:
+            if self.sched.mode == "once":
+                yield from self._once(worker)
+            else:
+                yield from self._shuffled(worker)
+        except MsaprError as e:
+            # Raised again in the main process, as itself, without a worker traceback.
+            yield {"_error": str(e)}
+
+    def _reader(self, shard: int, skip: int) -> Iterator[RawSample]:
+        sh = self.sel.shards[shard]
+        return read_shard(sh.path, sh.scene, functools.partial(self.sel.keeps, sh.scene),
+                          sh.n, skip=skip, on_error=self.on_error)
+
+    def _shuffled(self, worker: int) -> Iterator[dict[str, Any]]:
+        sched = self.sched
+        batches = sched.worker_batches(self.start, self.end, worker)
+        if not batches:
+            return
+        consumer = sched.consumer(batches.start % sched.workers)
+        emitter = _Emitter(self, consumer, (batches.start // sched.workers) * sched.batch_size)
+        for g in batches:
+            j = g // sched.workers
+            yield self._batch(emitter.take(sched.batch_size), sched.crop_rng(consumer, j))
+
+    def _once(self, worker: int) -> Iterator[dict[str, Any]]:
+        sched = self.sched
+        a, b = sched.once_range()
+        cursor = _OnceCursor(self)
+        for g in sched.worker_batches(self.start, self.end, worker):
+            lo, hi = a + g * sched.batch_size, min(a + (g + 1) * sched.batch_size, b)
+            yield self._batch(cursor.read(lo, hi), sched.crop_rng(sched.rank, g))
+
+    def _batch(self, samples: list[RawSample], rng: np.random.Generator) -> dict[str, Any]:
+        """Decode, crop and collate; the crop draws depend on the slots, not on skips."""
+        u = rng.random((len(samples), 2))
+        images, positions, orientations, scenes, keys, skipped = [], [], [], [], [], []
+        for (ux, uy), raw in zip(u, samples, strict=True):
+            if raw.error is None:
+                try:
+                    d = decode_sample(raw, self.sel.identities[raw.scene],
+                                      resize_short=self.resize_short, draft=self.draft)
+                except ShardError as e:
+                    if self.on_error == "fail":
+                        raise
+                    raw.error = str(e)
+            if raw.error is not None:
+                skipped.append(raw.error)
+                continue
+            img = d.image
+            if self.image_size is not None:
+                s = self.image_size
+                h, w = img.shape[:2]
+                if self.crop == "center":
+                    y, x = (h - s) // 2, (w - s) // 2
+                else:
+                    y, x = int(uy * (h - s + 1)), int(ux * (w - s + 1))
+                img = img[y:y + s, x:x + s]
+            images.append(img)
+            positions.append(d.position)
+            orientations.append(d.orientation)
+            scenes.append(raw.scene)
+            keys.append(raw.key)
+        return {"image": _collate_images(images), "position": _floats(positions, 3),
+                "orientation": _floats(orientations, 4),
+                "scene": torch.tensor(scenes, dtype=torch.int64), "key": keys,
+                "_skipped": skipped}
+
+
+def _floats(rows: list[list[float]], width: int) -> torch.Tensor:
+    return torch.tensor(rows, dtype=torch.float32).reshape(len(rows), width)
+
+
+def _collate_images(images: list[np.ndarray]) -> torch.Tensor:
+    """``(B, 3, H, W)`` uint8; in a worker, built straight in shared memory (no extra copy
+    when the batch is sent to the main process), as torch's default collate does."""
+    if not images:
+        return torch.zeros((0, 3, 0, 0), dtype=torch.uint8)
+    h, w = images[0].shape[:2]
+    shape = (len(images), 3, h, w)
+    if get_worker_info() is not None:
+        storage = torch.UntypedStorage._new_shared(len(images) * 3 * h * w)
+        out = torch.empty(0, dtype=torch.uint8).set_(storage).view(shape)
+    else:
+        out = torch.empty(shape, dtype=torch.uint8)
+    for i, img in enumerate(images):
+        out[i].copy_(torch.from_numpy(img).permute(2, 0, 1))
+    return out
+
+
+class _Emitter:
+    """One consumer's emitted samples: the scene-mixed source, block-shuffled."""
+
+    def __init__(self, ds: _StreamDataset, consumer: int, first: int):
+        self.ds, self.consumer = ds, consumer
+        k = ds.sched.block
+        self.pos = first
+        self.block = -1
+        self.buf: list[RawSample] = []
+        self.source = _Source(ds, consumer, (first // k) * k)
+
+    def take(self, n: int) -> list[RawSample]:
+        k = self.ds.sched.block
+        out = []
+        for _ in range(n):
+            b, r = divmod(self.pos, k)
+            if b != self.block:
+                raw = self.source.take(k)
+                self.buf = [raw[i] for i in self.ds.sched.block_order(self.consumer, b)]
+                self.block = b
+            out.append(self.buf[r])
+            self.pos += 1
+        return out
+
+
+class _Source:
+    """One consumer's scene-mixed samples in draw order, starting at draw ``first``."""
+
+    def __init__(self, ds: _StreamDataset, consumer: int, first: int):
+        sched = ds.sched
+        self.ds, self.consumer = ds, consumer
+        self.draws = SceneDraws(sched.probs, sched.seed, consumer)
+        n = len(sched.probs)
+        self.visit = [0] * n  # the next visit index per scene
+        self.offset = [0] * n  # samples to pass over in that visit
+        self.readers: list[Iterator[RawSample] | None] = [None] * n
+        for s, drawn in enumerate(self.draws.skip(first).tolist()):
+            if drawn:
+                self.visit[s], self.offset[s] = sched.locate(s, consumer, drawn)
+
+    def take(self, n: int) -> list[RawSample]:
+        return [self._next(s) for s in self.draws.take(n).tolist()]
+
+    def _next(self, s: int) -> RawSample:
+        while True:
+            reader = self.readers[s]
+            if reader is None:
+                shard = self.ds.sched.consumer_visit(s, self.consumer, self.visit[s])
+                reader = self.readers[s] = self.ds._reader(shard, self.offset[s])
+                self.visit[s] += 1
+                self.offset[s] = 0
+            sample = next(reader, None)
+            if sample is not None:
+                return sample
+            self.readers[s] = None
+
+
+class _OnceCursor:
+    """Reads the ``once`` order forward, jumping over whole shards it does not need."""
+
+    def __init__(self, ds: _StreamDataset):
+        self.ds = ds
+        self.index = OnceIndex(ds.sched)
+        self.k = -1  # position in the once order of the open shard
+        self.reader: Iterator[RawSample] | None = None
+        self.pos = 0  # global position of the reader's next sample
+
+    def read(self, lo: int, hi: int) -> list[RawSample]:
+        k, offset = self.index.find(lo)
+        if self.reader is not None and k == self.k + 1 and lo == self.pos:
+            for _ in self.reader:  # read to its end: the shard's sample count is checked there
+                pass
+            self.reader = None
+        if self.reader is None or k != self.k or lo < self.pos:
+            self.k, self.pos = k, lo
+            self.reader = self.ds._reader(self.index.order[k], offset)
+        while self.pos < lo:
+            next(self.reader)
+            self.pos += 1
+        out = []
+        while self.pos < hi:
+            sample = next(self.reader, None)
+            if sample is None:
+                self.k += 1
+                self.reader = self.ds._reader(self.index.order[self.k], 0)
+                continue
+            out.append(sample)
+            self.pos += 1
+        return out

@@ -1,0 +1,166 @@
+"""Augmentation: exact crops, test view, determinism, colour jitter, rotation with its label."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from msapr.config.run import AugmentConfig
+from msapr.config.structured import ConfigError, from_dict
+from msapr.model.pose import canonical_quat, quat_to_matrix
+from msapr.pipeline.augment import Augmenter, AugmentError, rotate_in_plane
+
+NO_COLOUR = dict(brightness=0.0, contrast=0.0, saturation=0.0, hue=0.0)
+
+
+def batch(b=4, h=20, w=30, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    q = canonical_quat(torch.randn(b, 4, generator=g))
+    return {"image": torch.randint(0, 256, (b, 3, h, w), dtype=torch.uint8, generator=g),
+            "position": torch.randn(b, 3, generator=g), "orientation": q,
+            "scene": torch.arange(b), "key": [f"k{i}" for i in range(b)]}
+
+
+def test_train_crop_is_the_hand_computed_window_in_0_1():
+    x = batch()
+    aug = Augmenter(AugmentConfig(crop=12, **NO_COLOUR), train=True)
+    out = aug(x, step=3, seed=7)
+    assert out["image"].dtype == torch.float32 and out["image"].shape == (4, 3, 12, 12)
+    top, left = aug.last_params["top"], aug.last_params["left"]
+    for i in range(4):
+        t, l = int(top[i]), int(left[i])
+        assert 0 <= t <= 8 and 0 <= l <= 18
+        want = x["image"][i, :, t:t + 12, l:l + 12].float() / 255.0
+        assert torch.equal(out["image"][i], want)
+    assert len(set(zip(top.tolist(), left.tolist(), strict=True))) > 1  # per sample
+    # Labels pass through untouched without rotation.
+    assert torch.equal(out["orientation"], x["orientation"]) and out["key"] == x["key"]
+
+
+def test_test_recipe_is_the_centre_crop():
+    x = batch(h=21, w=30)
+    out = Augmenter(AugmentConfig(crop=12), train=False)(x, step=0, seed=0)
+    assert torch.equal(out["image"], x["image"][:, :, 4:16, 9:21].float() / 255.0)
+
+
+def test_same_step_same_result_and_callers_rng_untouched():
+    x = batch()
+    aug = Augmenter(AugmentConfig(crop=12, rotate_deg=20.0), train=True)
+    torch.manual_seed(123)
+    before = torch.random.get_rng_state()
+    a = aug(x, step=5, seed=1)
+    assert torch.equal(torch.random.get_rng_state(), before)
+    b = aug(x, step=5, seed=1)
+    c = aug(x, step=6, seed=1)
+    d = aug(x, step=5, seed=2)
+    assert torch.equal(a["image"], b["image"]) and torch.equal(a["orientation"],
+                                                               b["orientation"])
+    assert not torch.equal(a["image"], c["image"]) and not torch.equal(a["image"], d["image"])
+
+
+def test_colour_jiggle_per_sample_within_range():
+    img = torch.full((6, 3, 16, 16), 100, dtype=torch.uint8)
+    img[:, 0] = 200
+    aug = Augmenter(AugmentConfig(crop=16), train=True)
+    out = aug({"image": img, "orientation": torch.tensor([[1.0, 0, 0, 0]] * 6)}, step=1, seed=0)
+    y = out["image"]
+    assert y.min() >= 0 and y.max() <= 1
+    means = y.mean(dim=(1, 2, 3))
+    assert len(set(means.tolist())) == 6  # identical inputs, different factors per sample
+    off = Augmenter(AugmentConfig(crop=16, **NO_COLOUR), train=True)
+    y0 = off({"image": img, "orientation": out["orientation"]}, step=1, seed=0)["image"]
+    assert torch.equal(y0, img.float() / 255.0)
+
+
+def project(points, position, orientation, f, cx, cy):
+    """Pixels (u, v) of world points for camera-to-world poses (x right, y down, z fwd)."""
+    r = quat_to_matrix(orientation.double())  # (B, 3, 3) camera-to-world
+    cam = torch.einsum("bji,bj->bi", r, points.double() - position.double())  # R^T (X - C)
+    return torch.stack((f * cam[:, 0] / cam[:, 2] + cx, f * cam[:, 1] / cam[:, 2] + cy), -1)
+
+
+def scene_point(uv, position, orientation, f, cx, cy, depth=4.0):
+    """World points that the cameras see at pixels ``uv`` (B, 2)."""
+    cam = torch.stack(((uv[:, 0] - cx) / f * depth, (uv[:, 1] - cy) / f * depth,
+                       torch.full((uv.shape[0],), depth, dtype=torch.float64)), -1)
+    r = quat_to_matrix(orientation.double())
+    return torch.einsum("bij,bj->bi", r, cam) + position.double()
+
+
+def test_rotating_90_degrees_moves_a_points_projection_with_the_label():
+    b, n, f = 3, 33, 25.0
+    c = (n - 1) / 2
+    g = torch.Generator().manual_seed(1)
+    position = torch.randn(b, 3, generator=g, dtype=torch.float64)
+    orientation = canonical_quat(torch.randn(b, 4, generator=g, dtype=torch.float64))
+    uv = torch.tensor([[24.0, 10.0], [5.0, 7.0], [16.0, 30.0]], dtype=torch.float64)
+    world = scene_point(uv, position, orientation, f, c, c)
+    assert torch.allclose(project(world, position, orientation, f, c, c), uv)
+    image = torch.zeros(b, 3, n, n)
+    for i, (u, v) in enumerate(uv.long().tolist()):
+        image[i, :, v, u] = 1.0
+    out, q = rotate_in_plane(image, orientation, torch.full((b,), 90.0))
+    assert torch.allclose(q.norm(dim=-1), torch.ones(b, dtype=q.dtype)) and (q[:, 0] >= 0).all()
+    want = project(world, position, q, f, c, c)
+    for i in range(b):
+        v, u = divmod(int(out[i, 0].argmax()), n)
+        assert (u, v) == tuple(round(x) for x in want[i].tolist())
+        assert out[i, 0, v, u] == pytest.approx(1.0, abs=1e-5)
+    # 90 degrees counter-clockwise as displayed: the right of the image goes to the top.
+    assert want[0].tolist() == pytest.approx([10.0, 8.0])
+
+
+def test_random_rotation_in_the_augmenter_keeps_points_on_their_projection():
+    b, n, f = 4, 41, 30.0
+    c = (n - 1) / 2
+    g = torch.Generator().manual_seed(2)
+    position = torch.randn(b, 3, generator=g, dtype=torch.float64)
+    orientation = canonical_quat(torch.randn(b, 4, generator=g, dtype=torch.float64)).float()
+    uv = torch.tensor([[28.0, 12.0], [10.0, 30.0], [33.0, 33.0], [8.0, 9.0]], dtype=torch.float64)
+    world = scene_point(uv, position, orientation, f, c, c)
+    yy, xx = torch.meshgrid(torch.arange(n), torch.arange(n), indexing="ij")
+    blobs = torch.stack([torch.exp(-((xx - u) ** 2 + (yy - v) ** 2) / 2.0) for u, v in uv])
+    image = (blobs[:, None].expand(b, 3, n, n) * 255).round().to(torch.uint8)
+    aug = Augmenter(AugmentConfig(crop=n, rotate_deg=40.0, **NO_COLOUR), train=True)
+    out = aug({"image": image, "orientation": orientation, "position": position}, step=9, seed=3)
+    angles = aug.last_params["angle_deg"]
+    assert (angles.abs() <= 40).all() and angles.abs().min() > 1  # really rotated
+    want = project(world, position, out["orientation"], f, c, c)
+    for i in range(b):
+        w = out["image"][i, 0].double()
+        centroid = torch.stack(((w * xx).sum() / w.sum(), (w * yy).sum() / w.sum()))
+        assert torch.allclose(centroid, want[i], atol=0.3), (centroid, want[i], angles[i])
+    # The label update is q * q_z(angle): the rotation about the camera's own z axis.
+    half = torch.deg2rad(angles.double()) / 2
+    r_rel = quat_to_matrix(orientation.double()).transpose(1, 2) @ quat_to_matrix(
+        out["orientation"].double())
+    assert torch.allclose(r_rel[:, 2, 2], torch.ones(b, dtype=torch.float64), atol=1e-6)
+    assert torch.allclose(torch.atan2(r_rel[:, 1, 0], r_rel[:, 0, 0]), 2 * half, atol=1e-6)
+
+
+def test_crop_larger_than_the_images_is_an_error():
+    aug = Augmenter(AugmentConfig(crop=24), train=True)
+    with pytest.raises(AugmentError, match=r"augment.crop=24 is larger than the images \(30x20\)"):
+        aug.check(20, 30)
+    with pytest.raises(AugmentError, match="larger than the images"):
+        aug(batch(h=20, w=30), step=0, seed=0)
+
+
+def test_flips_and_zoom_are_not_offered_and_bad_values_are_named():
+    for name in ("hflip", "vflip", "scale", "zoom"):
+        with pytest.raises(ConfigError, match=f"unknown setting {name}"):
+            from_dict(AugmentConfig, {name: True})
+    for field, value in (("brightness", 1.5), ("hue", 0.7), ("crop", 0), ("rotate_deg", -1.0)):
+        with pytest.raises(AugmentError, match=f"augment.{field}"):
+            Augmenter(AugmentConfig(**{field: value}), train=True)
+    with pytest.raises(AugmentError, match="uint8"):
+        Augmenter(AugmentConfig(crop=4), train=False)({"image": torch.zeros(1, 3, 8, 8)}, 0, 0)
+
+
+def test_empty_batch_and_rotation_angle_range():
+    aug = Augmenter(AugmentConfig(crop=4, rotate_deg=5.0), train=True)
+    out = aug({"image": torch.zeros(0, 3, 8, 8, dtype=torch.uint8),
+               "orientation": torch.zeros(0, 4)}, step=1, seed=0)
+    assert out["image"].shape == (0, 3, 4, 4)
+    assert math.isclose(aug.cfg.rotate_deg, 5.0)
