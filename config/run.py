@@ -51,6 +51,13 @@ class ModelConfig:
     attn_dropout: float = 0.1
     activation: Literal["gelu", "relu"] = "gelu"
     head_hidden: int = 1024  # MLP C_d -> 1024 -> 3 / 4
+    # Entries of each learned row/column table (maps up to this many tokens a side; the
+    # reference's 50 covers 800 px at stride 16). Only the first h / w entries are used.
+    pos_embed_size: int = 50
+    # One pair of tables for both branches, as the reference's code does (the paper: per map).
+    share_pos_embed: bool = False
+    # Backbone stochastic depth, efficientnet_pytorch's 0.2 scaled by block index / 16.
+    drop_connect: float = 0.2
     normalize_mean: tuple[float, float, float] = IMAGENET_MEAN
     normalize_std: tuple[float, float, float] = IMAGENET_STD
 
@@ -62,6 +69,11 @@ class ModelConfig:
         for name in ("position_endpoint", "orientation_endpoint"):
             if not 1 <= getattr(self, name) <= 5:
                 raise ConfigError(f"model.{name} must be a reduction level in 1..5")
+        for name in ("dropout", "attn_dropout", "drop_connect"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ConfigError(f"model.{name} must be in [0, 1)")
+        if self.pos_embed_size < 1:
+            raise ConfigError("model.pos_embed_size must be at least 1")
 
 
 @dataclass
@@ -115,6 +127,12 @@ class DataConfig:
     # scene's training sequences' frames chosen by a hash of the key (deterministic).
     val_fraction: float = 0.05
     decode_scale: bool = True  # reduced-size JPEG decoding where the crop allows
+    # Draws per epoch; 0: the smallest count in which every scene is drawn, in expectation,
+    # at least as often as it has samples (max_s n_s / p_s; natural: the sample count).
+    epoch_samples: int = 0
+    # Malformed samples in a shard: "fail" stops with an error naming shard and key; "skip"
+    # drops them from their batch and counts them (the stream's `skipped`).
+    on_error: Literal["fail", "skip"] = "fail"
 
 
 @dataclass
@@ -127,12 +145,6 @@ class TrainConfig:
     beta2: float = 0.999
     eps: float = 1e-10
     weight_decay: float = 0.0  # reference: 1e-4
-    # Draws per epoch; 0: the smallest count in which every scene is drawn, in expectation,
-    # at least as often as it has samples (max_s n_s / p_s; natural: the sample count).
-    epoch_samples: int = 0
-    # Malformed samples in a shard: "fail" stops with an error naming shard and key; "skip"
-    # drops them from their batch and counts them (the stream's `skipped`).
-    on_error: Literal["fail", "skip"] = "fail"
     lr_step: int = 0  # StepLR step size in optimiser steps; 0 disables (reference: per epoch)
     lr_gamma: float = 0.1
     steps: int = 1000
@@ -167,7 +179,8 @@ def _preset_paper() -> dict[str, Any]:
 
 def _preset_reference_7scenes() -> dict[str, Any]:
     return {
-        "model": {"nhead": 8, "enc_layers_orientation": 4, "dec_layers_orientation": 4},
+        "model": {"nhead": 8, "enc_layers_orientation": 4, "dec_layers_orientation": 4,
+                  "share_pos_embed": True},
         "loss": {"s_x": 0.0, "s_q": -3.0},
         "train": {"weight_decay": 1e-4},
     }
@@ -175,7 +188,7 @@ def _preset_reference_7scenes() -> dict[str, Any]:
 
 def _preset_reference_cambridge() -> dict[str, Any]:
     return {
-        "model": {"nhead": 8},
+        "model": {"nhead": 8, "share_pos_embed": True},
         "loss": {"s_x": -3.0, "s_q": -6.5},
         "data": {"mixing": "uniform"},
         "augment": {"brightness": 0.0, "contrast": 0.0, "saturation": 0.0, "hue": 0.0},

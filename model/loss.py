@@ -1,0 +1,52 @@
+"""The multi-scene camera pose loss (paper sec. 3.2).
+
+    L_x = ||x0 - x||_2,  L_q = ||q0 - q / ||q|| ||_2   (each averaged over the batch)
+    L_p = L_x exp(-s_x) + s_x + L_q exp(-s_q) + s_q      (learned s_x, s_q; Kendall et al.)
+      or  beta_x L_x + beta_q L_q                        (``learn_weights=False``)
+    loss = L_p + scene_weight * NLL(scene log-probabilities, ground-truth scene)
+
+``x0``: ground-truth camera centre (world); ``q0``: ground-truth unit quaternion (w, x, y, z),
+camera-to-world, as the stream delivers them. ``s_x`` and ``s_q`` are parameters of this
+module (trainable only with ``learn_weights``), so a wrapper that holds model and loss puts
+them under DDP with everything else.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from msapr.config.run import LossConfig
+from torch import nn
+
+
+class PoseLoss(nn.Module):
+    def __init__(self, cfg: LossConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.s_x = nn.Parameter(torch.tensor(float(cfg.s_x)), requires_grad=cfg.learn_weights)
+        self.s_q = nn.Parameter(torch.tensor(float(cfg.s_q)), requires_grad=cfg.learn_weights)
+
+    def forward(self, outputs: dict[str, torch.Tensor], position: torch.Tensor,
+                orientation: torch.Tensor, scene: torch.Tensor) -> dict[str, torch.Tensor]:
+        """``outputs``: the model's dict (``position (B, 3)``, ``orientation (B, 4)``,
+        ``scene_log_probs (B, N)``); targets ``position (B, 3)``, ``orientation (B, 4)`` and
+        ``scene (B,)``. Returns scalar tensors ``loss`` (the total), ``pose`` (L_p),
+        ``position`` (L_x), ``orientation`` (L_q), ``scene_nll``, ``s_x``, ``s_q``."""
+        l_x = torch.linalg.vector_norm(position - outputs["position"], dim=-1).mean()
+        q = F.normalize(outputs["orientation"], dim=-1)
+        l_q = torch.linalg.vector_norm(orientation - q, dim=-1).mean()
+        if self.cfg.learn_weights:
+            pose = (l_x * torch.exp(-self.s_x) + self.s_x
+                    + l_q * torch.exp(-self.s_q) + self.s_q)
+        else:
+            pose = self.cfg.beta_x * l_x + self.cfg.beta_q * l_q
+        nll = F.nll_loss(outputs["scene_log_probs"], scene)
+        return {
+            "loss": pose + self.cfg.scene_weight * nll,
+            "pose": pose,
+            "position": l_x,
+            "orientation": l_q,
+            "scene_nll": nll,
+            "s_x": self.s_x.detach().clone(),
+            "s_q": self.s_q.detach().clone(),
+        }

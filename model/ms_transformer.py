@@ -1,0 +1,179 @@
+"""The MS-Transformer (paper sec. 3): one model that regresses camera poses in many scenes.
+
+    image -> normalise -> EfficientNet trunk -> level-4 map (position), level-3 map (orientation)
+    each map -> 1x1 conv to C_d -> tokens + learned row/column encoding -> Transformer whose
+    decoder is queried by N learned scene queries -> N per-scene embeddings
+    scene classifier: one Linear(2 C_d, 1) shared by all scenes on each scene's concatenated
+    position and orientation embeddings, log-softmax over the N scenes
+    selection: the given scene (training: the ground truth) else the argmax
+    heads: MLP C_d -> 1024 -> 3 (position) and C_d -> 1024 -> 4 (quaternion, normalised)
+
+Outputs are in the pose convention of :mod:`msapr.model.pose`: position = camera centre in
+world coordinates, orientation = unit quaternion (w, x, y, z) of the camera-to-world rotation.
+The model does not force ``w >= 0``; errors compare ``|<q, q_gt>|``.
+
+Module names: ``backbone``, ``position`` and ``orientation`` (the branches: ``input_proj``,
+``pos_embed``, ``transformer``, ``queries``, ``head``), ``scene_classifier``; so
+``train.train_only=["position"]`` selects one branch. ``forward`` has no data-dependent Python
+control flow: ``torch.export`` captures it with a dynamic batch size.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from msapr.config.run import ModelConfig
+from msapr.model.backbone import Backbone, build_backbone
+from msapr.model.transformer import Transformer
+from torch import nn
+
+
+class LearnedPositionEncoding(nn.Module):
+    """Two learned 1D tables, columns and rows, ``C_d / 2`` each (paper sec. 3.1): token
+    ``(i, j)`` of an ``h x w`` map is encoded as ``[col[j], row[i]]``. Tables hold ``size``
+    entries (maps up to ``size`` tokens a side); initialised uniform in [0, 1) as the
+    reference."""
+
+    def __init__(self, d_model: int, size: int):
+        super().__init__()
+        self.col_embed = nn.Parameter(torch.rand(size, d_model // 2))
+        self.row_embed = nn.Parameter(torch.rand(size, d_model // 2))
+
+    def forward(self, h: int, w: int) -> torch.Tensor:
+        """``(h * w, C_d)`` encodings in row-major token order."""
+        size = self.col_embed.shape[0]
+        if h > size or w > size:
+            raise ValueError(f"a {h}x{w} feature map exceeds the {size}-entry positional "
+                             "tables (model.pos_embed_size): use a smaller input or raise it")
+        c = self.col_embed[:w].unsqueeze(0).expand(h, w, -1)
+        r = self.row_embed[:h].unsqueeze(1).expand(h, w, -1)
+        return torch.cat([c, r], dim=-1).reshape(h * w, -1)
+
+
+class PoseHead(nn.Module):
+    """MLP ``C_d -> hidden -> out`` with one GELU hidden layer; Xavier-uniform weights."""
+
+    def __init__(self, d_model: int, hidden: int, out: int):
+        super().__init__()
+        self.fc_h = nn.Linear(d_model, hidden)
+        self.fc_o = nn.Linear(hidden, out)
+        nn.init.xavier_uniform_(self.fc_h.weight)
+        nn.init.xavier_uniform_(self.fc_o.weight)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc_o(F.gelu(self.fc_h(x)))
+
+
+class Branch(nn.Module):
+    """One task branch: 1x1 projection, positional tables, Transformer, scene queries, head."""
+
+    def __init__(self, cfg: ModelConfig, in_channels: int, num_scenes: int, out_dim: int,
+                 enc_layers: int, dec_layers: int):
+        super().__init__()
+        d = cfg.d_model
+        self.input_proj = nn.Conv2d(in_channels, d, kernel_size=1)
+        self.pos_embed = LearnedPositionEncoding(d, cfg.pos_embed_size)
+        self.transformer = Transformer(d, cfg.nhead, enc_layers, dec_layers,
+                                       cfg.dim_feedforward, cfg.dropout, cfg.attn_dropout,
+                                       cfg.activation)
+        self.queries = nn.Embedding(num_scenes, d)  # normal(0, 1), as the reference
+        self.head = PoseHead(d, cfg.head_hidden, out_dim)
+
+    def forward(self, fmap: torch.Tensor, return_attention: bool = False
+                ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """``fmap (B, C_a, h, w)`` -> per-scene embeddings ``(B, N, C_d)``."""
+        h, w = fmap.shape[-2:]
+        src = self.input_proj(fmap).flatten(2).transpose(1, 2)  # (B, h*w, C_d)
+        return self.transformer(src, self.pos_embed(h, w), self.queries.weight,
+                                return_attention)
+
+
+class MSTransformer(nn.Module):
+    """See the module docstring. Build with :func:`build_model`."""
+
+    def __init__(self, cfg: ModelConfig, num_scenes: int, backbone: Backbone):
+        super().__init__()
+        if num_scenes < 1:
+            raise ValueError("the model needs at least one scene")
+        self.cfg = cfg
+        self.register_buffer("mean", torch.tensor(cfg.normalize_mean).view(1, 3, 1, 1),
+                             persistent=False)
+        self.register_buffer("std", torch.tensor(cfg.normalize_std).view(1, 3, 1, 1),
+                             persistent=False)
+        self.backbone = backbone
+        self.position = Branch(cfg, backbone.position_channels, num_scenes, 3,
+                               cfg.enc_layers_position, cfg.dec_layers_position)
+        self.orientation = Branch(cfg, backbone.orientation_channels, num_scenes, 4,
+                                  cfg.enc_layers_orientation, cfg.dec_layers_orientation)
+        if cfg.share_pos_embed:  # the reference: one pair of tables for both maps
+            self.orientation.pos_embed = self.position.pos_embed
+        self.scene_classifier = nn.Linear(2 * cfg.d_model, 1)
+
+    @property
+    def num_scenes(self) -> int:
+        return self.position.queries.num_embeddings
+
+    def forward(self, images: torch.Tensor, scene: torch.Tensor | None = None,
+                return_attention: bool = False) -> dict[str, torch.Tensor]:
+        """``images`` float RGB in [0, 1] ``(B, 3, H, W)``; ``scene`` LongTensor ``(B,)`` of
+        scene indices to select (training: the ground truth), else each image's argmax.
+
+        Returns ``position (B, 3)``, ``orientation (B, 4)`` (unit, w-first, camera-to-world),
+        ``scene_log_probs (B, N)``, ``scene (B,)`` (the index used), and with
+        ``return_attention`` also ``attention``: head-averaged weights of the last encoder
+        layer ``position_encoder (B, T_x, T_x)`` / ``orientation_encoder (B, T_q, T_q)`` and
+        of the last decoder cross-attention ``position_decoder (B, N, T_x)`` /
+        ``orientation_decoder (B, N, T_q)`` (tokens row-major over the feature map).
+        """
+        x = (images - self.mean) / self.std
+        fx, fq = self.backbone(x)
+        ex, att_x = self.position(fx, return_attention)  # (B, N, C_d)
+        eq, att_q = self.orientation(fq, return_attention)
+        logits = self.scene_classifier(torch.cat([ex, eq], dim=-1)).squeeze(-1)
+        log_probs = F.log_softmax(logits.float(), dim=-1)
+        if scene is None:
+            scene = log_probs.argmax(dim=-1)
+        index = scene.view(-1, 1, 1).expand(-1, 1, ex.shape[-1])
+        position = self.position.head(ex.gather(1, index).squeeze(1))
+        q = self.orientation.head(eq.gather(1, index).squeeze(1))
+        out = {
+            "position": position,
+            "orientation": F.normalize(q.float(), dim=-1),
+            "scene_log_probs": log_probs,
+            "scene": scene,
+        }
+        if return_attention:
+            out["attention"] = {
+                "position_encoder": att_x["encoder"],
+                "orientation_encoder": att_q["encoder"],
+                "position_decoder": att_x["decoder"],
+                "orientation_decoder": att_q["decoder"],
+            }
+        return out
+
+    def add_scenes(self, n: int) -> int:
+        """Append ``n`` scene queries per branch (new rows normal(0, 1), old rows kept, so old
+        indices keep their meaning); returns the new number of scenes. Rebuild the optimiser
+        afterwards: the query parameters are new tensors. The decoders' self-attention mixes
+        all queries, so old scenes' outputs change slightly until fine-tuned."""
+        if n < 0:
+            raise ValueError("add_scenes(n) needs n >= 0")
+        for branch in (self.position, self.orientation):
+            old = branch.queries.weight
+            new = nn.Embedding(old.shape[0] + n, old.shape[1], device=old.device,
+                               dtype=old.dtype)
+            with torch.no_grad():
+                new.weight[: old.shape[0]] = old
+            new.weight.requires_grad_(old.requires_grad)
+            branch.queries = new
+        return self.num_scenes
+
+
+def build_model(cfg: ModelConfig, num_scenes: int, load_backbone_weights: bool = True
+                ) -> MSTransformer:
+    """The MS-Transformer for ``num_scenes`` scenes. With ``load_backbone_weights`` the
+    backbone's weights come from ``cfg.backbone_weights`` (see :mod:`msapr.model.backbone`;
+    a clear ``MsaprError`` if they cannot be found); without, the backbone is random (use it
+    when a checkpoint's weights are loaded next)."""
+    cfg.validate()
+    return MSTransformer(cfg, num_scenes, build_backbone(cfg, load_backbone_weights))

@@ -1,0 +1,192 @@
+"""DETR-style pre-norm Transformer encoder-decoder, one per branch of the MS-Transformer.
+
+Positional encodings follow DETR (and the reference implementation): the encoding ``pos`` of
+the image tokens is added to the *queries and keys* of every attention layer that reads them
+(each encoder self-attention; the keys of each decoder cross-attention), never to the values
+and never to the input sequence itself. The decoder's input starts at zeros and the learned
+scene queries enter the same way, as query positions, at every decoder attention (its
+self-attention's queries and keys, and its cross-attention's queries). The paper's Eq. 2
+(``Z0 = A + E``) would add ``E`` once more to the input; we follow the reference and DETR.
+
+Each layer is pre-norm (LayerNorm before attention and MLP, residual after) with a two-layer
+MLP; the encoder and the decoder end in a LayerNorm. Tensors are batch-first: tokens
+``(B, L, C)``, encodings ``(L, C)`` shared by the batch, scene queries ``(N, C)``.
+
+Residual/MLP dropout (``dropout``) and attention-weight dropout (``attn_dropout``) are separate
+settings (see :mod:`msapr.model.attention` for why the latter matters on CPUs). Parameter names
+match ``nn.MultiheadAttention`` and DETR's layers (``self_attn.in_proj_weight``,
+``multihead_attn``, ``linear1``, ``norm3`` ...), so the reference's checkpoints map one to one.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from msapr.model.attention import attention
+from torch import nn
+
+
+class MultiheadAttention(nn.Module):
+    """Multi-head attention whose positional encodings are added to queries and keys only.
+
+    Because ``(x + pos) W = x W + pos W`` and ``pos`` is shared by the batch, the encodings
+    are projected once per call ``(L, C)`` instead of once per image.
+    """
+
+    def __init__(self, d_model: int, nhead: int, attn_dropout: float = 0.0):
+        super().__init__()
+        self.d_model, self.nhead, self.attn_dropout = d_model, nhead, attn_dropout
+        self.in_proj_weight = nn.Parameter(torch.empty(3 * d_model, d_model))
+        self.in_proj_bias = nn.Parameter(torch.zeros(3 * d_model))
+        self.out_proj = nn.Linear(d_model, d_model)
+        nn.init.xavier_uniform_(self.in_proj_weight)
+        nn.init.zeros_(self.out_proj.bias)
+
+    def _heads(self, x: torch.Tensor, parts: int) -> tuple[torch.Tensor, ...]:
+        b, n, _ = x.shape
+        x = x.view(b, n, parts, self.nhead, self.d_model // self.nhead)
+        return x.permute(2, 0, 3, 1, 4).unbind(0)  # parts x (B, H, n, d)
+
+    def forward(self, x: torch.Tensor, pos: torch.Tensor | None,
+                memory: torch.Tensor | None = None, memory_pos: torch.Tensor | None = None,
+                need_weights: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Self-attention of ``x (B, L, C)`` (``memory`` None), or cross-attention of ``x``
+        to ``memory (B, S, C)``. ``pos (L, C)`` / ``memory_pos (S, C)`` are added to the
+        queries / keys. Returns ``(B, L, C)`` and, if ``need_weights``, the head-averaged
+        weights ``(B, L, S)``."""
+        c = self.d_model
+        w, b = self.in_proj_weight, self.in_proj_bias
+        if memory is None:
+            qkv = F.linear(x, w, b)
+            if pos is not None:
+                qkv = qkv + F.pad(F.linear(pos, w[:2 * c]), (0, c))
+            q, k, v = self._heads(qkv, 3)
+        else:
+            q = F.linear(x if pos is None else x + pos, w[:c], b[:c])
+            kv = F.linear(memory, w[c:], b[c:])
+            if memory_pos is not None:
+                kv = kv + F.pad(F.linear(memory_pos, w[c:2 * c]), (0, c))
+            (q,) = self._heads(q, 1)
+            k, v = self._heads(kv, 2)
+        p = self.attn_dropout if self.training else 0.0
+        out, weights = attention(q, k, v, p, need_weights)
+        bsz, _, n, _ = out.shape
+        return self.out_proj(out.transpose(1, 2).reshape(bsz, n, c)), weights
+
+
+def _activation(name: str):
+    if name == "gelu":
+        return F.gelu
+    if name == "relu":
+        return F.relu
+    raise ValueError(f"model.activation must be gelu or relu, not {name!r}")
+
+
+class EncoderLayer(nn.Module):
+    def __init__(self, d_model: int, nhead: int, dim_feedforward: int, dropout: float,
+                 attn_dropout: float, activation: str):
+        super().__init__()
+        self.self_attn = MultiheadAttention(d_model, nhead, attn_dropout)
+        self.linear1 = nn.Linear(d_model, dim_feedforward)
+        self.linear2 = nn.Linear(dim_feedforward, d_model)
+        self.norm1 = nn.LayerNorm(d_model)
+        self.norm2 = nn.LayerNorm(d_model)
+        self.dropout = nn.Dropout(dropout)
+        self.dropout1 = nn.Dropout(dropout)
+        self.dropout2 = nn.Dropout(dropout)
+        self.activation = _activation(activation)
+
+    def forward(self, x: torch.Tensor, pos: torch.Tensor, need_weights: bool = False
+                ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        a, weights = self.self_attn(self.norm1(x), pos, need_weights=need_weights)
+        x = x + self.dropout1(a)
+        h = self.linear2(self.dropout(self.activation(self.linear1(self.norm2(x)))))
+        return x + self.dropout2(h), weights
+
+
+class DecoderLayer(nn.Module):
+    def __init__(self, d_model: int, nhead: int, dim_feedforward: int, dropout: float,
+                 attn_dropout: float, activation: str):
+        super().__init__()
+        self.self_attn = MultiheadAttention(d_model, nhead, attn_dropout)
+        self.multihead_attn = MultiheadAttention(d_model, nhead, attn_dropout)
+        self.linear1 = nn.Linear(d_model, dim_feedforward)
+        self.linear2 = nn.Linear(dim_feedforward, d_model)
+        self.norm1 = nn.LayerNorm(d_model)
+        self.norm2 = nn.LayerNorm(d_model)
+        self.norm3 = nn.LayerNorm(d_model)
+        self.dropout = nn.Dropout(dropout)
+        self.dropout1 = nn.Dropout(dropout)
+        self.dropout2 = nn.Dropout(dropout)
+        self.dropout3 = nn.Dropout(dropout)
+        self.activation = _activation(activation)
+
+    def forward(self, tgt: torch.Tensor, memory: torch.Tensor, pos: torch.Tensor,
+                query_pos: torch.Tensor, need_weights: bool = False
+                ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        a, _ = self.self_attn(self.norm1(tgt), query_pos)
+        tgt = tgt + self.dropout1(a)
+        a, weights = self.multihead_attn(self.norm2(tgt), query_pos, memory, pos,
+                                         need_weights=need_weights)
+        tgt = tgt + self.dropout2(a)
+        h = self.linear2(self.dropout(self.activation(self.linear1(self.norm3(tgt)))))
+        return tgt + self.dropout3(h), weights
+
+
+class Encoder(nn.Module):
+    def __init__(self, num_layers: int, **layer_args):
+        super().__init__()
+        self.layers = nn.ModuleList(EncoderLayer(**layer_args) for _ in range(num_layers))
+        self.norm = nn.LayerNorm(layer_args["d_model"])
+
+    def forward(self, x: torch.Tensor, pos: torch.Tensor, need_weights: bool = False
+                ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Returns the encoded tokens and (if asked) the last layer's self-attention."""
+        weights = None
+        for i, layer in enumerate(self.layers):
+            x, weights = layer(x, pos, need_weights and i == len(self.layers) - 1)
+        return self.norm(x), weights
+
+
+class Decoder(nn.Module):
+    def __init__(self, num_layers: int, **layer_args):
+        super().__init__()
+        self.layers = nn.ModuleList(DecoderLayer(**layer_args) for _ in range(num_layers))
+        self.norm = nn.LayerNorm(layer_args["d_model"])
+
+    def forward(self, memory: torch.Tensor, pos: torch.Tensor, query_pos: torch.Tensor,
+                need_weights: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Decodes ``N = len(query_pos)`` queries in parallel from zeros; returns ``(B, N, C)``
+        and (if asked) the last layer's cross-attention ``(B, N, S)``."""
+        tgt = memory.new_zeros(memory.shape[0], query_pos.shape[0], memory.shape[2])
+        weights = None
+        for i, layer in enumerate(self.layers):
+            tgt, weights = layer(tgt, memory, pos, query_pos,
+                                 need_weights and i == len(self.layers) - 1)
+        return self.norm(tgt), weights
+
+
+class Transformer(nn.Module):
+    """Encoder over the image tokens, decoder queried by the scene queries."""
+
+    def __init__(self, d_model: int, nhead: int, num_encoder_layers: int,
+                 num_decoder_layers: int, dim_feedforward: int, dropout: float,
+                 attn_dropout: float, activation: str = "gelu"):
+        super().__init__()
+        args = {"d_model": d_model, "nhead": nhead, "dim_feedforward": dim_feedforward,
+                "dropout": dropout, "attn_dropout": attn_dropout, "activation": activation}
+        self.encoder = Encoder(num_encoder_layers, **args)
+        self.decoder = Decoder(num_decoder_layers, **args)
+        # As the reference: Xavier-uniform for every weight matrix, PyTorch defaults otherwise.
+        for p in self.parameters():
+            if p.dim() > 1:
+                nn.init.xavier_uniform_(p)
+
+    def forward(self, src: torch.Tensor, pos: torch.Tensor, query_pos: torch.Tensor,
+                return_attention: bool = False) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """``src (B, L, C)`` tokens, ``pos (L, C)``, ``query_pos (N, C)`` -> ``(B, N, C)`` and
+        ``{"encoder": (B, L, L), "decoder": (B, N, L)}`` when ``return_attention``."""
+        memory, enc_w = self.encoder(src, pos, return_attention)
+        out, dec_w = self.decoder(memory, pos, query_pos, return_attention)
+        att = {"encoder": enc_w, "decoder": dec_w} if return_attention else {}
+        return out, att
