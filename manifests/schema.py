@@ -6,6 +6,7 @@ A pack directory holds::
     DIR/manifests/<dataset>-<split>.parquet           one row per sample (MANIFEST_SCHEMA)
     DIR/scenes.parquet                                 the scene registry (SCENES_SCHEMA)
     DIR/rejects/<dataset>.parquet                      samples skipped with --on-error skip
+                                                      (REJECTS_SCHEMA)
 
 Every file's schema metadata carries the pose convention and the msapr version.
 """
@@ -63,6 +64,15 @@ SCENES_SCHEMA = pa.schema(
         pa.field("position_min", pa.list_(pa.float64(), 3), nullable=False),
         pa.field("position_max", pa.list_(pa.float64(), 3), nullable=False),
         pa.field("position_mean", pa.list_(pa.float64(), 3), nullable=False),
+    ],
+    metadata=metadata(),
+)
+
+REJECTS_SCHEMA = pa.schema(
+    [
+        pa.field("dataset", pa.string(), nullable=False),
+        pa.field("source", pa.string(), nullable=False),  # as in a manifest's `source`
+        pa.field("reason", pa.string(), nullable=False),  # names the file/line and the fault
     ],
     metadata=metadata(),
 )

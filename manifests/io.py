@@ -1,0 +1,199 @@
+"""Reading and writing a pack's Parquet files: manifests, the scene registry and rejects.
+
+Writes are atomic (temporary name, fsync, rename). Reads check each file against its schema
+in :mod:`msapr.manifests.schema` and fail with a message naming the file. The entry point for
+everything that consumes a pack (stream, train, eval) is :func:`read_pack`::
+
+    scenes, manifest = read_pack("packs/all")          # pyarrow Tables
+    train = manifest.filter(pc.equal(manifest["split"], "train"))
+
+Paths stored in a manifest (``shard``) are relative to the pack directory.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import NamedTuple
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+from msapr.config.errors import MsaprError
+from msapr.manifests.schema import (
+    MANIFEST_SCHEMA,
+    REJECTS_SCHEMA,
+    SCENES_SCHEMA,
+    SCHEMA_VERSION,
+    SPLITS,
+)
+
+SCENES_FILE = "scenes.parquet"
+MANIFESTS_DIR = "manifests"
+SHARDS_DIR = "shards"
+REJECTS_DIR = "rejects"
+# A manifest's schema metadata also indexes its shards (fingerprint, sha256, size, rejects),
+# so that a rerun of `pack` can keep shards whose inputs did not change.
+SHARD_INDEX_KEY = b"msapr.shards"
+
+
+class NotAPackError(MsaprError):
+    """A directory that is not (or not yet) a complete pack."""
+
+
+def manifest_rel(dataset: str, split: str) -> str:
+    return f"{MANIFESTS_DIR}/{dataset}-{split}.parquet"
+
+
+def rejects_rel(dataset: str) -> str:
+    return f"{REJECTS_DIR}/{dataset}.parquet"
+
+
+def shard_rel(dataset: str, scene: str, split: str, index: int) -> str:
+    return f"{SHARDS_DIR}/{dataset}/{scene}/{split}-{index:06d}.tar"
+
+
+def write_table(
+    path: Path,
+    data: pa.Table | Sequence[dict],
+    schema: pa.Schema,
+    extra_metadata: dict[bytes, bytes] | None = None,
+) -> None:
+    """Write rows (dicts) or a table with exactly ``schema``, atomically."""
+    table = data if isinstance(data, pa.Table) else pa.Table.from_pylist(list(data), schema)
+    table = table.select(schema.names).cast(schema)
+    meta = dict(schema.metadata or {})
+    meta.update(extra_metadata or {})
+    table = table.replace_schema_metadata(meta)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as f:
+        pq.write_table(table, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def read_table(path: Path, schema: pa.Schema) -> pa.Table:
+    """Read a pack file and check it against ``schema`` (extra columns are dropped)."""
+    path = Path(path)
+    try:
+        table = pq.read_table(path)
+    except FileNotFoundError:
+        raise NotAPackError(f"{path}: missing") from None
+    except (OSError, pa.ArrowException) as e:
+        raise MsaprError(f"{path}: not a readable Parquet file ({e}); repack it") from None
+    meta = table.schema.metadata or {}
+    found = meta.get(b"msapr.schema_version", b"?").decode()
+    if found != SCHEMA_VERSION:
+        raise MsaprError(
+            f"{path}: pack schema version {found}, this msapr reads version {SCHEMA_VERSION}; "
+            "repack the dataset with this version of msapr"
+        )
+    for field in schema:
+        if field.name not in table.schema.names:
+            raise MsaprError(f"{path}: column {field.name!r} is missing; repack the dataset")
+        if not table.schema.field(field.name).type.equals(field.type):
+            raise MsaprError(
+                f"{path}: column {field.name!r} has type {table.schema.field(field.name).type}, "
+                f"expected {field.type}; repack the dataset"
+            )
+    return table.select(schema.names).cast(schema)
+
+
+def read_shard_index(path: Path) -> dict[str, dict]:
+    """The shard index stored in a manifest's metadata: ``{shard: {fingerprint, sha256,
+    bytes, rejects}}`` (empty for a manifest without one)."""
+    meta = pq.read_schema(path).metadata or {}
+    return json.loads(meta[SHARD_INDEX_KEY]) if SHARD_INDEX_KEY in meta else {}
+
+
+def is_pack(root: Path) -> bool:
+    return (Path(root) / SCENES_FILE).is_file()
+
+
+def _require_pack(root: Path) -> Path:
+    from msapr.pipeline.staging import pending_commits
+
+    root = Path(root)
+    if not root.is_dir():
+        raise NotAPackError(f"{root}: no such directory; make a pack with `msapr pack ... --out`")
+    pending = pending_commits(root)
+    if pending:
+        raise NotAPackError(
+            f"{root}: the commit of {', '.join(pending)} was interrupted; run any `msapr pack` "
+            "into this directory again to finish it"
+        )
+    if not is_pack(root):
+        raise NotAPackError(
+            f"{root}: not a msapr pack (no {SCENES_FILE}); make one with "
+            f"`msapr pack SOURCE --out {root}`"
+        )
+    return root
+
+
+def read_scenes(root: Path) -> pa.Table:
+    """The scene registry (SCENES_SCHEMA), sorted by ``scene_id``."""
+    root = _require_pack(root)
+    return read_table(root / SCENES_FILE, SCENES_SCHEMA).sort_by("scene_id")
+
+
+def manifest_paths(root: Path) -> list[Path]:
+    """Every ``DIR/manifests/<dataset>-<split>.parquet``, sorted by name."""
+    d = Path(root) / MANIFESTS_DIR
+    return sorted(d.glob("*.parquet")) if d.is_dir() else []
+
+
+def read_manifests(
+    root: Path, datasets: Iterable[str] | None = None, splits: Iterable[str] | None = None
+) -> pa.Table:
+    """All manifest rows of a pack (MANIFEST_SCHEMA), optionally only some datasets/splits.
+
+    Rows come per file in name order, and within a file in shard order.
+    """
+    root = _require_pack(root)
+    want_d = None if datasets is None else set(datasets)
+    want_s = set(SPLITS if splits is None else splits)
+    registry = read_table(root / SCENES_FILE, SCENES_SCHEMA)
+    known = set(registry.column("dataset").to_pylist())
+    if want_d is not None and want_d - known:
+        raise MsaprError(
+            f"{root}: no dataset {', '.join(sorted(want_d - known))} in this pack "
+            f"(it has: {', '.join(sorted(known)) or 'none'})"
+        )
+    tables = []
+    for dataset in sorted(known if want_d is None else want_d):
+        for split in SPLITS:
+            if split not in want_s:
+                continue
+            path = root / manifest_rel(dataset, split)
+            if not path.is_file():
+                raise MsaprError(f"{path}: missing from the pack; repack dataset {dataset!r}")
+            tables.append(read_table(path, MANIFEST_SCHEMA))
+    if not tables:
+        return MANIFEST_SCHEMA.empty_table()
+    return pa.concat_tables(tables)
+
+
+def read_rejects(root: Path, dataset: str) -> pa.Table | None:
+    """The samples that `pack --on-error skip` left out of ``dataset``, or None."""
+    path = Path(root) / rejects_rel(dataset)
+    return read_table(path, REJECTS_SCHEMA) if path.is_file() else None
+
+
+class PackTables(NamedTuple):
+    """A pack's scene registry and all its manifest rows (pyarrow Tables)."""
+
+    scenes: pa.Table
+    manifest: pa.Table
+
+
+def read_pack(
+    root: Path, datasets: Iterable[str] | None = None, splits: Iterable[str] | None = None
+) -> PackTables:
+    """Read a pack's registry and manifests; a clear :class:`NotAPackError` if ``root`` is
+    not a complete pack. ``datasets``/``splits`` select manifest rows (default: all); the
+    registry is always whole. Join shards with ``root / row["shard"]``."""
+    return PackTables(read_scenes(root), read_manifests(root, datasets, splits))

@@ -1,0 +1,141 @@
+"""Decode, resize and encode one source image: the per-sample work that `pack` runs in parallel.
+
+This module runs inside the worker processes, so it imports only Pillow and the standard
+library (no torch): a fresh worker starts in a fraction of a second. Everything here is
+deterministic: the same bytes and :class:`EncodeSpec` give the same output bytes (Pillow's
+JPEG, PNG and WebP encoders are deterministic at fixed settings).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+from dataclasses import dataclass
+from pathlib import Path
+
+from PIL import Image
+
+# --image-format value -> Pillow format name
+IMAGE_FORMATS = {"jpg": "JPEG", "png": "PNG", "webp": "WEBP"}
+
+
+@dataclass(frozen=True)
+class EncodeSpec:
+    """How a stored image is made from a source image.
+
+    ``resize_short``: the stored image's shorter side in pixels (aspect ratio kept, never
+    upscaled); 0 keeps the source size. ``image_format``: ``jpg``, ``png`` or ``webp``.
+    ``quality``: JPEG/WebP quality 1..100 (PNG is lossless and ignores it).
+    """
+
+    resize_short: int = 256
+    image_format: str = "jpg"
+    quality: int = 95
+
+    def __post_init__(self) -> None:
+        from msapr.config.errors import MsaprError
+
+        if self.image_format not in IMAGE_FORMATS:
+            raise MsaprError(
+                f"--image-format {self.image_format!r}: use one of {', '.join(IMAGE_FORMATS)}"
+            )
+        if self.resize_short < 0:
+            raise MsaprError(f"--resize-short {self.resize_short}: use 0 (keep) or a size > 0")
+        if not 1 <= self.quality <= 100:
+            raise MsaprError(f"--quality {self.quality}: use a value in 1..100")
+
+
+@dataclass(frozen=True)
+class Encoded:
+    """A stored image: its encoded bytes, size in pixels and the sha256 (hex) of the bytes."""
+
+    data: bytes
+    width: int
+    height: int
+    sha256: str
+
+
+class ImageFault(Exception):
+    """A source image that cannot be used; the message says why (no file name: the caller
+    knows the record)."""
+
+
+def target_size(width: int, height: int, resize_short: int) -> tuple[int, int]:
+    """(width, height) with the shorter side at ``resize_short``, rounding the longer side.
+
+    Never upscales: an image whose shorter side is already at most ``resize_short`` (or
+    ``resize_short == 0``) keeps its size. 640x480 -> 341x256 at 256.
+    """
+    short = min(width, height)
+    if resize_short == 0 or short <= resize_short:
+        return width, height
+    scale = resize_short / short
+    if width <= height:
+        return resize_short, max(1, round(height * scale))
+    return max(1, round(width * scale)), resize_short
+
+
+def encode_image(data: bytes, spec: EncodeSpec) -> Encoded:
+    """Decode ``data`` fully (so truncation is caught), convert to RGB, resize, encode.
+
+    When no resize or conversion is needed and the source is already in the target format,
+    the source bytes are stored as they are: re-encoding a JPEG would only lose quality.
+    """
+    try:
+        im = Image.open(io.BytesIO(data))
+        source_format, source_mode = im.format, im.mode
+        im.load()
+    except Exception as e:  # Pillow raises OSError, SyntaxError, ValueError, zlib.error, ...
+        raise ImageFault(f"cannot decode image ({type(e).__name__}: {e})") from None
+    width, height = im.size
+    size = target_size(width, height, spec.resize_short)
+    pil_format = IMAGE_FORMATS[spec.image_format]
+    if size == (width, height) and source_format == pil_format and source_mode == "RGB":
+        out = data
+    else:
+        if im.mode != "RGB":
+            im = im.convert("RGB")
+        if size != (width, height):
+            # Bilinear with Pillow's antialiasing support: what torchvision's Resize does.
+            im = im.resize(size, Image.Resampling.BILINEAR)
+        buf = io.BytesIO()
+        if pil_format == "PNG":
+            im.save(buf, "PNG")
+        else:
+            im.save(buf, pil_format, quality=spec.quality)
+        out = buf.getvalue()
+    return Encoded(out, size[0], size[1], hashlib.sha256(out).hexdigest())
+
+
+def read_source(path: str, member: str | None) -> bytes:
+    """The bytes of a record's image: the file ``path``, or the entry ``member`` of the zip
+    ``path`` (the same as :meth:`Record.read_bytes`, without importing the readers, whose
+    package pulls in torch, unless an archive needs them)."""
+    if member is None:
+        with open(path, "rb") as f:
+            return f.read()
+    from msapr.pipeline.sources.archives import read_member
+
+    return read_member(Path(path), member)
+
+
+def encode_file(path: str, member: str | None, spec: EncodeSpec) -> Encoded | str:
+    """Read and encode one image; a string is the reason it cannot be used."""
+    try:
+        data = read_source(path, member)
+    except FileNotFoundError:
+        return "missing image file"
+    except Exception as e:  # OSError, a missing zip entry, a broken archive
+        return f"cannot read image ({type(e).__name__}: {e})"
+    if not data:
+        return "empty image file"
+    try:
+        return encode_image(data, spec)
+    except ImageFault as e:
+        return str(e)
+
+
+def encode_task(task: tuple[str, str | None, EncodeSpec]) -> Encoded | str:
+    """:func:`encode_file` on one ``(path, member, spec)`` tuple: a picklable pool task made
+    of plain values, so that a worker never imports the readers to unpickle a Record."""
+    return encode_file(*task)

@@ -1,0 +1,624 @@
+"""`pack`: dataset records -> deterministic webdataset shards, Parquet manifests, scene registry.
+
+The output contract (layout, sample fields, manifest columns, guarantees) is in
+``docs/pack.md`` and DESIGN.md "Pack layout". How one dataset is packed:
+
+1. its reader (``msapr.pipeline.sources``) yields records in the project's pose convention;
+2. records are checked (finite poses, unit quaternions, unique keys) and keyed
+   ``<dataset>_<scene>_<seq>_<frame>`` (sanitised to ``[A-Za-z0-9_-]``);
+3. within each (scene, split) the samples are put in a seeded pseudo-random order (a hash of
+   seed and key, so the order does not depend on numpy's generator or on other frames) and
+   cut into shards of balanced counts;
+4. each shard has a fingerprint of everything that determines its bytes; a shard already in
+   the pack or finished in the staging area with the same fingerprint (and intact bytes) is
+   kept, the others are encoded by a process pool and written, in order, by this process;
+5. the new manifests, rejects and registry are staged, then published by one commit journal
+   (:mod:`msapr.pipeline.staging`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import re
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from msapr.config.errors import MsaprError
+from msapr.manifests.io import (
+    SCENES_FILE,
+    SHARD_INDEX_KEY,
+    SHARDS_DIR,
+    is_pack,
+    manifest_rel,
+    read_manifests,
+    read_scenes,
+    read_shard_index,
+    read_table,
+    rejects_rel,
+    shard_rel,
+    write_table,
+)
+from msapr.manifests.registry import assign_scene_ids, replace_dataset, scene_rows
+from msapr.manifests.schema import MANIFEST_SCHEMA, REJECTS_SCHEMA, SCENES_SCHEMA, SPLITS
+from msapr.pipeline.encode import Encoded, EncodeSpec, encode_task
+from msapr.pipeline.shards import ShardWriter, file_sha256
+from msapr.pipeline.sources.base import OnError, Record, SourceResult
+from msapr.pipeline.staging import (
+    LOCK_NAME,
+    STAGING_NAME,
+    PackLock,
+    Staging,
+    recover,
+    write_json_atomic,
+)
+from msapr.pipeline.workers import WorkerPool, default_workers
+
+# Bumped when the bytes that the same inputs produce change, so old shards are not reused.
+PACK_FORMAT = 1
+# Samples per shard-size estimate when --shard-bytes is given (encoded first, reused after).
+_PROBE = 8
+# Tar bytes per sample besides the image: two 512-byte headers, the JSON block, padding.
+_SAMPLE_OVERHEAD = 1536
+_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9._-]*")
+_KEY_BAD = re.compile(r"[^A-Za-z0-9_-]+")
+_QUAT_TOL = 1e-3  # readers normalise; a norm this far from 1 means a reader bug
+
+
+@dataclass(frozen=True)
+class PackOptions:
+    """How `pack` stores a dataset (every field is a ``msapr pack`` option)."""
+
+    resize_short: int = 256  # the paper's training resize: shorter side 256; 0 keeps originals
+    image_format: str = "jpg"  # jpg | png | webp
+    quality: int = 95  # JPEG/WebP; high because every later crop and jitter starts from it
+    shard_samples: int = 500  # ~15-25 MB shards at 256 px: enough shards per scene to spread
+    shard_bytes: int | None = None  # also cap a shard's estimated size (bytes)
+    workers: int | None = None  # encode processes; None: every core; 0: in this process
+    on_error: OnError = "fail"  # fail: bad sample aborts; skip: left out, in rejects/
+    seed: int = 0  # order of samples within a scene
+
+    def __post_init__(self) -> None:
+        if self.shard_samples < 1:
+            raise MsaprError(f"--shard-samples {self.shard_samples}: use a count >= 1")
+        if self.shard_bytes is not None and self.shard_bytes < 1:
+            raise MsaprError(f"--shard-bytes {self.shard_bytes}: use a size >= 1")
+        if self.on_error not in ("fail", "skip"):
+            raise MsaprError(f"--on-error {self.on_error!r}: use fail or skip")
+        if self.workers is not None and self.workers < 0:
+            raise MsaprError(f"--workers {self.workers}: use 0 (no pool) or more")
+
+    @property
+    def spec(self) -> EncodeSpec:
+        return EncodeSpec(self.resize_short, self.image_format, self.quality)
+
+
+@dataclass
+class DatasetReport:
+    """What packing one dataset did."""
+
+    dataset: str
+    format: str
+    root: Path
+    samples: dict[str, int]  # per split, in the pack
+    rejects: int  # left out (--on-error skip), reader's and ours
+    shards: int
+    reused: int  # shards kept from the pack or from an interrupted run
+    encoded: int  # images decoded and encoded in this run
+    seconds: float
+    scene_ids: dict[str, int]
+
+
+@dataclass
+class PackReport:
+    root: Path
+    datasets: list[DatasetReport] = field(default_factory=list)
+
+
+Log = Callable[[str], None]
+Progress = Callable[[str, int, int], None]  # (dataset, done, total) images encoded
+
+
+def sample_key(dataset: str, scene: str, seq: str, frame: str) -> str:
+    """``<dataset>_<scene>_<seq>_<frame>`` with every run of characters outside
+    ``[A-Za-z0-9_-]`` replaced by ``-`` (webdataset cuts keys at the first dot)."""
+    return "_".join(_KEY_BAD.sub("-", str(p)) for p in (dataset, scene, seq, frame))
+
+
+def pack(
+    out: Path,
+    sources: Iterable[str | SourceResult],
+    options: PackOptions | None = None,
+    source_options: object | None = None,
+    *,
+    log: Log | None = None,
+    progress: Progress | None = None,
+) -> PackReport:
+    """Pack each source (a SOURCE spec read with ``source_options``, or records already read)
+    into the pack directory ``out``, one dataset after another, each committed when complete.
+
+    Rerunning with the same inputs is idempotent; rerunning after a kill finishes the job.
+    Raises :class:`MsaprError` on bad input and when another `pack` holds ``out``.
+    """
+    options = options or PackOptions()
+    log = log or (lambda _msg: None)
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise MsaprError(f"--out {out}: exists and is not a directory")
+    out.mkdir(parents=True, exist_ok=True)
+    report = PackReport(out)
+    with PackLock(out, log):
+        recover(out, log)
+        _check_out_dir(out)
+        workers = default_workers() if options.workers is None else options.workers
+        with WorkerPool(workers) as pool:
+            for src in sources:
+                if isinstance(src, SourceResult):
+                    result = src
+                else:
+                    from msapr.pipeline.sources import load_source
+
+                    result = load_source(src, source_options)
+                log(
+                    f"{src if isinstance(src, str) else result.root}: format {result.format}, "
+                    f"dataset {result.dataset!r}, {len(result.records)} records"
+                )
+                report.datasets.append(_pack_dataset(out, result, options, pool, log, progress))
+    return report
+
+
+def _check_out_dir(out: Path) -> None:
+    if is_pack(out):
+        return
+    others = sorted(p.name for p in out.iterdir() if p.name not in (LOCK_NAME, STAGING_NAME))
+    if others:
+        raise MsaprError(
+            f"--out {out}: not empty and not a msapr pack (it holds {', '.join(others[:5])}); "
+            "pack into a new or empty directory, or into an existing pack"
+        )
+
+
+def _check_name(name: str, what: str, hint: str) -> None:
+    if not _NAME.fullmatch(name or ""):
+        raise MsaprError(
+            f"{what} name {name!r} cannot name a folder in a pack: use letters, digits, '.', "
+            f"'_' or '-', not starting with '.' ({hint})"
+        )
+
+
+@dataclass
+class _Sample:
+    record: Record
+    key: str
+    scene_id: int
+
+
+@dataclass
+class _Shard:
+    rel: str  # final path relative to the pack root
+    scene: str
+    split: str
+    samples: list[_Sample]
+    fingerprint: str = ""
+
+
+@dataclass
+class _Done:
+    """A finished shard: its manifest rows, rejects and index entry."""
+
+    rows: list[dict]
+    rejects: list[list[str]]  # [source, reason]
+    sha256: str | None  # None: every sample was rejected, no file
+    size: int
+
+
+class _Faults:
+    """Applies the --on-error policy to one dataset's bad samples."""
+
+    def __init__(self, dataset: str, policy: OnError) -> None:
+        self.dataset, self.policy = dataset, policy
+        self.rejects: list[list[str]] = []
+
+    def __call__(self, record: Record, reason: str) -> list[str]:
+        where = str(record.path) + (f"!{record.member}" if record.member else "")
+        if self.policy == "fail":
+            raise MsaprError(
+                f"{where}: {reason} (dataset {self.dataset!r}; nothing of it was committed; "
+                "fix or remove the file, or pass --on-error skip to leave such samples out "
+                f"and list them in rejects/{self.dataset}.parquet)"
+            )
+        return [record.source, f"{where}: {reason}"]
+
+
+def _pack_dataset(
+    root: Path,
+    result: SourceResult,
+    opts: PackOptions,
+    pool: WorkerPool,
+    log: Log,
+    progress: Progress | None,
+) -> DatasetReport:
+    t0 = time.perf_counter()
+    dataset = result.dataset
+    _check_name(dataset, "dataset", "choose another with --name")
+    faults = _Faults(dataset, opts.on_error)
+    if result.rejects and opts.on_error == "fail":
+        raise MsaprError(f"{result.rejects[0].source}: {result.rejects[0].reason}")
+    rejects = [[r.source, r.reason] for r in result.rejects]
+
+    registry = read_scenes(root) if is_pack(root) else None
+    samples, more = _keyed_samples(dataset, result.records, registry, faults)
+    rejects += more
+    if not samples:
+        raise MsaprError(f"{result.root}: dataset {dataset!r} has no usable samples")
+    _check_keys_unique_in_pack(root, dataset, samples)
+    scene_ids = {s.record.scene: s.scene_id for s in samples}
+
+    spec = opts.spec
+    probed: dict[str, Encoded | str] = {}
+    plan = _plan(dataset, samples, opts, pool, probed)
+    stats = _StatCache()
+    for shard in plan:
+        shard.fingerprint = _fingerprint(shard, opts, stats)
+
+    staging = Staging(root, dataset)
+    if staging.discard_partials():
+        log("discarded shards that an interrupted run left unfinished")
+    committed = _committed_shards(root, dataset)
+    done: dict[str, _Done] = {}
+    todo: list[_Shard] = []
+    for shard in plan:
+        got = _reuse_committed(root, shard, committed) or _reuse_staged(staging, shard)
+        if got is None:
+            todo.append(shard)
+        else:
+            done[shard.rel] = got
+    if done:
+        log(f"{dataset}: keeping {len(done)} of {len(plan)} shards whose inputs did not change")
+
+    encoded = _encode_shards(root, staging, todo, spec, pool, probed, faults, done, progress)
+
+    rows = {split: [] for split in SPLITS}
+    index: dict[str, dict[str, dict]] = {split: {} for split in SPLITS}
+    for shard in plan:
+        d = done[shard.rel]
+        rows[shard.split] += d.rows
+        rejects += d.rejects
+        index[shard.split][shard.rel] = {
+            "fingerprint": shard.fingerprint,
+            "sha256": d.sha256,
+            "bytes": d.size,
+            "rejects": d.rejects,
+        }
+    _commit(root, staging, dataset, plan, todo, done, rows, index, rejects, registry, scene_ids,
+            opts)
+    n_rejects = len(rejects)
+    return DatasetReport(
+        dataset=dataset,
+        format=result.format,
+        root=Path(result.root),
+        samples={split: len(rows[split]) for split in SPLITS},
+        rejects=n_rejects,
+        shards=sum(1 for s in plan if done[s.rel].sha256 is not None),
+        reused=len(plan) - len(todo),
+        encoded=encoded,
+        seconds=time.perf_counter() - t0,
+        scene_ids={s: i for s, i in sorted(scene_ids.items())},
+    )
+
+
+def _keyed_samples(
+    dataset: str, records: Sequence[Record], registry, faults: _Faults
+) -> tuple[list[_Sample], list[list[str]]]:
+    """Check records, give each its key and scene id; bad ones go through ``faults``."""
+    rejects = []
+    good: list[Record] = []
+    for r in records:
+        if r.split not in SPLITS:
+            raise MsaprError(f"{r.source}: split {r.split!r} (expected one of {SPLITS})")
+        if r.dataset != dataset:
+            raise MsaprError(f"{r.source}: record of dataset {r.dataset!r} inside {dataset!r}")
+        _check_name(r.scene, "scene", f"from {r.source}")
+        reason = _pose_fault(r)
+        if reason:
+            rejects.append(faults(r, reason))
+        else:
+            good.append(r)
+    by_key: dict[str, list[Record]] = defaultdict(list)
+    for r in sorted(good, key=lambda r: (r.scene, r.seq, r.frame, r.source)):
+        by_key[sample_key(dataset, r.scene, r.seq, r.frame)].append(r)
+    keyed: list[tuple[str, Record]] = []
+    for key, group in by_key.items():
+        first = group[0]
+        same = [r for r in group[1:] if (r.scene, r.seq, r.frame) == (first.scene, first.seq,
+                                                                        first.frame)]
+        for r in same:
+            rejects.append(faults(r, f"duplicate frame: {first.source} has the same scene, "
+                                     f"sequence and frame ({r.scene}/{r.seq}/{r.frame})"))
+        rest = [first] + [r for r in group[1:] if r not in same]
+        if len(rest) == 1:
+            keyed.append((key, first))
+        else:  # distinct frames whose names sanitise alike: tell them apart by their source
+            for r in rest:
+                keyed.append((f"{key}-{hashlib.sha256(r.source.encode()).hexdigest()[:8]}", r))
+    ids = assign_scene_ids(registry, dataset, {r.scene for _, r in keyed})
+    return [_Sample(r, k, ids[r.scene]) for k, r in keyed], rejects
+
+
+def _pose_fault(r: Record) -> str | None:
+    p, q = r.position, r.orientation
+    if len(p) != 3 or len(q) != 4:
+        return f"pose has {len(p)} position and {len(q)} orientation values (expected 3 and 4)"
+    if not all(math.isfinite(v) for v in (*p, *q)):
+        return f"non-finite pose {list(p)} {list(q)}"
+    norm = math.sqrt(sum(v * v for v in q))
+    if abs(norm - 1.0) > _QUAT_TOL or q[0] < 0:
+        return f"orientation {list(q)} is not a unit quaternion with w >= 0 (norm {norm:.6f})"
+    return None
+
+
+def _check_keys_unique_in_pack(root: Path, dataset: str, samples: list[_Sample]) -> None:
+    if not is_pack(root):
+        return
+    others = read_manifests(root)
+    if others.num_rows == 0:
+        return
+    mine = {s.key for s in samples}
+    for key, other in zip(others.column("key").to_pylist(), others.column("dataset").to_pylist(),
+                          strict=True):
+        if other != dataset and key in mine:
+            raise MsaprError(
+                f"sample key {key!r} of dataset {dataset!r} is already used by dataset "
+                f"{other!r} in {root} (their names sanitise alike); pack one under another "
+                "--name"
+            )
+
+
+def _order_key(seed: int, key: str) -> bytes:
+    return hashlib.sha256(f"{seed}\0{key}".encode()).digest()
+
+
+def _plan(
+    dataset: str,
+    samples: list[_Sample],
+    opts: PackOptions,
+    pool: WorkerPool,
+    probed: dict[str, Encoded | str],
+) -> list[_Shard]:
+    """Shards per (scene, split): seeded order, ``ceil(n / shard_samples)`` shards (more if
+    ``shard_bytes`` needs), counts differing by at most one."""
+    groups: dict[tuple[str, str], list[_Sample]] = defaultdict(list)
+    for s in samples:
+        groups[(s.record.scene, s.record.split)].append(s)
+    plan = []
+    for (scene, split), group in sorted(groups.items()):
+        group.sort(key=lambda s: _order_key(opts.seed, s.key))
+        n = len(group)
+        k = math.ceil(n / opts.shard_samples)
+        if opts.shard_bytes is not None:
+            k = max(k, math.ceil(n * _estimate_bytes(group, opts.spec, pool, probed)
+                                 / opts.shard_bytes))
+        k = min(k, n)
+        start = 0
+        for i in range(k):
+            size = n // k + (1 if i < n % k else 0)
+            plan.append(_Shard(shard_rel(dataset, scene, split, i), scene, split,
+                               group[start:start + size]))
+            start += size
+    return plan
+
+
+def _estimate_bytes(group: list[_Sample], spec: EncodeSpec, pool: WorkerPool,
+                    probed: dict[str, Encoded | str]) -> float:
+    """Mean stored bytes per sample, from the first few samples of the group (kept in
+    ``probed``, so they are not encoded twice)."""
+    head = group[:_PROBE]
+    tasks = [(str(s.record.path), s.record.member, spec) for s in head]
+    for s, enc in zip(head, pool.imap(encode_task, tasks, len(tasks)), strict=True):
+        probed[s.key] = enc
+    sizes = [len(probed[s.key].data) for s in head if isinstance(probed[s.key], Encoded)]
+    return (sum(sizes) / len(sizes) if sizes else 0.0) + _SAMPLE_OVERHEAD
+
+
+class _StatCache:
+    """(size, mtime_ns) of source files, once per file (zip archives hold many records)."""
+
+    def __init__(self) -> None:
+        self._cache: dict[Path, list[int] | None] = {}
+
+    def __call__(self, path: Path) -> list[int] | None:
+        if path not in self._cache:
+            try:
+                st = os.stat(path)
+                self._cache[path] = [st.st_size, st.st_mtime_ns]
+            except OSError:
+                self._cache[path] = None
+        return self._cache[path]
+
+
+def _fingerprint(shard: _Shard, opts: PackOptions, stat: _StatCache) -> str:
+    """A hash of everything that decides a shard's bytes and rows: format version, encoding
+    options, error policy, and per sample its key, labels, source file and its size/mtime."""
+    h = hashlib.sha256()
+    head = [PACK_FORMAT, opts.resize_short, opts.image_format, opts.quality, opts.on_error,
+            shard.rel]
+    h.update(json.dumps(head).encode())
+    for s in shard.samples:
+        r = s.record
+        h.update(json.dumps([
+            s.key, s.scene_id, r.dataset, r.scene, r.split, r.seq,
+            [float(v) for v in r.position], [float(v) for v in r.orientation], r.source,
+            str(r.path), r.member, stat(r.path),
+        ]).encode())
+    return h.hexdigest()
+
+
+def _committed_shards(root: Path, dataset: str) -> dict[str, tuple[dict, list[dict]]]:
+    """``{shard: (index entry, manifest rows)}`` for the dataset as it is in the pack now."""
+    out: dict[str, tuple[dict, list[dict]]] = {}
+    for split in SPLITS:
+        path = root / manifest_rel(dataset, split)
+        if not path.is_file():
+            continue
+        index = read_shard_index(path)
+        rows: dict[str, list[dict]] = defaultdict(list)
+        for row in read_table(path, MANIFEST_SCHEMA).to_pylist():
+            rows[row["shard"]].append(row)
+        for rel, entry in index.items():
+            out[rel] = (entry, rows.get(rel, []))
+    return out
+
+
+def _intact(path: Path, sha256: str | None, size: int) -> bool:
+    if sha256 is None:
+        return size == 0
+    try:
+        return path.stat().st_size == size and file_sha256(path) == sha256
+    except OSError:
+        return False
+
+
+def _reuse_committed(root: Path, shard: _Shard, committed: dict) -> _Done | None:
+    if shard.rel not in committed:
+        return None
+    entry, rows = committed[shard.rel]
+    if entry.get("fingerprint") != shard.fingerprint:
+        return None
+    if not _intact(root / shard.rel, entry["sha256"], entry["bytes"]):
+        return None
+    return _Done(rows, entry["rejects"], entry["sha256"], entry["bytes"])
+
+
+def _reuse_staged(staging: Staging, shard: _Shard) -> _Done | None:
+    path = staging.shard(shard.scene, Path(shard.rel).name)
+    done_path = staging.done_path(path)
+    try:
+        done = json.loads(done_path.read_text())
+    except (OSError, ValueError):
+        return None
+    if done.get("fingerprint") != shard.fingerprint or not _intact(
+        path, done["sha256"], done["bytes"]
+    ):
+        path.unlink(missing_ok=True)
+        done_path.unlink(missing_ok=True)
+        return None
+    return _Done(done["rows"], done["rejects"], done["sha256"], done["bytes"])
+
+
+def _label(s: _Sample, enc: Encoded) -> dict:
+    r = s.record
+    return {
+        "dataset": r.dataset,
+        "scene": r.scene,
+        "scene_id": s.scene_id,
+        "split": r.split,
+        "seq": r.seq,
+        "position": [float(v) for v in r.position],
+        "orientation": [float(v) for v in r.orientation],
+        "width": enc.width,
+        "height": enc.height,
+        "source": r.source,
+    }
+
+
+def _encode_shards(
+    root: Path,
+    staging: Staging,
+    todo: list[_Shard],
+    spec: EncodeSpec,
+    pool: WorkerPool,
+    probed: dict[str, Encoded | str],
+    faults: _Faults,
+    done: dict[str, _Done],
+    progress: Progress | None,
+) -> int:
+    """Encode and write the shards in ``todo`` into the staging area, in order; returns the
+    number of images encoded."""
+    pending = [s.record for shard in todo for s in shard.samples if s.key not in probed]
+    tasks = ((str(r.path), r.member, spec) for r in pending)
+    results: Iterator[Encoded | str] = pool.imap(encode_task, tasks, len(pending))
+    total = sum(len(shard.samples) for shard in todo)
+    dataset = faults.dataset
+    n = 0
+    for shard in todo:
+        path = staging.shard(shard.scene, Path(shard.rel).name)
+        rows, rejects = [], []
+        with ShardWriter(path) as writer:
+            for s in shard.samples:
+                enc = probed.pop(s.key) if s.key in probed else next(results)
+                n += 1
+                if progress is not None:
+                    progress(dataset, n, total)
+                if isinstance(enc, str):
+                    rejects.append(faults(s.record, enc))
+                    continue
+                label = _label(s, enc)
+                writer.add(s.key, [
+                    (spec.image_format, enc.data),
+                    ("json", json.dumps(label, separators=(",", ":")).encode()),
+                ])
+                rows.append({"key": s.key, "shard": shard.rel, **label, "sha256": enc.sha256})
+            if writer.samples:
+                sha, size = writer.commit()
+            else:
+                writer.abort()
+                sha, size = None, 0
+        d = _Done(rows, rejects, sha, size)
+        write_json_atomic(staging.done_path(path), {
+            "fingerprint": shard.fingerprint, "sha256": sha, "bytes": size,
+            "rows": rows, "rejects": rejects,
+        })
+        done[shard.rel] = d
+    return n
+
+
+def _commit(
+    root: Path,
+    staging: Staging,
+    dataset: str,
+    plan: list[_Shard],
+    todo: list[_Shard],
+    done: dict[str, _Done],
+    rows: dict[str, list[dict]],
+    index: dict[str, dict[str, dict]],
+    rejects: list[list[str]],
+    registry,
+    scene_ids: dict[str, int],
+    opts: PackOptions,
+) -> None:
+    """Stage the tables, then publish shards, manifests, rejects and registry (last)."""
+    moves: list[tuple[str, str]] = []
+    for shard in todo:
+        if done[shard.rel].sha256 is not None:
+            staged = staging.shard(shard.scene, Path(shard.rel).name)
+            moves.append((staged.relative_to(root).as_posix(), shard.rel))
+    for split in SPLITS:
+        rel = manifest_rel(dataset, split)
+        meta = {SHARD_INDEX_KEY: json.dumps(index[split], sort_keys=True).encode()}
+        write_table(staging.file(rel), rows[split], MANIFEST_SCHEMA, meta)
+        moves.append((staging.file(rel).relative_to(root).as_posix(), rel))
+    deletes: list[str] = []
+    rel = rejects_rel(dataset)
+    if opts.on_error == "skip":
+        table = [{"dataset": dataset, "source": s, "reason": why} for s, why in sorted(rejects)]
+        write_table(staging.file(rel), table, REJECTS_SCHEMA)
+        moves.append((staging.file(rel).relative_to(root).as_posix(), rel))
+    else:
+        deletes.append(rel)
+    all_rows = rows["train"] + rows["test"]
+    new_registry = replace_dataset(registry, dataset, scene_rows(dataset, scene_ids, all_rows))
+    write_table(staging.file(SCENES_FILE), new_registry, SCENES_SCHEMA)
+    moves.append((staging.file(SCENES_FILE).relative_to(root).as_posix(), SCENES_FILE))
+    keep = {s.rel for s in plan if done[s.rel].sha256 is not None}
+    old = root / SHARDS_DIR / dataset
+    if old.is_dir():
+        for p in sorted(old.rglob("*")):
+            rel_p = p.relative_to(root).as_posix()
+            if p.is_file() and rel_p not in keep:
+                deletes.append(rel_p)
+    staging.commit(moves, deletes)

@@ -1,0 +1,205 @@
+"""Crash safety for `pack`: the pack lock, the per-dataset staging area and the commit journal.
+
+* ``DIR/.lock``: held (``flock``) by the one `pack` writing into DIR; it holds that process's
+  PID for the refusal message. The kernel drops the lock when its holder dies, so a lock file
+  left by a killed process is simply taken over.
+* ``DIR/.staging/<dataset>/``: everything a pack of ``<dataset>`` writes before it is
+  complete: shards (``shards/<scene>/<split>-NNNNNN.tar``, each with a ``.done.json``
+  sidecar written after the shard is durable), then the new manifests, rejects and registry.
+  Readers never look here, so with ``--on-error fail`` nothing of a dataset is visible in DIR
+  until it is complete.
+* ``DIR/.staging/<dataset>/commit.json``: written atomically once the dataset is fully
+  staged; it lists the renames and deletions that publish it. Applying it is idempotent, so
+  a commit interrupted at any point is finished by the next `pack` (:func:`recover`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+import shutil
+import socket
+from collections.abc import Callable
+from pathlib import Path
+
+from msapr.config.errors import MsaprError
+
+LOCK_NAME = ".lock"
+STAGING_NAME = ".staging"
+JOURNAL_NAME = "commit.json"
+
+
+class PackLockedError(MsaprError):
+    """Another `pack` is writing into the same directory."""
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, owned by someone else
+        return True
+    return True
+
+
+class PackLock:
+    """Exclusive right to write into a pack directory, for the life of a ``with`` block."""
+
+    def __init__(self, root: Path, log: Callable[[str], None] | None = None) -> None:
+        self.path = Path(root) / LOCK_NAME
+        self._log = log or (lambda _msg: None)
+        self._fd: int | None = None
+
+    def __enter__(self) -> PackLock:
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "unknown"
+                os.close(fd)
+                raise PackLockedError(
+                    f"{self.path.parent}: another `msapr pack` is writing into this directory "
+                    f"({holder}); wait for it to finish (two packs into one directory would "
+                    "corrupt its registry), or pack into another --out"
+                ) from None
+            # The holder we waited on may have unlinked the file after we opened it: only a
+            # lock on the inode that the path still names counts.
+            try:
+                same = os.stat(self.path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        previous = os.pread(fd, 200, 0).decode(errors="replace").strip()
+        if previous:
+            pid = previous.split()[1] if previous.startswith("pid ") else ""
+            if pid.isdigit() and not _pid_alive(int(pid)):
+                self._log(f"taking over a stale lock left by a process that died ({previous})")
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode(), 0)
+        self._fd = fd
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._fd is not None:
+            # Unlink while still holding the lock; a waiter that opened the old inode
+            # notices (inode check above) and retries on a fresh file.
+            with contextlib.suppress(FileNotFoundError):
+                self.path.unlink()
+            os.close(self._fd)
+            self._fd = None
+
+
+def write_bytes_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a temporary name, fsync, rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def write_json_atomic(path: Path, obj: object) -> None:
+    write_bytes_atomic(path, json.dumps(obj, sort_keys=True, separators=(",", ":")).encode())
+
+
+class Staging:
+    """The staging area of one dataset in a pack directory."""
+
+    def __init__(self, root: Path, dataset: str) -> None:
+        self.root = Path(root)
+        self.dir = self.root / STAGING_NAME / dataset
+
+    def shard(self, scene: str, name: str) -> Path:
+        return self.dir / "shards" / scene / name
+
+    @staticmethod
+    def done_path(shard: Path) -> Path:
+        return shard.with_name(shard.name + ".done.json")
+
+    def file(self, rel: str) -> Path:
+        """Where a pack file (a path relative to DIR, e.g. ``manifests/x-train.parquet``)
+        is staged."""
+        return self.dir / "files" / rel
+
+    def discard_partials(self) -> int:
+        """Delete shards that were being written when a previous run died, and shards whose
+        completion record is missing; returns how many were deleted."""
+        n = 0
+        shards = self.dir / "shards"
+        if not shards.is_dir():
+            return 0
+        for p in sorted(shards.rglob("*")):
+            if p.name.endswith(".partial") or (p.name.startswith(".") and ".tmp-" in p.name):
+                p.unlink()
+                n += 1
+            elif p.suffix == ".tar" and not self.done_path(p).exists():
+                p.unlink()
+                n += 1
+        return n
+
+    def commit(self, moves: list[tuple[str, str]], deletes: list[str]) -> None:
+        """Publish the staged dataset: write the journal, then apply it.
+
+        ``moves``: ``(staged path, final path)`` pairs, relative to DIR, applied in order
+        (shards first, the registry last); ``deletes``: files relative to DIR to remove.
+        """
+        write_json_atomic(self.dir / JOURNAL_NAME, {"moves": moves, "deletes": deletes})
+        apply_journal(self.root, self.dir)
+
+
+def apply_journal(root: Path, staging_dir: Path) -> None:
+    """Apply (or finish applying) the commit journal in ``staging_dir``, then remove it."""
+    journal = json.loads((staging_dir / JOURNAL_NAME).read_text())
+    for src, dst in journal["moves"]:
+        s, d = root / src, root / dst
+        if s.exists():
+            d.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(s, d)
+        elif not d.exists():
+            raise MsaprError(
+                f"{staging_dir / JOURNAL_NAME}: cannot finish an interrupted commit, "
+                f"{src} and {dst} are both missing; delete {staging_dir} and pack again"
+            )
+    for rel in journal["deletes"]:
+        p = root / rel
+        p.unlink(missing_ok=True)
+        _prune_empty_dirs(p.parent, stop=root)
+    shutil.rmtree(staging_dir)
+    _prune_empty_dirs(staging_dir.parent, stop=root)
+
+
+def _prune_empty_dirs(d: Path, stop: Path) -> None:
+    while d != stop and d.is_dir() and not any(d.iterdir()):
+        d.rmdir()
+        d = d.parent
+
+
+def recover(root: Path, log: Callable[[str], None] | None = None) -> list[str]:
+    """Finish every commit that a killed `pack` left half-applied; returns their datasets."""
+    done = []
+    staging = Path(root) / STAGING_NAME
+    if not staging.is_dir():
+        return done
+    for d in sorted(staging.iterdir()):
+        if (d / JOURNAL_NAME).exists():
+            if log:
+                log(f"finishing the interrupted commit of dataset {d.name!r}")
+            apply_journal(Path(root), d)
+            done.append(d.name)
+    return done
+
+
+def pending_commits(root: Path) -> list[str]:
+    """Datasets whose commit was interrupted (for `inspect` and `verify` to warn about)."""
+    staging = Path(root) / STAGING_NAME
+    if not staging.is_dir():
+        return []
+    return sorted(d.name for d in staging.iterdir() if (d / JOURNAL_NAME).exists())

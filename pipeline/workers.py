@@ -1,0 +1,58 @@
+"""A reusable process pool for the CPU-bound per-item work of `pack` and `verify`."""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import sys
+from collections.abc import Callable, Iterable, Iterator
+from typing import Any
+
+
+def default_workers() -> int:
+    """The CPU cores this process may use (respects affinity masks)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+class WorkerPool:
+    """``workers`` processes that map a function over items in order; ``workers=0`` runs in the
+    calling process (for debugging and tiny inputs).
+
+    On Linux workers are forked (as PyTorch's DataLoader does): they start at once, with
+    nothing to re-import, whatever the main script imports (torch takes seconds). Elsewhere
+    they are spawned, and a script that calls `pack` or `verify` must guard its top level
+    with ``if __name__ == "__main__":``. The pool is made before any other thread exists
+    in `pack` and `verify`, and the functions it runs use no threads or locks of the
+    parent's libraries.
+    """
+
+    def __init__(self, workers: int) -> None:
+        self.workers = workers
+        self._pool = None
+        if workers > 0:
+            method = "fork" if sys.platform.startswith("linux") else "spawn"
+            ctx = multiprocessing.get_context(method)
+            self._pool = ctx.Pool(workers)
+
+    def imap(self, fn: Callable[[Any], Any], items: Iterable[Any], n: int) -> Iterator[Any]:
+        """``fn(item)`` for each of the ``n`` items, in order, computed ahead in parallel."""
+        if self._pool is None:
+            return map(fn, items)
+        # Chunks amortise the pipe round trip; small enough that results stream steadily.
+        chunk = max(1, min(16, n // (4 * self.workers)))
+        return self._pool.imap(fn, items, chunksize=chunk)
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.terminate()
+            self._pool.join()
+            self._pool = None
+
+    def __enter__(self) -> WorkerPool:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
