@@ -333,6 +333,7 @@ def test_7scenes_official_zips_match_unpacked(tmp_path, compress):
     assert all(rec.read_bytes() == PNG for rec in b.records)
     # Only a compressed nested zip is extracted (once) next to the outer one.
     assert (zipped / f"chess.zip{CACHE_SUFFIX}").exists() == compress
+    assert load_source(str(zipped)).records == b.records  # the cache beside them is no scene
     single = load_source(str(zipped / "fire.zip"), SourceOptions(name="7s"))
     assert {r.scene for r in single.records} == {"fire"} and single.root == zipped
     # The scene zips unpacked, the sequence zips not: read from seq-XX.zip on disk.
@@ -708,3 +709,22 @@ def test_parquet_faults_name_the_row(tmp_path):
     reasons = sorted(r.reason for r in res.rejects)
     assert re.search(r"row 2: position is not finite", reasons[0])
     assert re.search(r"row 3: column 'z' is empty", reasons[1])
+
+
+def test_colmap_root_of_projects_with_prefixed_lists(tmp_path):
+    root = tmp_path / "captures"
+    write_colmap(root / "lab", n=2, binary=True)
+    write_colmap(root / "hall", n=2)
+    test_list = tmp_path / "test.txt"
+    test_list.write_text("lab/db/img000.jpg\nhall/db/img001.jpg\n")
+    res = load_source(str(root), SourceOptions(test_list=test_list))
+    assert res.format == "colmap" and res.dataset == "captures"
+    got = [(r.scene, r.frame, r.split, r.source) for r in res.records]
+    assert got == [
+        ("hall", "img000", "train", "hall/images/db/img000.jpg"),
+        ("hall", "img001", "test", "hall/images/db/img001.jpg"),
+        ("lab", "img000", "test", "lab/images/db/img000.jpg"),
+        ("lab", "img001", "train", "lab/images/db/img001.jpg"),
+    ]
+    only = load_source(str(root), SourceOptions(test_list=test_list, scenes=["lab"]))
+    assert {r.scene for r in only.records} == {"lab"}

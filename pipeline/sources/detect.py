@@ -20,6 +20,7 @@ import csv
 from dataclasses import dataclass
 from pathlib import Path
 
+from msapr.pipeline.sources.archives import CACHE_SUFFIX
 from msapr.pipeline.sources.base import SourceError
 from msapr.pipeline.sources.options import FORMATS
 from msapr.pipeline.sources.tree import DirTree, Tree, ZipTree
@@ -96,10 +97,13 @@ def is_reference_csv(path: Path) -> bool:
 
 
 def _children(path: Path) -> list[Path]:
+    """Sub-folders and zips that may be scenes (not hidden ones, nor our zip caches)."""
     return sorted(
         p
         for p in path.iterdir()
-        if not p.name.startswith(".") and (p.is_dir() or p.suffix.lower() == ".zip")
+        if not p.name.startswith((".", "__MACOSX"))
+        and not p.name.endswith(CACHE_SUFFIX)
+        and (p.is_dir() or p.suffix.lower() == ".zip")
     )
 
 

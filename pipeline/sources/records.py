@@ -57,7 +57,10 @@ def to_records(
             path=r.path,
             member=r.member,
         )
-        for r, p, q in zip(rows, positions.tolist(), orientations.tolist(), strict=True)
+        # "+ 0.0" turns -0.0 (from sign flips) into 0.0, so manifests print cleanly.
+        for r, p, q in zip(
+            rows, (positions + 0.0).tolist(), (orientations + 0.0).tolist(), strict=True
+        )
     ]
 
 
@@ -118,14 +121,16 @@ def finish(
     )
 
 
-def dataset_name(name: str | None, root: Path, single_scene: bool, fmt: str, path: Path) -> str:
+def dataset_name(
+    name: str | None, root: Path, single_scene: bool, fmt: str, path: Path, scene: str = ""
+) -> str:
     """``--name``, else the dataset root folder's name; a lone scene must be given one."""
     if name:
         return name
     if single_scene:
         raise SourceError(
-            f"{path} is a single {fmt} scene ({path.name!r}); pass --name DATASET to say which "
-            "dataset it belongs to (the folder's own name is the scene's)"
+            f"{path} is a single {fmt} scene ({(scene or path.name)!r}); pass --name DATASET to "
+            "say which dataset it belongs to (its own name is the scene's)"
         )
     if not root.name:
         raise SourceError(f"{path}: cannot name the dataset after {root}; pass --name DATASET")

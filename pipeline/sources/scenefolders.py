@@ -29,7 +29,7 @@ def load_scenes(
         root, scenes = path.parent, {tree.name: tree}
     else:
         root, scenes = path, root_scenes(fmt, path)
-    name = dataset_name(options.name, root, layout.single_scene, fmt, path)
+    name = dataset_name(options.name, root, layout.single_scene, fmt, path, ",".join(scenes))
     faults = Faults(name, options.on_error)
     chosen = select_scenes(list(scenes), options.scenes, str(path))
     records: list[Record] = []
