@@ -728,3 +728,24 @@ def test_colmap_root_of_projects_with_prefixed_lists(tmp_path):
     ]
     only = load_source(str(root), SourceOptions(test_list=test_list, scenes=["lab"]))
     assert {r.scene for r in only.records} == {"lab"}
+
+
+# ----------------------------------------------------------------------------- msapr synth
+
+
+@pytest.mark.parametrize("layout", ["7scenes", "cambridge"])
+def test_synth_datasets_read_back_as_planned(request, layout):
+    """What `msapr synth` writes reads back with exactly the planned names, splits and poses."""
+    root = request.getfixturevalue(f"synth_{layout}")
+    plan = request.getfixturevalue(f"synth_{layout}_plan")
+    res = load_source(str(root))
+    assert (res.format, res.dataset, res.rejects) == (layout, root.name, [])
+    want = sorted(plan.frames(), key=lambda f: (f.scene, f.seq, f.frame))
+    got = [(r.scene, r.split, r.seq, r.frame, r.source) for r in res.records]
+    assert got == [(f.scene, f.split, f.seq, f.frame, f.source) for f in want]
+    np.testing.assert_allclose(
+        [r.position for r in res.records], [f.position for f in want], atol=1e-9
+    )
+    np.testing.assert_allclose(
+        [r.orientation for r in res.records], [f.orientation for f in want], atol=1e-9
+    )
