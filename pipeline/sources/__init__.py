@@ -14,17 +14,20 @@ presence is checked. Bad samples follow ``options.on_error``: ``fail`` raises
 
 from __future__ import annotations
 
-from msapr.pipeline.sources import cambridge, colmap, csvref, sevenscenes, table
+import importlib
+
 from msapr.pipeline.sources.base import Record, Reject, SourceError, SourceResult
 from msapr.pipeline.sources.detect import Layout, detect, parse_spec, resolve
 from msapr.pipeline.sources.options import FORMATS, SourceOptions
 
+# Format -> reader module, imported on first use: the readers pull in torch (through
+# msapr.model.pose), which the packer's workers, reading images via .archives, never need.
 READERS = {
-    "7scenes": sevenscenes.load,
-    "cambridge": cambridge.load,
-    "csv": csvref.load,
-    "colmap": colmap.load,
-    "table": table.load,
+    "7scenes": "sevenscenes",
+    "cambridge": "cambridge",
+    "csv": "csvref",
+    "colmap": "colmap",
+    "table": "table",
 }
 
 __all__ = [
@@ -55,4 +58,5 @@ def load_source(spec: str, options: SourceOptions | None = None) -> SourceResult
             raise SourceError(f"{spec}: says format {fmt!r} but --format is {options.format!r}")
         fmt = options.format
     layout = resolve(fmt, path)
-    return READERS[layout.format](layout, options)
+    reader = importlib.import_module(f"{__name__}.{READERS[layout.format]}")
+    return reader.load(layout, options)
