@@ -1,8 +1,183 @@
-"""`msapr pack` (not implemented yet)."""
+"""`msapr pack`: native datasets -> webdataset shards, Parquet manifests and scene registry."""
+
+from __future__ import annotations
+
+import re
+from enum import StrEnum
+from pathlib import Path
 
 import typer
+from msapr.config.errors import MsaprError
 
 
-def command() -> None:
-    """Not implemented yet."""
-    raise typer.Exit(1)
+class ImageFormat(StrEnum):
+    jpg = "jpg"
+    png = "png"
+    webp = "webp"
+
+
+class OnError(StrEnum):
+    fail = "fail"
+    skip = "skip"
+
+
+_UNITS = {"": 1, "k": 1 << 10, "m": 1 << 20, "g": 1 << 30}
+
+
+def parse_bytes(text: str) -> int:
+    """``"64M"`` -> 67108864; plain numbers are bytes; K, M, G are powers of 1024."""
+    m = re.fullmatch(r"\s*(\d+(?:\.\d+)?)\s*([kKmMgG]?)i?[bB]?\s*", text)
+    if m is None or float(m.group(1)) <= 0:
+        raise MsaprError(f"--shard-bytes {text!r}: give a size such as 200M, 1G or 50000000")
+    return int(float(m.group(1)) * _UNITS[m.group(2).lower()])
+
+
+def parse_columns(items: list[str]) -> dict[str, str]:
+    out = {}
+    for item in items:
+        logical, sep, actual = item.partition("=")
+        if not sep or not logical or not actual:
+            raise MsaprError(f"--column {item!r}: write LOGICAL=ACTUAL, e.g. image=file_name")
+        out[logical.strip()] = actual.strip()
+    return out
+
+
+def id_ranges(ids: list[int]) -> str:
+    """``[0, 1, 2, 5]`` -> ``"0-2,5"``."""
+    runs: list[list[int]] = []
+    for i in ids:
+        if runs and i == runs[-1][1] + 1:
+            runs[-1][1] = i
+        else:
+            runs.append([i, i])
+    return ",".join(str(a) if a == b else f"{a}-{b}" for a, b in runs)
+
+
+def command(
+    sources: list[str] = typer.Argument(
+        ...,
+        metavar="SOURCE...",
+        help="A dataset root (7Scenes, Cambridge: folders or their official zips), a single "
+        "scene folder or zip (needs --name), a labels file or COLMAP model, or FORMAT:PATH to "
+        "force the format (7scenes, cambridge, csv, colmap, table).",
+    ),
+    out: Path = typer.Option(
+        ..., "--out", "-o", help="Pack directory: new, empty, or an existing pack to add to."
+    ),
+    name: str = typer.Option(
+        None, help="Dataset name (default: the root folder's name). One SOURCE only."
+    ),
+    fmt: str = typer.Option(None, "--format", help="Force the format of every SOURCE."),
+    root: Path = typer.Option(None, help="csv/table: the folder image paths are relative to."),
+    convention: str = typer.Option(
+        None, help="csv/table: the quaternions are c2w (camera-to-world) or w2c. Required for csv."
+    ),
+    position: str = typer.Option(
+        "centre", help="table: x,y,z are the camera centre, or the w2c translation t."
+    ),
+    quat_order: str = typer.Option("wxyz", help="table: order of the quaternion columns."),
+    column: list[str] = typer.Option(
+        [], "--column", metavar="LOGICAL=ACTUAL", help="table: read a logical column "
+        "(image, scene, split, seq, frame, x, y, z, q1..q4) from another column. Repeatable."
+    ),
+    test_every: int = typer.Option(0, help="colmap: every K-th image (by name) is test."),
+    train_list: Path = typer.Option(None, help="colmap: file listing the training images."),
+    test_list: Path = typer.Option(None, help="colmap: file listing the test images."),
+    images: Path = typer.Option(None, help="colmap: the image folder."),
+    scenes: list[str] = typer.Option(
+        [], "--scenes", help="Pack only these scenes (comma-separated or repeated)."
+    ),
+    resize_short: int = typer.Option(
+        256, min=0, help="Shorter side of stored images in pixels (the paper's training "
+        "resize); never upscales; 0 keeps the originals' size."
+    ),
+    image_format: ImageFormat = typer.Option(ImageFormat.jpg, help="Stored image format."),
+    quality: int = typer.Option(95, min=1, max=100, help="JPEG/WebP quality (PNG ignores it)."),
+    shard_samples: int = typer.Option(
+        500, min=1, help="Most samples per shard; a scene's shards hold balanced counts."
+    ),
+    shard_bytes: str = typer.Option(
+        None, help="Also cap shards at about this size (e.g. 200M), estimated from the first "
+        "images of each scene."
+    ),
+    workers: int = typer.Option(
+        None, min=0, help="Processes decoding/resizing/encoding (default: every core; 0: none)."
+    ),
+    on_error: OnError = typer.Option(
+        OnError.fail, help="fail: a bad sample stops the pack and nothing of the dataset is "
+        "committed; skip: leave bad samples out, listed in DIR/rejects/<dataset>.parquet."
+    ),
+    seed: int = typer.Option(0, help="Seed of the sample order within each scene."),
+) -> None:
+    """Pack datasets into webdataset shards (one set per scene and split) with Parquet
+    manifests and a scene registry whose ids stay stable as datasets are added.
+
+    Same inputs and options give the same bytes. Rerunning after an interruption (or with
+    unchanged inputs) keeps every finished shard; a second pack into the same DIR at once
+    is refused. See docs/pack.md for the layout.
+    """
+    from msapr.pipeline.pack import PackOptions, pack
+    from msapr.pipeline.sources import SourceOptions
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+    if name is not None and len(sources) > 1:
+        raise MsaprError("--name names one dataset: pack one SOURCE per call when using it")
+    source_options = SourceOptions(
+        format=fmt,
+        name=name,
+        root=root,
+        convention=convention,
+        position=position,
+        quat_order=quat_order,
+        columns=parse_columns(column),
+        test_every=test_every,
+        train_list=train_list,
+        test_list=test_list,
+        images=images,
+        scenes=[s.strip() for item in scenes for s in item.split(",") if s.strip()],
+        on_error=on_error.value,
+    )
+    options = PackOptions(
+        resize_short=resize_short,
+        image_format=image_format.value,
+        quality=quality,
+        shard_samples=shard_samples,
+        shard_bytes=None if shard_bytes is None else parse_bytes(shard_bytes),
+        workers=workers,
+        on_error=on_error.value,
+        seed=seed,
+    )
+    err = Console(stderr=True)
+    progress = Progress(
+        "[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
+        TimeRemainingColumn(), console=err, transient=True, disable=not err.is_terminal,
+    )
+    tasks: dict[str, int] = {}
+
+    def on_progress(dataset: str, done: int, total: int) -> None:
+        if dataset not in tasks:
+            tasks[dataset] = progress.add_task(f"encoding {dataset}", total=total)
+        progress.update(tasks[dataset], completed=done)
+
+    with progress:
+        report = pack(out, sources, options, source_options, log=err.print,
+                      progress=on_progress)
+    _summary(report)
+
+
+def _summary(report) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"packed into {report.root}")
+    for col in ("dataset", "format", "train", "test", "rejects", "shards", "encoded",
+                "scene ids", "time", "images/s"):
+        table.add_column(col, justify="left" if col in ("dataset", "format") else "right")
+    for d in report.datasets:
+        span = id_ranges(sorted(d.scene_ids.values()))
+        rate = f"{d.encoded / d.seconds:.0f}" if d.encoded and d.seconds > 0 else "-"
+        table.add_row(d.dataset, d.format, str(d.samples["train"]), str(d.samples["test"]),
+                      str(d.rejects), f"{d.shards} ({d.reused} kept)", str(d.encoded), span,
+                      f"{d.seconds:.1f} s", rate)
+    Console().print(table)

@@ -159,14 +159,18 @@ def pack(
         with WorkerPool(workers) as pool:
             for src in sources:
                 if isinstance(src, SourceResult):
-                    result = src
+                    result, how = src, "given"
                 else:
                     from msapr.pipeline.sources import load_source
+                    from msapr.pipeline.sources.detect import parse_spec
 
                     result = load_source(src, source_options)
+                    forced = getattr(source_options, "format", None) or parse_spec(src)[0]
+                    how = "forced" if forced else "detected"
                 log(
-                    f"{src if isinstance(src, str) else result.root}: format {result.format}, "
-                    f"dataset {result.dataset!r}, {len(result.records)} records"
+                    f"{src if isinstance(src, str) else result.root}: {how} format "
+                    f"{result.format}, dataset {result.dataset!r}, {len(result.records)} records"
+                    + (f", {len(result.rejects)} rejected" if result.rejects else "")
                 )
                 report.datasets.append(_pack_dataset(out, result, options, pool, log, progress))
     return report
@@ -295,8 +299,9 @@ def _pack_dataset(
             "bytes": d.size,
             "rejects": d.rejects,
         }
-    _commit(root, staging, dataset, plan, todo, done, rows, index, rejects, registry, scene_ids,
-            opts)
+    _commit(
+        root, staging, dataset, plan, todo, done, rows, index, rejects, registry, scene_ids, opts
+    )
     n_rejects = len(rejects)
     return DatasetReport(
         dataset=dataset,
@@ -335,11 +340,19 @@ def _keyed_samples(
     keyed: list[tuple[str, Record]] = []
     for key, group in by_key.items():
         first = group[0]
-        same = [r for r in group[1:] if (r.scene, r.seq, r.frame) == (first.scene, first.seq,
-                                                                        first.frame)]
+        same = [
+            r
+            for r in group[1:]
+            if (r.scene, r.seq, r.frame) == (first.scene, first.seq, first.frame)
+        ]
         for r in same:
-            rejects.append(faults(r, f"duplicate frame: {first.source} has the same scene, "
-                                     f"sequence and frame ({r.scene}/{r.seq}/{r.frame})"))
+            rejects.append(
+                faults(
+                    r,
+                    f"duplicate frame: {first.source} has the same scene, "
+                    f"sequence and frame ({r.scene}/{r.seq}/{r.frame})",
+                )
+            )
         rest = [first] + [r for r in group[1:] if r not in same]
         if len(rest) == 1:
             keyed.append((key, first))
@@ -369,8 +382,9 @@ def _check_keys_unique_in_pack(root: Path, dataset: str, samples: list[_Sample])
     if others.num_rows == 0:
         return
     mine = {s.key for s in samples}
-    for key, other in zip(others.column("key").to_pylist(), others.column("dataset").to_pylist(),
-                          strict=True):
+    for key, other in zip(
+        others.column("key").to_pylist(), others.column("dataset").to_pylist(), strict=True
+    ):
         if other != dataset and key in mine:
             raise MsaprError(
                 f"sample key {key!r} of dataset {dataset!r} is already used by dataset "
@@ -401,20 +415,25 @@ def _plan(
         n = len(group)
         k = math.ceil(n / opts.shard_samples)
         if opts.shard_bytes is not None:
-            k = max(k, math.ceil(n * _estimate_bytes(group, opts.spec, pool, probed)
-                                 / opts.shard_bytes))
+            k = max(
+                k, math.ceil(n * _estimate_bytes(group, opts.spec, pool, probed) / opts.shard_bytes)
+            )
         k = min(k, n)
         start = 0
         for i in range(k):
             size = n // k + (1 if i < n % k else 0)
-            plan.append(_Shard(shard_rel(dataset, scene, split, i), scene, split,
-                               group[start:start + size]))
+            plan.append(
+                _Shard(
+                    shard_rel(dataset, scene, split, i), scene, split, group[start : start + size]
+                )
+            )
             start += size
     return plan
 
 
-def _estimate_bytes(group: list[_Sample], spec: EncodeSpec, pool: WorkerPool,
-                    probed: dict[str, Encoded | str]) -> float:
+def _estimate_bytes(
+    group: list[_Sample], spec: EncodeSpec, pool: WorkerPool, probed: dict[str, Encoded | str]
+) -> float:
     """Mean stored bytes per sample, from the first few samples of the group (kept in
     ``probed``, so they are not encoded twice)."""
     head = group[:_PROBE]
@@ -445,16 +464,35 @@ def _fingerprint(shard: _Shard, opts: PackOptions, stat: _StatCache) -> str:
     """A hash of everything that decides a shard's bytes and rows: format version, encoding
     options, error policy, and per sample its key, labels, source file and its size/mtime."""
     h = hashlib.sha256()
-    head = [PACK_FORMAT, opts.resize_short, opts.image_format, opts.quality, opts.on_error,
-            shard.rel]
+    head = [
+        PACK_FORMAT,
+        opts.resize_short,
+        opts.image_format,
+        opts.quality,
+        opts.on_error,
+        shard.rel,
+    ]
     h.update(json.dumps(head).encode())
     for s in shard.samples:
         r = s.record
-        h.update(json.dumps([
-            s.key, s.scene_id, r.dataset, r.scene, r.split, r.seq,
-            [float(v) for v in r.position], [float(v) for v in r.orientation], r.source,
-            str(r.path), r.member, stat(r.path),
-        ]).encode())
+        h.update(
+            json.dumps(
+                [
+                    s.key,
+                    s.scene_id,
+                    r.dataset,
+                    r.scene,
+                    r.split,
+                    r.seq,
+                    [float(v) for v in r.position],
+                    [float(v) for v in r.orientation],
+                    r.source,
+                    str(r.path),
+                    r.member,
+                    stat(r.path),
+                ]
+            ).encode()
+        )
     return h.hexdigest()
 
 
@@ -558,10 +596,13 @@ def _encode_shards(
                     rejects.append(faults(s.record, enc))
                     continue
                 label = _label(s, enc)
-                writer.add(s.key, [
-                    (spec.image_format, enc.data),
-                    ("json", json.dumps(label, separators=(",", ":")).encode()),
-                ])
+                writer.add(
+                    s.key,
+                    [
+                        (spec.image_format, enc.data),
+                        ("json", json.dumps(label, separators=(",", ":")).encode()),
+                    ],
+                )
                 rows.append({"key": s.key, "shard": shard.rel, **label, "sha256": enc.sha256})
             if writer.samples:
                 sha, size = writer.commit()
@@ -569,10 +610,16 @@ def _encode_shards(
                 writer.abort()
                 sha, size = None, 0
         d = _Done(rows, rejects, sha, size)
-        write_json_atomic(staging.done_path(path), {
-            "fingerprint": shard.fingerprint, "sha256": sha, "bytes": size,
-            "rows": rows, "rejects": rejects,
-        })
+        write_json_atomic(
+            staging.done_path(path),
+            {
+                "fingerprint": shard.fingerprint,
+                "sha256": sha,
+                "bytes": size,
+                "rows": rows,
+                "rejects": rejects,
+            },
+        )
         done[shard.rel] = d
     return n
 

@@ -14,6 +14,7 @@ import os
 import tarfile
 from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import BinaryIO
 
 _BLOCK = tarfile.BLOCKSIZE  # 512
 _RECORD = tarfile.RECORDSIZE  # 10240: tar files are padded to a whole record
@@ -90,14 +91,17 @@ class ShardReadError(Exception):
     """A shard that is not a readable tar file."""
 
 
-def read_shard(path: Path) -> Iterator[tuple[str, dict[str, bytes]]]:
-    """Yield ``(key, {extension: bytes})`` for each run of adjacent members sharing a key.
+def read_shard(src: Path | BinaryIO) -> Iterator[tuple[str, dict[str, bytes]]]:
+    """Yield ``(key, {extension: bytes})`` for each run of adjacent members sharing a key,
+    from a shard file or an open binary file.
 
     A key that reappears later in the file is yielded again (the caller reports it): that
     is what webdataset would see too.
     """
     try:
-        with tarfile.open(path, "r:") as tar:
+        is_file = hasattr(src, "read")
+        opened = tarfile.open(fileobj=src, mode="r:") if is_file else tarfile.open(src, "r:")
+        with opened as tar:
             key, members = None, {}
             for info in tar:
                 if not info.isfile():
@@ -113,7 +117,7 @@ def read_shard(path: Path) -> Iterator[tuple[str, dict[str, bytes]]]:
             if members:
                 yield key, members
     except (tarfile.TarError, OSError, EOFError) as e:
-        raise ShardReadError(f"{path}: not a readable tar file ({e})") from None
+        raise ShardReadError(f"not a readable tar file ({e})") from None
 
 
 def file_sha256(path: Path) -> str:

@@ -1,0 +1,75 @@
+"""`inspect`: what a pack holds, per dataset, scene and split, from its tables alone.
+
+Counts, shards (number, bytes on disk, samples per shard), stored image sizes and position
+extents; nothing is decoded, so it is instant on any pack. ``verify`` checks the bytes.
+"""
+
+from __future__ import annotations
+
+from collections import Counter, defaultdict
+from pathlib import Path
+
+import numpy as np
+
+
+def inspect_pack(root: Path) -> dict:
+    """A JSON-ready summary of the pack at ``root``::
+
+        {"root", "totals": {datasets, scenes, samples, shards, bytes},
+         "datasets": [{"dataset", "rejects", "scenes": [{"scene", "scene_id",
+             "splits": {"train"|"test": {"samples", "shards", "bytes",
+                 "shard_samples": [min, max], "shard_bytes": [min, max],
+                 "image_sizes": {"341x256": n}, "position_min": [3], "position_max": [3]}}}]}]}
+
+    ``bytes`` are the shard files' sizes on disk (None for a missing file).
+    """
+    from msapr.manifests.io import read_pack, read_rejects
+    from msapr.manifests.schema import SPLITS
+
+    root = Path(root)
+    scenes, manifest = read_pack(root)
+    groups: dict[tuple[str, str, str], list[dict]] = defaultdict(list)
+    for row in manifest.select(["dataset", "scene", "split", "shard", "position", "width",
+                                "height"]).to_pylist():
+        groups[(row["dataset"], row["scene"], row["split"])].append(row)
+
+    datasets: dict[str, dict] = {}
+    totals = {"datasets": 0, "scenes": 0, "samples": 0, "shards": 0, "bytes": 0}
+    for reg in sorted(scenes.to_pylist(), key=lambda r: (r["dataset"], r["scene"])):
+        d = datasets.setdefault(reg["dataset"], {"dataset": reg["dataset"], "scenes": []})
+        splits = {}
+        for split in SPLITS:
+            rows = groups.get((reg["dataset"], reg["scene"], split), [])
+            if rows:
+                splits[split] = _split_summary(root, rows)
+                totals["samples"] += len(rows)
+                totals["shards"] += splits[split]["shards"]
+                totals["bytes"] += sum(b for b in [splits[split]["bytes"]] if b is not None)
+        d["scenes"].append({"scene": reg["scene"], "scene_id": reg["scene_id"], "splits": splits})
+        totals["scenes"] += 1
+    for name, d in datasets.items():
+        rejects = read_rejects(root, name)
+        d["rejects"] = 0 if rejects is None else rejects.num_rows
+    totals["datasets"] = len(datasets)
+    return {"root": str(root), "totals": totals, "datasets": list(datasets.values())}
+
+
+def _split_summary(root: Path, rows: list[dict]) -> dict:
+    per_shard = Counter(r["shard"] for r in rows)
+    sizes = {}
+    for shard in per_shard:
+        p = root / shard
+        sizes[shard] = p.stat().st_size if p.is_file() else None
+    known = [s for s in sizes.values() if s is not None]
+    pos = np.asarray([r["position"] for r in rows], dtype=np.float64)
+    image_sizes = Counter(f"{r['width']}x{r['height']}" for r in rows)
+    return {
+        "samples": len(rows),
+        "shards": len(per_shard),
+        "bytes": sum(known) if len(known) == len(sizes) else None,
+        "shard_samples": [min(per_shard.values()), max(per_shard.values())],
+        "shard_bytes": [min(known), max(known)] if known else None,
+        "image_sizes": dict(sorted(image_sizes.items())),
+        "position_min": pos.min(axis=0).tolist(),
+        "position_max": pos.max(axis=0).tolist(),
+    }

@@ -1,0 +1,250 @@
+"""`verify`: re-read every shard of a pack and check each sample against its manifest row.
+
+Checked, per pack: manifests and registry readable with their schemas; manifest file names
+match their rows; keys valid (``[A-Za-z0-9_-]``) and unique; every row's scene registered
+under its ``scene_id``; registry counts equal the manifests'; no interrupted commit; no
+shard file on disk that no manifest names. Per shard (in parallel): the file's sha256
+against the manifest's shard index; per sample: present, exactly one image and one JSON
+member, adjacent; image bytes' sha256; the image decodes at the stored width x height; every
+JSON label equal to the manifest row (poses bit for bit); no sample the manifest lacks.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import re
+from collections import Counter, defaultdict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from msapr.config.errors import MsaprError
+
+IMAGE_EXTS = ("jpg", "png", "webp")
+LABEL_FIELDS = ("dataset", "scene", "scene_id", "split", "seq", "position", "orientation",
+                "width", "height", "source")
+_KEY = re.compile(r"[A-Za-z0-9_-]+")
+
+
+@dataclass(frozen=True)
+class Problem:
+    """One thing wrong: ``where`` is a file relative to the pack, ``key`` a sample key or ""."""
+
+    where: str
+    key: str
+    what: str
+
+    def __str__(self) -> str:
+        return f"{self.where}: {self.key + ': ' if self.key else ''}{self.what}"
+
+
+@dataclass
+class VerifyReport:
+    root: Path
+    shards: int = 0
+    samples: int = 0  # samples read back from shards and checked
+    problems: list[Problem] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+def verify_pack(
+    root: Path,
+    workers: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> VerifyReport:
+    """Check the pack at ``root`` (see the module docstring); never raises for a fault in the
+    pack, only for a directory that is not a pack at all. ``progress(done, total)`` is
+    called per shard."""
+    from msapr.pipeline.workers import WorkerPool, default_workers
+
+    root = Path(root)
+    # The pool first, while this process has no other threads (its workers are forked).
+    with WorkerPool(default_workers() if workers is None else workers) as pool:
+        report = VerifyReport(root)
+        shards = _check_tables(root, report)
+        tasks = [(str(root / rel), rel, rows, entry) for rel, (rows, entry) in
+                 sorted(shards.items())]
+        for i, (problems, n) in enumerate(pool.imap(check_shard, tasks, len(tasks))):
+            report.problems += problems
+            report.samples += n
+            report.shards += 1
+            if progress is not None:
+                progress(i + 1, len(tasks))
+    return report
+
+
+def _check_tables(root: Path, report: VerifyReport) -> dict[str, tuple[list[dict], dict]]:
+    """Table-level checks; returns ``{shard: (manifest rows, shard index entry)}``."""
+    from msapr.manifests.io import (
+        SCENES_FILE,
+        SHARDS_DIR,
+        NotAPackError,
+        is_pack,
+        manifest_paths,
+        read_shard_index,
+        read_table,
+    )
+    from msapr.manifests.schema import MANIFEST_SCHEMA, SCENES_SCHEMA, SPLITS
+    from msapr.pipeline.staging import pending_commits
+
+    bad = report.problems.append
+    for dataset in pending_commits(root):
+        bad(Problem(".staging", "", f"the commit of dataset {dataset!r} was interrupted; run "
+                    "any `msapr pack` into this directory to finish it"))
+    if not is_pack(root):
+        raise NotAPackError(f"{root}: not a msapr pack (no {SCENES_FILE}); nothing to verify")
+    try:
+        registry = read_table(root / SCENES_FILE, SCENES_SCHEMA).to_pylist()
+    except MsaprError as e:
+        bad(Problem(SCENES_FILE, "", str(e)))
+        registry = []
+    ids = Counter(r["scene_id"] for r in registry)
+    for i, n in ids.items():
+        if n > 1:
+            bad(Problem(SCENES_FILE, "", f"scene_id {i} is used by {n} scenes"))
+    scenes = {(r["dataset"], r["scene"]): r for r in registry}
+    if len(scenes) != len(registry):
+        bad(Problem(SCENES_FILE, "", "a (dataset, scene) is registered twice"))
+
+    shards: dict[str, tuple[list[dict], dict]] = {}
+    counts: Counter = Counter()
+    keys: dict[str, str] = {}
+    datasets_seen = defaultdict(set)
+    for path in manifest_paths(root):
+        rel = path.relative_to(root).as_posix()
+        try:
+            rows = read_table(path, MANIFEST_SCHEMA).to_pylist()
+            index = read_shard_index(path)
+        except MsaprError as e:
+            bad(Problem(rel, "", str(e)))
+            continue
+        by_shard = defaultdict(list)
+        for row in rows:
+            expected = f"{row['dataset']}-{row['split']}.parquet"
+            if path.name != expected:
+                bad(Problem(rel, row["key"], f"row of {row['dataset']}/{row['split']} in a "
+                            f"file that should be named {expected}"))
+            datasets_seen[row["dataset"]].add(row["split"])
+            if not _KEY.fullmatch(row["key"]):
+                bad(Problem(rel, row["key"], "key has characters outside [A-Za-z0-9_-]"))
+            if row["key"] in keys:
+                bad(Problem(rel, row["key"], f"key also in {keys[row['key']]}"))
+            keys[row["key"]] = rel
+            reg = scenes.get((row["dataset"], row["scene"]))
+            if reg is None:
+                bad(Problem(rel, row["key"], f"scene {row['dataset']}/{row['scene']} is not in "
+                            f"{SCENES_FILE}"))
+            elif reg["scene_id"] != row["scene_id"]:
+                bad(Problem(rel, row["key"], f"scene_id {row['scene_id']}, {SCENES_FILE} says "
+                            f"{reg['scene_id']}"))
+            counts[(row["dataset"], row["scene"], row["split"])] += 1
+            by_shard[row["shard"]].append(row)
+        for shard, shard_rows in by_shard.items():
+            if shard in shards:
+                bad(Problem(rel, "", f"shard {shard} is also listed by another manifest"))
+            shards[shard] = (shard_rows, index.get(shard, {}))
+        for shard, entry in index.items():
+            if shard not in by_shard and entry.get("sha256"):
+                bad(Problem(rel, "", f"shard index lists {shard}, which has no rows"))
+    for (dataset, scene), reg in scenes.items():
+        for split in SPLITS:
+            n = counts[(dataset, scene, split)]
+            if reg[f"n_{split}"] != n:
+                bad(Problem(SCENES_FILE, "", f"{dataset}/{scene}: n_{split} = "
+                            f"{reg[f'n_{split}']}, the manifests hold {n}"))
+    for dataset in sorted({d for d, _ in scenes}):
+        for split in SPLITS:
+            if split not in datasets_seen[dataset] and not (
+                root / "manifests" / f"{dataset}-{split}.parquet"
+            ).is_file():
+                bad(Problem(f"manifests/{dataset}-{split}.parquet", "", "missing"))
+    on_disk = root / SHARDS_DIR
+    if on_disk.is_dir():
+        for p in sorted(on_disk.rglob("*")):
+            rel = p.relative_to(root).as_posix()
+            if p.is_file() and rel not in shards:
+                bad(Problem(rel, "", "file under shards/ that no manifest lists"))
+    return shards
+
+
+def check_shard(task: tuple[str, str, list[dict], dict]) -> tuple[list[Problem], int]:
+    """Check one shard against its manifest rows; returns (problems, samples read).
+
+    ``task`` is ``(absolute path, path relative to the pack, rows, shard index entry)``.
+    """
+    from msapr.pipeline.shards import ShardReadError, read_shard
+    from PIL import Image
+
+    path, rel, rows, entry = task
+    problems: list[Problem] = []
+    bad = problems.append
+    try:
+        data = Path(path).read_bytes()
+    except FileNotFoundError:
+        return [Problem(rel, "", f"shard file is missing ({len(rows)} samples)")], 0
+    if entry.get("sha256") and hashlib.sha256(data).hexdigest() != entry["sha256"]:
+        bad(Problem(rel, "", "file sha256 differs from the manifest's shard index"))
+    expected = {r["key"]: r for r in rows}
+    seen: set[str] = set()
+    n = 0
+    try:
+        for key, members in read_shard(io.BytesIO(data)):
+            n += 1
+            if key in seen:
+                bad(Problem(rel, key, "appears twice (its members are not adjacent, or "
+                            "it is duplicated)"))
+                continue
+            seen.add(key)
+            row = expected.get(key)
+            if row is None:
+                bad(Problem(rel, key, "sample in the shard but not in the manifest"))
+                continue
+            for what in _check_sample(row, members, Image):
+                bad(Problem(rel, key, what))
+    except ShardReadError as e:
+        bad(Problem(rel, "", str(e)))
+    for key in sorted(set(expected) - seen):
+        bad(Problem(rel, key, "in the manifest but not in the shard"))
+    return problems, n
+
+
+def _check_sample(row: dict, members: dict[str, bytes], image_module) -> list[str]:
+    out = []
+    images = [e for e in members if e in IMAGE_EXTS]
+    extra = sorted(set(members) - set(IMAGE_EXTS) - {"json"})
+    if extra:
+        out.append(f"unexpected members {', '.join('.' + e for e in extra)}")
+    if len(images) != 1:
+        out.append(f"{len(images)} image members (expected one of .jpg .png .webp)")
+    else:
+        img = members[images[0]]
+        if hashlib.sha256(img).hexdigest() != row["sha256"]:
+            out.append("image sha256 differs from the manifest")
+        try:
+            im = image_module.open(io.BytesIO(img))
+            im.load()
+            if im.size != (row["width"], row["height"]):
+                out.append(f"image is {im.size[0]}x{im.size[1]}, the manifest says "
+                           f"{row['width']}x{row['height']}")
+        except Exception as e:  # whatever Pillow raises for a broken image
+            out.append(f"image does not decode ({type(e).__name__}: {e})")
+    if "json" not in members:
+        out.append("no .json member")
+        return out
+    try:
+        label = json.loads(members["json"])
+    except (ValueError, UnicodeDecodeError) as e:
+        return [*out, f"JSON member does not parse ({e})"]
+    if not isinstance(label, dict):
+        return [*out, "JSON member is not an object"]
+    for name in LABEL_FIELDS:
+        if name not in label:
+            out.append(f"JSON lacks {name!r}")
+        elif label[name] != row[name]:
+            out.append(f"JSON {name} = {label[name]!r}, the manifest says {row[name]!r}")
+    return out
