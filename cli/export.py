@@ -46,3 +46,6 @@ def command(
     elif check:
         diff = check_export(model, out)
         typer.echo(f"checked: max |difference| to PyTorch {diff:.2e}")
+        if not diff <= 1e-3:  # float32 reorderings stay near 1e-5; more is a wrong program
+            raise MsaprError(f"{out}: the exported model differs from PyTorch by {diff:.2e} "
+                             "(> 1e-3); please report this with the checkpoint's config")

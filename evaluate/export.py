@@ -8,7 +8,8 @@ the forward pass. It returns, in this order:
 
 * ``scene_log_probs (B, N)``: log-probabilities over the checkpoint's scenes;
 * ``position (B, 3)``: camera centre in world coordinates (metres) for the argmax scene;
-* ``orientation (B, 4)``: unit quaternion ``(w, x, y, z)`` of the camera-to-world rotation.
+* ``orientation (B, 4)``: unit quaternion ``(w, x, y, z)``, ``w >= 0``, of the
+  camera-to-world rotation.
 
 The batch size is dynamic. Each file carries a JSON description (:func:`export_metadata`:
 scene names in index order, input spec, preprocessing, pose convention, the run config):
@@ -18,8 +19,10 @@ in a ``.pt2`` as the extra file ``msapr.json``; in ONNX as the model's ``metadat
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import json
+import logging
 import os
 from dataclasses import dataclass
 from importlib.metadata import PackageNotFoundError, version
@@ -31,7 +34,7 @@ import torch
 from msapr.config.errors import MsaprError
 from msapr.config.structured import to_dict
 from msapr.evaluate.predict import Scenes, scene_names
-from msapr.model.pose import POSE_CONVENTION
+from msapr.model.pose import POSE_CONVENTION, canonical_quat
 from torch import nn
 
 OUTPUT_NAMES = ("scene_log_probs", "position", "orientation")
@@ -43,7 +46,7 @@ INSTALL_HINT = 'pip install "msapr[export]"'
 class UInt8Model(nn.Module):
     """The MS-Transformer behind a uint8 interface: ``images (B, 3, S, S)`` uint8 RGB in,
     ``(scene_log_probs (B, N), position (B, 3), orientation (B, 4))`` out (w-first c2w
-    quaternion), the scene chosen by the classifier's argmax."""
+    quaternion with ``w >= 0``), the scene chosen by the classifier's argmax."""
 
     def __init__(self, model: nn.Module) -> None:
         super().__init__()
@@ -51,7 +54,8 @@ class UInt8Model(nn.Module):
 
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         out = self.model(images.to(torch.float32) / 255.0)
-        return out["scene_log_probs"], out["position"], out["orientation"]
+        # The model leaves the quaternion's sign free; clients get the convention, w >= 0.
+        return out["scene_log_probs"], out["position"], canonical_quat(out["orientation"])
 
 
 def _msapr_version() -> str:
@@ -120,12 +124,28 @@ def require_onnx(run: bool = False) -> None:
                          f"{', '.join(missing)}: {INSTALL_HINT}")
 
 
+@contextlib.contextmanager
+def _quiet_onnx_exporter():
+    # The exporter logs a warning per torchvision op it cannot register (torchvision is not a
+    # dependency) and a line per op it does not constant-fold: noise for a user.
+    loggers = [logging.getLogger(n) for n in ("torch.onnx", "onnxscript", "onnx_ir")]
+    levels = [lg.level for lg in loggers]
+    for lg in loggers:
+        lg.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        for lg, level in zip(loggers, levels, strict=True):
+            lg.setLevel(level)
+
+
 def save_onnx(program: torch.export.ExportedProgram, meta: dict[str, Any], out: Path) -> None:
     require_onnx()
-    onnx_program = torch.onnx.export(
-        program, input_names=["images"], output_names=list(OUTPUT_NAMES), dynamo=True,
-        verbose=False,
-    )
+    with _quiet_onnx_exporter():
+        onnx_program = torch.onnx.export(
+            program, input_names=["images"], output_names=list(OUTPUT_NAMES), dynamo=True,
+            verbose=False,
+        )
     onnx_program.model.metadata_props["msapr"] = json.dumps(meta)
     onnx_program.model.metadata_props["scenes"] = json.dumps(meta["scenes"])
     tmp = _tmp_name(out)

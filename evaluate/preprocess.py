@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from msapr.config.errors import MsaprError
-from PIL import Image, ImageOps, UnidentifiedImageError
+from PIL import Image, UnidentifiedImageError
 
 # Suffixes `expand_inputs` picks from a directory (lower case). Files named explicitly are
 # tried whatever their suffix.
@@ -39,8 +39,8 @@ class ImageReadError(MsaprError):
 class Preprocessed:
     """One image ready for the model.
 
-    ``image``: uint8 ``(3, crop, crop)`` RGB. ``size``: the original ``(width, height)``
-    after EXIF orientation. ``box``: the crop in original pixel coordinates as
+    ``image``: uint8 ``(3, crop, crop)`` RGB. ``size``: the original ``(width, height)``.
+    ``box``: the crop in original pixel coordinates as
     ``(left, top, right, bottom)`` floats (the crop is square in the resized image, so in the
     original it is a square of side ``crop / scale``).
     """
@@ -67,7 +67,11 @@ def resized_size(width: int, height: int, resize_short: int, crop: int) -> tuple
 
 
 def load_rgb(path: str | Path, min_short: int = 0) -> Image.Image:
-    """Open an image file as 8-bit RGB, EXIF orientation applied.
+    """Open an image file as 8-bit RGB, in the file's stored pixel order.
+
+    The EXIF orientation tag is ignored on purpose, as ``msapr pack`` ignores it: a pose's
+    camera axes (x right, y down) refer to the stored pixels, so turning a photo upright
+    without turning its pose would feed the model a rolled view.
 
     ``min_short > 0`` lets a JPEG decode at a reduced scale (1/2, 1/4, 1/8, in the DCT) as
     long as its short side stays at least ``min_short``: a 12-megapixel photo headed for a
@@ -79,8 +83,8 @@ def load_rgb(path: str | Path, min_short: int = 0) -> Image.Image:
 
 
 def _load(path: str | Path, min_short: int) -> tuple[Image.Image, tuple[int, int]]:
-    """:func:`load_rgb` and the full-resolution ``(width, height)`` after EXIF orientation
-    (which a reduced-scale decode does not have)."""
+    """:func:`load_rgb` and the full-resolution ``(width, height)`` (which a reduced-scale
+    decode does not have)."""
     path = Path(path)
     try:
         with warnings.catch_warnings():
@@ -99,9 +103,6 @@ def _load(path: str | Path, min_short: int) -> tuple[Image.Image, tuple[int, int
         raise ImageReadError(f"{path}: not an image PIL can read") from None
     except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as e:
         raise ImageReadError(f"{path}: cannot decode the image ({e})") from None
-    if img.getexif().get(0x0112, 1) in (5, 6, 7, 8):  # EXIF orientations that swap the axes
-        full = (full[1], full[0])
-    img = ImageOps.exif_transpose(img)
     if img.mode in ("I;16", "I;16B", "I;16L", "I"):
         # 16-bit greyscale: PIL's convert("RGB") clips at 255; keep the top 8 bits instead.
         a = np.asarray(img, dtype=np.uint32)

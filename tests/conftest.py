@@ -7,25 +7,70 @@ import pytest
 
 @pytest.fixture(scope="session")
 def tiny_checkpoint(tmp_path_factory):
-    """A checkpoint of the `tiny` preset with random weights and 3 scenes in 2 datasets,
-    written as `msapr train` writes one, and the model loaded back from it:
-    ``(path, model, run_config, scenes)``."""
+    """A checkpoint of the `tiny` preset, untrained, with 3 scenes in 2 datasets, written as
+    `msapr train` writes one, and the model loaded back from it:
+    ``(path, model, run_config, scenes)``.
+
+    The backbone has the ImageNet Lite0 weights that ship in a wheel (no download): with a
+    random backbone in eval mode the features all but vanish (std ~1e-6 at level 4), so
+    every image and every scene get the same outputs and the scene argmax is a float-noise
+    tie. The transformers and heads are random."""
     import torch
     from msapr.config.run import preset
     from msapr.config.structured import to_dict
-    try:
-        from msapr.model import build_model
-    except ImportError:  # while the model is being built in parallel
-        pytest.skip("msapr.model.build_model is not there yet")
+    from msapr.model import build_model
     from msapr.train.checkpoint import load_model, save_atomic
 
     torch.manual_seed(0)
     cfg = preset("tiny")
     scenes = [{"dataset": "other", "scene": "hall"}, {"dataset": "synth", "scene": "room_a"},
               {"dataset": "synth", "scene": "room_b"}]
-    model = build_model(cfg.model, len(scenes), load_backbone_weights=False)
+    model = build_model(cfg.model, len(scenes), load_backbone_weights=True)
     path = tmp_path_factory.mktemp("ckpt") / "last.pt"
     save_atomic({"step": 0, "model": model.state_dict(), "config": to_dict(cfg),
                  "scenes": scenes, "msapr_version": "test"}, path)
     model, cfg, scenes = load_model(path)
     return path, model, cfg, scenes
+
+
+# Small rendered datasets in the native layouts (msapr synth). Each takes about a second.
+# `plan_dataset(layout=..., **SYNTH_SMALL)` minus `size` gives the exact poses they hold;
+# the `*_plan` fixtures return that plan.
+SYNTH_SMALL = {"scenes": 2, "train_seqs": 2, "test_seqs": 1, "frames": 12, "seed": 0}
+SYNTH_SIZE = (64, 48)
+
+
+@pytest.fixture(scope="session")
+def synth_7scenes(tmp_path_factory):
+    """Root of a 7Scenes-layout dataset: scenes room00, room01; seq-01, seq-02 train,
+    seq-03 test; 12 frames each at 64x48."""
+    from msapr.pipeline.synth import write_dataset
+
+    root = tmp_path_factory.mktemp("synth") / "7scenes"
+    return write_dataset(root, layout="7scenes", size=SYNTH_SIZE, **SYNTH_SMALL)
+
+
+@pytest.fixture(scope="session")
+def synth_cambridge(tmp_path_factory):
+    """Root of a Cambridge-layout dataset: scenes Plaza00, Plaza01; seq1, seq2 train, seq3
+    test; 12 frames each at 64x48."""
+    from msapr.pipeline.synth import write_dataset
+
+    root = tmp_path_factory.mktemp("synth") / "cambridge"
+    return write_dataset(root, layout="cambridge", size=SYNTH_SIZE, **SYNTH_SMALL)
+
+
+@pytest.fixture(scope="session")
+def synth_7scenes_plan():
+    """The plan (names, splits, exact poses) of ``synth_7scenes``."""
+    from msapr.pipeline.synth import plan_dataset
+
+    return plan_dataset(layout="7scenes", **SYNTH_SMALL)
+
+
+@pytest.fixture(scope="session")
+def synth_cambridge_plan():
+    """The plan (names, splits, exact poses) of ``synth_cambridge``."""
+    from msapr.pipeline.synth import plan_dataset
+
+    return plan_dataset(layout="cambridge", **SYNTH_SMALL)

@@ -9,6 +9,7 @@ import pytest
 import torch
 from msapr.config.errors import MsaprError
 from msapr.evaluate import export as ex
+from msapr.model.pose import canonical_quat
 
 HAS_ONNX = all(importlib.util.find_spec(m) for m in ("onnx", "onnxscript"))
 HAS_ORT = importlib.util.find_spec("onnxruntime") is not None
@@ -22,6 +23,7 @@ def _images(batch: int, crop: int, seed: int) -> torch.Tensor:
 def _expected(model, images):
     with torch.no_grad():
         out = model(images.float() / 255.0)
+    out["orientation"] = canonical_quat(out["orientation"])
     return [out[n].numpy() for n in ex.OUTPUT_NAMES]
 
 
@@ -41,7 +43,7 @@ def test_export_matches_pytorch(fmt, exported, tiny_checkpoint):
     _, model, cfg, scenes = tiny_checkpoint
     if fmt == "onnx" and not (HAS_ONNX and HAS_ORT):
         pytest.skip('onnx/onnxscript/onnxruntime not installed (pip install "msapr[export]")')
-    loaded = ex.load_exported(exported[fmt])
+    loaded = ex.load_exported(exported[fmt])  # pt2: torch.export.load; onnx: onnxruntime
     meta = loaded.metadata
     assert meta["scenes"] == [f"{d}/{s}" for d, s in scenes]
     assert meta["input"]["shape"] == ["batch", 3, cfg.augment.crop, cfg.augment.crop]
@@ -55,7 +57,7 @@ def test_export_matches_pytorch(fmt, exported, tiny_checkpoint):
             assert got[name].shape == w.shape, name
             np.testing.assert_allclose(got[name], w, atol=2e-4, rtol=1e-3, err_msg=name)
         q = got["orientation"]
-        assert np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-5)
+        assert np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-5) and (q[:, 0] >= 0).all()
 
 
 def test_onnx_metadata_props(exported, tiny_checkpoint):
@@ -72,10 +74,6 @@ def test_onnx_metadata_props(exported, tiny_checkpoint):
     assert json.loads(props["msapr"])["outputs"] == list(ex.OUTPUT_NAMES)
     assert [i.name for i in proto.graph.input] == ["images"]
     assert [o.name for o in proto.graph.output] == list(ex.OUTPUT_NAMES)
-
-
-def test_check_export(exported, tiny_checkpoint):
-    assert ex.check_export(tiny_checkpoint[1], exported["pt2"]) < 1e-4
 
 
 def test_missing_onnx_packages_say_what_to_install(monkeypatch, tiny_checkpoint, tmp_path):

@@ -60,7 +60,27 @@ def test_centre_crop_and_box():
     assert (top + bottom) / 2 == pytest.approx(240, abs=2)
 
 
-def test_modes_and_exif(tmp_path):
+def test_same_pixels_as_pack_then_test_augment(tmp_path):
+    """A user's photo gets exactly what training's test path gives: `pack`'s resize, then the
+    Augmenter's centre crop."""
+    import io
+
+    from msapr.config.run import AugmentConfig
+    from msapr.pipeline.augment import Augmenter
+    from msapr.pipeline.encode import EncodeSpec, encode_image
+
+    src = _photo(64, 48).resize((640, 480), Image.Resampling.BICUBIC)
+    src.save(tmp_path / "src.png")
+    stored = encode_image((tmp_path / "src.png").read_bytes(),
+                          EncodeSpec(resize_short=256, image_format="png"))
+    packed = torch.from_numpy(np.asarray(Image.open(io.BytesIO(stored.data)))).permute(2, 0, 1)
+    cfg = AugmentConfig(crop=224, resize_short=256)
+    want = Augmenter(cfg, train=False)({"image": packed[None]}, step=0, seed=0)["image"][0]
+    got = preprocess_file(tmp_path / "src.png", cfg.crop, cfg.resize_short).image
+    assert torch.equal(got, (want * 255).round().to(torch.uint8))
+
+
+def test_modes_and_exif_ignored(tmp_path):
     rgba = Image.new("RGBA", (40, 30), (200, 100, 50, 0))
     rgba.save(tmp_path / "a.png")
     assert load_rgb(tmp_path / "a.png").getpixel((0, 0)) == (0, 0, 0)  # transparent -> black
@@ -69,9 +89,9 @@ def test_modes_and_exif(tmp_path):
     Image.fromarray(np.full((30, 40), 40000, np.uint16)).save(tmp_path / "d.png")
     assert load_rgb(tmp_path / "d.png").getpixel((5, 5)) == (156, 156, 156)  # top 8 bits
     exif = Image.Exif()
-    exif[0x0112] = 6  # "rotate 90 CW to display": the photo as a person sees it is portrait
+    exif[0x0112] = 6  # "rotate 90 CW to display": ignored, as `msapr pack` ignores it
     _photo(64, 48).save(tmp_path / "r.jpg", exif=exif)
-    assert load_rgb(tmp_path / "r.jpg").size == (48, 64)
+    assert load_rgb(tmp_path / "r.jpg").size == (64, 48)
 
 
 def test_large_jpeg_reduced_decode_close_to_full(tmp_path):
