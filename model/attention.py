@@ -6,9 +6,9 @@ tokens, 8 heads, batch 8: 39M attention weights per layer) costs about ten times
 kernel, most of it in drawing 39M float Bernoulli samples and in passes over tensors far larger
 than the caches. :class:`_DropoutAttentionCPU` computes the same function, exactly (up to
 float rounding), in cache-sized slices of the batch*heads dimension, with the dropout mask
-drawn as 16-bit integers (two per 32-bit random draw). It keeps a weight with probability
-``1 - p'`` where ``p' = round(p * 65536) / 65536`` (0.1 becomes 0.100006) and rescales by
-``1 / (1 - p)`` like ``F.dropout``; the backward pass reuses the saved probabilities and mask.
+drawn as 15-bit integers (two per 32-bit random draw). It drops a weight with probability
+``p' = round(p * 32768) / 32768`` (0.1 becomes 0.100006) and rescales by ``1 / (1 - p)`` like
+``F.dropout``; the backward pass reuses the saved probabilities and mask.
 
 On CUDA the fused kernels support dropout, so ``F.scaled_dot_product_attention`` is used.
 """
@@ -24,12 +24,13 @@ _SLICE_ELEMENTS = 1 << 21
 
 
 def _drop_mask(shape: tuple[int, ...], p: float) -> torch.Tensor:
-    """Bool mask, True where a weight is dropped, P(True) = round(p * 65536) / 65536."""
+    """Bool mask, True where a weight is dropped, P(True) = round(p * 32768) / 32768."""
     n = 1
     for s in shape:
         n *= s
     r = torch.empty((n + 1) // 2, dtype=torch.int32).random_().view(torch.int16)[:n]
-    return r.view(shape) < (round(p * 65536) - 32768)
+    # random_() fills an int32 with 31 random bits: use 15 from each 16-bit half.
+    return r.bitwise_and_(0x7FFF).view(shape) < round(p * 32768)
 
 
 class _DropoutAttentionCPU(torch.autograd.Function):
