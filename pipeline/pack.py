@@ -219,6 +219,7 @@ class _Done:
     rejects: list[list[str]]  # [source, reason]
     sha256: str | None  # None: every sample was rejected, no file
     size: int
+    in_place: bool = False  # already in the pack (else in the staging area)
 
 
 class _Faults:
@@ -299,9 +300,7 @@ def _pack_dataset(
             "bytes": d.size,
             "rejects": d.rejects,
         }
-    _commit(
-        root, staging, dataset, plan, todo, done, rows, index, rejects, registry, scene_ids, opts
-    )
+    _commit(root, staging, dataset, plan, done, rows, index, rejects, registry, scene_ids, opts)
     n_rejects = len(rejects)
     return DatasetReport(
         dataset=dataset,
@@ -529,7 +528,7 @@ def _reuse_committed(root: Path, shard: _Shard, committed: dict) -> _Done | None
         return None
     if not _intact(root / shard.rel, entry["sha256"], entry["bytes"]):
         return None
-    return _Done(rows, entry["rejects"], entry["sha256"], entry["bytes"])
+    return _Done(rows, entry["rejects"], entry["sha256"], entry["bytes"], in_place=True)
 
 
 def _reuse_staged(staging: Staging, shard: _Shard) -> _Done | None:
@@ -629,7 +628,6 @@ def _commit(
     staging: Staging,
     dataset: str,
     plan: list[_Shard],
-    todo: list[_Shard],
     done: dict[str, _Done],
     rows: dict[str, list[dict]],
     index: dict[str, dict[str, dict]],
@@ -640,8 +638,8 @@ def _commit(
 ) -> None:
     """Stage the tables, then publish shards, manifests, rejects and registry (last)."""
     moves: list[tuple[str, str]] = []
-    for shard in todo:
-        if done[shard.rel].sha256 is not None:
+    for shard in plan:
+        if not done[shard.rel].in_place and done[shard.rel].sha256 is not None:
             staged = staging.shard(shard.scene, Path(shard.rel).name)
             moves.append((staged.relative_to(root).as_posix(), shard.rel))
     for split in SPLITS:
