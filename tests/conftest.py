@@ -74,3 +74,16 @@ def synth_cambridge_plan():
     from msapr.pipeline.synth import plan_dataset
 
     return plan_dataset(layout="cambridge", **SYNTH_SMALL)
+
+
+@pytest.fixture(scope="session")
+def packed(tmp_path_factory, synth_7scenes, synth_cambridge):
+    """A pack (msapr pack) of both synth datasets in one directory: datasets "7scenes"
+    (room00, room01: scene_id 0, 1) and "cambridge" (Plaza00, Plaza01: 2, 3); 72 samples
+    each (48 train, 24 test), stored as 64x48 JPEG, at most 8 samples per shard."""
+    from msapr.pipeline.pack import PackOptions, pack
+
+    out = tmp_path_factory.mktemp("packed") / "pack"
+    pack(out, [str(synth_7scenes), str(synth_cambridge)],
+         PackOptions(resize_short=64, shard_samples=8, workers=0))
+    return out
