@@ -749,3 +749,15 @@ def test_synth_datasets_read_back_as_planned(request, layout):
     np.testing.assert_allclose(
         [r.orientation for r in res.records], [f.orientation for f in want], atol=1e-9
     )
+
+
+def test_reading_archives_does_not_import_torch():
+    """The packer's workers read images through .archives; torch would cost each a second."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, msapr.pipeline.sources.archives, msapr.pipeline.sources; "
+        "sys.exit('torch' in sys.modules)"
+    )
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
