@@ -64,45 +64,26 @@ def baselines_from_packs(
 ) -> dict[tuple[str, str], SceneBaseline]:
     """Fit the baseline of each ``(dataset, scene)`` from the packs' training manifests.
 
-    A scene is looked up in every pack that has a train manifest for its dataset; a scene with
-    no training rows anywhere is an error (a report without its baseline would mislead).
+    A scene with no training rows in any pack is an error (a report without its baseline
+    would mislead).
     """
-    import pyarrow.parquet as pq
+    from msapr.evaluate.predictions import column_array
+    from msapr.evaluate.rows import scene_rows
 
-    wanted = set(scenes)
-    rows: dict[tuple[str, str], tuple[list, list]] = {s: ([], []) for s in wanted}
-    datasets = sorted({d for d, _ in wanted})
-    looked: list[str] = []
-    for pack in packs:
-        for dataset in datasets:
-            path = Path(pack) / "manifests" / f"{dataset}-train.parquet"
-            if not path.exists():
-                continue
-            looked.append(str(path))
-            table = pq.read_table(path, columns=["scene", "position", "orientation"])
-            names = table.column("scene").to_pylist()
-            pos = _fixed_list(table.column("position"), 3)
-            ori = _fixed_list(table.column("orientation"), 4)
-            for scene in sorted(set(names)):
-                if (dataset, scene) not in wanted:
-                    continue
-                mask = np.array([n == scene for n in names])
-                rows[(dataset, scene)][0].append(pos[mask])
-                rows[(dataset, scene)][1].append(ori[mask])
-    missing = sorted(s for s, (p, _) in rows.items() if not p)
+    wanted = sorted(set(scenes))
+    rows = scene_rows(packs, wanted, "train")
+    pos, ori = column_array(rows, "position"), column_array(rows, "orientation")
+    ident = list(zip(rows.column("dataset").to_pylist(), rows.column("scene").to_pylist(),
+                     strict=True))
+    index: dict[tuple[str, str], list[int]] = {}
+    for i, s in enumerate(ident):
+        index.setdefault(s, []).append(i)
+    missing = [s for s in wanted if s not in index]
     if missing:
-        where = ", ".join(looked) if looked else "no <dataset>-train.parquet in any --data pack"
         raise MsaprError(
             "no training poses for the baseline of "
             + ", ".join(f"{d}/{s}" for d, s in missing)
-            + f" (looked in: {where}); pass the pack that holds the scenes' train split"
+            + f" in the train manifests of {', '.join(str(p) for p in packs)}; pass (also) the "
+            "pack that holds these scenes' train split"
         )
-    return {
-        s: fit_baseline(np.concatenate(p), np.concatenate(q)) for s, (p, q) in rows.items()
-    }
-
-
-def _fixed_list(column, width: int) -> np.ndarray:
-    """A pyarrow fixed-size-list column of float64 as an ``(N, width)`` array."""
-    flat = column.combine_chunks().flatten().to_numpy(zero_copy_only=False)
-    return np.asarray(flat, np.float64).reshape(-1, width)
+    return {s: fit_baseline(pos[index[s]], ori[index[s]]) for s in wanted}

@@ -36,13 +36,16 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-from msapr.evaluate.baseline import SceneBaseline
 from msapr.evaluate.metrics import orientation_errors_deg, position_errors
 from msapr.model.pose import POSE_CONVENTION
+
+if TYPE_CHECKING:
+    from msapr.evaluate.baseline import SceneBaseline
 
 
 @dataclass

@@ -29,6 +29,7 @@ from msapr.evaluate.baseline import SceneBaseline, baselines_from_packs
 from msapr.evaluate.metrics import confusion_matrix
 from msapr.evaluate.predictions import Predictions, column_array, to_table, write_parquet
 from msapr.evaluate.report import build_report, render_markdown, write_atomic, write_json
+from msapr.evaluate.rows import positions_by_scene, scene_rows
 
 REPORT_FILES = ("report.json", "report.md", "predictions.parquet")
 
@@ -256,14 +257,20 @@ def evaluate(
     dev = resolve_device(device)
     model, cfg, model_scenes = load_model(checkpoint, dev)
     from msapr.pipeline.augment import Augmenter
+    from msapr.pipeline.selection import select
     from msapr.pipeline.stream import SceneStream
 
     data_cfg = replace(cfg.data, datasets=[], scenes=list(scenes or []),
                        workers=cfg.data.workers if workers is None else workers)
-    stream = SceneStream(packs, data_cfg, split=split, part="all", batch_size=batch_size,
-                         mode="once")
-    data_scenes = [tuple(s) for s in stream.scenes]
+    # Scenes first: a model of other scenes is the real problem, whatever else may not fit.
+    data_scenes = [tuple(s) for s in select(packs, data_cfg, split, "all").identities]
     to_model = match_scenes(data_scenes, model_scenes, checkpoint)
+    # The centre crop is cut in the loader's workers, as for validation during training, so
+    # packs whose images differ in size (indoor 4:3, outdoor 16:9) evaluate together.
+    stream = SceneStream(packs, data_cfg, split=split, part="all", batch_size=batch_size,
+                         mode="once", image_size=cfg.augment.crop,
+                         resize_short=cfg.augment.resize_short)
+    assert [tuple(s) for s in stream.scenes] == data_scenes
     augment = Augmenter(cfg.augment, train=False)
 
     t0 = time.perf_counter()
@@ -285,7 +292,8 @@ def evaluate(
         runtime |= time_batch1(model, kept, dev)
 
     baselines = baselines_from_packs(packs, data_scenes)
-    train_pos = _train_positions(packs, data_scenes) if make_plots else None
+    train_pos = (positions_by_scene(scene_rows(packs, data_scenes, "train"))
+                 if make_plots else None)
     step, ck_version = _checkpoint_info(checkpoint)
     from msapr.manifests.schema import MSAPR_VERSION
 
@@ -306,7 +314,7 @@ def _centre_crop(augment, batch: dict[str, Any], device: torch.device) -> dict[s
     pipeline's own test view, so evaluation sees images exactly as validation did."""
     moved = {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v
              for k, v in batch.items()}
-    return augment.augment(moved, step=0, seed=0)
+    return augment(moved, step=0, seed=0)
 
 
 def _checkpoint_info(path: Path) -> tuple[int | None, str | None]:
@@ -319,23 +327,10 @@ def _manifest_rows(packs: Sequence[Path], split: str, scenes: Sequence[tuple[str
                    ) -> dict[str, tuple[str, np.ndarray, np.ndarray]]:
     """``key -> (seq, position (3,), orientation (4,))`` (float64, as packed) of every
     manifest row of the selected scenes in ``split``."""
-    import pyarrow.parquet as pq
-
-    wanted = set(scenes)
-    rows: dict[str, tuple[str, np.ndarray, np.ndarray]] = {}
-    for pack in packs:
-        for dataset in sorted({d for d, _ in wanted}):
-            path = pack / "manifests" / f"{dataset}-{split}.parquet"
-            if not path.exists():
-                continue
-            t = pq.read_table(path, columns=["key", "scene", "seq", "position", "orientation"])
-            pos, ori = column_array(t, "position"), column_array(t, "orientation")
-            cols = t.select(["key", "scene", "seq"]).to_pydict()
-            for i, (k, s, q) in enumerate(zip(cols["key"], cols["scene"], cols["seq"],
-                                              strict=True)):
-                if (dataset, s) in wanted:
-                    rows[k] = (q, pos[i], ori[i])
-    return rows
+    t = scene_rows(packs, scenes, split)
+    pos, ori = column_array(t, "position"), column_array(t, "orientation")
+    return {k: (q, pos[i], ori[i]) for i, (k, q) in enumerate(
+        zip(t.column("key").to_pylist(), t.column("seq").to_pylist(), strict=True))}
 
 
 def _check_complete(pred: Predictions, expected: dict[str, tuple[str, np.ndarray, np.ndarray]],
@@ -357,23 +352,3 @@ def _check_complete(pred: Predictions, expected: dict[str, tuple[str, np.ndarray
     pred.seq = [r[0] for r in rows]
     pred.position_gt = np.stack([r[1] for r in rows])
     pred.orientation_gt = np.stack([r[2] for r in rows])
-
-
-def _train_positions(packs: Sequence[Path], scenes: Sequence[tuple[str, str]]
-                     ) -> dict[tuple[str, str], np.ndarray]:
-    import pyarrow.parquet as pq
-
-    wanted = set(scenes)
-    acc: dict[tuple[str, str], list[np.ndarray]] = {}
-    for pack in packs:
-        for dataset in sorted({d for d, _ in wanted}):
-            path = pack / "manifests" / f"{dataset}-train.parquet"
-            if not path.exists():
-                continue
-            t = pq.read_table(path, columns=["scene", "position"])
-            pos = column_array(t, "position")
-            names = np.asarray(t.column("scene").to_pylist(), dtype=object)
-            for d, s in wanted:
-                if d == dataset and (names == s).any():
-                    acc.setdefault((d, s), []).append(pos[names == s])
-    return {k: np.concatenate(v) for k, v in acc.items()}

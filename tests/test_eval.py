@@ -106,6 +106,9 @@ def test_chordal_mean_hand_cases():
 
 
 def _write_manifest(path, rows):
+    """A minimal pack at ``path.parent.parent``: this one manifest and its registry."""
+    from msapr.manifests.schema import SCENES_SCHEMA
+
     cols = {f.name: [] for f in MANIFEST_SCHEMA}
     for i, r in enumerate(rows):
         full = {"key": f"{r['dataset']}_{r['scene']}_s_{i:06d}", "shard": "x.tar",
@@ -115,6 +118,12 @@ def _write_manifest(path, rows):
             cols[k].append(full[k])
     path.parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(pa.table(cols, schema=MANIFEST_SCHEMA), path)
+    names = sorted({(r["dataset"], r["scene"]) for r in rows})
+    registry = [{"scene_id": i, "dataset": d, "scene": s, "n_train": 1, "n_test": 0,
+                 "position_min": [0.0] * 3, "position_max": [0.0] * 3,
+                 "position_mean": [0.0] * 3} for i, (d, s) in enumerate(names)]
+    pq.write_table(pa.Table.from_pylist(registry, schema=SCENES_SCHEMA),
+                   path.parent.parent / "scenes.parquet")
 
 
 def test_baselines_from_manifests_and_missing_scene_error(tmp_path):
@@ -295,8 +304,6 @@ def test_cli_prints_tables_and_file_locations(fake_report, capsys):
     assert str(out / "report.json") in text.replace("\n", "")
 
 
-@pytest.mark.skipif(not hasattr(__import__("msapr.model").model, "build_model"),
-                    reason="msapr.model.build_model not landed yet")
 def test_cli_bad_checkpoint_is_a_clear_error(tmp_path):
     from msapr.cli.app import app
     from typer.testing import CliRunner
@@ -307,4 +314,100 @@ def test_cli_bad_checkpoint_is_a_clear_error(tmp_path):
     r = CliRunner().invoke(app, ["eval", str(bogus), "--data", str(tmp_path / "pack"),
                                  "--out", str(tmp_path / "r")])
     assert isinstance(r.exception, MsaprError) and "x.pt" in str(r.exception)
+    assert not (tmp_path / "r").exists()
+
+
+# ----------------------------------------------------------------------------- end to end
+
+
+@pytest.fixture(scope="module")
+def eval_pack(synth_7scenes, synth_cambridge, tmp_path_factory):
+    """A pack of both small rendered datasets (2 scenes each, 12 test images per scene)."""
+    from msapr.pipeline.pack import PackOptions, pack
+
+    out = tmp_path_factory.mktemp("evalpack") / "pack"
+    pack(out, [str(synth_7scenes), str(synth_cambridge)], PackOptions(resize_short=0,
+                                                                      workers=0))
+    return out
+
+
+@pytest.fixture(scope="module")
+def trained(eval_pack, tmp_path_factory):
+    """A tiny model trained for one step on every scene of ``eval_pack``: its last.pt."""
+    from msapr.config.run import preset
+    from msapr.config.structured import merge
+    from msapr.train.loop import train
+
+    cfg = merge(preset("tiny"), {
+        "augment": {"crop": 32},
+        "train": {"steps": 1, "batch_size": 4, "val_every": 0, "checkpoint_every": 1,
+                  "device": "cpu"},
+        "data": {"workers": 0}})
+    return train(cfg, [eval_pack], tmp_path_factory.mktemp("evalrun") / "run", progress=False)
+
+
+@pytest.fixture(scope="module")
+def e2e(trained, eval_pack, tmp_path_factory):
+    from msapr.evaluate.runner import evaluate
+
+    out = tmp_path_factory.mktemp("evalreport") / "report"
+    report = evaluate(trained, [eval_pack], out, batch_size=5, device="cpu", timing_images=2,
+                      workers=0)
+    return out, report
+
+
+def test_e2e_report_lists_every_scene_of_the_data(e2e, eval_pack):
+    from msapr.manifests.io import read_manifests
+
+    out, report = e2e
+    test_rows = read_manifests(eval_pack, splits=["test"])
+    data_scenes = sorted(set(zip(test_rows["dataset"].to_pylist(),
+                                 test_rows["scene"].to_pylist(), strict=True)))
+    assert [(e["dataset"], e["scene"]) for e in report["scenes"]] == data_scenes
+    on_disk = json.loads((out / "report.json").read_text())
+    for e in on_disk["scenes"]:
+        assert tuple(e) == SCENE_KEYS and e["n"] == 12
+        assert e["median_position_m"] >= 0 and 0 <= e["median_orientation_deg"] <= 180
+        assert e["baseline_n_train"] == 24
+    assert on_disk["overall"]["n"] == test_rows.num_rows
+    assert on_disk["checkpoint"]["step"] == 1
+    rt = on_disk["runtime"]
+    assert rt["n_timed_batch1"] == 2 and rt["ms_per_image_batch"] > 0
+    assert rt["batch_size"] == 5
+
+    t = pq.read_table(out / "predictions.parquet")
+    assert sorted(t["key"].to_pylist()) == sorted(test_rows["key"].to_pylist())
+    d = np.asarray(t["dataset"].to_pylist(), dtype=object)
+    s = np.asarray(t["scene"].to_pylist(), dtype=object)
+    for e in on_disk["scenes"]:
+        m = (d == e["dataset"]) & (s == e["scene"])
+        assert e["median_position_m"] == pytest.approx(
+            float(np.median(column_array(t, "position_error_m")[m])), rel=1e-12)
+        assert e["median_orientation_deg"] == pytest.approx(
+            float(np.median(column_array(t, "orientation_error_deg")[m])), rel=1e-12)
+    for rel in on_disk["files"]["plots"]:
+        assert (out / rel).is_file()
+
+
+def test_e2e_subset_keeps_the_models_scene_index(e2e, trained, eval_pack, tmp_path):
+    from msapr.evaluate.runner import evaluate
+
+    full = e2e[1]
+    one = evaluate(trained, [eval_pack], tmp_path / "r", scenes=["cambridge/Plaza01"],
+                   batch_size=7, device="cpu", timing_images=0, workers=0, make_plots=False)
+    (entry,) = one["scenes"]
+    same = next(e for e in full["scenes"] if e["scene"] == "Plaza01")
+    assert entry["scene_id"] == same["scene_id"] == 3
+    assert entry["median_position_m"] == pytest.approx(same["median_position_m"], rel=1e-5)
+    assert entry["scene_accuracy"] == same["scene_accuracy"]
+
+
+def test_e2e_checkpoint_of_other_scenes_is_a_clear_error(tiny_checkpoint, eval_pack, tmp_path):
+    from msapr.evaluate.runner import evaluate
+
+    path = tiny_checkpoint[0]
+    with pytest.raises(MsaprError) as e:
+        evaluate(path, [eval_pack], tmp_path / "r", device="cpu", workers=0)
+    msg = str(e.value)
+    assert "7scenes/room00" in msg and "cambridge/Plaza01" in msg and "synth/room_a" in msg
     assert not (tmp_path / "r").exists()
