@@ -184,30 +184,27 @@ def decode_image(data: bytes, ext: str, *, resize_short: int = 0,
     fmt = IMAGE_FIELDS[ext]
     if not data.startswith(_MAGIC[ext]) or (ext == "webp" and data[8:12] != b"WEBP"):
         raise ValueError(f"the bytes are not a {fmt} file (wrong signature)")
+    if ext == "jpg" and resize_short <= 0 and _RsDecoder is not None:
+        dec = _rs_decoder.get(os.getpid())
+        if dec is None:
+            dec = _rs_decoder[os.getpid()] = _RsDecoder()
+        try:
+            return dec.decode(data)
+        except Exception as e:  # kornia_rs raises plain Exception (libjpeg-turbo's message)
+            raise ValueError(f"cannot decode the {fmt} image ({e})") from None
     with warnings.catch_warnings():
         warnings.simplefilter("error", Image.DecompressionBombWarning)
         try:
             im = Image.open(io.BytesIO(data), formats=[fmt])
-            w0, h0 = im.size
-            if ext == "jpg" and resize_short <= 0 and _RsDecoder is not None:
-                dec = _rs_decoder.get(os.getpid())
-                if dec is None:
-                    dec = _rs_decoder[os.getpid()] = _RsDecoder()
-                arr = dec.decode(data)
-                if arr.shape != (h0, w0, 3):
-                    raise ValueError(f"decoded to shape {arr.shape}, header says {w0}x{h0}")
-                return arr
-            target = _resized(w0, h0, resize_short)
-            if ext == "jpg" and draft and target != (w0, h0):
+            target = _resized(*im.size, resize_short)
+            if ext == "jpg" and draft and target != im.size:
                 im.draft("RGB", (min(target), min(target)))
             im = im.convert("RGB")
             if im.size != target:
                 im = im.resize(target, Image.Resampling.BILINEAR, reducing_gap=None)
             return np.asarray(im)
-        except (OSError, SyntaxError, Image.DecompressionBombWarning,
+        except (OSError, SyntaxError, ValueError, Image.DecompressionBombWarning,
                 Image.DecompressionBombError) as e:
-            raise ValueError(f"cannot decode the {fmt} image ({e})") from None
-        except Exception as e:  # kornia_rs raises plain Exception
             raise ValueError(f"cannot decode the {fmt} image ({e})") from None
 
 
@@ -255,9 +252,12 @@ def decode_sample(raw: RawSample, identity: tuple[str, str], *, resize_short: in
                              f"shard belongs to {identity[0]}/{identity[1]}")
         ext = next(e for e in raw.fields if e in IMAGE_FIELDS)
         image = decode_image(raw.fields[ext], ext, resize_short=resize_short, draft=draft)
-        if resize_short <= 0 and image.shape[:2] != (label["height"], label["width"]):
-            raise ValueError(f"the image is {image.shape[1]}x{image.shape[0]}, the label says "
-                             f"{label['width']}x{label['height']}")
+        w, h = _resized(label["width"], label["height"], resize_short)
+        if image.shape != (h, w, 3):
+            raise ValueError(f"the image decodes to shape {image.shape}, the label's "
+                             f"{label['width']}x{label['height']} RGB"
+                             + (f" resized to {w}x{h}" if (w, h) != (label["width"],
+                                                                 label["height"]) else ""))
     except ValueError as e:
         raise ShardError(_malformed(raw.shard, raw.key, str(e))) from None
     return Decoded(image=image, position=label["position"], orientation=label["orientation"])

@@ -254,17 +254,52 @@ class _Loader:
             raise StreamError("this loader was already used; call stream.loader() again")
         workers = s.cfg.workers
         loader = DataLoader(
-            s._dataset(self._start, self._end), batch_size=None, num_workers=workers,
+            s._dataset(self._start, self._end), batch_size=None, collate_fn=_as_made,
+            num_workers=workers,
             pin_memory=s.pin_memory, prefetch_factor=2 if workers else None,
             # Its own generator: iterating never draws from (and shifts) the global RNG.
             generator=torch.Generator().manual_seed(s.seed))
-        for batch in loader:
-            error = batch.pop("_error", None)
-            if error is not None:
-                raise ShardError(error)
-            s.skipped.extend(batch.pop("_skipped"))
+        for wire in loader:
+            if wire.error is not None:
+                raise ShardError(wire.error)
+            s.skipped.extend(wire.skipped)
             s._batches += 1
-            yield batch
+            yield wire.tensors()
+
+
+def _as_made(batch: _Wire) -> _Wire:
+    """The DataLoader's collate: the dataset makes whole batches."""
+    return batch
+
+
+class _Wire:
+    """A batch on its way from a worker: numpy arrays, sent by value through the worker's
+    pipe. Measured here, that costs the worker less than torch's shared-memory tensors (a new
+    shared-memory file, its page faults and a file-descriptor transfer for every tensor of
+    every batch). The DataLoader's pin-memory thread calls :meth:`pin_memory`; otherwise
+    :meth:`tensors` makes the tensors in the main process."""
+
+    def __init__(self, arrays: dict[str, Any] | None = None, keys: list[str] | None = None,
+                 skipped: list[str] | None = None, error: str | None = None):
+        self.arrays, self.keys = arrays or {}, keys or []
+        self.skipped, self.error = skipped or [], error
+        self._tensors: dict[str, Any] | None = None
+
+    def tensors(self) -> dict[str, Any]:
+        """The batch in the documented format; the image is channels-last in memory."""
+        if self._tensors is None:
+            t = {k: torch.from_numpy(v) for k, v in self.arrays.items()}
+            t["image"] = t["image"].permute(0, 3, 1, 2)  # (B, H, W, 3) -> (B, 3, H, W)
+            t["key"] = self.keys
+            self._tensors = t
+        return self._tensors
+
+    def pin_memory(self, device: str | None = None) -> _Wire:
+        t = self.tensors()
+        for k, v in t.items():
+            if isinstance(v, torch.Tensor):
+                t[k] = v.pin_memory()
+        return self
 
 
 class _StreamDataset(IterableDataset):
@@ -279,7 +314,7 @@ class _StreamDataset(IterableDataset):
         self.image_size, self.crop = image_size, crop
         self.resize_short, self.draft, self.on_error = resize_short, draft, on_error
 
-    def __iter__(self) -> Iterator[dict[str, Any]]:
+    def __iter__(self) -> Iterator[_Wire]:
         info = get_worker_info()
         worker = info.id if info is not None else 0
         try:
@@ -289,14 +324,14 @@ class _StreamDataset(IterableDataset):
                 yield from self._shuffled(worker)
         except MsaprError as e:
             # Raised again in the main process, as itself, without a worker traceback.
-            yield {"_error": str(e)}
+            yield _Wire(error=str(e))
 
     def _reader(self, shard: int, skip: int) -> Iterator[RawSample]:
         sh = self.sel.shards[shard]
         return read_shard(sh.path, sh.scene, functools.partial(self.sel.keeps, sh.scene),
                           sh.n, skip=skip, on_error=self.on_error)
 
-    def _shuffled(self, worker: int) -> Iterator[dict[str, Any]]:
+    def _shuffled(self, worker: int) -> Iterator[_Wire]:
         sched = self.sched
         batches = sched.worker_batches(self.start, self.end, worker)
         if not batches:
@@ -307,7 +342,7 @@ class _StreamDataset(IterableDataset):
             j = g // sched.workers
             yield self._batch(emitter.take(sched.batch_size), sched.crop_rng(consumer, j))
 
-    def _once(self, worker: int) -> Iterator[dict[str, Any]]:
+    def _once(self, worker: int) -> Iterator[_Wire]:
         sched = self.sched
         a, b = sched.once_range()
         cursor = _OnceCursor(self)
@@ -315,7 +350,7 @@ class _StreamDataset(IterableDataset):
             lo, hi = a + g * sched.batch_size, min(a + (g + 1) * sched.batch_size, b)
             yield self._batch(cursor.read(lo, hi), sched.crop_rng(sched.rank, g))
 
-    def _batch(self, samples: list[RawSample], rng: np.random.Generator) -> dict[str, Any]:
+    def _batch(self, samples: list[RawSample], rng: np.random.Generator) -> _Wire:
         """Decode, crop and collate; the crop draws depend on the slots, not on skips."""
         u = rng.random((len(samples), 2))
         images, positions, orientations, scenes, keys, skipped = [], [], [], [], [], []
@@ -345,30 +380,20 @@ class _StreamDataset(IterableDataset):
             orientations.append(d.orientation)
             scenes.append(raw.scene)
             keys.append(raw.key)
-        return {"image": _collate_images(images), "position": _floats(positions, 3),
-                "orientation": _floats(orientations, 4),
-                "scene": torch.tensor(scenes, dtype=torch.int64), "key": keys,
-                "_skipped": skipped}
+        return _Wire({"image": _collate_images(images),
+                      "position": np.asarray(positions, np.float32).reshape(-1, 3),
+                      "orientation": np.asarray(orientations, np.float32).reshape(-1, 4),
+                      "scene": np.asarray(scenes, np.int64)}, keys, skipped)
 
 
-def _floats(rows: list[list[float]], width: int) -> torch.Tensor:
-    return torch.tensor(rows, dtype=torch.float32).reshape(len(rows), width)
-
-
-def _collate_images(images: list[np.ndarray]) -> torch.Tensor:
-    """``(B, 3, H, W)`` uint8; in a worker, built straight in shared memory (no extra copy
-    when the batch is sent to the main process), as torch's default collate does."""
+def _collate_images(images: list[np.ndarray]) -> np.ndarray:
+    """``(B, H, W, 3)`` uint8: one plain copy of each decoded image's rows (the ``(B, 3, H,
+    W)`` view is taken in the main process; no transposition on the CPU)."""
     if not images:
-        return torch.zeros((0, 3, 0, 0), dtype=torch.uint8)
-    h, w = images[0].shape[:2]
-    shape = (len(images), 3, h, w)
-    if get_worker_info() is not None:
-        storage = torch.UntypedStorage._new_shared(len(images) * 3 * h * w)
-        out = torch.empty(0, dtype=torch.uint8).set_(storage).view(shape)
-    else:
-        out = torch.empty(shape, dtype=torch.uint8)
+        return np.zeros((0, 0, 0, 3), np.uint8)
+    out = np.empty((len(images), *images[0].shape), np.uint8)
     for i, img in enumerate(images):
-        out[i].copy_(torch.from_numpy(img).permute(2, 0, 1))
+        out[i] = img
     return out
 
 

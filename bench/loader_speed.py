@@ -1,0 +1,273 @@
+"""Loader throughput at the paper's train recipe, against two baselines measured in the same run.
+
+Images: ``--images`` synthetic 640x480 photos (smooth shading plus texture, so that PNG and
+JPEG sizes are realistic), stored twice: as PNG files on disk (what the reference
+implementation reads) and in a pack as 341x256 JPEGs (quality 95, ``msapr pack``'s default
+``--resize-short 256``). Measured, one process each unless said:
+
+* ``decode_only_images_per_s``: decoding the pack's JPEG bytes from memory to uint8 arrays
+  with the stream's own decoder, nothing else: the limit of one core;
+* ``per_file_images_per_s``: a reference-style per-file loader: open the PNG file, decode,
+  resize the short side to 256, random crop 224, colour jitter (0.5, 0.5, 0.5, 0.2) and
+  normalise, per sample, with PIL and numpy;
+* ``stream_w{0,1,2}_images_per_s``: ``SceneStream`` (infinite mode, batch 8, the 224 crop done
+  in the worker, augmentation off since it runs on the GPU) with 0 / 1 / 2 DataLoader
+  workers, timed from the first batch on (worker start-up reported separately);
+  ``images_per_s`` is the one-worker figure;
+* ``augment_cpu_images_per_s``: the train augmentation (ColorJiggle on the 224 crops) on the
+  CPU, for machines without a GPU.
+
+Besides images per wall-clock second, each loader is also measured per CPU second of the
+process doing the work (``*_per_cpu_s``; for the stream, of its DataLoader workers, read
+from ``/proc``), which is what "per worker" means and is far less sensitive to other jobs
+on a shared machine. ``--rounds`` interleaves all measurements and the medians are
+reported. The last line of ``--json`` output is one JSON object. Compare ratios within one
+run, not numbers across runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import os
+import platform
+import tarfile
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, ImageEnhance
+
+MEAN = np.array([0.485, 0.456, 0.406], np.float32)
+STD = np.array([0.229, 0.224, 0.225], np.float32)
+
+
+def synthetic_photo(rng: np.random.Generator, w: int = 640, h: int = 480) -> np.ndarray:
+    """Smooth shading, edges and fine texture: compresses like a real indoor photo."""
+    y, x = np.mgrid[0:h, 0:w].astype(np.float32)
+    base = rng.uniform(60, 200, 3)
+    img = np.empty((h, w, 3), np.float32)
+    for c in range(3):
+        fx, fy, ph = rng.uniform(0.005, 0.03), rng.uniform(0.005, 0.03), rng.uniform(0, 6.3)
+        img[..., c] = base[c] + 50 * np.sin(fx * x + ph) * np.cos(fy * y + 2 * ph)
+    for _ in range(6):  # a few flat-shaded rectangles (furniture, posters)
+        x0, y0 = rng.integers(0, w - 60), rng.integers(0, h - 60)
+        img[y0:y0 + rng.integers(40, 200), x0:x0 + rng.integers(40, 250)] = rng.uniform(0, 255, 3)
+    coarse = rng.normal(0, 10, (h // 8, w // 8, 3)).repeat(8, 0).repeat(8, 1)
+    img += coarse + rng.normal(0, 6, (h, w, 3))
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def make_data(root: Path, n: int, n_png: int) -> tuple[list[Path], list[bytes], Path]:
+    """PNG files of the first ``n_png`` images (PNG encoding is what makes set-up slow), the
+    stored JPEG bytes of all ``n``, and a one-scene pack holding those JPEGs."""
+    import hashlib
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from msapr.manifests.schema import MANIFEST_SCHEMA, SCENES_SCHEMA
+
+    rng = np.random.default_rng(0)
+    pngs, jpgs, rows = [], [], []
+    pack = root / "pack"
+    shard_size = 100
+    for i in range(n):
+        img = Image.fromarray(synthetic_photo(rng))
+        if i < n_png:
+            png = root / "png" / f"frame-{i:06d}.color.png"
+            png.parent.mkdir(parents=True, exist_ok=True)
+            img.save(png)
+            pngs.append(png)
+        buf = io.BytesIO()
+        img.resize((341, 256), Image.Resampling.BILINEAR).save(buf, "JPEG", quality=95)
+        jpgs.append(buf.getvalue())
+    for s in range(0, n, shard_size):
+        rel = f"shards/bench/room/train-{s // shard_size:06d}.tar"
+        (pack / rel).parent.mkdir(parents=True, exist_ok=True)
+        with tarfile.open(pack / rel, "w") as tar:
+            for i in range(s, min(s + shard_size, n)):
+                key = f"bench_room_seq-01_{i:06d}"
+                label = {"dataset": "bench", "scene": "room", "scene_id": 0, "split": "train",
+                         "seq": "seq-01", "position": [0.01 * i, 0.0, 0.0],
+                         "orientation": [1.0, 0.0, 0.0, 0.0], "width": 341, "height": 256,
+                         "source": f"frame-{i:06d}.color.png"}
+                for ext, data in (("jpg", jpgs[i]), ("json", json.dumps(label).encode())):
+                    info = tarfile.TarInfo(f"{key}.{ext}")
+                    info.size = len(data)
+                    tar.addfile(info, io.BytesIO(data))
+                rows.append({"key": key, "shard": rel, "dataset": "bench", "scene": "room",
+                             "scene_id": 0, "split": "train", "seq": "seq-01",
+                             "position": label["position"], "orientation": label["orientation"],
+                             "width": 341, "height": 256,
+                             "sha256": hashlib.sha256(jpgs[i]).hexdigest(),
+                             "source": f"frame-{i:06d}.color.png"})
+    (pack / "manifests").mkdir(parents=True, exist_ok=True)
+    pq.write_table(pa.Table.from_pylist(rows, schema=MANIFEST_SCHEMA),
+                   pack / "manifests" / "bench-train.parquet")
+    pq.write_table(pa.Table.from_pylist([{
+        "scene_id": 0, "dataset": "bench", "scene": "room", "n_train": n, "n_test": 0,
+        "position_min": [0.0] * 3, "position_max": [0.01 * n, 0, 0], "position_mean": [0.0] * 3,
+    }], schema=SCENES_SCHEMA), pack / "scenes.parquet")
+    return pngs, jpgs, pack
+
+
+def rate(fn, items: list, seconds: float) -> tuple[float, float]:
+    """(items per wall second, items per CPU second of this process) of ``fn`` over
+    ``items``, cycling for at least ``seconds``."""
+    fn(items[0])  # warm-up
+    done, t0, c0 = 0, time.perf_counter(), time.process_time()
+    while True:
+        for it in items:
+            fn(it)
+        done += len(items)
+        dt = time.perf_counter() - t0
+        if dt >= seconds:
+            return done / dt, done / (time.process_time() - c0)
+
+
+def children_cpu_s() -> float:
+    """CPU seconds used so far by this process's live children (the DataLoader workers)."""
+    me, total = os.getpid(), 0
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            stat = Path(f"/proc/{d}/stat").read_text()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2:].split()
+        if int(fields[1]) == me:
+            total += int(fields[11]) + int(fields[12])  # utime + stime, in clock ticks
+    return total / os.sysconf("SC_CLK_TCK")
+
+
+def per_file_sample(path: Path, rng: np.random.Generator) -> np.ndarray:
+    """The reference's train transform, per file: Resize(256), RandomCrop(224),
+    ColorJitter(0.5, 0.5, 0.5, 0.2) (torchvision's PIL formulas), ToTensor, Normalize."""
+    img = Image.open(path).convert("RGB")
+    w, h = img.size
+    s = 256 / min(w, h)
+    img = img.resize((round(w * s), round(h * s)), Image.Resampling.BILINEAR)
+    x, y = rng.integers(0, img.width - 224 + 1), rng.integers(0, img.height - 224 + 1)
+    img = img.crop((x, y, x + 224, y + 224))
+    for op in rng.permutation(4):
+        if op == 0:
+            img = ImageEnhance.Brightness(img).enhance(rng.uniform(0.5, 1.5))
+        elif op == 1:
+            img = ImageEnhance.Contrast(img).enhance(rng.uniform(0.5, 1.5))
+        elif op == 2:
+            img = ImageEnhance.Color(img).enhance(rng.uniform(0.5, 1.5))
+        else:
+            hsv = np.asarray(img.convert("HSV")).copy()
+            hsv[..., 0] = (hsv[..., 0].astype(np.int16) + int(rng.uniform(-0.2, 0.2) * 255)) % 256
+            img = Image.fromarray(hsv, "HSV").convert("RGB")
+    arr = np.asarray(img, np.float32) / 255.0
+    return ((arr - MEAN) / STD).transpose(2, 0, 1)
+
+
+def stream_rate(pack: Path, workers: int, batches: int) -> dict[str, float]:
+    """SceneStream's images per wall second after the first batch, per CPU second of its
+    workers (of the main process when ``workers=0``), and the seconds to the first batch."""
+    from msapr.config.run import DataConfig
+    from msapr.pipeline.stream import SceneStream
+
+    cfg = DataConfig(workers=workers, val_fraction=0.0, shuffle_buffer=256)
+    stream = SceneStream([pack], cfg, batch_size=8, mode="infinite", image_size=224)
+    t0 = time.perf_counter()
+    it = iter(stream.loader())
+    next(it)
+    t1, c1, k1 = time.perf_counter(), time.process_time(), children_cpu_s()
+    for _ in range(batches):
+        batch = next(it)
+    t2, c2, k2 = time.perf_counter(), time.process_time(), children_cpu_s()
+    assert batch["image"].shape == (8, 3, 224, 224)
+    del it
+    n = batches * 8
+    return {"wall": n / (t2 - t1), "startup": t1 - t0,
+            "worker_cpu": n / ((k2 - k1) if workers else (c2 - c1)),
+            "main_cpu_s_per_image": (c2 - c1) / n}
+
+
+def augment_rate(seconds: float) -> float:
+    import torch
+    from msapr.config.run import AugmentConfig
+    from msapr.pipeline.augment import Augmenter
+
+    aug = Augmenter(AugmentConfig(), train=True)
+    batch = {"image": torch.randint(0, 256, (8, 3, 224, 224), dtype=torch.uint8),
+             "orientation": torch.tensor([[1.0, 0, 0, 0]] * 8)}
+    step = [0]
+
+    def one(_):
+        step[0] += 1
+        aug(batch, step=step[0], seed=0)
+
+    return 8 * rate(one, [None], seconds)[0]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--images", type=int, default=300, help="distinct images (default 300)")
+    ap.add_argument("--seconds", type=float, default=4.0, help="per baseline (default 4)")
+    ap.add_argument("--batches", type=int, default=120, help="stream batches per worker count")
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds (default 3)")
+    ap.add_argument("--json", action="store_true", help="print a JSON object as the last line")
+    args = ap.parse_args()
+
+    import torch
+    from msapr.pipeline.decode import decode_image
+
+    torch.set_num_threads(1)  # one core per measured loader, as a DataLoader worker has
+    out: dict = {"images": args.images, "recipe": "stored 341x256 JPEG q95 -> 224 crop",
+                 "cpu_count": os.cpu_count(), "python": platform.python_version(),
+                 "torch": torch.__version__}
+    rounds: list[dict[str, float]] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        t = time.perf_counter()
+        pngs, jpgs, pack = make_data(Path(tmp), args.images, max(20, args.images // 6))
+        out["setup_s"] = round(time.perf_counter() - t, 1)
+        out["png_kib"] = round(sum(p.stat().st_size for p in pngs) / len(pngs) / 1024, 1)
+        out["jpg_kib"] = round(sum(map(len, jpgs)) / len(jpgs) / 1024, 1)
+        rng = np.random.default_rng(0)
+        # Rounds interleave the loaders so that a change in the machine's load hits them all;
+        # the medians over rounds are reported.
+        for _ in range(args.rounds):
+            r: dict[str, float] = {}
+            r["decode_only_images_per_s"], r["decode_only_images_per_cpu_s"] = rate(
+                lambda b: decode_image(b, "jpg"), jpgs, args.seconds)
+            r["decode_only_pil_images_per_s"], _ = rate(
+                lambda b: np.asarray(Image.open(io.BytesIO(b)).convert("RGB")), jpgs,
+                args.seconds / 2)
+            r["per_file_images_per_s"], r["per_file_images_per_cpu_s"] = rate(
+                lambda p: per_file_sample(p, rng), pngs, args.seconds)
+            for w in (0, 1, 2):
+                m = stream_rate(pack, w, args.batches)
+                r[f"stream_w{w}_images_per_s"] = m["wall"]
+                r[f"stream_w{w}_images_per_worker_cpu_s"] = m["worker_cpu"]
+                r[f"stream_w{w}_startup_s"] = m["startup"]
+                r[f"stream_w{w}_main_cpu_ms_per_image"] = 1e3 * m["main_cpu_s_per_image"]
+            r["ratio_w1_vs_decode_only"] = (r["stream_w1_images_per_s"]
+                                            / r["decode_only_images_per_s"])
+            r["ratio_w1_vs_per_file"] = r["stream_w1_images_per_s"] / r["per_file_images_per_s"]
+            r["cpu_ratio_w1_vs_decode_only"] = (r["stream_w1_images_per_worker_cpu_s"]
+                                                / r["decode_only_images_per_cpu_s"])
+            r["cpu_ratio_w2_vs_decode_only"] = (r["stream_w2_images_per_worker_cpu_s"]
+                                                / r["decode_only_images_per_cpu_s"])
+            rounds.append(r)
+        out["augment_cpu_images_per_s"] = augment_rate(args.seconds)
+    for k in rounds[0]:
+        out[k] = float(np.median([r[k] for r in rounds]))
+    out["images_per_s"] = out["stream_w1_images_per_s"]
+    out["rounds"] = args.rounds
+    out = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in out.items()}
+    width = max(map(len, out))
+    for k, v in out.items():
+        print(f"{k:<{width}}  {v}")
+    if args.json:
+        print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
