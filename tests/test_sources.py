@@ -624,7 +624,9 @@ def test_empty_scene_fails_even_with_skip(tmp_path):
     root = write_7scenes(tmp_path / "ds", frames=1)
     for f in (root / "chess").rglob("*.pose.txt"):
         f.write_text("garbage\n")
-    with pytest.raises(SourceError, match=r"scene 'chess' \(.*chess\) has no samples: all 2 of"):
+    with pytest.raises(
+        SourceError, match=r"scene 'chess' \(.*chess\) has no samples: 2 problems left none usable"
+    ):
         load_source(str(root), SourceOptions(on_error="skip"))
     ok = load_source(str(root), SourceOptions(on_error="skip", scenes=["fire"]))
     assert {r.scene for r in ok.records} == {"fire"}
@@ -634,7 +636,7 @@ def test_table_scene_with_only_bad_rows_is_an_empty_scene(tmp_path):
     f = write_csv(tmp_path / "d", rows=2)
     _rewrite(f, "chess,test", "fire,test")
     (tmp_path / "d/chess/seq-02/frame-000001.color.png").unlink()
-    with pytest.raises(SourceError, match=r"scene 'fire' .* all 1 of its samples were rejected"):
+    with pytest.raises(SourceError, match=r"scene 'fire' .* 1 problem left none usable"):
         load_source(str(f), SourceOptions(convention="c2w", on_error="skip"))
 
 

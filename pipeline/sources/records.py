@@ -110,7 +110,8 @@ def finish(
     for scene, where in sorted(scenes.items()):
         if counts[scene] == 0:
             lost = faults.per_scene.get(scene, 0)
-            why = f"all {lost} of its samples were rejected" if lost else "it lists no images"
+            plural = "s" if lost != 1 else ""
+            why = f"{lost} problem{plural} left none usable" if lost else "its files list no images"
             raise SourceError(
                 f"scene {scene!r} ({where}) has no samples: {why}; a scene needs at least one "
                 "usable image with a pose (fix its files, or leave it out with --scenes)"

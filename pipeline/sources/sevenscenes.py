@@ -56,7 +56,8 @@ def _split_sequences(tree: Tree, faults: Faults) -> list[tuple[str, str]]:
             where, source = at(tree.where(fname), n), f"{scene}/{fname}:{n}"
             m = _SPLIT_LINE.match(text)
             if m is None:
-                faults.sample(where, f"{text!r} is not a sequence name like 'sequence1'", source)
+                reason = f"{text!r} is not a sequence name like 'sequence1'"
+                faults.sample(where, reason, source, scene)
                 continue
             seq = f"seq-{int(m.group(1)):02d}"
             if seq in seen:
