@@ -169,9 +169,8 @@ def read_manifests(
             if split not in want_s:
                 continue
             path = root / manifest_rel(dataset, split)
-            if not path.is_file():
-                raise MsaprError(f"{path}: missing from the pack; repack dataset {dataset!r}")
-            tables.append(read_table(path, MANIFEST_SCHEMA))
+            if path.is_file():  # `pack` writes both; a pack made otherwise may lack a split
+                tables.append(read_table(path, MANIFEST_SCHEMA))
     if not tables:
         return MANIFEST_SCHEMA.empty_table()
     return pa.concat_tables(tables)

@@ -114,7 +114,6 @@ def _check_tables(root: Path, report: VerifyReport) -> dict[str, tuple[list[dict
     shards: dict[str, tuple[list[dict], dict]] = {}
     counts: Counter = Counter()
     keys: dict[str, str] = {}
-    datasets_seen = defaultdict(set)
     for path in manifest_paths(root):
         rel = path.relative_to(root).as_posix()
         try:
@@ -129,7 +128,6 @@ def _check_tables(root: Path, report: VerifyReport) -> dict[str, tuple[list[dict
             if path.name != expected:
                 bad(Problem(rel, row["key"], f"row of {row['dataset']}/{row['split']} in a "
                             f"file that should be named {expected}"))
-            datasets_seen[row["dataset"]].add(row["split"])
             if not _KEY.fullmatch(row["key"]):
                 bad(Problem(rel, row["key"], "key has characters outside [A-Za-z0-9_-]"))
             if row["key"] in keys:
@@ -157,12 +155,6 @@ def _check_tables(root: Path, report: VerifyReport) -> dict[str, tuple[list[dict
             if reg[f"n_{split}"] != n:
                 bad(Problem(SCENES_FILE, "", f"{dataset}/{scene}: n_{split} = "
                             f"{reg[f'n_{split}']}, the manifests hold {n}"))
-    for dataset in sorted({d for d, _ in scenes}):
-        for split in SPLITS:
-            if split not in datasets_seen[dataset] and not (
-                root / "manifests" / f"{dataset}-{split}.parquet"
-            ).is_file():
-                bad(Problem(f"manifests/{dataset}-{split}.parquet", "", "missing"))
     on_disk = root / SHARDS_DIR
     if on_disk.is_dir():
         for p in sorted(on_disk.rglob("*")):

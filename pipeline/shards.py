@@ -95,8 +95,8 @@ def read_shard(src: Path | BinaryIO) -> Iterator[tuple[str, dict[str, bytes]]]:
     """Yield ``(key, {extension: bytes})`` for each run of adjacent members sharing a key,
     from a shard file or an open binary file.
 
-    A key that reappears later in the file is yielded again (the caller reports it): that
-    is what webdataset would see too.
+    A key that reappears later in the file, or a member repeated within a sample, starts a
+    new sample with the same key (the caller reports it), as webdataset would see it.
     """
     try:
         is_file = hasattr(src, "read")
@@ -108,7 +108,7 @@ def read_shard(src: Path | BinaryIO) -> Iterator[tuple[str, dict[str, bytes]]]:
                     continue
                 base = info.name.rsplit("/", 1)[-1]
                 k, _, ext = base.partition(".")
-                if k != key and members:
+                if members and (k != key or ext in members):  # a repeated member: new sample
                     yield key, members
                     members = {}
                 key = k
