@@ -321,19 +321,8 @@ def test_cli_bad_checkpoint_is_a_clear_error(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def eval_pack(synth_7scenes, synth_cambridge, tmp_path_factory):
-    """A pack of both small rendered datasets (2 scenes each, 12 test images per scene)."""
-    from msapr.pipeline.pack import PackOptions, pack
-
-    out = tmp_path_factory.mktemp("evalpack") / "pack"
-    pack(out, [str(synth_7scenes), str(synth_cambridge)], PackOptions(resize_short=0,
-                                                                      workers=0))
-    return out
-
-
-@pytest.fixture(scope="module")
-def trained(eval_pack, tmp_path_factory):
-    """A tiny model trained for one step on every scene of ``eval_pack``: its last.pt."""
+def trained(packed, tmp_path_factory):
+    """A tiny model trained for one step on every scene of ``packed``: its last.pt."""
     from msapr.config.run import preset
     from msapr.config.structured import merge
     from msapr.train.loop import train
@@ -343,24 +332,24 @@ def trained(eval_pack, tmp_path_factory):
         "train": {"steps": 1, "batch_size": 4, "val_every": 0, "checkpoint_every": 1,
                   "device": "cpu"},
         "data": {"workers": 0}})
-    return train(cfg, [eval_pack], tmp_path_factory.mktemp("evalrun") / "run", progress=False)
+    return train(cfg, [packed], tmp_path_factory.mktemp("evalrun") / "run", progress=False)
 
 
 @pytest.fixture(scope="module")
-def e2e(trained, eval_pack, tmp_path_factory):
+def e2e(trained, packed, tmp_path_factory):
     from msapr.evaluate.runner import evaluate
 
     out = tmp_path_factory.mktemp("evalreport") / "report"
-    report = evaluate(trained, [eval_pack], out, batch_size=5, device="cpu", timing_images=2,
+    report = evaluate(trained, [packed], out, batch_size=5, device="cpu", timing_images=2,
                       workers=0)
     return out, report
 
 
-def test_e2e_report_lists_every_scene_of_the_data(e2e, eval_pack):
+def test_e2e_report_lists_every_scene_of_the_data(e2e, packed):
     from msapr.manifests.io import read_manifests
 
     out, report = e2e
-    test_rows = read_manifests(eval_pack, splits=["test"])
+    test_rows = read_manifests(packed, splits=["test"])
     data_scenes = sorted(set(zip(test_rows["dataset"].to_pylist(),
                                  test_rows["scene"].to_pylist(), strict=True)))
     assert [(e["dataset"], e["scene"]) for e in report["scenes"]] == data_scenes
@@ -389,11 +378,11 @@ def test_e2e_report_lists_every_scene_of_the_data(e2e, eval_pack):
         assert (out / rel).is_file()
 
 
-def test_e2e_subset_keeps_the_models_scene_index(e2e, trained, eval_pack, tmp_path):
+def test_e2e_subset_keeps_the_models_scene_index(e2e, trained, packed, tmp_path):
     from msapr.evaluate.runner import evaluate
 
     full = e2e[1]
-    one = evaluate(trained, [eval_pack], tmp_path / "r", scenes=["cambridge/Plaza01"],
+    one = evaluate(trained, [packed], tmp_path / "r", scenes=["cambridge/Plaza01"],
                    batch_size=7, device="cpu", timing_images=0, workers=0, make_plots=False)
     (entry,) = one["scenes"]
     same = next(e for e in full["scenes"] if e["scene"] == "Plaza01")
@@ -402,12 +391,12 @@ def test_e2e_subset_keeps_the_models_scene_index(e2e, trained, eval_pack, tmp_pa
     assert entry["scene_accuracy"] == same["scene_accuracy"]
 
 
-def test_e2e_checkpoint_of_other_scenes_is_a_clear_error(tiny_checkpoint, eval_pack, tmp_path):
+def test_e2e_checkpoint_of_other_scenes_is_a_clear_error(tiny_checkpoint, packed, tmp_path):
     from msapr.evaluate.runner import evaluate
 
     path = tiny_checkpoint[0]
     with pytest.raises(MsaprError) as e:
-        evaluate(path, [eval_pack], tmp_path / "r", device="cpu", workers=0)
+        evaluate(path, [packed], tmp_path / "r", device="cpu", workers=0)
     msg = str(e.value)
     assert "7scenes/room00" in msg and "cambridge/Plaza01" in msg and "synth/room_a" in msg
     assert not (tmp_path / "r").exists()
