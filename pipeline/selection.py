@@ -31,7 +31,8 @@ from pathlib import Path
 import pyarrow.parquet as pq
 from msapr.config.errors import MsaprError
 from msapr.config.run import DataConfig
-from msapr.manifests.schema import MANIFEST_SCHEMA, SCENES_SCHEMA, SPLITS
+from msapr.manifests.io import SCENES_FILE, read_manifests, read_scenes
+from msapr.manifests.schema import SPLITS
 from msapr.model.pose import POSE_CONVENTION
 
 PARTS = ("train", "val", "all")
@@ -102,27 +103,14 @@ class Selection:
         return held_out if self.part == "val" else not held_out
 
 
-def _check_convention(path: Path, meta: dict[bytes, bytes] | None) -> None:
-    got = (meta or {}).get(b"msapr.pose_convention")
+def _check_convention(path: Path) -> None:
+    meta = pq.read_schema(path).metadata or {}
+    got = meta.get(b"msapr.pose_convention")
     if got is not None and got.decode() != POSE_CONVENTION:
         raise SelectionError(
             f"{path} was written with another pose convention ({got.decode()!r}); msapr uses "
             f"{POSE_CONVENTION!r}. Re-pack the dataset with this version of msapr."
         )
-
-
-def _read(path: Path, schema, columns: list[str]):
-    if not path.is_file():
-        raise SelectionError(f"{path} does not exist: is the folder a pack made by `msapr pack`?")
-    try:
-        table = pq.read_table(path, columns=columns)
-    except Exception as e:  # pyarrow's message names the problem; ours names the file
-        raise SelectionError(f"{path} is not a readable Parquet file ({e})") from None
-    missing = [c for c in columns if c not in table.column_names]
-    if missing:
-        raise SelectionError(f"{path} lacks columns {missing}; expected the schema {schema.names}")
-    _check_convention(path, table.schema.metadata)
-    return table
 
 
 def _val_threshold(keys: list[str], fraction: float) -> int:
@@ -169,7 +157,8 @@ def select(packs: Sequence[Path], cfg: DataConfig, split: str = "train",
     seen_datasets: set[str] = set()
     seen_scenes: set[str] = set()
     for pack in map(Path, packs):
-        registry = _read(pack / "scenes.parquet", SCENES_SCHEMA, ["dataset", "scene"])
+        registry = read_scenes(pack)  # a clear error for a folder that is not a pack
+        _check_convention(pack / SCENES_FILE)
         for d, s in zip(registry.column("dataset").to_pylist(),
                         registry.column("scene").to_pylist(), strict=True):
             seen_datasets.add(d)
@@ -245,16 +234,11 @@ def select(packs: Sequence[Path], cfg: DataConfig, split: str = "train",
 def _collect(pack: Path, dataset: str, split: str, owner: dict[Scene, Path],
              found: dict[Scene, dict]) -> None:
     """Add the keys (grouped by shard) and image sizes of one manifest's selected scenes."""
-    manifest = pack / "manifests" / f"{dataset}-{split}.parquet"
-    if not manifest.exists():
-        return  # this dataset has no samples of the split
-    table = _read(manifest, MANIFEST_SCHEMA,
-                  ["key", "shard", "dataset", "scene", "width", "height"])
-    cols = {c: table.column(c).to_pylist() for c in table.column_names}
+    table = read_manifests(pack, [dataset], [split])
+    cols = {c: table.column(c).to_pylist()
+            for c in ("key", "shard", "dataset", "scene", "width", "height")}
     for key, rel, d, s, w, h in zip(cols["key"], cols["shard"], cols["dataset"], cols["scene"],
                                    cols["width"], cols["height"], strict=True):
-        if d != dataset:
-            raise SelectionError(f"{manifest}: row {key!r} has dataset {d!r}, not {dataset!r}")
         if owner.get((d, s)) != pack:
             continue  # a scene that was not selected
         info = found[(d, s)]

@@ -94,7 +94,7 @@ def test_unknown_names_are_errors_naming_the_option(packs):
         select([a, b], cfg(datasets=["gamma"]))
     sel = select([a, b], cfg(scenes=["s1", "beta/x"]))
     assert sel.identities == [("alpha", "s1"), ("beta", "x")]
-    with pytest.raises(SelectionError, match="does not exist"):
+    with pytest.raises(MsaprError, match="no such directory"):
         select([a.parent / "missing"], cfg())
 
 
@@ -507,3 +507,37 @@ def test_state_dict_is_plain_data(packs):
     state = s.state_dict()
     assert json.loads(json.dumps(state)) == state
     assert to_dict(state) == state
+
+
+# ----------------------------------------------------------------------------- real packs
+
+
+def test_a_pack_made_by_msapr_pack_streams_as_its_manifest_says(packed):
+    from msapr.manifests.io import read_manifests
+
+    rows = read_manifests(packed).to_pylist()
+    for split in ("train", "test"):
+        want = {r["key"]: r for r in rows if r["split"] == split}
+        s = SceneStream([packed], cfg(), split=split, part="all", batch_size=16, mode="once",
+                        image_size=32)
+        assert s.scenes == sorted({(r["dataset"], r["scene"]) for r in rows})
+        got = {}
+        for batch in s.loader():
+            assert batch["image"].shape[1:] == (3, 32, 32)
+            for i, key in enumerate(batch["key"]):
+                got[key] = (s.scenes[int(batch["scene"][i])], batch["position"][i],
+                            batch["orientation"][i])
+        assert set(got) == set(want)
+        for key, (scene, pos, ori) in got.items():
+            r = want[key]
+            assert scene == (r["dataset"], r["scene"])
+            assert torch.equal(pos, torch.tensor(r["position"], dtype=torch.float32))
+            assert torch.equal(ori, torch.tensor(r["orientation"], dtype=torch.float32))
+    # Training with validation held out, and resuming, on the real layout.
+    train = SceneStream([packed], cfg(), batch_size=4, seed=3, image_size=32)
+    ref = keys_of(take(train, 7))
+    first = SceneStream([packed], cfg(), batch_size=4, seed=3, image_size=32)
+    take(first, 3)
+    again = SceneStream([packed], cfg(), batch_size=4, seed=3, image_size=32)
+    again.load_state_dict(first.state_dict())
+    assert ref[12:] == keys_of(take(again, 4))
