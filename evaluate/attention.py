@@ -33,7 +33,9 @@ from PIL import Image, ImageDraw, ImageFont
 ALPHA = 0.5  # heat-map opacity over the image
 DIM = 0.35  # brightness kept outside the crop
 CMAP = "jet"  # the paper's figures use a rainbow heat map
-TILE_MAX = 640  # long side of a tile in the composite figures (single-map files keep full size)
+# Long side of a tile in the composite figures (single-map files keep the image's size): big
+# photos shrink, small images (synthetic data is often 64x48) grow enough to be looked at.
+TILE_MIN, TILE_MAX = 320, 640
 
 
 @dataclass
@@ -158,17 +160,18 @@ def caption(img: Image.Image, text: str) -> Image.Image:
     return img
 
 
-def tile(images: list[Image.Image], cols: int) -> Image.Image:
-    """Equal-size images on a grid of ``cols`` columns, each scaled to at most ``TILE_MAX``."""
+def tile(images: list[Image.Image], captions: list[str], cols: int) -> Image.Image:
+    """Equal-size images on a grid of ``cols`` columns, each scaled so that its long side is
+    within ``TILE_MIN..TILE_MAX``, then captioned."""
     w, h = images[0].size
-    s = min(1.0, TILE_MAX / max(w, h))
+    s = min(max(1.0, TILE_MIN / max(w, h)), TILE_MAX / max(w, h))
     tw, th = max(1, round(w * s)), max(1, round(h * s))
     rows = math.ceil(len(images) / cols)
     sheet = Image.new("RGB", (cols * tw, rows * th), (255, 255, 255))
-    for i, im in enumerate(images):
+    for i, (im, text) in enumerate(zip(images, captions, strict=True)):
         if im.size != (tw, th):
             im = im.resize((tw, th), Image.Resampling.BILINEAR)
-        sheet.paste(im, ((i % cols) * tw, (i // cols) * th))
+        sheet.paste(caption(im, text), ((i % cols) * tw, (i // cols) * th))
     return sheet
 
 
@@ -190,7 +193,8 @@ def render(img: Image.Image, pre: Preprocessed, maps: AttentionMaps,
     """Write the figures for one image into ``out_dir``; returns ``{name: path}``.
 
     * ``position_encoder.png``, ``orientation_encoder.png``: figure 3's panels (image size);
-    * ``encoder.png``: figure 3's row: input | position | orientation;
+    * ``encoder.png``: figure 3's row: input | position | orientation (tiles scaled to a
+      long side of ``TILE_MIN..TILE_MAX`` pixels);
     * ``position_decoder_NN_<dataset>_<scene>.png``: figure 4's panel of scene ``NN``
       (image size), captioned with the scene name and its probability;
     * ``position_decoder.png``: all scenes' panels on one sheet;
@@ -208,17 +212,16 @@ def render(img: Image.Image, pre: Preprocessed, maps: AttentionMaps,
     ori = overlay(img, maps.orientation_encoder, pre.box)
     save("position_encoder", pos)
     save("orientation_encoder", ori)
-    save("encoder", tile([caption(img, "input"), caption(pos, "position encoder"),
-                          caption(ori, "orientation encoder")], cols=3))
-    panels = []
+    save("encoder", tile([img, pos, ori], ["input", "position encoder", "orientation encoder"],
+                         cols=3))
+    panels, captions = [], []
     width = len(str(len(maps.scenes) - 1))
     for i, name in enumerate(maps.scenes):
         mark = " (predicted)" if i == maps.scene else ""
-        panel = caption(overlay(img, maps.position_decoder[i], pre.box),
-                        f"{name}  p={maps.scene_probs[i]:.2f}{mark}")
-        save(f"position_decoder_{i:0{width}d}_{_slug(name)}", panel)
-        panels.append(panel)
-    save("position_decoder", tile(panels, cols=min(len(panels), 4)))
+        panels.append(overlay(img, maps.position_decoder[i], pre.box))
+        captions.append(f"{name}  p={maps.scene_probs[i]:.2f}{mark}")
+        save(f"position_decoder_{i:0{width}d}_{_slug(name)}", caption(panels[-1], captions[-1]))
+    save("position_decoder", tile(panels, captions, cols=min(len(panels), 4)))
 
     files["maps"] = out_dir / "maps.npz"
     tmp = out_dir / f".maps.tmp-{os.getpid()}.npz"

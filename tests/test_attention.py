@@ -27,10 +27,11 @@ def test_files_exist_at_image_size(figures, tiny_checkpoint):
     for name in singles:
         with Image.open(files[name]) as im:
             assert im.size == (200, 150) and im.mode == "RGB", name
+    tile = (320, 240)  # a 200x150 image's tiles grow to a long side of TILE_MIN = 320
     with Image.open(files["encoder"]) as im:
-        assert im.size == (600, 150)  # input | position | orientation
+        assert im.size == (3 * tile[0], tile[1])  # input | position | orientation
     with Image.open(files["position_decoder"]) as im:
-        assert im.size == (200 * len(scenes), 150)
+        assert im.size == (tile[0] * len(scenes), tile[1])
     summary = json.loads(files["summary"].read_text())
     assert summary["scenes"] == [f"{d}/{s}" for d, s in scenes]
     assert summary["image_size"] == [200, 150]

@@ -94,10 +94,17 @@ def test_load_exported_bad_files(tmp_path):
         ex.load_exported(tmp_path / "junk.pt2")
 
 
-def test_cli_export(tiny_checkpoint, tmp_path):
+def test_cli_export(tiny_checkpoint, exported, tmp_path, monkeypatch):
+    import shutil
+
     from msapr.cli.app import app
     from typer.testing import CliRunner
 
+    # The export itself is tested above; reuse its file (an export takes tens of seconds).
+    def fake_export(model, cfg, scenes, fmt, out):
+        return shutil.copyfile(exported[fmt], out)
+
+    monkeypatch.setattr(ex, "export_model", fake_export)
     runner = CliRunner()
     ckpt = str(tiny_checkpoint[0])
     res = runner.invoke(app, ["export", ckpt, "--format", "pt2", "--out", str(tmp_path / "m.pt2")])

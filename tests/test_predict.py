@@ -73,7 +73,7 @@ def test_same_pixels_as_pack_then_test_augment(tmp_path):
     src.save(tmp_path / "src.png")
     stored = encode_image((tmp_path / "src.png").read_bytes(),
                           EncodeSpec(resize_short=256, image_format="png"))
-    packed = torch.from_numpy(np.asarray(Image.open(io.BytesIO(stored.data)))).permute(2, 0, 1)
+    packed = torch.from_numpy(np.array(Image.open(io.BytesIO(stored.data)))).permute(2, 0, 1)
     cfg = AugmentConfig(crop=224, resize_short=256)
     want = Augmenter(cfg, train=False)({"image": packed[None]}, step=0, seed=0)["image"][0]
     got = preprocess_file(tmp_path / "src.png", cfg.crop, cfg.resize_short).image
