@@ -36,6 +36,8 @@ REJECTS_DIR = "rejects"
 # A manifest's schema metadata also indexes its shards (fingerprint, sha256, size, rejects),
 # so that a rerun of `pack` can keep shards whose inputs did not change.
 SHARD_INDEX_KEY = b"msapr.shards"
+# ... and says what the dataset was packed from: {"format", "root"} (absolute path).
+SOURCE_KEY = b"msapr.source"
 
 
 class NotAPackError(MsaprError):

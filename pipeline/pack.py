@@ -29,11 +29,13 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import pyarrow.parquet as pq
 from msapr.config.errors import MsaprError
 from msapr.manifests.io import (
     SCENES_FILE,
     SHARD_INDEX_KEY,
     SHARDS_DIR,
+    SOURCE_KEY,
     is_pack,
     manifest_rel,
     read_manifests,
@@ -48,6 +50,7 @@ from msapr.manifests.registry import assign_scene_ids, replace_dataset, scene_ro
 from msapr.manifests.schema import MANIFEST_SCHEMA, REJECTS_SCHEMA, SCENES_SCHEMA, SPLITS
 from msapr.pipeline.encode import Encoded, EncodeSpec, encode_task
 from msapr.pipeline.shards import ShardWriter, file_sha256
+from msapr.pipeline.sources.archives import display
 from msapr.pipeline.sources.base import OnError, Record, SourceResult
 from msapr.pipeline.staging import (
     LOCK_NAME,
@@ -157,6 +160,7 @@ def pack(
         _check_out_dir(out)
         workers = default_workers() if options.workers is None else options.workers
         with WorkerPool(workers) as pool:
+            packed: dict[str, str] = {}
             for src in sources:
                 if isinstance(src, SourceResult):
                     result, how = src, "given"
@@ -172,6 +176,13 @@ def pack(
                     f"{result.format}, dataset {result.dataset!r}, {len(result.records)} records"
                     + (f", {len(result.rejects)} rejected" if result.rejects else "")
                 )
+                if result.dataset in packed:
+                    raise MsaprError(
+                        f"{src}: is dataset {result.dataset!r} like {packed[result.dataset]}, "
+                        "packed just before it; rename one folder, or pack them one per call "
+                        "with --name"
+                    )
+                packed[result.dataset] = str(src if isinstance(src, str) else result.root)
                 report.datasets.append(_pack_dataset(out, result, options, pool, log, progress))
     return report
 
@@ -227,10 +238,9 @@ class _Faults:
 
     def __init__(self, dataset: str, policy: OnError) -> None:
         self.dataset, self.policy = dataset, policy
-        self.rejects: list[list[str]] = []
 
     def __call__(self, record: Record, reason: str) -> list[str]:
-        where = str(record.path) + (f"!{record.member}" if record.member else "")
+        where = display(record.path, record.member)
         if self.policy == "fail":
             raise MsaprError(
                 f"{where}: {reason} (dataset {self.dataset!r}; nothing of it was committed; "
@@ -253,7 +263,10 @@ def _pack_dataset(
     _check_name(dataset, "dataset", "choose another with --name")
     faults = _Faults(dataset, opts.on_error)
     if result.rejects and opts.on_error == "fail":
-        raise MsaprError(f"{result.rejects[0].source}: {result.rejects[0].reason}")
+        raise MsaprError(
+            f"{result.rejects[0].reason} (dataset {dataset!r}: the reader skipped "
+            f"{len(result.rejects)} samples, but --on-error is fail)"
+        )
     rejects = [[r.source, r.reason] for r in result.rejects]
 
     registry = read_scenes(root) if is_pack(root) else None
@@ -275,10 +288,19 @@ def _pack_dataset(
     if staging.discard_partials():
         log("discarded shards that an interrupted run left unfinished")
     committed = _committed_shards(root, dataset)
+    before = _previous_source(root, dataset)
+    here = str(Path(result.root).resolve())
+    if before is not None and before.get("root") != here:
+        log(
+            f"dataset {dataset!r} in {root} was packed from {before.get('root')}; replacing it "
+            f"with {here}"
+        )
     done: dict[str, _Done] = {}
     todo: list[_Shard] = []
     for shard in plan:
         got = _reuse_committed(root, shard, committed) or _reuse_staged(staging, shard)
+        if got is not None and got.rejects and opts.on_error == "fail":
+            got = None  # encode it again, so that its bad sample stops the pack
         if got is None:
             todo.append(shard)
         else:
@@ -300,7 +322,10 @@ def _pack_dataset(
             "bytes": d.size,
             "rejects": d.rejects,
         }
-    _commit(root, staging, dataset, plan, done, rows, index, rejects, registry, scene_ids, opts)
+    source = {"format": result.format, "root": str(Path(result.root).resolve())}
+    _commit(
+        root, staging, dataset, plan, done, rows, index, rejects, registry, scene_ids, opts, source
+    )
     n_rejects = len(rejects)
     return DatasetReport(
         dataset=dataset,
@@ -461,14 +486,14 @@ class _StatCache:
 
 def _fingerprint(shard: _Shard, opts: PackOptions, stat: _StatCache) -> str:
     """A hash of everything that decides a shard's bytes and rows: format version, encoding
-    options, error policy, and per sample its key, labels, source file and its size/mtime."""
+    options, and per sample its key, labels, source file and its size/mtime. (The error
+    policy only decides whether a shard with rejects may be kept: see ``_reuse``.)"""
     h = hashlib.sha256()
     head = [
         PACK_FORMAT,
         opts.resize_short,
         opts.image_format,
         opts.quality,
-        opts.on_error,
         shard.rel,
     ]
     h.update(json.dumps(head).encode())
@@ -509,6 +534,15 @@ def _committed_shards(root: Path, dataset: str) -> dict[str, tuple[dict, list[di
         for rel, entry in index.items():
             out[rel] = (entry, rows.get(rel, []))
     return out
+
+
+def _previous_source(root: Path, dataset: str) -> dict | None:
+    """``{"format", "root"}`` the dataset was last packed from, if it is in the pack."""
+    path = root / manifest_rel(dataset, "train")
+    if not path.is_file():
+        return None
+    meta = pq.read_schema(path).metadata or {}
+    return json.loads(meta[SOURCE_KEY]) if SOURCE_KEY in meta else None
 
 
 def _intact(path: Path, sha256: str | None, size: int) -> bool:
@@ -635,6 +669,7 @@ def _commit(
     registry,
     scene_ids: dict[str, int],
     opts: PackOptions,
+    source: dict,
 ) -> None:
     """Stage the tables, then publish shards, manifests, rejects and registry (last)."""
     moves: list[tuple[str, str]] = []
@@ -644,7 +679,10 @@ def _commit(
             moves.append((staged.relative_to(root).as_posix(), shard.rel))
     for split in SPLITS:
         rel = manifest_rel(dataset, split)
-        meta = {SHARD_INDEX_KEY: json.dumps(index[split], sort_keys=True).encode()}
+        meta = {
+            SHARD_INDEX_KEY: json.dumps(index[split], sort_keys=True).encode(),
+            SOURCE_KEY: json.dumps(source, sort_keys=True).encode(),
+        }
         write_table(staging.file(rel), rows[split], MANIFEST_SCHEMA, meta)
         moves.append((staging.file(rel).relative_to(root).as_posix(), rel))
     deletes: list[str] = []

@@ -288,6 +288,19 @@ def test_bad_images_skipped_and_listed_in_rejects(tmp_path, damaged):
     # the rerun keeps every shard and the rejects
     again = pack(out, [str(damaged)], skip, SourceOptions(on_error="skip"))
     assert again.datasets[0].encoded == 0 and again.datasets[0].rejects == 3
+    # a shard kept with rejects does not let --on-error fail pass
+    seq = damaged / "room01" / "seq-01"
+    (seq / "frame-000003.color.png").write_bytes((seq / "frame-000004.color.png").read_bytes())
+    with pytest.raises(MsaprError, match="cannot decode image"):
+        pack(out, [str(damaged)], OPTS)
+    assert read_rejects(out, "7scenes").num_rows == 3  # the pack is as it was
+
+
+def test_two_sources_of_one_dataset_name_are_refused(tmp_path, synth_7scenes):
+    twin = tmp_path / "elsewhere" / "7scenes"
+    shutil.copytree(synth_7scenes, twin)
+    with pytest.raises(MsaprError, match="is dataset '7scenes' like"):
+        pack(tmp_path / "p", [str(synth_7scenes), str(twin)], OPTS)
 
 
 def _png(value: int, size=(6, 4)) -> bytes:
