@@ -541,3 +541,20 @@ def test_a_pack_made_by_msapr_pack_streams_as_its_manifest_says(packed):
     again = SceneStream([packed], cfg(), batch_size=4, seed=3, image_size=32)
     again.load_state_dict(first.state_dict())
     assert ref[12:] == keys_of(take(again, 4))
+
+
+def test_batches_are_pinned_by_the_dataloaders_pin_thread(monkeypatch):
+    # No CUDA here: stand in for pinning to check that every tensor of the batch is pinned.
+    from msapr.pipeline.stream import _Wire
+    from torch.utils.data._utils.pin_memory import pin_memory
+
+    pinned = []
+    monkeypatch.setattr(torch.Tensor, "pin_memory",
+                        lambda self, *a: pinned.append(self) or self.clone())
+    wire = _Wire({"image": np.zeros((2, 4, 5, 3), np.uint8),
+                  "position": np.zeros((2, 3), np.float32),
+                  "orientation": np.zeros((2, 4), np.float32),
+                  "scene": np.zeros(2, np.int64)}, ["a", "b"])
+    batch = pin_memory(wire).tensors()
+    assert len(pinned) == 4 and batch["key"] == ["a", "b"]
+    assert batch["image"].shape == (2, 3, 4, 5) and batch["scene"].dtype == torch.int64
