@@ -150,20 +150,21 @@ class SceneStream:
     @property
     def epoch(self) -> int:
         """The current epoch (0-based): completed epochs, in ``epoch`` and ``infinite`` mode."""
-        return self._batches // self.schedule.epoch_batches
+        return self._batches // max(1, self.schedule.epoch_batches)
 
     def loader(self) -> _Loader:
         """An iterable over the next batches, made by ``data.workers`` DataLoader workers:
         endless (``infinite``), to the end of the current epoch (``epoch``), or the rest of
         the pass, a new pass once one is complete (``once``). ``len()`` of it: the batches
         it will yield (``infinite``: a very large number)."""
-        start = self._batches
+        start, n = self._batches, self.schedule.epoch_batches
         if self.mode == "infinite":
             return _Loader(self, start, None)
-        if self.mode == "once" and start >= self.schedule.epoch_batches:
-            start = self._batches = 0
-        end = (start // self.schedule.epoch_batches + 1) * self.schedule.epoch_batches
-        return _Loader(self, start, end)
+        if self.mode == "once":  # n may be 0: a rank with no share of a tiny selection
+            if start >= n:
+                start = self._batches = 0
+            return _Loader(self, start, n)
+        return _Loader(self, start, (start // n + 1) * n)
 
     def state_dict(self) -> dict[str, Any]:
         """Where the stream is, as plain data (``torch.load(weights_only=True)`` accepts it)."""

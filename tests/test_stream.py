@@ -558,3 +558,10 @@ def test_batches_are_pinned_by_the_dataloaders_pin_thread(monkeypatch):
     batch = pin_memory(wire).tensors()
     assert len(pinned) == 4 and batch["key"] == ["a", "b"]
     assert batch["image"].shape == (2, 3, 4, 5) and batch["scene"].dtype == torch.int64
+
+
+def test_once_mode_rank_without_a_share(packs):
+    a, b = packs
+    s = SceneStream([a, b], cfg(workers=1), batch_size=2, part="all", mode="once", rank=0,
+                    world_size=100)
+    assert s.batches_per_epoch == 0 and list(s.loader()) == [] and s.epoch == 0
