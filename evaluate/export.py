@@ -24,6 +24,7 @@ import importlib.util
 import json
 import logging
 import os
+import warnings
 from dataclasses import dataclass
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
@@ -194,8 +195,11 @@ class ExportedModel:
         return dict(zip(OUTPUT_NAMES, self._run(images), strict=True))
 
 
-def load_exported(path: str | Path) -> ExportedModel:
-    """Load a ``.pt2`` (``torch.export.load``) or ``.onnx`` (onnxruntime, CPU) export."""
+def load_exported(path: str | Path, threads: int | None = None) -> ExportedModel:
+    """Load a ``.pt2`` (``torch.export.load``) or ``.onnx`` (onnxruntime, CPU) export.
+
+    ``threads``: onnxruntime's intra-op threads (default: its own choice, one per core); a
+    ``.pt2`` runs on torch's threads (``torch.set_num_threads``)."""
     path = Path(path)
     if not path.is_file():
         raise MsaprError(f"{path}: no such exported model")
@@ -203,7 +207,10 @@ def load_exported(path: str | Path) -> ExportedModel:
         require_onnx(run=True)
         import onnxruntime as ort
 
-        sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        opts = ort.SessionOptions()
+        if threads:
+            opts.intra_op_num_threads = threads
+        sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         props = sess.get_modelmeta().custom_metadata_map
         if "msapr" not in props:
             raise MsaprError(f"{path}: not an msapr export (no 'msapr' metadata)")
@@ -215,7 +222,10 @@ def load_exported(path: str | Path) -> ExportedModel:
         return ExportedModel(path, json.loads(props["msapr"]), run_onnx)
     extra = {METADATA_FILE: ""}
     try:
-        program = torch.export.load(path, extra_files=extra)
+        with warnings.catch_warnings():
+            # torch's own pytree deprecation inside its loader; nothing a user can act on.
+            warnings.filterwarnings("ignore", message=".*LeafSpec", category=FutureWarning)
+            program = torch.export.load(path, extra_files=extra)
     except Exception as e:
         raise MsaprError(f"{path}: cannot load as a torch.export program ({e})") from None
     if not extra[METADATA_FILE]:
