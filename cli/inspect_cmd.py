@@ -12,18 +12,19 @@ def _mb(n: int | None) -> str:
     return "?" if n is None else f"{n / 1e6:.1f}"
 
 
-def _extent(lo: list[float], hi: list[float]) -> str:
-    return "  ".join(f"{a:.2f}..{b:.2f}" for a, b in zip(lo, hi, strict=True))
+def _extent(lo: list[float], hi: list[float]) -> list[str]:
+    return [f"{a:.1f}..{b:.1f}" for a, b in zip(lo, hi, strict=True)]
 
 
 def command(
     pack_dir: Path = typer.Argument(..., metavar="DIR", help="A pack made by `msapr pack`."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
-    """Per dataset, scene and split: samples, shards (count, MB, samples per shard), stored
-    image sizes and the camera positions' extent (x, y, z in metres). Reads only the
+    """Per dataset, scene and split: samples, shards (count x samples each, MB), stored
+    image sizes and the camera centres' extent (x, y, z in metres). Reads only the
     manifests; `msapr verify` checks the shards' bytes."""
     from msapr.manifests.inspect import inspect_pack
+    from rich import box
     from rich.console import Console
     from rich.table import Table
 
@@ -34,23 +35,27 @@ def command(
     t = summary["totals"]
     table = Table(
         title=f"{summary['root']}: {t['datasets']} datasets, {t['scenes']} scenes, "
-        f"{t['samples']} samples, {t['shards']} shards, {_mb(t['bytes'])} MB"
+        f"{t['samples']} samples, {t['shards']} shards, {_mb(t['bytes'])} MB",
+        box=box.SIMPLE_HEAD,
+        pad_edge=False,
+        padding=(0, 1, 0, 0),
     )
-    for col in ("dataset", "scene", "id", "split", "samples", "shards", "MB", "per shard",
-                "image size", "position extent x  y  z (m)"):
-        table.add_column(col, justify="right" if col in ("id", "samples", "shards", "MB")
-                         else "left")
+    for col in ("scene", "id", "split", "samples", "shards", "MB", "size",
+                "x (m)", "y (m)", "z (m)"):
+        right = col in ("id", "samples", "MB")
+        table.add_column(col, justify="right" if right else "left", no_wrap=True)
     for d in summary["datasets"]:
         for sc in d["scenes"]:
             for split, s in sc["splits"].items():
                 lo, hi = s["shard_samples"]
                 table.add_row(
-                    d["dataset"], sc["scene"], str(sc["scene_id"]), split, str(s["samples"]),
-                    str(s["shards"]), _mb(s["bytes"]), f"{lo}" if lo == hi else f"{lo}-{hi}",
-                    ", ".join(s["image_sizes"]), _extent(s["position_min"], s["position_max"]),
+                    f"{d['dataset']}/{sc['scene']}", str(sc["scene_id"]), split,
+                    str(s["samples"]), f"{s['shards']} x {lo if lo == hi else f'{lo}-{hi}'}",
+                    _mb(s["bytes"]), ", ".join(s["image_sizes"]),
+                    *_extent(s["position_min"], s["position_max"]),
                 )
         if d["rejects"]:
-            table.add_row(d["dataset"], f"[yellow]{d['rejects']} rejected samples[/]", "", "",
-                          "", "", "", "", "", f"see rejects/{d['dataset']}.parquet")
+            table.add_row(f"[yellow]{d['dataset']}: {d['rejects']} samples rejected[/] (see "
+                          f"rejects/{d['dataset']}.parquet)", *[""] * 9)
         table.add_section()
     Console().print(table)
