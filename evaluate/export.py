@@ -117,8 +117,9 @@ def save_pt2(program: torch.export.ExportedProgram, meta: dict[str, Any], out: P
 
 
 def require_onnx(run: bool = False) -> None:
-    """A clear error when the optional ONNX packages are missing."""
-    needed = ["onnx", "onnxscript"] + (["onnxruntime"] if run else [])
+    """A clear error when the optional ONNX packages are missing: onnx and onnxscript to
+    export, onnxruntime (alone) to run."""
+    needed = ["onnxruntime"] if run else ["onnx", "onnxscript"]
     missing = [m for m in needed if importlib.util.find_spec(m) is None]
     if missing:
         raise MsaprError(f"ONNX {'inference' if run else 'export'} needs the package(s) "

@@ -99,6 +99,9 @@ def _batches(files: list[Path], batch_size: int, crop: int, resize_short: int,
         except ImageReadError as e:
             on_skip(f, str(e))
             continue
+        except Exception as e:  # one odd file (an exotic mode, a Pillow bug) must not end the run
+            on_skip(f, f"{f}: cannot use the image ({type(e).__name__}: {e})")
+            continue
         if len(images) == batch_size:
             yield paths, torch.stack(images)
             paths, images = [], []
