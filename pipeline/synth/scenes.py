@@ -242,7 +242,7 @@ def _indoor(geo: np.random.Generator, tex: np.random.Generator, index: int, hue:
     # The light comes from the ceiling: the indoor up is -y.
     shades = _shades(geo, up_axis=1, up_sign=-1)
 
-    def surf(kind, spread=0.12, sat=(0.2, 0.7), val=(0.4, 0.9)):
+    def surf(kind, spread=0.3, sat=(0.2, 0.8), val=(0.3, 0.95)):
         return b.material(
             kind,
             _palette(tex, hue + tex.uniform(-0.2, 0.2), spread, 4, sat, val),
@@ -253,7 +253,7 @@ def _indoor(geo: np.random.Generator, tex: np.random.Generator, index: int, hue:
     for axis in (0, 2):
         for side in (-1, 1):
             b.face(room_lo, room_hi, axis, side, True, surf("wall"), shades[axis, -side])
-    b.face(room_lo, room_hi, 1, 1, True, surf("floor", val=(0.25, 0.6)), shades[1, -1])
+    b.face(room_lo, room_hi, 1, 1, True, surf("floor", val=(0.2, 0.7)), shades[1, -1])
     b.face(
         room_lo,
         room_hi,
@@ -320,6 +320,20 @@ def _indoor(geo: np.random.Generator, tex: np.random.Generator, index: int, hue:
         placed.append((lo, hi))
         m = surf("object", spread=0.5, sat=(0.4, 0.9), val=(0.5, 0.95))
         b.box(lo, hi, lambda a, s, m=m: m, shades, {(1, -1)})
+
+    # Low tables and crates on the walkable floor, at least 0.6 m below the lowest eye: the
+    # camera passes over them, and their parallax against the walls says where it is.
+    for _ in range(int(geo.integers(2, 5))):
+        size = geo.uniform(0.4, 1.2, 2)
+        height = geo.uniform(0.25, 0.85)
+        cx = geo.uniform(-w / 2 + margin, w / 2 - margin - size[0])
+        cz = geo.uniform(-d / 2 + margin, d / 2 - margin - size[1])
+        lo, hi = np.array([cx, -height, cz]), np.array([cx + size[0], 0.0, cz + size[1]])
+        if _overlaps(lo, hi, placed, 0.3):
+            continue
+        placed.append((lo, hi))
+        m = surf("object", spread=0.5, sat=(0.4, 0.9), val=(0.3, 0.9))
+        b.box(lo, hi, lambda a, s, m=m: m, shades, {(1, 1)})
 
     walk = Walkable(
         (0, 2), (-w / 2 + margin, -d / 2 + margin), (w / 2 - margin, d / 2 - margin), (1.45, 1.75)
@@ -419,7 +433,7 @@ def _outdoor(geo: np.random.Generator, tex: np.random.Generator, index: int, hue
     far = 120.0
     plaza = b.material(
         "ground",
-        _palette(tex, hue + 0.5, 0.1, 4, (0.05, 0.4), (0.3, 0.7)),
+        _palette(tex, hue + 0.5, 0.35, 5, (0.15, 0.6), (0.25, 0.75)),
         _accents(tex, 6, (0.3, 0.8), (0.2, 0.8)),
         PLAZA_DENSITY,
     )

@@ -173,8 +173,8 @@ def surface(
     cd = min(density, 10.0)
     coarse = (max(2, round(size_m[0] * cd)), max(2, round(size_m[1] * cd)))
     k = len(palette)
-    region = 1.5  # metres per knot of the colour field, at most 4 knots across a surface
-    cells = tuple(int(np.clip(round(m / region), 1, 4)) for m in size_m)
+    region = 1.0  # metres per knot of the colour field
+    cells = tuple(int(np.clip(round(m / region), 1, 8)) for m in size_m)
     w = np.exp(6.0 * value_noise(rng, coarse, cells, k))
     w /= w.sum(-1, keepdims=True)
     field = w @ palette.astype(np.float32)
@@ -183,7 +183,9 @@ def surface(
     # Grain at about a decimetre and a few centimetres, never finer than the texels resolve.
     fine = (max(0.12, 4.0 / density), max(0.04, 2.0 / density))
     tex *= 1 + contrast * multiscale(rng, shape, density, fine, (0.25, 0.12), 1)
-    count = min(400, int(rng.poisson(shapes_per_m2 * size_m[0] * size_m[1])) + 1)
+    # At most one shape per 2000 texels: more would only be noise at this density.
+    cap = 1 + shape[0] * shape[1] // 2000
+    count = min(cap, int(rng.poisson(shapes_per_m2 * size_m[0] * size_m[1])) + 1)
     add_shapes(rng, tex, density, count, shape_size_m, accents)
     return np.clip(tex, 0.0, 1.0)
 
@@ -314,9 +316,9 @@ def paint(
         return facade(rng, size_m, density, palette, accents)
     shapes, sizes, contrast = {
         "wall": (1.5, (0.1, 1.0), 1.0),
-        "floor": (0.35, (0.3, 1.5), 0.8),
+        "floor": (1.0, (0.2, 1.2), 0.8),
         "ceiling": (0.25, (0.2, 1.0), 0.6),
         "object": (2.0, (0.06, 0.4), 1.0),
-        "ground": (0.02, (1.0, 7.0), 0.8),
+        "ground": (0.06, (0.5, 6.0), 0.8),
     }[kind]
     return surface(rng, size_m, density, palette, accents, shapes, sizes, contrast)

@@ -105,14 +105,6 @@ def write_dataset(
     renamed into place, so ``out`` never holds half a dataset. ``size`` is (width, height).
     The poses used are ``plan_dataset(...)`` with the same arguments.
     """
-    plan = plan_dataset(
-        layout=layout,
-        scenes=scenes,
-        train_seqs=train_seqs,
-        test_seqs=test_seqs,
-        frames=frames,
-        seed=seed,
-    )
     if (
         not isinstance(size, tuple | list)
         or len(size) != 2
@@ -123,6 +115,14 @@ def write_dataset(
             f"--size {shown}: give WIDTHxHEIGHT with each side between 8 and "
             f"{MAX_SIDE} pixels, e.g. 160x120"
         )
+    plan = plan_dataset(
+        layout=layout,
+        scenes=scenes,
+        train_seqs=train_seqs,
+        test_seqs=test_seqs,
+        frames=frames,
+        seed=seed,
+    )
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise SynthError(
