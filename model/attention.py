@@ -6,9 +6,10 @@ tokens, 8 heads, batch 8: 39M attention weights per layer) costs about ten times
 kernel, most of it in drawing 39M float Bernoulli samples and in passes over tensors far larger
 than the caches. :class:`_DropoutAttentionCPU` computes the same function, exactly (up to
 float rounding), in cache-sized slices of the batch*heads dimension, with the dropout mask
-drawn as 15-bit integers (two per 32-bit random draw). It drops a weight with probability
-``p' = round(p * 32768) / 32768`` (0.1 becomes 0.100006) and rescales by ``1 / (1 - p)`` like
-``F.dropout``; the backward pass reuses the saved probabilities and mask.
+drawn as in :mod:`msapr.model.dropout` (15-bit integers, two per 32-bit random draw; a weight
+is dropped with probability ``round(p * 32768) / 32768``, 0.1 becomes 0.100006) and the kept
+ones rescaled by ``1 / (1 - p)`` like ``F.dropout``; the backward pass reuses the saved
+probabilities and mask.
 
 On CUDA the fused kernels support dropout, so ``F.scaled_dot_product_attention`` is used.
 """
@@ -17,20 +18,11 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+from msapr.model.dropout import dropout, keep_mask
 
 # Attention weights per slice: ~2M floats (8 MB) keeps a slice's scores, probabilities and
 # mask in the L2/L3 caches of a server CPU while every op still has work for all threads.
 _SLICE_ELEMENTS = 1 << 21
-
-
-def _drop_mask(shape: tuple[int, ...], p: float) -> torch.Tensor:
-    """Bool mask, True where a weight is dropped, P(True) = round(p * 32768) / 32768."""
-    n = 1
-    for s in shape:
-        n *= s
-    r = torch.empty((n + 1) // 2, dtype=torch.int32).random_().view(torch.int16)[:n]
-    # random_() fills an int32 with 31 random bits: use 15 from each 16-bit half.
-    return r.bitwise_and_(0x7FFF).view(shape) < round(p * 32768)
 
 
 class _DropoutAttentionCPU(torch.autograd.Function):
@@ -48,10 +40,10 @@ class _DropoutAttentionCPU(torch.autograd.Function):
         for i in range(0, bh, step):
             s = torch.bmm(qs[i:i + step], k[i:i + step].transpose(1, 2))
             a = torch.softmax(s, dim=-1)
-            m = _drop_mask(a.shape, p)
-            torch.bmm(a.masked_fill(m, 0.0), v[i:i + step], out=out[i:i + step])
+            keep = keep_mask(a.shape, p)
+            torch.bmm(a * keep, v[i:i + step], out=out[i:i + step])
             probs.append(a)
-            masks.append(m)
+            masks.append(keep)
         out.mul_(1.0 / (1.0 - p))
         ctx.save_for_backward(qs, k, v)
         ctx.probs, ctx.masks, ctx.p, ctx.step, ctx.scale = probs, masks, p, step, scale
@@ -64,10 +56,10 @@ class _DropoutAttentionCPU(torch.autograd.Function):
         g = grad_out.contiguous() * (1.0 / (1.0 - ctx.p))
         dq, dk, dv = torch.empty_like(qs), torch.empty_like(k), torch.empty_like(v)
         for j, i in enumerate(range(0, qs.shape[0], step)):
-            a, m = ctx.probs[j], ctx.masks[j]
+            a, keep = ctx.probs[j], ctx.masks[j]
             gi = g[i:i + step]
-            torch.bmm(a.masked_fill(m, 0.0).transpose(1, 2), gi, out=dv[i:i + step])
-            da = torch.bmm(gi, v[i:i + step].transpose(1, 2)).masked_fill_(m, 0.0)
+            torch.bmm((a * keep).transpose(1, 2), gi, out=dv[i:i + step])
+            da = torch.bmm(gi, v[i:i + step].transpose(1, 2)).mul_(keep)
             ds = torch._softmax_backward_data(da, a, -1, a.dtype)
             torch.bmm(ds, k[i:i + step], out=dq[i:i + step])
             torch.bmm(ds.transpose(1, 2), qs[i:i + step], out=dk[i:i + step])
@@ -87,7 +79,7 @@ def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, dropout_p: floa
     """
     if need_weights:
         a = torch.softmax(q @ k.transpose(-2, -1) * q.shape[-1] ** -0.5, dim=-1)
-        out = F.dropout(a, dropout_p, training=dropout_p > 0) @ v
+        out = dropout(a, dropout_p, training=dropout_p > 0) @ v
         return out, a.mean(1)
     if dropout_p > 0 and q.device.type == "cpu" and torch.is_grad_enabled():
         b, h, lq, d = q.shape

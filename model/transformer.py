@@ -23,15 +23,14 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from msapr.model.attention import attention
+from msapr.model.dropout import Dropout
 from torch import nn
 
 
 class MultiheadAttention(nn.Module):
-    """Multi-head attention whose positional encodings are added to queries and keys only.
-
-    Because ``(x + pos) W = x W + pos W`` and ``pos`` is shared by the batch, the encodings
-    are projected once per call ``(L, C)`` instead of once per image.
-    """
+    """Multi-head attention over ``query (B, L, C)`` and ``key``/``value (B, S, C)``; the caller
+    adds positional encodings to ``query`` and ``key`` (never to ``value``). When ``query`` and
+    ``key`` are the same tensor their projections run as one matrix product."""
 
     def __init__(self, d_model: int, nhead: int, attn_dropout: float = 0.0):
         super().__init__()
@@ -47,27 +46,18 @@ class MultiheadAttention(nn.Module):
         x = x.view(b, n, parts, self.nhead, self.d_model // self.nhead)
         return x.permute(2, 0, 3, 1, 4).unbind(0)  # parts x (B, H, n, d)
 
-    def forward(self, x: torch.Tensor, pos: torch.Tensor | None,
-                memory: torch.Tensor | None = None, memory_pos: torch.Tensor | None = None,
+    def forward(self, query: torch.Tensor, key: torch.Tensor, value: torch.Tensor,
                 need_weights: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Self-attention of ``x (B, L, C)`` (``memory`` None), or cross-attention of ``x``
-        to ``memory (B, S, C)``. ``pos (L, C)`` / ``memory_pos (S, C)`` are added to the
-        queries / keys. Returns ``(B, L, C)`` and, if ``need_weights``, the head-averaged
+        """Returns ``(B, L, C)`` and, if ``need_weights``, the head-averaged attention
         weights ``(B, L, S)``."""
         c = self.d_model
         w, b = self.in_proj_weight, self.in_proj_bias
-        if memory is None:
-            qkv = F.linear(x, w, b)
-            if pos is not None:
-                qkv = qkv + F.pad(F.linear(pos, w[:2 * c]), (0, c))
-            q, k, v = self._heads(qkv, 3)
+        if query is key:
+            q, k = self._heads(F.linear(query, w[:2 * c], b[:2 * c]), 2)
         else:
-            q = F.linear(x if pos is None else x + pos, w[:c], b[:c])
-            kv = F.linear(memory, w[c:], b[c:])
-            if memory_pos is not None:
-                kv = kv + F.pad(F.linear(memory_pos, w[c:2 * c]), (0, c))
-            (q,) = self._heads(q, 1)
-            k, v = self._heads(kv, 2)
+            (q,) = self._heads(F.linear(query, w[:c], b[:c]), 1)
+            (k,) = self._heads(F.linear(key, w[c:2 * c], b[c:2 * c]), 1)
+        (v,) = self._heads(F.linear(value, w[2 * c:], b[2 * c:]), 1)
         p = self.attn_dropout if self.training else 0.0
         out, weights = attention(q, k, v, p, need_weights)
         bsz, _, n, _ = out.shape
@@ -91,14 +81,16 @@ class EncoderLayer(nn.Module):
         self.linear2 = nn.Linear(dim_feedforward, d_model)
         self.norm1 = nn.LayerNorm(d_model)
         self.norm2 = nn.LayerNorm(d_model)
-        self.dropout = nn.Dropout(dropout)
-        self.dropout1 = nn.Dropout(dropout)
-        self.dropout2 = nn.Dropout(dropout)
+        self.dropout = Dropout(dropout)
+        self.dropout1 = Dropout(dropout)
+        self.dropout2 = Dropout(dropout)
         self.activation = _activation(activation)
 
     def forward(self, x: torch.Tensor, pos: torch.Tensor, need_weights: bool = False
                 ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        a, weights = self.self_attn(self.norm1(x), pos, need_weights=need_weights)
+        h = self.norm1(x)
+        qk = h + pos
+        a, weights = self.self_attn(qk, qk, h, need_weights=need_weights)
         x = x + self.dropout1(a)
         h = self.linear2(self.dropout(self.activation(self.linear1(self.norm2(x)))))
         return x + self.dropout2(h), weights
@@ -115,18 +107,21 @@ class DecoderLayer(nn.Module):
         self.norm1 = nn.LayerNorm(d_model)
         self.norm2 = nn.LayerNorm(d_model)
         self.norm3 = nn.LayerNorm(d_model)
-        self.dropout = nn.Dropout(dropout)
-        self.dropout1 = nn.Dropout(dropout)
-        self.dropout2 = nn.Dropout(dropout)
-        self.dropout3 = nn.Dropout(dropout)
+        self.dropout = Dropout(dropout)
+        self.dropout1 = Dropout(dropout)
+        self.dropout2 = Dropout(dropout)
+        self.dropout3 = Dropout(dropout)
         self.activation = _activation(activation)
 
-    def forward(self, tgt: torch.Tensor, memory: torch.Tensor, pos: torch.Tensor,
+    def forward(self, tgt: torch.Tensor, memory: torch.Tensor, memory_key: torch.Tensor,
                 query_pos: torch.Tensor, need_weights: bool = False
                 ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        a, _ = self.self_attn(self.norm1(tgt), query_pos)
+        """``memory_key`` is ``memory + pos`` (the same for every layer, added once)."""
+        h = self.norm1(tgt)
+        qk = h + query_pos
+        a, _ = self.self_attn(qk, qk, h)
         tgt = tgt + self.dropout1(a)
-        a, weights = self.multihead_attn(self.norm2(tgt), query_pos, memory, pos,
+        a, weights = self.multihead_attn(self.norm2(tgt) + query_pos, memory_key, memory,
                                          need_weights=need_weights)
         tgt = tgt + self.dropout2(a)
         h = self.linear2(self.dropout(self.activation(self.linear1(self.norm3(tgt)))))
@@ -159,9 +154,10 @@ class Decoder(nn.Module):
         """Decodes ``N = len(query_pos)`` queries in parallel from zeros; returns ``(B, N, C)``
         and (if asked) the last layer's cross-attention ``(B, N, S)``."""
         tgt = memory.new_zeros(memory.shape[0], query_pos.shape[0], memory.shape[2])
+        memory_key = memory + pos
         weights = None
         for i, layer in enumerate(self.layers):
-            tgt, weights = layer(tgt, memory, pos, query_pos,
+            tgt, weights = layer(tgt, memory, memory_key, query_pos,
                                  need_weights and i == len(self.layers) - 1)
         return self.norm(tgt), weights
 

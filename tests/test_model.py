@@ -15,6 +15,7 @@ from msapr.config.run import ModelConfig, preset
 from msapr.model import PoseLoss, build_model
 from msapr.model import attention as attn_mod
 from msapr.model.backbone import Backbone, build_backbone
+from msapr.model.dropout import dropout, keep_mask
 from msapr.model.efficientnet import EfficientNetTrunk, b0_blocks
 from msapr.model.reference_import import convert_state_dict, import_reference
 
@@ -389,9 +390,9 @@ def test_lite0_equals_an_efficientnet_pytorch_lite0_with_the_packaged_weights():
 # ----------------------------------------------------------------------------- attention
 
 
-def _explicit_attention(q, k, v, drop, p):
+def _explicit_attention(q, k, v, keep, p):
     a = torch.softmax(q @ k.transpose(-2, -1) / q.shape[-1] ** 0.5, dim=-1)
-    return (a.masked_fill(drop, 0.0) / (1 - p)) @ v
+    return (a * keep / (1 - p)) @ v
 
 
 @pytest.mark.parametrize("slice_elements", [1 << 21, 50])
@@ -400,19 +401,19 @@ def test_cpu_dropout_attention_is_exact_for_its_mask(monkeypatch, slice_elements
     torch.manual_seed(0)
     b, h, lq, lk, d = 2, 3, 7, 9, 4
     masks = []
-    real = attn_mod._drop_mask
 
     def recording(shape, p):
-        m = real(shape, p)
+        m = keep_mask(shape, p)
         masks.append(m)
         return m
 
-    monkeypatch.setattr(attn_mod, "_drop_mask", recording)
+    monkeypatch.setattr(attn_mod, "keep_mask", recording)
     q, k, v = (torch.randn(b, h, n, d, dtype=torch.float64, requires_grad=True)
                for n in (lq, lk, lk))
     out, _ = attn_mod.attention(q, k, v, dropout_p=0.3)
-    drop = torch.cat(masks).view(b, h, lq, lk)
-    want = _explicit_attention(q, k, v, drop, 0.3)
+    keep = torch.cat(masks).view(b, h, lq, lk)
+    assert 0 < keep.sum() < keep.numel()
+    want = _explicit_attention(q, k, v, keep, 0.3)
     torch.testing.assert_close(out, want)
     g = torch.randn_like(out)
     got_grads = torch.autograd.grad(out, (q, k, v), g)
@@ -421,10 +422,24 @@ def test_cpu_dropout_attention_is_exact_for_its_mask(monkeypatch, slice_elements
         torch.testing.assert_close(a, w)
 
 
-def test_cpu_dropout_attention_drops_at_the_configured_rate():
+@pytest.mark.parametrize("p", [0.1, 0.5, 0.01])
+def test_dropout_masks_drop_at_the_configured_rate(p):
     torch.manual_seed(0)
-    m = attn_mod._drop_mask((64, 100, 100), 0.1)
-    assert abs(m.float().mean().item() - 0.1) < 0.003
+    m = keep_mask((64, 100, 100), p)
+    assert m.dtype == torch.uint8 and m.shape == (64, 100, 100)
+    assert abs(1 - m.float().mean().item() - p) < 0.003
+
+
+def test_cpu_dropout_scales_kept_elements_and_routes_their_gradient():
+    torch.manual_seed(0)
+    x = torch.randn(1000, 50, requires_grad=True)
+    y = dropout(x, 0.2, training=True)
+    kept = y != 0
+    torch.testing.assert_close(y[kept], x[kept] / 0.8)
+    assert abs(kept.float().mean().item() - 0.8) < 0.01
+    y.sum().backward()
+    torch.testing.assert_close(x.grad, kept.float() / 0.8)
+    assert dropout(x, 0.2, training=False) is x
 
 
 def test_attention_dropout_is_off_in_eval_and_active_in_training():

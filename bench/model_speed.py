@@ -1,0 +1,278 @@
+"""Training-step and inference time of msapr's MS-Transformer against the reference's, one run.
+
+    python bench/model_speed.py --preset reference-7scenes [--rounds 5] [--json]
+
+The baseline is the same architecture built the reference implementation's way
+(``bench/reference_model.py``: ``efficientnet_pytorch`` backbone running the whole network,
+``nn.MultiheadAttention`` DETR layers, one dropout rate 0.1 for everything). Every
+configuration is timed in the same process, interleaved round by round (one step of each per
+round), so a machine shared with other jobs slows all of them alike; report the ratios.
+
+* training step: batch 8 (``--batch``), 224x224 (``--size``), forward + loss + backward +
+  Adam step (lr 1e-4, eps 1e-10, weight decay 1e-4), random weights and images, median over
+  rounds after ``--warmup`` rounds;
+* ``exact``: msapr with every setting as the reference (attention dropout 0.1, fp32);
+* fast variants: attention dropout 0, bf16 autocast (where the CPU has bf16 units),
+  channels_last; the fastest is reported as ``train_step_fast_s``;
+* scenes: the fast configuration with 4 and with 64 scenes;
+* inference: eval mode, one image, ``torch.inference_mode``.
+
+The last line of ``--json`` output is one JSON object (keys listed in ``docs/model.md``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from msapr.config.run import preset
+from msapr.model import PoseLoss, build_model
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from reference_model import ReferenceMSTransformer
+
+
+def cpu_has_bf16() -> bool:
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return any(f in flags for f in ("amx_bf16", "avx512_bf16"))
+
+
+class Config:
+    """One timed configuration: a model, its optimiser and how a step runs."""
+
+    def __init__(self, name, model, step, settings):
+        self.name, self.model, self.step, self.settings = name, model, step, settings
+        self.times: list[float] = []
+
+    def run(self):
+        t = time.perf_counter()
+        self.step()
+        self.times.append(time.perf_counter() - t)
+
+    @property
+    def median(self) -> float:
+        return statistics.median(self.times)
+
+
+def _adam(params):
+    return torch.optim.Adam(params, lr=1e-4, eps=1e-10, weight_decay=1e-4)
+
+
+def reference_train(num_scenes, mcfg, batch):
+    torch.manual_seed(0)
+    model = ReferenceMSTransformer(
+        num_scenes, mcfg.d_model, mcfg.nhead, mcfg.enc_layers_position, mcfg.dec_layers_position,
+        mcfg.enc_layers_orientation, mcfg.dec_layers_orientation, mcfg.dim_feedforward,
+        mcfg.dropout).train()
+    s_x, s_q = torch.nn.Parameter(torch.zeros(1)), torch.nn.Parameter(torch.full((1,), -3.0))
+    opt = _adam([*model.parameters(), s_x, s_q])
+    mean = torch.tensor(mcfg.normalize_mean).view(1, 3, 1, 1)
+    std = torch.tensor(mcfg.normalize_std).view(1, 3, 1, 1)
+    images = (batch["image"] - mean) / std  # the reference normalises in its data loader
+
+    def step():
+        res = model(images, batch["scene"])
+        pose = res["pose"]
+        l_x = torch.norm(batch["position"] - pose[:, :3], dim=1).mean()
+        l_q = torch.norm(batch["orientation"] - F.normalize(pose[:, 3:], dim=1), dim=1).mean()
+        loss = (l_x * torch.exp(-s_x) + s_x + l_q * torch.exp(-s_q) + s_q
+                + F.nll_loss(res["scene_log_distr"], batch["scene"]))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    return model, step
+
+
+def msapr_train(run_cfg, num_scenes, batch, *, amp=False, channels_last=False, **model_kw):
+    torch.manual_seed(0)
+    mcfg = dataclasses.replace(run_cfg.model, backbone_weights="none", **model_kw)
+    model = build_model(mcfg, num_scenes, load_backbone_weights=False).train()
+    crit = PoseLoss(run_cfg.loss)
+    opt = _adam([*model.parameters(), *crit.parameters()])
+    images = batch["image"]
+    if channels_last:
+        model = model.to(memory_format=torch.channels_last)
+        images = images.contiguous(memory_format=torch.channels_last)
+
+    def step():
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp):
+            out = model(images, scene=batch["scene"])
+        out = {k: v.float() if v.is_floating_point() else v for k, v in out.items()}
+        loss = crit(out, batch["position"], batch["orientation"], batch["scene"])["loss"]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    return model, step
+
+
+def make_batch(b, size, num_scenes, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return {"image": torch.rand(b, 3, size, size, generator=g),
+            "position": torch.randn(b, 3, generator=g),
+            "orientation": F.normalize(torch.randn(b, 4, generator=g), dim=-1),
+            "scene": torch.randint(0, num_scenes, (b,), generator=g)}
+
+
+def inference_configs(run_cfg, num_scenes, size, bf16):
+    x = torch.rand(1, 3, size, size)
+    mcfg = run_cfg.model
+    torch.manual_seed(0)
+    ref = ReferenceMSTransformer(
+        num_scenes, mcfg.d_model, mcfg.nhead, mcfg.enc_layers_position, mcfg.dec_layers_position,
+        mcfg.enc_layers_orientation, mcfg.dec_layers_orientation, mcfg.dim_feedforward,
+        mcfg.dropout).eval()
+    mean = torch.tensor(mcfg.normalize_mean).view(1, 3, 1, 1)
+    std = torch.tensor(mcfg.normalize_std).view(1, 3, 1, 1)
+    ours = build_model(dataclasses.replace(mcfg, backbone_weights="none"), num_scenes,
+                       load_backbone_weights=False).eval()
+
+    def infer(model, fn, amp=False):
+        def step():
+            with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16,
+                                                        enabled=amp):
+                fn(model)
+        return step
+
+    configs = [
+        Config("reference", ref, infer(ref, lambda m: m((x - mean) / std)), {}),
+        Config("msapr", ours, infer(ours, lambda m: m(x)), {"dtype": "fp32"}),
+    ]
+    if bf16:
+        configs.append(Config("msapr_bf16", ours, infer(ours, lambda m: m(x), amp=True),
+                              {"dtype": "bf16 autocast"}))
+    return configs
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--preset", default="reference-7scenes")
+    ap.add_argument("--scenes", type=int, default=7)
+    ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--size", type=int, default=224)
+    ap.add_argument("--rounds", type=int, default=5, help="timed rounds (median over them)")
+    ap.add_argument("--warmup", type=int, default=2)
+    ap.add_argument("--infer-iters", type=int, default=20)
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
+    ap.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    run_cfg = preset(args.preset)
+    bf16 = cpu_has_bf16()
+    n = args.scenes
+    batch = make_batch(args.batch, args.size, n)
+    load_before = os.getloadavg()
+
+    train = [
+        Config("reference", *reference_train(n, run_cfg.model, batch),
+               {"as": "the reference implementation"}),
+        Config("exact", *msapr_train(run_cfg, n, batch),
+               {"attn_dropout": run_cfg.model.attn_dropout, "dtype": "fp32"}),
+        Config("attn0", *msapr_train(run_cfg, n, batch, attn_dropout=0.0),
+               {"attn_dropout": 0.0, "dtype": "fp32"}),
+        Config("attn0_cl", *msapr_train(run_cfg, n, batch, channels_last=True,
+                                        attn_dropout=0.0),
+               {"attn_dropout": 0.0, "dtype": "fp32", "channels_last": True}),
+    ]
+    if bf16:
+        train += [
+            Config("attn0_bf16", *msapr_train(run_cfg, n, batch, amp=True, attn_dropout=0.0),
+                   {"attn_dropout": 0.0, "dtype": "bf16 autocast"}),
+            Config("attn0_bf16_cl", *msapr_train(run_cfg, n, batch, amp=True,
+                                                 channels_last=True, attn_dropout=0.0),
+                   {"attn_dropout": 0.0, "dtype": "bf16 autocast", "channels_last": True}),
+            Config("exact_bf16", *msapr_train(run_cfg, n, batch, amp=True),
+                   {"attn_dropout": run_cfg.model.attn_dropout, "dtype": "bf16 autocast"}),
+        ]
+    for r in range(args.warmup + args.rounds):
+        for c in train:
+            c.run()
+            if r < args.warmup:
+                c.times.clear()
+        print(f"round {r + 1}/{args.warmup + args.rounds}: "
+              + ", ".join(f"{c.name} {c.times[-1]:.2f}s" if c.times else c.name for c in train),
+              flush=True)
+    ref = train[0].median
+    fast = min(train[2:], key=lambda c: c.median)
+    fast_kw = {"attn_dropout": fast.settings["attn_dropout"]}
+    amp = fast.settings["dtype"] != "fp32"
+    cl = bool(fast.settings.get("channels_last"))
+    for c in train[2:]:
+        if c is not fast:
+            c.model = c.step = None  # free memory for the scene runs
+
+    scenes = []
+    for k in (4, 64):
+        b = make_batch(args.batch, args.size, k, seed=1)
+        scenes.append(Config(f"fast_{k}_scenes",
+                             *msapr_train(run_cfg, k, b, amp=amp, channels_last=cl, **fast_kw),
+                             {"scenes": k}))
+    for r in range(args.warmup + args.rounds):
+        for c in scenes:
+            c.run()
+            if r < args.warmup:
+                c.times.clear()
+
+    infer = inference_configs(run_cfg, n, args.size, bf16)
+    for r in range(3 + args.infer_iters):
+        for c in infer:
+            c.run()
+            if r < 3:
+                c.times.clear()
+    load_after = os.getloadavg()
+
+    ours_infer = infer[1]
+    result = {
+        "preset": args.preset, "batch": args.batch, "size": args.size, "scenes": n,
+        "threads": torch.get_num_threads(), "torch": torch.__version__,
+        "cpu": platform.processor() or platform.machine(), "cpu_bf16": bf16,
+        "rounds": args.rounds, "loadavg_before": [round(x, 2) for x in load_before],
+        "loadavg_after": [round(x, 2) for x in load_after],
+        "reference_train_step_s": round(ref, 4),
+        "reference_infer_b1_s": round(infer[0].median, 5),
+        "train_step_s": round(train[1].median, 4),
+        "train_step_ratio": round(train[1].median / ref, 3),
+        "train_step_fast_s": round(fast.median, 4),
+        "train_step_fast_ratio": round(fast.median / ref, 3),
+        "fast_settings": {k: v for k, v in fast.settings.items()},
+        "infer_b1_s": round(ours_infer.median, 5),
+        "infer_b1_ratio": round(ours_infer.median / infer[0].median, 3),
+        "train_variants_s": {c.name: round(c.median, 4) for c in train},
+        "infer_variants_s": {c.name: round(c.median, 5) for c in infer},
+        "scenes_4_step_s": round(scenes[0].median, 4),
+        "scenes_64_step_s": round(scenes[1].median, 4),
+        "scenes_64_vs_4": round(scenes[1].median / scenes[0].median, 3),
+    }
+    width = max(len(c.name) for c in train + infer + scenes)
+    print(f"\n{args.preset}, batch {args.batch}, {args.size}x{args.size}, {n} scenes, "
+          f"{result['threads']} threads, load {load_before[0]:.1f} -> {load_after[0]:.1f}")
+    print("training step (median s, ratio to reference):")
+    for c in train:
+        print(f"  {c.name:<{width}} {c.median:8.3f}  {c.median / ref:6.3f}x  {c.settings}")
+    print("scenes (fast configuration):")
+    for c in scenes:
+        print(f"  {c.name:<{width}} {c.median:8.3f}  {c.median / scenes[0].median:6.3f}x")
+    print("inference, batch 1 (median s, ratio to reference):")
+    for c in infer:
+        print(f"  {c.name:<{width}} {c.median:8.4f}  {c.median / infer[0].median:6.3f}x")
+    if args.json:
+        print(json.dumps(result))
+    return result
+
+
+if __name__ == "__main__":
+    main()
