@@ -59,7 +59,7 @@ def plot_error_cdf(table: pa.Table, dataset: str, scenes: Sequence[str], path: P
     ``dataset`` (solid: model, dotted: the scene's mean-pose baseline, same colour). The error
     axis is logarithmic: errors of one model span centimetres to metres."""
     fig = _figure(11, 4.2)
-    from matplotlib.ticker import FuncFormatter
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
     axes = fig.subplots(1, 2)
     cmap = _colours(len(scenes))
@@ -80,10 +80,17 @@ def plot_error_cdf(table: pa.Table, dataset: str, scenes: Sequence[str], path: P
             _cdf(ax, base[mask], color=cmap[i], lw=1.0, ls=":", alpha=0.9)
             lo = min(lo, float(np.percentile(v, 1)))
             hi = max(hi, float(np.percentile(v, 99)), float(np.percentile(base[mask], 90)))
-        ax.set_xscale("log")
-        ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
         lo = lo if np.isfinite(lo) and lo > 0 else hi * 1e-3 if hi > 0 else 1e-3
-        ax.set_xlim(lo / 1.5, max(hi, lo * 10) * 1.5)
+        lo, hi = lo / 1.5, max(hi, lo * 10) * 1.5
+        if unit == "°":
+            hi = min(hi, 185.0)  # no rotation error exceeds 180 degrees
+        ax.set_xscale("log")
+        ax.set_xlim(lo, hi)
+        # Plain numbers (0.2, 0.5, 1, 2) on the ticks, 1-2-5 steps when the range is narrow.
+        subs = (1.0, 2.0, 5.0) if np.log10(hi / lo) < 3.5 else (1.0,)
+        ax.xaxis.set_major_locator(LogLocator(base=10, subs=subs))
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.xaxis.set_minor_formatter(NullFormatter())
         ax.set_ylim(0, 1.0)
         ax.axhline(0.5, color="0.6", lw=0.7, ls="--")
         ax.set_xlabel(label + " (log scale)")
@@ -167,7 +174,8 @@ def plot_trajectory(table: pa.Table, dataset: str, scene: str, path: Path,
     order = np.lexsort((keys, seq))  # keys sort frames within a sequence
     for s in sorted(set(seq)):
         idx = order[seq[order] == s]
-        ax.plot(g2[idx, 0], g2[idx, 1], color="black", lw=1.2, zorder=3)
+        ax.plot(g2[idx, 0], g2[idx, 1], color="black", lw=1.0, marker="o", ms=1.5,
+                zorder=3)
     ax.add_collection(LineCollection(np.stack([g2, p2], axis=1), colors="0.55", lw=0.5,
                                      alpha=0.6, zorder=2))
     # Colour scale from the correctly classified images: a few wrong-scene predictions tens
@@ -187,7 +195,7 @@ def plot_trajectory(table: pa.Table, dataset: str, scene: str, path: Path,
     ax.set_ylabel("horizontal axis 2 [m]")
     ax.grid(alpha=0.3)
     handles = [
-        Line2D([], [], color="black", lw=1.2, label="ground truth"),
+        Line2D([], [], color="black", lw=1.0, marker="o", ms=1.5, label="ground truth"),
         Line2D([], [], ls="", marker="o", ms=4, color=sc.cmap(0.45), label="prediction"),
     ]
     if t2 is not None:

@@ -260,7 +260,9 @@ def evaluate(
     from msapr.pipeline.selection import select
     from msapr.pipeline.stream import SceneStream
 
-    data_cfg = replace(cfg.data, datasets=[], scenes=list(scenes or []),
+    # on_error="fail": a report must cover every test image; a malformed one is an error
+    # naming its shard, never a silently smaller test set.
+    data_cfg = replace(cfg.data, datasets=[], scenes=list(scenes or []), on_error="fail",
                        workers=cfg.data.workers if workers is None else workers)
     # Scenes first: a model of other scenes is the real problem, whatever else may not fit.
     data_scenes = [tuple(s) for s in select(packs, data_cfg, split, "all").identities]
