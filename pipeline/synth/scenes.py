@@ -4,8 +4,9 @@ Two kinds of world, each in its dataset's own axis convention:
 
 * ``indoor`` (7Scenes layout): a room a few metres across. World **y points down** (as in
   7Scenes, where "up" is -y): the floor is the plane ``y = 0``, the ceiling ``y = -H``, the
-  room spans ``x`` and ``z``. Cabinets, shelves and pillars stand along the walls and boxes
-  hang from the ceiling, so nearby and distant surfaces move differently (parallax).
+  room spans ``x`` and ``z``. Cabinets, shelves and pillars stand along the walls, boxes
+  hang from the ceiling and low tables stand on the walkable floor (below eye height), so
+  nearby and distant surfaces move differently (parallax).
 * ``outdoor`` (Cambridge layout): a plaza tens of metres across. World **z points up**: the
   ground is ``z = 0``; building blocks with window-studded facades ring the plaza, with
   streets between them, kiosks and posts in front, towers further away and a panoramic sky.

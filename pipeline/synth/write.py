@@ -144,6 +144,7 @@ def write_dataset(
             unit="img",
             desc=f"rendering {layout}",
             dynamic_ncols=True,
+            mininterval=0.5,  # a few lines, not hundreds, when stderr is a log file
         ) as bar:
             for sc in plan.scenes:
                 bar.set_postfix_str(sc.name)
