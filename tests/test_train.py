@@ -4,6 +4,11 @@ from __future__ import annotations
 
 import os
 import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -81,3 +86,77 @@ def test_new_scenes_are_appended_and_batches_mapped_by_name():
     assert incremental.scene_lut(merged, data).tolist() == [2, 1, 0, 3]
     with pytest.raises(MsaprError, match="does not know: synth/c"):
         incremental.scene_lut(old, [("synth", "c")])
+
+
+# ----------------------------------------------------------------------------- end to end
+
+# Settings that make a step cheap: a 32 px crop of 48 px images, 4 images a step. The model
+# keeps the tiny preset's shape; only what the tests need to see changes.
+FAST = [
+    "augment.crop=32", "augment.resize_short=48", "train.batch_size=4", "data.workers=1",
+    "data.shuffle_buffer=16", "train.log_every=1", "data.val_fraction=0.1",
+]
+
+
+@pytest.fixture(scope="session")
+def small_pack(tmp_path_factory):
+    """A pack of two rendered rooms (7Scenes layout, 2 training sequences of 16 frames)."""
+    from msapr.pipeline.pack import PackOptions, pack
+    from msapr.pipeline.synth import write_dataset
+
+    root = tmp_path_factory.mktemp("train-data")
+    raw = write_dataset(root / "synth", layout="7scenes", scenes=2, train_seqs=2, test_seqs=1,
+                        frames=16, size=(64, 48), seed=0)
+    pack(root / "pack", [str(raw)], PackOptions(resize_short=48, workers=0, shard_samples=8))
+    return root / "pack"
+
+
+# One thread: float sums then happen in one order whatever the machine's load (a BLAS free to
+# pick its thread count would make two identical runs differ in the last bits).
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def _msapr(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "msapr.cli", *args], capture_output=True,
+                          text=True, env=ENV)
+
+
+def _train_args(pack: Path, out: Path, steps: int, every: int, *extra: str) -> list[str]:
+    sets = [f"--set={s}" for s in FAST]
+    return ["train", "--data", str(pack), "--out", str(out), "--steps", str(steps),
+            "--checkpoint-every", str(every), "--no-progress", *sets, *extra]
+
+
+def _losses(run: Path) -> list[tuple[int, float]]:
+    return [(r["step"], r["loss"]) for r in read_metrics(run / "metrics.jsonl", "train")]
+
+
+def test_a_run_killed_after_a_checkpoint_resumes_with_the_same_losses(small_pack, tmp_path):
+    steps, every = 8, 3
+    whole = _msapr(*_train_args(small_pack, tmp_path / "whole", steps, every))
+    assert whole.returncode == 0, whole.stderr
+
+    cut = tmp_path / "cut"
+    proc = subprocess.Popen([sys.executable, "-m", "msapr.cli",
+                             *_train_args(small_pack, cut, steps, every)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
+    deadline = time.monotonic() + 300
+    while not (cut / "step-0000003.pt").exists():
+        assert proc.poll() is None, "the run ended before its first checkpoint"
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    killed_at = checkpoint.read(cut / "last.pt")["step"]
+    assert killed_at < steps
+
+    again = _msapr("train", "--data", str(small_pack), "--out", str(cut), "--resume",
+                   "--no-progress")
+    assert again.returncode == 0, again.stderr
+    a, b = _losses(tmp_path / "whole"), _losses(cut)
+    assert [s for s, _ in a] == [s for s, _ in b] == list(range(1, steps + 1))
+    assert np.allclose([v for _, v in a], [v for _, v in b], rtol=0, atol=1e-6)
+    ckpt_a = checkpoint.read(tmp_path / "whole" / "last.pt")
+    ckpt_b = checkpoint.read(cut / "last.pt")
+    for k, v in ckpt_a["model"].items():
+        assert torch.allclose(v.float(), ckpt_b["model"][k].float(), atol=1e-6), k

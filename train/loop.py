@@ -38,7 +38,7 @@ Scene = tuple[str, str]
 # not what a step computes. Anything else would make the resumed run a different run.
 RESUMABLE_CHANGES = {
     "train.steps", "train.epochs", "train.log_every", "train.val_every",
-    "train.checkpoint_every", "train.keep_checkpoints", "data.workers",
+    "train.checkpoint_every", "train.keep_checkpoints",
 }
 
 
@@ -196,12 +196,11 @@ def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def _total_steps(cfg: TrainConfig, stream, world_size: int) -> int:
+def _total_steps(cfg: TrainConfig, stream) -> int:
     """``train.steps``, or ``train.epochs`` passes over the training part (global batch)."""
     if cfg.epochs <= 0:
         return cfg.steps
-    n = stream.num_samples()
-    return max(1, math.ceil(cfg.epochs * n / (cfg.batch_size * world_size)))
+    return max(1, math.ceil(cfg.epochs * stream.batches_per_epoch))
 
 
 def _scene_dicts(scenes: Sequence[Scene]) -> list[dict[str, str]]:
@@ -269,9 +268,12 @@ def _train(run_cfg: RunConfig | None, packs: list[Path], out: Path, env: distrib
 
     # Same seed on every rank for the model's initial weights (DDP also broadcasts rank 0's).
     seed_everything(tc.seed)
+    # The crop is cut in the loader's workers (random for training, central for validation),
+    # so packs whose images differ in size (indoor 4:3 and outdoor 16:9) train together.
+    geometry = {"image_size": run_cfg.augment.crop, "resize_short": run_cfg.augment.resize_short}
     stream = SceneStream(packs, run_cfg.data, split="train", part="train",
                          batch_size=tc.batch_size, seed=tc.seed, rank=env.rank,
-                         world_size=env.world_size, mode="infinite")
+                         world_size=env.world_size, mode="infinite", **geometry)
     data_scenes: list[Scene] = [tuple(s) for s in stream.scenes]
 
     source = saved if saved is not None else (
@@ -314,7 +316,7 @@ def _train(run_cfg: RunConfig | None, packs: list[Path], out: Path, env: distrib
         elif env.is_main:
             print(f"note: {last} was written by {saved.get('world_size')} ranks, this run has "
                   f"{env.world_size}: weights and optimiser resume, the data order restarts")
-    total = _total_steps(tc, stream, env.world_size)
+    total = _total_steps(tc, stream)
 
     net: nn.Module = task
     if env.distributed:
@@ -333,7 +335,7 @@ def _train(run_cfg: RunConfig | None, packs: list[Path], out: Path, env: distrib
     if env.is_main and validating:
         val_stream = SceneStream(packs, run_cfg.data, split="train", part="val",
                                  batch_size=tc.batch_size, seed=tc.seed, rank=0, world_size=1,
-                                 mode="once")
+                                 mode="once", **geometry)
     baselines = (baselines_from_packs(packs, data_scenes) if val_stream is not None else {})
     amp = amp_dtype(tc, device)
 
