@@ -127,15 +127,17 @@ def main() -> None:
     print(f"raw read+decode+resize+encode: {per_image * 1e3:.2f} ms/image wall, "
           f"{cpu_per_image * 1e3:.2f} ms/image CPU ({1 / per_image:.0f} images/s on one core)")
     print(f"{'workers':>7} {'seconds':>8} {'images/s':>9} {'raw bound':>10} {'ratio':>6} "
-          f"{'parent CPU/img':>15} {'worker CPU/img':>15}")
+          f"{'parent CPU/img':>15} {'worker CPU/img':>15} {'CPU ratio':>10}")
     for w in (1, 2):
         t, parent, kids = best[f"w{w}"]
         bound = n * per_image / w
         print(f"{w:>7} {t:>8.2f} {n / t:>9.1f} {n / bound:>10.1f} {t / bound:>6.2f} "
-              f"{parent / n * 1e3:>12.2f} ms {kids / n * 1e3:>12.2f} ms")
+              f"{parent / n * 1e3:>12.2f} ms {kids / n * 1e3:>12.2f} ms "
+              f"{(parent + kids) / best['raw'][1]:>10.2f}")
     print("ratio = pack seconds / (images x raw seconds per image / workers); target <= 1.25")
     print("parent CPU: reading the dataset, planning, hashing, tar writing, manifests, commit; "
-          "worker CPU: decode/resize/encode (compare with the raw CPU per image)")
+          "worker CPU: decode/resize/encode; CPU ratio = (parent + workers) / raw CPU, which "
+          "other jobs on the machine disturb far less than wall time")
 
 if __name__ == "__main__":
     main()
