@@ -243,6 +243,10 @@ def plot_confusion(counts: np.ndarray, rows: Sequence[str], columns: Sequence[st
                 ax.text(c, r, str(counts[r, c]), ha="center", va="center", fontsize=7,
                         color="white" if share[r, c] > 0.5 else "black")
     fig.colorbar(im, ax=ax, shrink=0.8, label="share of the true scene's images")
+    from matplotlib.patches import Rectangle
+
+    for r, c in enumerate(true_columns):  # outline the right answer of each row
+        ax.add_patch(Rectangle((c - 0.5, r - 0.5), 1, 1, fill=False, ec="darkorange", lw=1.5))
     right = sum(int(counts[r, c]) for r, c in enumerate(true_columns))
     acc = right / max(int(counts.sum()), 1)
     ax.set_title(f"scene classification: {100 * acc:.1f}% of {int(counts.sum())} images right",
