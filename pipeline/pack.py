@@ -155,35 +155,36 @@ def pack(
         raise MsaprError(f"--out {out}: exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
     report = PackReport(out)
-    with PackLock(out, log):
+    workers = default_workers() if options.workers is None else options.workers
+    # The pool before the lock: forked workers must not inherit the lock's file descriptor
+    # (a worker outliving a killed pack would hold the lock), nor any thread of this process.
+    with WorkerPool(workers) as pool, PackLock(out, log):
         recover(out, log)
         _check_out_dir(out)
-        workers = default_workers() if options.workers is None else options.workers
-        with WorkerPool(workers) as pool:
-            packed: dict[str, str] = {}
-            for src in sources:
-                if isinstance(src, SourceResult):
-                    result, how = src, "given"
-                else:
-                    from msapr.pipeline.sources import load_source
-                    from msapr.pipeline.sources.detect import parse_spec
+        packed: dict[str, str] = {}
+        for src in sources:
+            if isinstance(src, SourceResult):
+                result, how = src, "given"
+            else:
+                from msapr.pipeline.sources import load_source
+                from msapr.pipeline.sources.detect import parse_spec
 
-                    result = load_source(src, source_options)
-                    forced = getattr(source_options, "format", None) or parse_spec(src)[0]
-                    how = "forced" if forced else "detected"
-                log(
-                    f"{src if isinstance(src, str) else result.root}: {how} format "
-                    f"{result.format}, dataset {result.dataset!r}, {len(result.records)} records"
-                    + (f", {len(result.rejects)} rejected" if result.rejects else "")
+                result = load_source(src, source_options)
+                forced = getattr(source_options, "format", None) or parse_spec(src)[0]
+                how = "forced" if forced else "detected"
+            log(
+                f"{src if isinstance(src, str) else result.root}: {how} format "
+                f"{result.format}, dataset {result.dataset!r}, {len(result.records)} records"
+                + (f", {len(result.rejects)} rejected" if result.rejects else "")
+            )
+            if result.dataset in packed:
+                raise MsaprError(
+                    f"{src}: is dataset {result.dataset!r} like {packed[result.dataset]}, "
+                    "packed just before it; rename one folder, or pack them one per call "
+                    "with --name"
                 )
-                if result.dataset in packed:
-                    raise MsaprError(
-                        f"{src}: is dataset {result.dataset!r} like {packed[result.dataset]}, "
-                        "packed just before it; rename one folder, or pack them one per call "
-                        "with --name"
-                    )
-                packed[result.dataset] = str(src if isinstance(src, str) else result.root)
-                report.datasets.append(_pack_dataset(out, result, options, pool, log, progress))
+            packed[result.dataset] = str(src if isinstance(src, str) else result.root)
+            report.datasets.append(_pack_dataset(out, result, options, pool, log, progress))
     return report
 
 
