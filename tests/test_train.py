@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import random
 import signal
@@ -160,3 +161,47 @@ def test_a_run_killed_after_a_checkpoint_resumes_with_the_same_losses(small_pack
     ckpt_b = checkpoint.read(cut / "last.pt")
     for k, v in ckpt_a["model"].items():
         assert torch.allclose(v.float(), ckpt_b["model"][k].float(), atol=1e-6), k
+
+
+DDP_SCRIPT = """
+import json, os, sys, torch
+from pathlib import Path
+from msapr.config.run import resolve
+from msapr.config.structured import parse_overrides
+from msapr.train.loop import train
+
+pack, out, sets = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3:]
+rank = int(os.environ["RANK"])
+keys = []
+
+def finish(task):
+    torch.save({k: v.detach().clone() for k, v in task.state_dict().items()},
+               out.parent / f"weights-{rank}.pt")
+    (out.parent / f"keys-{rank}.json").write_text(json.dumps(keys))
+
+cfg = resolve("tiny", overrides=parse_overrides(sets))
+train(cfg, [pack], out, progress=False, on_batch=lambda step, b: keys.extend(b["key"]),
+      on_finish=finish)
+"""
+
+
+def test_two_ranks_see_different_samples_and_end_with_the_same_weights(small_pack, tmp_path):
+    script = tmp_path / "ddp_train.py"
+    script.write_text(DDP_SCRIPT)
+    run = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+         str(script), str(small_pack), str(tmp_path / "run"), *FAST, "train.steps=4",
+         "train.checkpoint_every=2", "train.val_every=2"],
+        capture_output=True, text=True, env=ENV, timeout=600)
+    assert run.returncode == 0, run.stderr[-3000:]
+    keys = [json.loads((tmp_path / f"keys-{r}.json").read_text()) for r in (0, 1)]
+    assert len(keys[0]) == len(keys[1]) == 4 * 4
+    assert not set(keys[0]) & set(keys[1])  # each rank its own part of the stream
+    w0, w1 = (torch.load(tmp_path / f"weights-{r}.pt", weights_only=True) for r in (0, 1))
+    assert w0.keys() == w1.keys()
+    for k in w0:
+        assert torch.equal(w0[k], w1[k]), k
+    assert w0["criterion.s_q"].item() != pytest.approx(-3.0, abs=1e-6)  # learned, then synced
+    ckpt = checkpoint.read(tmp_path / "run" / "last.pt")
+    assert ckpt["step"] == 4 and ckpt["world_size"] == 2 and len(ckpt["rng"]) == 2
+    assert torch.equal(ckpt["criterion"]["s_x"], w0["criterion.s_x"])

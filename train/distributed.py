@@ -121,6 +121,17 @@ def gather_objects(obj: Any) -> list[Any]:
     return [obj]
 
 
+def broadcast_buffers(module: torch.nn.Module, src: int = 0) -> None:
+    """Copy rank ``src``'s buffers (BatchNorm running statistics) to every rank.
+
+    DDP does this at the start of every forward, so the ranks' buffers differ only by their
+    last forward; syncing before saving or returning changes nothing in the training itself.
+    """
+    if dist.is_available() and dist.is_initialized():
+        for buf in module.buffers():
+            dist.broadcast(buf, src=src)
+
+
 def broadcast_object(obj: Any, src: int = 0) -> Any:
     """Rank ``src``'s ``obj`` on every rank."""
     if dist.is_available() and dist.is_initialized():

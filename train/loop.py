@@ -404,6 +404,7 @@ def _train(run_cfg: RunConfig | None, packs: list[Path], out: Path, env: distrib
             do_ckpt = do_ckpt or step == total
             if not (do_val or do_ckpt):
                 continue
+            distributed.broadcast_buffers(task)
             states = distributed.gather_objects(
                 {"rng": checkpoint.capture_rng(), "stream": stream.state_dict()})
             if not env.is_main:
@@ -436,6 +437,7 @@ def _train(run_cfg: RunConfig | None, packs: list[Path], out: Path, env: distrib
         bar.close()
         if log is not None:
             log.close()
+    distributed.broadcast_buffers(task)
     if on_finish is not None:
         on_finish(task)
     distributed.barrier()
