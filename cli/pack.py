@@ -21,6 +21,21 @@ class OnError(StrEnum):
     skip = "skip"
 
 
+class Convention(StrEnum):
+    c2w = "c2w"
+    w2c = "w2c"
+
+
+class Position(StrEnum):
+    centre = "centre"
+    translation = "translation"
+
+
+class QuatOrder(StrEnum):
+    wxyz = "wxyz"
+    xyzw = "xyzw"
+
+
 _UNITS = {"": 1, "k": 1 << 10, "m": 1 << 20, "g": 1 << 30}
 
 
@@ -56,7 +71,7 @@ def id_ranges(ids: list[int]) -> str:
 def command(
     sources: list[str] = typer.Argument(
         ...,
-        metavar="SOURCE...",
+        metavar="SOURCE",
         help="A dataset root (7Scenes, Cambridge: folders or their official zips), a single "
         "scene folder or zip (needs --name), a labels file or COLMAP model, or FORMAT:PATH to "
         "force the format (7scenes, cambridge, csv, colmap, table).",
@@ -69,13 +84,15 @@ def command(
     ),
     fmt: str = typer.Option(None, "--format", help="Force the format of every SOURCE."),
     root: Path = typer.Option(None, help="csv/table: the folder image paths are relative to."),
-    convention: str = typer.Option(
+    convention: Convention = typer.Option(
         None, help="csv/table: the quaternions are c2w (camera-to-world) or w2c. Required for csv."
     ),
-    position: str = typer.Option(
-        "centre", help="table: x,y,z are the camera centre, or the w2c translation t."
+    position: Position = typer.Option(
+        Position.centre, help="table: x,y,z are the camera centre, or the w2c translation t."
     ),
-    quat_order: str = typer.Option("wxyz", help="table: order of the quaternion columns."),
+    quat_order: QuatOrder = typer.Option(
+        QuatOrder.wxyz, help="table: order of the quaternion columns."
+    ),
     column: list[str] = typer.Option(
         [], "--column", metavar="LOGICAL=ACTUAL", help="table: read a logical column "
         "(image, scene, split, seq, frame, x, y, z, q1..q4) from another column. Repeatable."
@@ -127,9 +144,9 @@ def command(
         format=fmt,
         name=name,
         root=root,
-        convention=convention,
-        position=position,
-        quat_order=quat_order,
+        convention=None if convention is None else convention.value,
+        position=position.value,
+        quat_order=quat_order.value,
         columns=parse_columns(column),
         test_every=test_every,
         train_list=train_list,
