@@ -205,3 +205,47 @@ def test_two_ranks_see_different_samples_and_end_with_the_same_weights(small_pac
     ckpt = checkpoint.read(tmp_path / "run" / "last.pt")
     assert ckpt["step"] == 4 and ckpt["world_size"] == 2 and len(ckpt["rng"]) == 2
     assert torch.equal(ckpt["criterion"]["s_x"], w0["criterion.s_x"])
+
+
+def _cfg(*sets: str):
+    from msapr.config.run import resolve
+    from msapr.config.structured import parse_overrides
+
+    return resolve("tiny", overrides=parse_overrides([*FAST, *sets]))
+
+
+def test_a_non_finite_loss_stops_the_run_with_a_clear_message(small_pack, tmp_path):
+    from msapr.train.loop import NonFiniteLoss, train
+
+    def poison(step, batch):
+        if step == 2:
+            batch["position"][:] = float("nan")
+
+    with pytest.raises(NonFiniteLoss, match=r"not finite at step 2 .*train\.grad_clip"):
+        train(_cfg("train.steps=3", "train.checkpoint_every=1"), [small_pack], tmp_path / "r",
+              progress=False, on_batch=poison)
+    assert checkpoint.read(tmp_path / "r" / "last.pt")["step"] == 1  # the last good step
+
+
+def test_cli_refuses_what_would_make_a_different_run(small_pack, tmp_path):
+    run = tmp_path / "run"
+    first = _msapr(*_train_args(small_pack, run, 2, 2))
+    assert first.returncode == 0, first.stderr
+    config = json.loads((run / "config.json").read_text())
+    assert config["scenes"] == [{"dataset": "synth", "scene": "room00"},
+                                {"dataset": "synth", "scene": "room01"}]
+    assert {r["kind"] for r in read_metrics(run / "metrics.jsonl")} == {"train", "val"}
+    assert (run / "best.pt").exists()
+
+    again = _msapr(*_train_args(small_pack, run, 2, 2))
+    assert again.returncode == 2 and "already holds a run" in again.stderr
+    changed = _msapr("train", "--data", str(small_pack), "--out", str(run), "--resume",
+                     "--set", "train.lr=0.1")
+    assert changed.returncode == 2 and "--resume cannot change train.lr" in changed.stderr
+    both = _msapr("train", "--data", str(small_pack), "--out", str(tmp_path / "x"),
+                  "--steps", "3", "--epochs", "1")
+    assert both.returncode == 2 and "--steps and --epochs" in both.stderr
+    extended = _msapr("train", "--data", str(small_pack), "--out", str(run), "--resume",
+                      "--steps", "3", "--no-progress")
+    assert extended.returncode == 0, extended.stderr
+    assert [s for s, _ in _losses(run)] == [1, 2, 3]
