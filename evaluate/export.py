@@ -160,8 +160,12 @@ def save_onnx(program: torch.export.ExportedProgram, meta: dict[str, Any], out: 
 
 
 def export_model(model: nn.Module, cfg: Any, scenes: Scenes,
-                 fmt: Literal["onnx", "pt2"], out: str | Path) -> Path:
-    """Export a loaded, eval-mode model to ``out`` in format ``fmt``; returns ``out``."""
+                 fmt: Literal["onnx", "pt2"], out: str | Path,
+                 program: torch.export.ExportedProgram | None = None) -> Path:
+    """Export a loaded, eval-mode model to ``out`` in format ``fmt``; returns ``out``.
+
+    ``program``: this model's :func:`export_program`, to reuse when writing both formats
+    (``torch.export`` is the slow part)."""
     out = Path(out)
     if fmt not in ("onnx", "pt2"):
         raise MsaprError(f"--format {fmt!r}: choose onnx or pt2")
@@ -170,7 +174,8 @@ def export_model(model: nn.Module, cfg: Any, scenes: Scenes,
     out.parent.mkdir(parents=True, exist_ok=True)
     model = model.to("cpu").eval()
     meta = export_metadata(cfg, scenes)
-    program = export_program(model, cfg.augment.crop)
+    if program is None:
+        program = export_program(model, cfg.augment.crop)
     (save_onnx if fmt == "onnx" else save_pt2)(program, meta, out)
     return out
 

@@ -32,9 +32,10 @@ def exported(tiny_checkpoint, tmp_path_factory):
     """Both exports of the tiny checkpoint, written once: ``{fmt: path}``."""
     _, model, cfg, scenes = tiny_checkpoint
     d = tmp_path_factory.mktemp("export")
-    files = {"pt2": ex.export_model(model, cfg, scenes, "pt2", d / "model.pt2")}
+    program = ex.export_program(model, cfg.augment.crop)  # once for both formats
+    files = {"pt2": ex.export_model(model, cfg, scenes, "pt2", d / "model.pt2", program)}
     if HAS_ONNX:
-        files["onnx"] = ex.export_model(model, cfg, scenes, "onnx", d / "model.onnx")
+        files["onnx"] = ex.export_model(model, cfg, scenes, "onnx", d / "model.onnx", program)
     return files
 
 
@@ -101,7 +102,7 @@ def test_cli_export(tiny_checkpoint, exported, tmp_path, monkeypatch):
     from typer.testing import CliRunner
 
     # The export itself is tested above; reuse its file (an export takes tens of seconds).
-    def fake_export(model, cfg, scenes, fmt, out):
+    def fake_export(model, cfg, scenes, fmt, out, program=None):
         return shutil.copyfile(exported[fmt], out)
 
     monkeypatch.setattr(ex, "export_model", fake_export)
