@@ -18,6 +18,7 @@ import subprocess
 import sys
 import tarfile
 import textwrap
+import time
 import zipfile
 from collections import Counter, defaultdict
 from pathlib import Path
@@ -406,66 +407,92 @@ def test_second_pack_refused_then_stale_lock_taken_over(tmp_path, synth_cambridg
         PackLock(out).__enter__()
 
 
-KILLER = """
-    import os, signal, sys
+SLOW_PACK = """
+    import sys, time
     from msapr.pipeline import shards
     from msapr.pipeline.pack import PackOptions, pack
-    where, out, src = sys.argv[1], sys.argv[2], sys.argv[3]
-    if where == "staging":  # die while writing the 4th shard, after 3 are staged
-        finished = []
-        real_add, real_commit = shards.ShardWriter.add, shards.ShardWriter.commit
-        def add(self, key, members):
-            real_add(self, key, members)
-            if len(finished) == 3 and self.samples == 2:
-                os.kill(os.getpid(), signal.SIGKILL)
-        def commit(self):
-            finished.append(self.path)
-            return real_commit(self)
-        shards.ShardWriter.add, shards.ShardWriter.commit = add, commit
-    else:  # die in the middle of applying the commit journal, after 4 shards are moved
-        real_replace, moved = os.replace, []
-        def replace(a, b):
-            if str(b).endswith(".tar") and "/.staging/" not in str(b):
-                if len(moved) == 4:
-                    os.kill(os.getpid(), signal.SIGKILL)
-                moved.append(b)
-            real_replace(a, b)
-        os.replace = replace
-    pack(out, [src], PackOptions(resize_short=32, shard_samples=5, workers=2))
+    real_add = shards.ShardWriter.add
+    def add(self, key, members):  # slow enough for the test to kill it mid-way
+        time.sleep(0.05)
+        real_add(self, key, members)
+    shards.ShardWriter.add = add
+    pack(sys.argv[1], [sys.argv[2]], PackOptions(resize_short=32, shard_samples=5, workers=2))
 """
 
+DIE_IN_COMMIT = """
+    import os, signal, sys
+    from msapr.pipeline.pack import PackOptions, pack
+    real_replace, moved = os.replace, []
+    def replace(a, b):  # SIGKILL itself after 4 of the journal's shard renames
+        if str(b).endswith(".tar") and "/.staging/" not in str(b):
+            if len(moved) == 4:
+                os.kill(os.getpid(), signal.SIGKILL)
+            moved.append(b)
+        real_replace(a, b)
+    os.replace = replace
+    pack(sys.argv[1], [sys.argv[2]], PackOptions(resize_short=32, shard_samples=5, workers=2))
+"""
 
-@pytest.mark.parametrize("where", ["staging", "commit"])
-def test_kill_and_rerun_equals_an_uninterrupted_pack(tmp_path, synth_7scenes, synth_cambridge,
-                                                     where):
-    reference, out = tmp_path / "reference", tmp_path / "p"
-    opts = PackOptions(resize_short=32, shard_samples=5, workers=2)
-    pack(reference, [str(synth_cambridge), str(synth_7scenes)], opts)
-    pack(out, [str(synth_cambridge)], opts)  # an existing dataset that must survive
-    proc = subprocess.run([sys.executable, "-c", textwrap.dedent(KILLER), where, str(out),
+KILL_OPTS = PackOptions(resize_short=32, shard_samples=5, workers=2)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory, synth_7scenes, synth_cambridge):
+    """An uninterrupted pack of both datasets: what every interrupted one must end as."""
+    out = tmp_path_factory.mktemp("reference") / "p"
+    pack(out, [str(synth_cambridge), str(synth_7scenes)], KILL_OPTS)
+    return tree(out)
+
+
+def test_sigkill_while_staging_then_rerun_equals_an_uninterrupted_pack(
+    tmp_path, synth_7scenes, synth_cambridge, reference
+):
+    out = tmp_path / "p"
+    pack(out, [str(synth_cambridge)], KILL_OPTS)  # an existing dataset that must survive
+    staged = out / ".staging" / "7scenes"
+    proc = subprocess.Popen([sys.executable, "-c", textwrap.dedent(SLOW_PACK), str(out),
+                             str(synth_7scenes)], stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while len(list(staged.rglob("*.done.json"))) < 3:
+        assert proc.poll() is None, proc.stderr.read()
+        assert time.monotonic() < deadline, "the pack staged no shards in 120 s"
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    finished = len(list(staged.rglob("*.done.json")))
+    # being written (.partial), or renamed but not yet recorded as done (killed in between)
+    unfinished = len(list(staged.rglob("*.partial"))) + sum(
+        not p.with_name(p.name + ".done.json").exists() for p in staged.rglob("*.tar"))
+    assert 3 <= finished < 16 and unfinished <= 1
+    assert not (out / "shards" / "7scenes").exists()  # nothing of it visible
+    assert [r["dataset"] for r in read_pack(out).scenes.to_pylist()] == ["cambridge"] * 2
+
+    logs = []
+    report = pack(out, [str(synth_7scenes)], KILL_OPTS, log=logs.append)
+    assert report.datasets[0].reused == finished  # finished shards kept, not re-encoded
+    assert any("discarded" in m for m in logs) == (unfinished == 1)
+    assert tree(out) == reference
+    assert verify_pack(out, workers=0).ok
+
+
+def test_sigkill_during_commit_then_rerun_equals_an_uninterrupted_pack(
+    tmp_path, synth_7scenes, synth_cambridge, reference
+):
+    out = tmp_path / "p"
+    pack(out, [str(synth_cambridge)], KILL_OPTS)
+    proc = subprocess.run([sys.executable, "-c", textwrap.dedent(DIE_IN_COMMIT), str(out),
                            str(synth_7scenes)], capture_output=True, text=True, timeout=120)
     assert proc.returncode == -signal.SIGKILL, proc.stderr
-    staged = out / ".staging" / "7scenes"
-    assert staged.is_dir()
-    if where == "staging":
-        assert len(list(staged.rglob("*.done.json"))) == 3
-        assert len(list(staged.rglob("*.partial"))) == 1
-        assert not (out / "shards" / "7scenes").exists()  # nothing visible yet
-        assert [r["dataset"] for r in read_pack(out).scenes.to_pylist()] == ["cambridge"] * 2
-    else:
-        assert (staged / "commit.json").is_file()
-        with pytest.raises(NotAPackError, match="interrupted"):
-            read_pack(out)
+    assert (out / ".staging" / "7scenes" / "commit.json").is_file()
+    assert len(list((out / "shards" / "7scenes").rglob("*.tar"))) == 4  # half published
+    with pytest.raises(NotAPackError, match="interrupted"):
+        read_pack(out)
     logs = []
-    report = pack(out, [str(synth_7scenes)], opts, log=logs.append)
-    if where == "staging":
-        assert any("discarded" in m for m in logs)
-        # the 3 staged shards are room00's test shards (4 samples each): kept, not re-encoded
-        assert report.datasets[0].reused == 3 and report.datasets[0].encoded == N - 12
-    else:
-        assert any("finishing the interrupted commit" in m for m in logs)
-        assert report.datasets[0].encoded == 0
-    assert tree(out) == tree(reference)
+    report = pack(out, [str(synth_7scenes)], KILL_OPTS, log=logs.append)
+    assert any("finishing the interrupted commit" in m for m in logs)
+    assert report.datasets[0].encoded == 0
+    assert tree(out) == reference
     assert verify_pack(out, workers=0).ok
 
 
