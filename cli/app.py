@@ -27,6 +27,8 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    # Markdown joins a docstring's wrapped lines into paragraphs (rich mode keeps the breaks).
+    rich_markup_mode="markdown",
 )
 
 app.command("synth")(synth.command)
