@@ -80,18 +80,20 @@ class Renderer:
         rows = np.array([t.shape[0] for t in textures])
         cols = np.array([t.shape[1] for t in textures])
         offset = np.concatenate([[0], np.cumsum(rows * cols)[:-1]])
-        self._atlas = np.concatenate([t.reshape(-1, 3) for t in textures]).astype(np.float32)
+        # Each face's shade is baked into its texels: one multiply less per pixel.
+        self._atlas = np.concatenate(
+            [t.reshape(-1, 3) * np.float32(q.shade) for t, q in zip(textures, quads, strict=True)]
+        ).astype(np.float32)
         self._texel_index = np.stack([offset, cols, rows], -1).astype(np.int64)  # (Q, 3)
         # Texture coordinates as affine functions of the hit point: col = X @ U - u0 etc.
         # (density and sign folded in, minus half a texel: texel centres are at +0.5).
-        tab = np.zeros((len(quads), 9), np.float64)
+        tab = np.zeros((len(quads), 8), np.float64)
         for i, q in enumerate(quads):
             d = q.material.density
             tab[i, q.u_axis] = q.u_sign * d
             tab[i, 3] = q.u0 * d + 0.5
             tab[i, 4 + q.v_axis] = q.v_sign * d
             tab[i, 7] = q.v0 * d + 0.5
-            tab[i, 8] = q.shade
         self._texmap = tab.astype(np.float32)
 
         # Geometry, one row per quad: normal axis, in-plane axes b < e, plane, facing, bounds.
@@ -193,7 +195,7 @@ class Renderer:
         quad = np.asarray(quad, np.int64)
         p = np.asarray(points, np.float32)
         # np.take on rows is several times faster than fancy indexing for these gathers.
-        m = np.take(self._texmap, quad, axis=0)  # (N, 9)
+        m = np.take(self._texmap, quad, axis=0)  # (N, 8)
         offset, cols, rows = np.take(self._texel_index, quad, axis=0).T
         cu = np.einsum("ij,ij->i", p, m[:, 0:3]) - m[:, 3]
         cv = np.einsum("ij,ij->i", p, m[:, 4:7]) - m[:, 7]
@@ -209,7 +211,7 @@ class Renderer:
         t10, t11 = np.take(a, i00 + down, axis=0), np.take(a, i01 + down, axis=0)
         top = t00 + (t01 - t00) * fu
         bot = t10 + (t11 - t10) * fu
-        return (top + (bot - top) * fv) * m[:, 8:9]
+        return top + (bot - top) * fv
 
     def sky_colour(self, dirs: np.ndarray) -> np.ndarray:
         """Colour (N, 3) of the sky (or black indoors) in world directions ``dirs`` (N, 3)."""
