@@ -309,7 +309,7 @@ def _pack_dataset(
     if done:
         log(f"{dataset}: keeping {len(done)} of {len(plan)} shards whose inputs did not change")
 
-    encoded = _encode_shards(root, staging, todo, spec, pool, probed, faults, done, progress)
+    encoded = _encode_shards(staging, todo, spec, pool, probed, faults, done, progress)
 
     rows = {split: [] for split in SPLITS}
     index: dict[str, dict[str, dict]] = {split: {} for split in SPLITS}
@@ -323,17 +323,16 @@ def _pack_dataset(
             "bytes": d.size,
             "rejects": d.rejects,
         }
-    source = {"format": result.format, "root": str(Path(result.root).resolve())}
+    source = {"format": result.format, "root": here}
     _commit(
         root, staging, dataset, plan, done, rows, index, rejects, registry, scene_ids, opts, source
     )
-    n_rejects = len(rejects)
     return DatasetReport(
         dataset=dataset,
         format=result.format,
         root=Path(result.root),
         samples={split: len(rows[split]) for split in SPLITS},
-        rejects=n_rejects,
+        rejects=len(rejects),
         shards=sum(1 for s in plan if done[s.rel].sha256 is not None),
         reused=len(plan) - len(todo),
         encoded=encoded,
@@ -599,7 +598,6 @@ def _label(s: _Sample, enc: Encoded) -> dict:
 
 
 def _encode_shards(
-    root: Path,
     staging: Staging,
     todo: list[_Shard],
     spec: EncodeSpec,
