@@ -16,7 +16,7 @@ from __future__ import annotations
 from importlib.metadata import PackageNotFoundError, version
 
 import pyarrow as pa
-from msapr.model.pose import POSE_CONVENTION
+from msapr.model.convention import POSE_CONVENTION
 
 SCHEMA_VERSION = "1"
 SPLITS = ("train", "test")

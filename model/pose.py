@@ -20,12 +20,8 @@ import numpy as np
 import torch
 from kornia.geometry import conversions as kc
 
-POSE_CONVENTION = (
-    "position: camera centre in world coordinates (metres); "
-    "orientation: unit quaternion (w, x, y, z), w >= 0, of the camera-to-world rotation; "
-    "camera axes: x right, y down, z forward"
-)
-
+# Re-exported: the text lives in a torch-free module so manifest code can import it cheaply.
+from msapr.model.convention import POSE_CONVENTION as POSE_CONVENTION
 
 # ----------------------------------------------------------------------------- torch
 
