@@ -10,6 +10,7 @@ from msapr.cli import (
     demo,
     eval_cmd,
     export,
+    import_reference,
     inspect_cmd,
     pack,
     predict,
@@ -40,6 +41,7 @@ app.command("eval")(eval_cmd.command)
 app.command("predict")(predict.command)
 app.command("export")(export.command)
 app.command("attention")(attention.command)
+app.command("import-reference")(import_reference.command)
 app.command("config")(config_cmd.command)
 app.command("demo")(demo.command)
 

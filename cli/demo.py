@@ -14,7 +14,6 @@ import time
 from pathlib import Path
 
 import typer
-
 from msapr.config.errors import MsaprError
 
 # Sized so the whole demo finishes in well under 15 minutes on 2 CPU cores.
