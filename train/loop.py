@@ -298,6 +298,8 @@ def _train(run_cfg: RunConfig | None, packs: list[Path], out: Path, env: distrib
     if source is not None and source.get("criterion") is not None:
         criterion.load_state_dict(source["criterion"])
     task = PoseTask(model, criterion).to(device)
+    layout = torch.channels_last if tc.channels_last else torch.contiguous_format
+    task.to(memory_format=layout)
     params = trainable_parameters(task, tc.train_only)
     optimizer = build_optimizer(params, tc)
     scheduler = build_scheduler(optimizer, tc)
@@ -377,6 +379,7 @@ def _train(run_cfg: RunConfig | None, packs: list[Path], out: Path, env: distrib
             raw = to_device(raw, device)
             raw["scene"] = lut[raw["scene"]]
             batch = augment.augment(raw, step=step, seed=tc.seed * 7919 + env.rank)
+            batch["image"] = batch["image"].contiguous(memory_format=layout)
             stats = train_one_step(net, optimizer, batch, step=step, amp=amp,
                                    grad_clip=tc.grad_clip)
             if scheduler is not None:
