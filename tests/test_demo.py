@@ -1,0 +1,32 @@
+"""The main job end to end, smaller: synth -> pack -> train -> eval through the real CLI."""
+
+import json
+
+import pytest
+from msapr.cli.demo import run_demo
+
+SCENE_KEYS = {
+    "dataset", "scene", "scene_id", "n", "median_position_m", "median_orientation_deg",
+    "mean_position_m", "mean_orientation_deg", "p90_position_m", "p90_orientation_deg",
+    "scene_accuracy", "recall", "baseline_median_position_m", "baseline_median_orientation_deg",
+}
+
+
+@pytest.mark.slow
+def test_quick_demo_beats_the_mean_pose_baseline(tmp_path):
+    report_dir = run_demo(tmp_path / "demo", quick=True)
+    report = json.loads((report_dir / "report.json").read_text())
+    scenes = report["scenes"]
+    assert {(s["dataset"], s["scene"]) for s in scenes} == {
+        ("indoor", "room00"), ("indoor", "room01"), ("outdoor", "Plaza00")}
+    for s in scenes:
+        assert SCENE_KEYS <= set(s), SCENE_KEYS - set(s)
+        assert s["n"] == 24
+    # Trained for a minute only, the model must already beat doing nothing, on average.
+    pos = sum(s["median_position_m"] / s["baseline_median_position_m"] for s in scenes)
+    ori = sum(s["median_orientation_deg"] / s["baseline_median_orientation_deg"] for s in scenes)
+    assert pos / len(scenes) < 1.0
+    assert ori / len(scenes) < 1.0
+    for name in ("report.md", "predictions.parquet"):
+        assert (report_dir / name).is_file()
+    assert list((report_dir / "plots").glob("*.png"))
