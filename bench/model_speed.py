@@ -6,7 +6,8 @@ The baseline is the same architecture built the reference implementation's way
 (``bench/reference_model.py``: ``efficientnet_pytorch`` backbone running the whole network,
 ``nn.MultiheadAttention`` DETR layers, one dropout rate 0.1 for everything). Every
 configuration is timed in the same process, interleaved round by round (one step of each per
-round), so a machine shared with other jobs slows all of them alike; report the ratios.
+round), and each ratio is the median over rounds of the two times of the same round, so load
+that comes and goes on a shared machine cancels out as far as it can; report the ratios.
 
 * training step: batch 8 (``--batch``), 224x224 (``--size``), forward + loss + backward +
   Adam step (lr 1e-4, eps 1e-10, weight decay 1e-4), random weights and images, median over
@@ -64,6 +65,11 @@ class Config:
     @property
     def median(self) -> float:
         return statistics.median(self.times)
+
+    def ratio(self, base: Config) -> float:
+        """Median over rounds of this config's time / ``base``'s time in the same round:
+        robust to load that changes between rounds."""
+        return statistics.median(t / b for t, b in zip(self.times, base.times, strict=True))
 
 
 def _adam(params):
@@ -157,6 +163,14 @@ def inference_configs(run_cfg, num_scenes, size, bf16):
     return configs
 
 
+def time_inference(infer: list[Config], iters: int) -> None:
+    for r in range(3 + iters):
+        for c in infer:
+            c.run()
+            if r < 3:
+                c.times.clear()
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--preset", default="reference-7scenes")
@@ -167,6 +181,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--infer-iters", type=int, default=20)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
+    ap.add_argument("--infer-only", action="store_true", help="time single-image inference only")
     ap.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
     args = ap.parse_args(argv)
     if args.threads:
@@ -176,6 +191,12 @@ def main(argv=None) -> dict:
     n = args.scenes
     batch = make_batch(args.batch, args.size, n)
     load_before = os.getloadavg()
+    if args.infer_only:
+        infer = inference_configs(run_cfg, n, args.size, bf16)
+        time_inference(infer, args.infer_iters)
+        for c in infer:
+            print(f"  {c.name:<12} {c.median:8.4f} {min(c.times):8.4f}  {c.ratio(infer[0]):6.3f}x")
+        return {c.name: c.ratio(infer[0]) for c in infer}
 
     train = [
         Config("reference", *reference_train(n, run_cfg.model, batch),
@@ -207,7 +228,7 @@ def main(argv=None) -> dict:
               + ", ".join(f"{c.name} {c.times[-1]:.2f}s" if c.times else c.name for c in train),
               flush=True)
     ref = train[0].median
-    fast = min(train[2:], key=lambda c: c.median)
+    fast = min(train[2:], key=lambda c: c.ratio(train[0]))
     fast_kw = {"attn_dropout": fast.settings["attn_dropout"]}
     amp = fast.settings["dtype"] != "fp32"
     cl = bool(fast.settings.get("channels_last"))
@@ -228,11 +249,7 @@ def main(argv=None) -> dict:
                 c.times.clear()
 
     infer = inference_configs(run_cfg, n, args.size, bf16)
-    for r in range(3 + args.infer_iters):
-        for c in infer:
-            c.run()
-            if r < 3:
-                c.times.clear()
+    time_inference(infer, args.infer_iters)
     load_after = os.getloadavg()
 
     ours_infer = infer[1]
@@ -245,30 +262,36 @@ def main(argv=None) -> dict:
         "reference_train_step_s": round(ref, 4),
         "reference_infer_b1_s": round(infer[0].median, 5),
         "train_step_s": round(train[1].median, 4),
-        "train_step_ratio": round(train[1].median / ref, 3),
+        "train_step_ratio": round(train[1].ratio(train[0]), 3),
         "train_step_fast_s": round(fast.median, 4),
-        "train_step_fast_ratio": round(fast.median / ref, 3),
+        "train_step_fast_ratio": round(fast.ratio(train[0]), 3),
         "fast_settings": {k: v for k, v in fast.settings.items()},
         "infer_b1_s": round(ours_infer.median, 5),
-        "infer_b1_ratio": round(ours_infer.median / infer[0].median, 3),
+        "infer_b1_ratio": round(ours_infer.ratio(infer[0]), 3),
         "train_variants_s": {c.name: round(c.median, 4) for c in train},
+        "train_variants_min_s": {c.name: round(min(c.times), 4) for c in train},
+        "train_variants_ratio": {c.name: round(c.ratio(train[0]), 3) for c in train},
         "infer_variants_s": {c.name: round(c.median, 5) for c in infer},
+        "infer_variants_ratio": {c.name: round(c.ratio(infer[0]), 3) for c in infer},
         "scenes_4_step_s": round(scenes[0].median, 4),
         "scenes_64_step_s": round(scenes[1].median, 4),
-        "scenes_64_vs_4": round(scenes[1].median / scenes[0].median, 3),
+        "scenes_64_vs_4": round(scenes[1].ratio(scenes[0]), 3),
     }
     width = max(len(c.name) for c in train + infer + scenes)
     print(f"\n{args.preset}, batch {args.batch}, {args.size}x{args.size}, {n} scenes, "
           f"{result['threads']} threads, load {load_before[0]:.1f} -> {load_after[0]:.1f}")
-    print("training step (median s, ratio to reference):")
+    print("training step (median s, min s, median per-round ratio to reference):")
     for c in train:
-        print(f"  {c.name:<{width}} {c.median:8.3f}  {c.median / ref:6.3f}x  {c.settings}")
+        print(f"  {c.name:<{width}} {c.median:8.3f} {min(c.times):8.3f}  "
+              f"{c.ratio(train[0]):6.3f}x  {c.settings}")
     print("scenes (fast configuration):")
     for c in scenes:
-        print(f"  {c.name:<{width}} {c.median:8.3f}  {c.median / scenes[0].median:6.3f}x")
-    print("inference, batch 1 (median s, ratio to reference):")
+        print(f"  {c.name:<{width}} {c.median:8.3f} {min(c.times):8.3f}  "
+              f"{c.ratio(scenes[0]):6.3f}x")
+    print("inference, batch 1 (median s, min s, ratio to reference):")
     for c in infer:
-        print(f"  {c.name:<{width}} {c.median:8.4f}  {c.median / infer[0].median:6.3f}x")
+        print(f"  {c.name:<{width}} {c.median:8.4f} {min(c.times):8.4f}  "
+              f"{c.ratio(infer[0]):6.3f}x")
     if args.json:
         print(json.dumps(result))
     return result

@@ -58,11 +58,13 @@ class _DropoutAttentionCPU(torch.autograd.Function):
         for j, i in enumerate(range(0, qs.shape[0], step)):
             a, keep = ctx.probs[j], ctx.masks[j]
             gi = g[i:i + step]
-            torch.bmm((a * keep).transpose(1, 2), gi, out=dv[i:i + step])
+            # X^T Y with a large X is several times slower in MKL than (Y^T X)^T: compute
+            # the small transposed products and copy them into place.
+            dv[i:i + step] = torch.bmm(gi.transpose(1, 2), a * keep).transpose(1, 2)
             da = torch.bmm(gi, v[i:i + step].transpose(1, 2)).mul_(keep)
             ds = torch._softmax_backward_data(da, a, -1, a.dtype)
             torch.bmm(ds, k[i:i + step], out=dq[i:i + step])
-            torch.bmm(ds.transpose(1, 2), qs[i:i + step], out=dk[i:i + step])
+            dk[i:i + step] = torch.bmm(qs[i:i + step].transpose(1, 2), ds).transpose(1, 2)
         dq.mul_(scale)
         ctx.probs = ctx.masks = None
         return dq, dk, dv, None
@@ -81,7 +83,7 @@ def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, dropout_p: floa
         a = torch.softmax(q @ k.transpose(-2, -1) * q.shape[-1] ** -0.5, dim=-1)
         out = dropout(a, dropout_p, training=dropout_p > 0) @ v
         return out, a.mean(1)
-    if dropout_p > 0 and q.device.type == "cpu" and torch.is_grad_enabled():
+    if dropout_p > 0 and q.device.type == "cpu":
         b, h, lq, d = q.shape
         dt = torch.promote_types(q.dtype, v.dtype)
         # Autocast would recast inside the custom function; run it in the inputs' dtype.

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+from msapr.config.errors import MsaprError
 from msapr.config.run import ModelConfig
 from msapr.model.backbone import Backbone, build_backbone
 from msapr.model.transformer import Transformer
@@ -43,8 +44,9 @@ class LearnedPositionEncoding(nn.Module):
         """``(h * w, C_d)`` encodings in row-major token order."""
         size = self.col_embed.shape[0]
         if h > size or w > size:
-            raise ValueError(f"a {h}x{w} feature map exceeds the {size}-entry positional "
-                             "tables (model.pos_embed_size): use a smaller input or raise it")
+            raise MsaprError(f"a {h}x{w} feature map exceeds the {size}-entry positional "
+                             "tables (model.pos_embed_size): use a smaller input crop, or "
+                             "raise model.pos_embed_size for a new model")
         c = self.col_embed[:w].unsqueeze(0).expand(h, w, -1)
         r = self.row_embed[:h].unsqueeze(1).expand(h, w, -1)
         return torch.cat([c, r], dim=-1).reshape(h * w, -1)
@@ -61,7 +63,10 @@ class PoseHead(nn.Module):
         nn.init.xavier_uniform_(self.fc_o.weight)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.fc_o(F.gelu(self.fc_h(x)))
+        # Always float32, also under autocast: bf16 keeps 3 significant digits, which for a
+        # coordinate of 50 m is a quarter of a metre.
+        with torch.autocast(x.device.type, enabled=False):
+            return self.fc_o(F.gelu(self.fc_h(x.float())))
 
 
 class Branch(nn.Module):
@@ -108,6 +113,11 @@ class MSTransformer(nn.Module):
         if cfg.share_pos_embed:  # the reference: one pair of tables for both maps
             self.orientation.pos_embed = self.position.pos_embed
         self.scene_classifier = nn.Linear(2 * cfg.d_model, 1)
+        # Convolutions run faster on channels-last tensors (oneDNN on CPUs, tensor cores on
+        # GPUs), and a channels-last map flattens into a contiguous token sequence for free.
+        self.backbone.to(memory_format=torch.channels_last)
+        for branch in (self.position, self.orientation):
+            branch.input_proj.to(memory_format=torch.channels_last)
 
     @property
     def num_scenes(self) -> int:
