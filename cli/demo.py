@@ -29,10 +29,10 @@ FULL = {
 # A smaller version for the end-to-end test in CI.
 QUICK = {
     "indoor": ["--layout", "7scenes", "--scenes", "2", "--train-seqs", "2", "--test-seqs", "1",
-               "--frames", "24", "--size", "128x96"],
+               "--frames", "24", "--size", "160x120"],
     "outdoor": ["--layout", "cambridge", "--scenes", "1", "--train-seqs", "2", "--test-seqs",
-                "1", "--frames", "24", "--size", "128x96"],
-    "pack": ["--resize-short", "112"],
+                "1", "--frames", "24", "--size", "160x120"],
+    "pack": ["--resize-short", "128"],
     "train": ["--steps", "60", "--set", "train.val_every=30", "--set", "train.checkpoint_every=30"],
 }
 
