@@ -212,13 +212,22 @@ def _preset_tiny() -> dict[str, Any]:
             "dec_layers_position": 2,
             "enc_layers_orientation": 2,
             "dec_layers_orientation": 2,
+            # Measured on rendered scenes (bench/tiny_accuracy.py): a short run underfits, and
+            # dropout only slowed it (test errors 5-30% lower without).
+            "dropout": 0.0,
             "attn_dropout": 0.0,
             "head_hidden": 256,
         },
-        "augment": {"crop": 112, "brightness": 0.2, "contrast": 0.2, "saturation": 0.2,
-                    "hue": 0.05},
-        "train": {"batch_size": 16, "lr": 3e-4, "steps": 600, "val_every": 200,
-                  "checkpoint_every": 200},
+        # 96 px crops of images packed at --resize-short 96 (128x96 renders): 0.73x the cost
+        # of 112 px for the same errors; the random crop's shift stays within +-16 px (a few
+        # degrees of heading, which a crop treated as pose-preserving turns into label noise).
+        "augment": {"crop": 96, "resize_short": 96, "brightness": 0.2, "contrast": 0.2,
+                    "saturation": 0.2, "hue": 0.05},
+        # Learned loss weights barely move in 1000 steps (Adam: about lr per step), so s_x,
+        # s_q keep the 7Scenes initial values. The decay at 70% of the steps lowers the final
+        # errors more than a longer constant-rate run.
+        "train": {"batch_size": 16, "lr": 5e-4, "steps": 1000, "lr_step": 700,
+                  "val_every": 250, "checkpoint_every": 250},
     }
 
 

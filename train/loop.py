@@ -265,6 +265,9 @@ def _train(run_cfg: RunConfig | None, packs: list[Path], out: Path, env: distrib
     if run_cfg is None:
         raise MsaprError("train() needs a RunConfig unless it resumes")
     tc = run_cfg.train
+    for name in ("log_every", "batch_size"):
+        if getattr(tc, name) < 1:
+            raise MsaprError(f"train.{name}={getattr(tc, name)} must be at least 1")
 
     # Same seed on every rank for the model's initial weights (DDP also broadcasts rank 0's).
     seed_everything(tc.seed)
