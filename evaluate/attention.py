@@ -247,7 +247,7 @@ def write_attention(checkpoint: str | Path, image: str | Path, out_dir: str | Pa
                     device: str = "auto") -> dict[str, Path]:
     """``msapr attention``: load the checkpoint, preprocess ``image`` as for prediction, and
     write the figures (see :func:`render`) into ``out_dir``."""
-    from msapr.evaluate.predict import resolve_device
+    from msapr.evaluate.device import resolve_device
     from msapr.train.checkpoint import load_model
 
     model, cfg, scenes = load_model(checkpoint, device=str(resolve_device(device)))

@@ -21,21 +21,11 @@ from typing import Any
 
 import torch
 from msapr.config.errors import MsaprError
+from msapr.evaluate.device import resolve_device
 from msapr.evaluate.preprocess import ImageReadError, expand_inputs, preprocess_file
 from msapr.model.pose import POSE_CONVENTION, canonical_quat
 
 CSV_COLUMNS = ("file", "dataset", "scene", "scene_prob", "x", "y", "z", "qw", "qx", "qy", "qz")
-
-
-def resolve_device(device: str) -> torch.device:
-    """``auto`` is CUDA when present, else the CPU; anything else is passed to torch."""
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        return torch.device(device)
-    except RuntimeError:
-        raise MsaprError(
-            f"--device {device!r} is not a torch device (try cpu, cuda, cuda:1)") from None
 
 
 Scenes = list[tuple[str, str]] | list[dict[str, str]]

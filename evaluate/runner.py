@@ -26,23 +26,13 @@ import torch
 from msapr.config.errors import MsaprError
 from msapr.evaluate import plots
 from msapr.evaluate.baseline import SceneBaseline, baselines_from_packs
+from msapr.evaluate.device import resolve_device
 from msapr.evaluate.metrics import confusion_matrix
 from msapr.evaluate.predictions import Predictions, column_array, to_table, write_parquet
 from msapr.evaluate.report import build_report, render_markdown, write_atomic, write_json
 from msapr.evaluate.rows import positions_by_scene, scene_rows
 
 REPORT_FILES = ("report.json", "report.md", "predictions.parquet")
-
-
-def resolve_device(device: str) -> torch.device:
-    """``auto``: the first CUDA device when there is one, else the CPU."""
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        return torch.device(device)
-    except RuntimeError:
-        raise MsaprError(f"--device {device!r} is not a torch device (try cpu, cuda, cuda:1)"
-                         ) from None
 
 
 def match_scenes(data_scenes: Sequence[tuple[str, str]],
