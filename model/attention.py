@@ -71,18 +71,24 @@ class _DropoutAttentionCPU(torch.autograd.Function):
 
 
 def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, dropout_p: float = 0.0,
-              need_weights: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+              need_weights: bool = False, attn_mask: torch.Tensor | None = None
+              ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Multi-head attention core.
 
     q ``(B, H, Lq, d)``, k and v ``(B, H, Lk, d)``; ``dropout_p`` is applied to the attention
     weights (pass 0 in eval mode). Returns the output ``(B, H, Lq, d)`` and, only when
     ``need_weights``, the weights averaged over heads ``(B, Lq, Lk)`` (before dropout),
     computed explicitly; otherwise ``None`` and a fused kernel where one exists.
+    ``attn_mask (Lq, Lk)`` bool, True where a query may attend to a key (every row needs
+    one True); only the decoders' small query self-attention uses it.
     """
-    if need_weights:
-        a = torch.softmax(q @ k.transpose(-2, -1) * q.shape[-1] ** -0.5, dim=-1)
+    if need_weights or (attn_mask is not None and dropout_p > 0 and q.device.type == "cpu"):
+        s = q @ k.transpose(-2, -1) * q.shape[-1] ** -0.5
+        if attn_mask is not None:
+            s = s.masked_fill(~attn_mask, float("-inf"))
+        a = torch.softmax(s, dim=-1)
         out = dropout(a, dropout_p, training=dropout_p > 0) @ v
-        return out, a.mean(1)
+        return out, (a.mean(1) if need_weights else None)
     if dropout_p > 0 and q.device.type == "cpu":
         b, h, lq, d = q.shape
         dt = torch.promote_types(q.dtype, v.dtype)
@@ -92,4 +98,4 @@ def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, dropout_p: floa
                                              k.reshape(b * h, -1, d).to(dt),
                                              v.reshape(b * h, -1, d).to(dt), dropout_p)
         return out.view(b, h, lq, d), None
-    return F.scaled_dot_product_attention(q, k, v, dropout_p=dropout_p), None
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=dropout_p), None

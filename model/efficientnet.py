@@ -213,6 +213,17 @@ class EfficientNetTrunk(nn.Module):
                 out[self.level_of_block[i]] = x
         return out
 
+    def conv_bn_pairs(self) -> list[tuple[nn.Module, str, str]]:
+        """``(module, conv attribute, batch-norm attribute)`` for every convolution that a
+        BatchNorm follows directly (what :func:`msapr.model.inference.fold_batchnorm`
+        folds)."""
+        pairs: list[tuple[nn.Module, str, str]] = [(self, "_conv_stem", "_bn0")]
+        for block in self._blocks:
+            if block.spec.expand != 1:
+                pairs.append((block, "_expand_conv", "_bn0"))
+            pairs += [(block, "_depthwise_conv", "_bn1"), (block, "_project_conv", "_bn2")]
+        return pairs
+
     def load_efficientnet_pytorch(self, state_dict: dict[str, torch.Tensor],
                                   source: str) -> None:
         """Load an ``efficientnet_pytorch``-named state dict (full network or cut).

@@ -84,13 +84,15 @@ class Branch(nn.Module):
         self.queries = nn.Embedding(num_scenes, d)  # normal(0, 1), as the reference
         self.head = PoseHead(d, cfg.head_hidden, out_dim)
 
-    def forward(self, fmap: torch.Tensor, return_attention: bool = False
+    def forward(self, fmap: torch.Tensor, return_attention: bool = False,
+                query_mask: torch.Tensor | None = None
                 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """``fmap (B, C_a, h, w)`` -> per-scene embeddings ``(B, N, C_d)``."""
+        """``fmap (B, C_a, h, w)`` -> per-scene embeddings ``(B, N, C_d)``; ``query_mask``
+        ``(N, N)`` bool, True where scene query i may attend to scene query j."""
         h, w = fmap.shape[-2:]
         src = self.input_proj(fmap).flatten(2).transpose(1, 2)  # (B, h*w, C_d)
         return self.transformer(src, self.pos_embed(h, w), self.queries.weight,
-                                return_attention)
+                                return_attention, query_mask)
 
 
 class MSTransformer(nn.Module):
@@ -113,6 +115,14 @@ class MSTransformer(nn.Module):
         if cfg.share_pos_embed:  # the reference: one pair of tables for both maps
             self.orientation.pos_embed = self.position.pos_embed
         self.scene_classifier = nn.Linear(2 * cfg.d_model, 1)
+        # The generation in which each scene joined the model (0: trained from the start,
+        # g: the g-th add_scenes). A scene's decoder query attends only to queries of its own
+        # or earlier generations, so adding scenes leaves the old scenes' outputs exactly as
+        # they were. With one generation there is no mask: the paper's model.
+        self.register_buffer("scene_generation", torch.zeros(num_scenes, dtype=torch.long))
+        self._query_mask: torch.Tensor | None = None
+        self.register_load_state_dict_pre_hook(_default_generation)
+        self.register_load_state_dict_post_hook(lambda module, _: module._update_query_mask())
         # Convolutions run faster on channels-last tensors (oneDNN on CPUs, tensor cores on
         # GPUs), and a channels-last map flattens into a contiguous token sequence for free.
         self.backbone.to(memory_format=torch.channels_last)
@@ -136,9 +146,14 @@ class MSTransformer(nn.Module):
         ``orientation_decoder (B, N, T_q)`` (tokens row-major over the feature map).
         """
         x = (images - self.mean) / self.std
+        # The body's dtype: float32, or bfloat16 after msapr.model.inference.for_inference.
+        x = x.to(self.scene_classifier.weight.dtype)
         fx, fq = self.backbone(x)
-        ex, att_x = self.position(fx, return_attention)  # (B, N, C_d)
-        eq, att_q = self.orientation(fq, return_attention)
+        mask = self._query_mask
+        if mask is not None and mask.device != images.device:
+            mask = self._query_mask = mask.to(images.device)
+        ex, att_x = self.position(fx, return_attention, mask)  # (B, N, C_d)
+        eq, att_q = self.orientation(fq, return_attention, mask)
         logits = self.scene_classifier(torch.cat([ex, eq], dim=-1)).squeeze(-1)
         log_probs = F.log_softmax(logits.float(), dim=-1)
         if scene is None:
@@ -161,13 +176,27 @@ class MSTransformer(nn.Module):
             }
         return out
 
+    def _update_query_mask(self) -> None:
+        g = self.scene_generation
+        if bool((g == g[0]).all()):
+            self._query_mask = None
+        else:  # query i sees query j when j is not newer than i
+            self._query_mask = g.view(1, -1) <= g.view(-1, 1)
+
     def add_scenes(self, n: int) -> int:
         """Append ``n`` scene queries per branch (new rows normal(0, 1), old rows kept, so old
-        indices keep their meaning); returns the new number of scenes. Rebuild the optimiser
-        afterwards: the query parameters are new tensors. The decoders' self-attention mixes
-        all queries, so old scenes' outputs change slightly until fine-tuned."""
+        indices keep their meaning) as a new generation; returns the new number of scenes.
+        Rebuild the optimiser afterwards: the query parameters are new tensors.
+
+        The decoders' self-attention would mix the new queries into the old scenes' outputs;
+        the old queries are masked from the new ones instead, so each old scene's embeddings
+        stay exactly as they were (what changes for old images is the scene classifier's
+        softmax, which now has more scenes, and whatever a fine-tune changes in the shared
+        weights). New queries attend to all older ones."""
         if n < 0:
             raise ValueError("add_scenes(n) needs n >= 0")
+        if n == 0:
+            return self.num_scenes
         for branch in (self.position, self.orientation):
             old = branch.queries.weight
             new = nn.Embedding(old.shape[0] + n, old.shape[1], device=old.device,
@@ -176,7 +205,19 @@ class MSTransformer(nn.Module):
                 new.weight[: old.shape[0]] = old
             new.weight.requires_grad_(old.requires_grad)
             branch.queries = new
+        g = self.scene_generation
+        self.scene_generation = torch.cat([g, g.new_full((n,), int(g.max()) + 1)])
+        self._update_query_mask()
         return self.num_scenes
+
+
+def _default_generation(module: MSTransformer, state_dict: dict, prefix: str, *args) -> None:
+    """State dicts from before scene generations existed (and the reference's): every scene
+    of the first generation."""
+    key = prefix + "scene_generation"
+    if key not in state_dict:
+        n = state_dict[prefix + "position.queries.weight"].shape[0]
+        state_dict[key] = torch.zeros(n, dtype=torch.long)
 
 
 def build_model(cfg: ModelConfig, num_scenes: int, load_backbone_weights: bool = True

@@ -47,9 +47,10 @@ class MultiheadAttention(nn.Module):
         return x.permute(2, 0, 3, 1, 4).unbind(0)  # parts x (B, H, n, d)
 
     def forward(self, query: torch.Tensor, key: torch.Tensor, value: torch.Tensor,
-                need_weights: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+                need_weights: bool = False, attn_mask: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Returns ``(B, L, C)`` and, if ``need_weights``, the head-averaged attention
-        weights ``(B, L, S)``."""
+        weights ``(B, L, S)``. ``attn_mask (L, S)`` bool: True where a query may attend."""
         c = self.d_model
         w, b = self.in_proj_weight, self.in_proj_bias
         if query is key:
@@ -59,7 +60,7 @@ class MultiheadAttention(nn.Module):
             (k,) = self._heads(F.linear(key, w[c:2 * c], b[c:2 * c]), 1)
         (v,) = self._heads(F.linear(value, w[2 * c:], b[2 * c:]), 1)
         p = self.attn_dropout if self.training else 0.0
-        out, weights = attention(q, k, v, p, need_weights)
+        out, weights = attention(q, k, v, p, need_weights, attn_mask)
         bsz, _, n, _ = out.shape
         return self.out_proj(out.transpose(1, 2).reshape(bsz, n, c)), weights
 
@@ -114,12 +115,14 @@ class DecoderLayer(nn.Module):
         self.activation = _activation(activation)
 
     def forward(self, tgt: torch.Tensor, memory: torch.Tensor, memory_key: torch.Tensor,
-                query_pos: torch.Tensor, need_weights: bool = False
+                query_pos: torch.Tensor, need_weights: bool = False,
+                query_mask: torch.Tensor | None = None
                 ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """``memory_key`` is ``memory + pos`` (the same for every layer, added once)."""
+        """``memory_key`` is ``memory + pos`` (the same for every layer, added once);
+        ``query_mask (N, N)`` restricts the queries' self-attention."""
         h = self.norm1(tgt)
         qk = h + query_pos
-        a, _ = self.self_attn(qk, qk, h)
+        a, _ = self.self_attn(qk, qk, h, attn_mask=query_mask)
         tgt = tgt + self.dropout1(a)
         a, weights = self.multihead_attn(self.norm2(tgt) + query_pos, memory_key, memory,
                                          need_weights=need_weights)
@@ -150,15 +153,17 @@ class Decoder(nn.Module):
         self.norm = nn.LayerNorm(layer_args["d_model"])
 
     def forward(self, memory: torch.Tensor, pos: torch.Tensor, query_pos: torch.Tensor,
-                need_weights: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+                need_weights: bool = False, query_mask: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Decodes ``N = len(query_pos)`` queries in parallel from zeros; returns ``(B, N, C)``
-        and (if asked) the last layer's cross-attention ``(B, N, S)``."""
+        and (if asked) the last layer's cross-attention ``(B, N, S)``. ``query_mask (N, N)``
+        bool: True where query i may attend to query j in the self-attention."""
         tgt = memory.new_zeros(memory.shape[0], query_pos.shape[0], memory.shape[2])
         memory_key = memory + pos
         weights = None
         for i, layer in enumerate(self.layers):
             tgt, weights = layer(tgt, memory, memory_key, query_pos,
-                                 need_weights and i == len(self.layers) - 1)
+                                 need_weights and i == len(self.layers) - 1, query_mask)
         return self.norm(tgt), weights
 
 
@@ -179,10 +184,12 @@ class Transformer(nn.Module):
                 nn.init.xavier_uniform_(p)
 
     def forward(self, src: torch.Tensor, pos: torch.Tensor, query_pos: torch.Tensor,
-                return_attention: bool = False) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+                return_attention: bool = False, query_mask: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """``src (B, L, C)`` tokens, ``pos (L, C)``, ``query_pos (N, C)`` -> ``(B, N, C)`` and
-        ``{"encoder": (B, L, L), "decoder": (B, N, L)}`` when ``return_attention``."""
+        ``{"encoder": (B, L, L), "decoder": (B, N, L)}`` when ``return_attention``;
+        ``query_mask (N, N)``: see :class:`Decoder`."""
         memory, enc_w = self.encoder(src, pos, return_attention)
-        out, dec_w = self.decoder(memory, pos, query_pos, return_attention)
+        out, dec_w = self.decoder(memory, pos, query_pos, return_attention, query_mask)
         att = {"encoder": enc_w, "decoder": dec_w} if return_attention else {}
         return out, att

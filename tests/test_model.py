@@ -219,6 +219,56 @@ def test_batched_equals_one_by_one_in_eval(tiny_model):
     assert torch.equal(batched["scene"][clear], singles_scene[clear])
 
 
+def _with_random_batchnorm_statistics(model):
+    g = torch.Generator().manual_seed(7)
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            n = m.num_features
+            m.running_mean.copy_(torch.randn(n, generator=g) * 0.5)
+            m.running_var.copy_(torch.rand(n, generator=g) + 0.5)
+            m.weight.data.copy_(torch.rand(n, generator=g) + 0.5)
+            m.bias.data.copy_(torch.randn(n, generator=g) * 0.1)
+    return model
+
+
+@pytest.mark.parametrize("backbone", ["efficientnet-lite0", "efficientnet-b0"])
+def test_inference_copy_folds_batchnorm_and_computes_the_same(backbone):
+    from msapr.model.inference import for_inference
+
+    torch.manual_seed(0)
+    model = _with_random_batchnorm_statistics(
+        build_model(small_cfg(backbone=backbone), 3, load_backbone_weights=False).eval())
+    n_bn = sum(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())
+    fast = for_inference(model)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.modules())
+    assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules()) == n_bn  # a copy
+    x = images(3, seed=4)
+    with torch.no_grad():
+        want, got = model(x), fast(x)
+    for key in ("position", "orientation", "scene_log_probs"):
+        torch.testing.assert_close(got[key], want[key], atol=1e-4, rtol=1e-4)
+
+
+def test_bf16_inference_copy_keeps_float32_outputs_close():
+    from msapr.model.inference import for_inference
+
+    torch.manual_seed(0)
+    model = _with_random_batchnorm_statistics(
+        build_model(small_cfg(), 3, load_backbone_weights=False).eval())
+    fast = for_inference(model, "bf16")
+    assert fast.backbone.trunk._conv_stem.weight.dtype == torch.bfloat16
+    assert fast.position.head.fc_h.weight.dtype == torch.float32
+    x = images(3, seed=4)
+    with torch.no_grad():
+        want, got = model(x), fast(x)
+    assert got["position"].dtype == torch.float32
+    scale = want["position"].abs().max()
+    assert (got["position"] - want["position"]).abs().max() < 0.05 * scale
+    assert (got["orientation"] * want["orientation"]).sum(-1).abs().min() > 0.99
+    with pytest.raises(ValueError, match="fp32, bf16"):
+        for_inference(model, "fp16")
+
+
 # ----------------------------------------------------------------------------- gradients
 
 
@@ -259,6 +309,45 @@ def test_add_scenes_keeps_old_queries():
     assert out["scene_log_probs"].shape == (2, 5)
 
 
+@pytest.mark.parametrize("attn_dropout", [0.0, 0.1])
+def test_added_scenes_leave_the_old_scenes_embeddings_as_they_were(attn_dropout):
+    """New queries are a new generation: old queries do not attend to them, new ones attend
+    to all; the generations survive a state-dict round trip (and old state dicts load)."""
+    torch.manual_seed(0)
+    model = build_model(small_cfg(attn_dropout=attn_dropout), 2,
+                        load_backbone_weights=False).eval()
+    x = images(3, seed=2)
+    with torch.no_grad():
+        before = model(x, scene=torch.tensor([0, 1, 1]))
+        model.add_scenes(2)
+        model.add_scenes(1)
+        after = model(x, scene=torch.tensor([0, 1, 1]))
+    assert model.scene_generation.tolist() == [0, 0, 1, 1, 2]
+    for key in ("position", "orientation"):
+        torch.testing.assert_close(after[key], before[key], rtol=0, atol=1e-6)
+
+    # In training mode (dropout drawn afresh) the old scenes' embeddings do not depend on
+    # the new queries: perturbing those changes nothing for scenes 0 and 1.
+    model.train()
+    feats = model.backbone((x - model.mean) / model.std)[0]
+    torch.manual_seed(1)
+    e1, _ = model.position(feats, query_mask=model._query_mask)
+    with torch.no_grad():
+        model.position.queries.weight[2:] += 1.0
+    torch.manual_seed(1)
+    e2, _ = model.position(feats, query_mask=model._query_mask)
+    torch.testing.assert_close(e2[:, :2], e1[:, :2], rtol=0, atol=1e-6)
+    assert not torch.allclose(e2[:, 2:], e1[:, 2:])
+
+    sd = model.state_dict()
+    fresh = build_model(small_cfg(attn_dropout=attn_dropout), 5, load_backbone_weights=False)
+    fresh.load_state_dict(sd)
+    assert fresh._query_mask is not None and torch.equal(fresh._query_mask, model._query_mask)
+    del sd["scene_generation"]  # as written before generations existed: all first
+    fresh.load_state_dict(sd)
+    assert fresh._query_mask is None and fresh.scene_generation.tolist() == [0] * 5
+
+
 def test_shared_positional_tables_are_one_parameter():
     model = build_model(small_cfg(share_pos_embed=True), 2, load_backbone_weights=False)
     assert model.position.pos_embed.row_embed is model.orientation.pos_embed.row_embed
@@ -276,6 +365,7 @@ def test_torch_export_matches_eager():
     cfg = small_cfg(enc_layers_position=1, dec_layers_position=1, enc_layers_orientation=1,
                     dec_layers_orientation=1)  # export time grows with the graph
     model = build_model(cfg, 3, load_backbone_weights=False).eval()
+    model.add_scenes(1)  # the decoders' query mask is part of the graph (test_export: none)
     x = images(2, seed=5)
     batch = torch.export.Dim("batch", min=1, max=64)
     program = torch.export.export(model, (x,), dynamic_shapes=({0: batch},))
