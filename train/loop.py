@@ -13,6 +13,7 @@ position, so it reproduces the losses of an uninterrupted run.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import random
@@ -227,16 +228,17 @@ def train(run_cfg: RunConfig | None, packs: Sequence[Path], out: Path, *, resume
     :class:`PoseTask` (model and loss) on every rank: hooks for tests and tools.
     """
     env = distributed.detect()
-    cfg_device = (run_cfg.train.device if run_cfg is not None else "auto")
-    if resume:
-        saved = checkpoint.read(Path(out) / "last.pt")
+    saved = checkpoint.read(Path(out) / "last.pt") if resume else None
+    if saved is not None:
         cfg_device = run_config_from_dict(saved["config"]).train.device
+    else:
+        cfg_device = run_cfg.train.device if run_cfg is not None else "auto"
     device = distributed.pick_device(cfg_device, env)
     owns_group = env.distributed and not torch.distributed.is_initialized()
     distributed.init(env, device)
     try:
         return _train(run_cfg, [Path(p) for p in packs], Path(out), env, device,
-                      resume=resume, init_from=init_from, progress=progress,
+                      saved=saved, init_from=init_from, progress=progress,
                       on_batch=on_batch, on_finish=on_finish)
     finally:
         if owns_group:
@@ -244,7 +246,8 @@ def train(run_cfg: RunConfig | None, packs: Sequence[Path], out: Path, *, resume
 
 
 def _train(run_cfg: RunConfig | None, packs: list[Path], out: Path, env: distributed.DistEnv,
-           device: torch.device, *, resume: bool, init_from: Path | None, progress: bool,
+           device: torch.device, *, saved: dict[str, Any] | None, init_from: Path | None,
+           progress: bool,
            on_batch: Callable[[int, dict[str, Any]], None] | None,
            on_finish: Callable[[PoseTask], None] | None) -> Path:
     from msapr.evaluate.baseline import baselines_from_packs
@@ -252,12 +255,11 @@ def _train(run_cfg: RunConfig | None, packs: list[Path], out: Path, env: distrib
     from msapr.pipeline.augment import Augmenter
     from msapr.pipeline.stream import SceneStream
 
+    resume = saved is not None
     if resume and init_from is not None:
         raise MsaprError("--resume continues a run, --init-from starts a new one: pass one")
     last = out / "last.pt"
-    saved = None
     if resume:
-        saved = checkpoint.read(last)
         run_cfg = _check_resume_config(run_config_from_dict(saved["config"]), run_cfg)
     elif last.exists():
         raise MsaprError(f"{out} already holds a run ({last}); pass --resume to continue it "
@@ -285,7 +287,7 @@ def _train(run_cfg: RunConfig | None, packs: list[Path], out: Path, env: distrib
         src_cfg = run_config_from_dict(source["config"])
         if init_from is not None and src_cfg.model != run_cfg.model:
             # The architecture comes with the weights.
-            run_cfg.model = src_cfg.model
+            run_cfg = dataclasses.replace(run_cfg, model=src_cfg.model)
         old_scenes = checkpoint.scenes_of(source)
         model = build_model(run_cfg.model, num_scenes=len(old_scenes),
                             load_backbone_weights=False)
