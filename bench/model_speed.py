@@ -13,10 +13,13 @@ that comes and goes on a shared machine cancels out as far as it can; report the
   Adam step (lr 1e-4, eps 1e-10, weight decay 1e-4), random weights and images, median over
   rounds after ``--warmup`` rounds;
 * ``exact``: msapr with every setting as the reference (attention dropout 0.1, fp32);
-* fast variants: attention dropout 0, bf16 autocast (where the CPU has bf16 units),
-  channels_last; the fastest is reported as ``train_step_fast_s``;
+* fast variants: attention dropout 0, bf16 autocast (where the CPU has bf16 units); the
+  fastest is reported as ``train_step_fast_s`` (msapr's backbone is channels-last in all);
 * scenes: the fast configuration with 4 and with 64 scenes;
-* inference: eval mode, one image, ``torch.inference_mode``.
+* inference: eval mode, one image, ``torch.inference_mode``: ``infer_b1_s`` as ``msapr eval``
+  and ``msapr predict`` run by default (fp32, BatchNorm folded into the convolutions by
+  ``msapr.model.inference.for_inference``), and the fastest variant as ``infer_b1_fast_s``
+  (bf16 weights where the CPU has bf16 units: ``--precision bf16``).
 
 The last line of ``--json`` output is one JSON object (keys listed in ``docs/model.md``).
 """
@@ -102,16 +105,13 @@ def reference_train(num_scenes, mcfg, batch):
     return model, step
 
 
-def msapr_train(run_cfg, num_scenes, batch, *, amp=False, channels_last=False, **model_kw):
+def msapr_train(run_cfg, num_scenes, batch, *, amp=False, **model_kw):
     torch.manual_seed(0)
     mcfg = dataclasses.replace(run_cfg.model, backbone_weights="none", **model_kw)
     model = build_model(mcfg, num_scenes, load_backbone_weights=False).train()
     crit = PoseLoss(run_cfg.loss)
     opt = _adam([*model.parameters(), *crit.parameters()])
-    images = batch["image"]
-    if channels_last:
-        model = model.to(memory_format=torch.channels_last)
-        images = images.contiguous(memory_format=torch.channels_last)
+    images = batch["image"]  # NCHW as the stream delivers; the backbone is channels-last
 
     def step():
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp):
@@ -134,6 +134,8 @@ def make_batch(b, size, num_scenes, seed=0):
 
 
 def inference_configs(run_cfg, num_scenes, size, bf16):
+    from msapr.model.inference import for_inference
+
     x = torch.rand(1, 3, size, size)
     mcfg = run_cfg.model
     torch.manual_seed(0)
@@ -153,19 +155,30 @@ def inference_configs(run_cfg, num_scenes, size, bf16):
                 fn(model)
         return step
 
+    def run(m):
+        return m(x)
+
+    folded = for_inference(ours)
     configs = [
         Config("reference", ref, infer(ref, lambda m: m((x - mean) / std)), {}),
-        Config("msapr", ours, infer(ours, lambda m: m(x)), {"dtype": "fp32"}),
+        Config("msapr", folded, infer(folded, run),
+               {"dtype": "fp32", "batchnorm": "folded (msapr eval/predict)"}),
+        Config("msapr_unfolded", ours, infer(ours, run), {"dtype": "fp32"}),
     ]
     if bf16:
-        configs.append(Config("msapr_bf16", ours, infer(ours, lambda m: m(x), amp=True),
-                              {"dtype": "bf16 autocast"}))
+        half = for_inference(ours, torch.bfloat16)
+        configs += [
+            Config("msapr_bf16", half, infer(half, run),
+                   {"dtype": "bf16 weights", "batchnorm": "folded", "as": "--precision bf16"}),
+            Config("msapr_autocast", ours, infer(ours, run, amp=True),
+                   {"dtype": "bf16 autocast"}),
+        ]
     return configs
 
 
 def time_inference(infer: list[Config], iters: int) -> None:
     for r in range(3 + iters):
-        for c in infer:
+        for c in (infer if r % 2 == 0 else infer[::-1]):
             c.run()
             if r < 3:
                 c.times.clear()
@@ -205,22 +218,17 @@ def main(argv=None) -> dict:
                {"attn_dropout": run_cfg.model.attn_dropout, "dtype": "fp32"}),
         Config("attn0", *msapr_train(run_cfg, n, batch, attn_dropout=0.0),
                {"attn_dropout": 0.0, "dtype": "fp32"}),
-        Config("attn0_cl", *msapr_train(run_cfg, n, batch, channels_last=True,
-                                        attn_dropout=0.0),
-               {"attn_dropout": 0.0, "dtype": "fp32", "channels_last": True}),
     ]
     if bf16:
         train += [
             Config("attn0_bf16", *msapr_train(run_cfg, n, batch, amp=True, attn_dropout=0.0),
                    {"attn_dropout": 0.0, "dtype": "bf16 autocast"}),
-            Config("attn0_bf16_cl", *msapr_train(run_cfg, n, batch, amp=True,
-                                                 channels_last=True, attn_dropout=0.0),
-                   {"attn_dropout": 0.0, "dtype": "bf16 autocast", "channels_last": True}),
             Config("exact_bf16", *msapr_train(run_cfg, n, batch, amp=True),
                    {"attn_dropout": run_cfg.model.attn_dropout, "dtype": "bf16 autocast"}),
         ]
+    # Every other round in reverse order, so neither end of a round is favoured.
     for r in range(args.warmup + args.rounds):
-        for c in train:
+        for c in (train if r % 2 == 0 else train[::-1]):
             c.run()
             if r < args.warmup:
                 c.times.clear()
@@ -231,7 +239,6 @@ def main(argv=None) -> dict:
     fast = min(train[2:], key=lambda c: c.ratio(train[0]))
     fast_kw = {"attn_dropout": fast.settings["attn_dropout"]}
     amp = fast.settings["dtype"] != "fp32"
-    cl = bool(fast.settings.get("channels_last"))
     for c in train[2:]:
         if c is not fast:
             c.model = c.step = None  # free memory for the scene runs
@@ -240,10 +247,10 @@ def main(argv=None) -> dict:
     for k in (4, 64):
         b = make_batch(args.batch, args.size, k, seed=1)
         scenes.append(Config(f"fast_{k}_scenes",
-                             *msapr_train(run_cfg, k, b, amp=amp, channels_last=cl, **fast_kw),
+                             *msapr_train(run_cfg, k, b, amp=amp, **fast_kw),
                              {"scenes": k}))
     for r in range(args.warmup + args.rounds):
-        for c in scenes:
+        for c in (scenes if r % 2 == 0 else scenes[::-1]):
             c.run()
             if r < args.warmup:
                 c.times.clear()
@@ -253,6 +260,7 @@ def main(argv=None) -> dict:
     load_after = os.getloadavg()
 
     ours_infer = infer[1]
+    fast_infer = min(infer[1:], key=lambda c: c.ratio(infer[0]))
     result = {
         "preset": args.preset, "batch": args.batch, "size": args.size, "scenes": n,
         "threads": torch.get_num_threads(), "torch": torch.__version__,
@@ -268,6 +276,9 @@ def main(argv=None) -> dict:
         "fast_settings": {k: v for k, v in fast.settings.items()},
         "infer_b1_s": round(ours_infer.median, 5),
         "infer_b1_ratio": round(ours_infer.ratio(infer[0]), 3),
+        "infer_b1_fast_s": round(fast_infer.median, 5),
+        "infer_b1_fast_ratio": round(fast_infer.ratio(infer[0]), 3),
+        "infer_fast_settings": dict(fast_infer.settings),
         "train_variants_s": {c.name: round(c.median, 4) for c in train},
         "train_variants_min_s": {c.name: round(min(c.times), 4) for c in train},
         "train_variants_ratio": {c.name: round(c.ratio(train[0]), 3) for c in train},
@@ -291,7 +302,7 @@ def main(argv=None) -> dict:
     print("inference, batch 1 (median s, min s, ratio to reference):")
     for c in infer:
         print(f"  {c.name:<{width}} {c.median:8.4f} {min(c.times):8.4f}  "
-              f"{c.ratio(infer[0]):6.3f}x")
+              f"{c.ratio(infer[0]):6.3f}x  {c.settings}")
     if args.json:
         print(json.dumps(result))
     return result

@@ -24,6 +24,9 @@ def command(
                                     "each of which the model must know."),
     batch_size: int = typer.Option(32, min=1, help="Images per forward pass."),
     device: str = typer.Option("auto", help="auto (CUDA when present), cpu, cuda, cuda:N."),
+    precision: str = typer.Option("fp32", help="fp32, or bf16: bfloat16 weights for the "
+                                  "backbone and transformers (faster on GPUs and on CPUs "
+                                  "with bf16 units; pose heads stay fp32)."),
     timing_images: int = typer.Option(32, min=0, help="Images timed one by one for the "
                                       "batch-1 inference time (0 skips it)."),
     workers: int = typer.Option(None, min=0, help="Stream worker processes (default: the "
@@ -47,7 +50,8 @@ def command(
         if not d.is_dir():
             raise MsaprError(f"--data {d}: no such directory; pass a pack made by msapr pack")
     report = evaluate(checkpoint, list(data), out, split=split, scenes=list(scene) or None,
-                      batch_size=batch_size, device=device, timing_images=timing_images,
+                      batch_size=batch_size, device=device, precision=precision,
+                      timing_images=timing_images,
                       workers=workers, make_plots=plots)
     _print(report, out)
 

@@ -23,6 +23,9 @@ def command(
                                          "preprocessing and skipped files as JSON."),
     batch_size: int = typer.Option(16, min=1, help="Images per forward pass."),
     device: str = typer.Option("auto", help="auto (CUDA when present), cpu, cuda, cuda:N."),
+    precision: str = typer.Option("fp32", help="fp32, or bf16: bfloat16 weights for the "
+                                  "backbone and transformers (faster on GPUs and on CPUs "
+                                  "with bf16 units; pose heads stay fp32)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="Do not print one line per image."),
 ) -> None:
     """Predict the scene and camera pose of each image with a trained model.
@@ -41,7 +44,8 @@ def command(
         typer.secho(f"skipped {reason}", fg=typer.colors.YELLOW, err=True)
 
     rows = predict(checkpoint, list(inputs), scene=scene, out_csv=out_csv, out_json=out_json,
-                   batch_size=batch_size, device=device, on_skip=on_skip)
+                   batch_size=batch_size, device=device, precision=precision,
+                   on_skip=on_skip)
     if not quiet:
         for r in rows:
             x, y, z = r["position"]

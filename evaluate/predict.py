@@ -21,7 +21,7 @@ from typing import Any
 
 import torch
 from msapr.config.errors import MsaprError
-from msapr.evaluate.device import resolve_device
+from msapr.evaluate.device import inference_model, resolve_device
 from msapr.evaluate.preprocess import ImageReadError, expand_inputs, preprocess_file
 from msapr.model.pose import POSE_CONVENTION, canonical_quat
 
@@ -149,7 +149,7 @@ def rows_to_csv(rows: list[dict]) -> str:
 
 def predict(checkpoint: str | Path, inputs: list[str | Path], scene: str | None = None,
             out_csv: str | Path | None = None, out_json: str | Path | None = None, *,
-            batch_size: int = 16, device: str = "auto",
+            batch_size: int = 16, device: str = "auto", precision: str = "fp32",
             on_skip: Callable[[Path, str], None] = _default_on_skip) -> list[dict]:
     """Predict scene and pose for image files and directories of images.
 
@@ -164,7 +164,8 @@ def predict(checkpoint: str | Path, inputs: list[str | Path], scene: str | None 
 
     Unreadable files are passed to ``on_skip(path, reason)`` and left out. ``out_csv`` gets
     the columns ``CSV_COLUMNS``; ``out_json`` gets the rows together with the scenes, the
-    preprocessing used and the skipped files. Both are written atomically.
+    preprocessing used and the skipped files. Both are written atomically. ``precision``:
+    ``fp32`` or ``bf16`` (:func:`msapr.model.inference.for_inference`).
     """
     from msapr.train.checkpoint import load_model
 
@@ -172,6 +173,7 @@ def predict(checkpoint: str | Path, inputs: list[str | Path], scene: str | None 
     if not files:
         raise MsaprError("no input images: name image files or directories that hold some")
     model, cfg, scenes = load_model(checkpoint, device=str(resolve_device(device)))
+    model = inference_model(model, precision)
     forced = None if scene is None else scene_index(scenes, scene)
     skipped: list[dict[str, str]] = []
 

@@ -26,7 +26,7 @@ import torch
 from msapr.config.errors import MsaprError
 from msapr.evaluate import plots
 from msapr.evaluate.baseline import SceneBaseline, baselines_from_packs
-from msapr.evaluate.device import resolve_device
+from msapr.evaluate.device import inference_model, resolve_device
 from msapr.evaluate.metrics import confusion_matrix
 from msapr.evaluate.predictions import Predictions, column_array, to_table, write_parquet
 from msapr.evaluate.report import build_report, render_markdown, write_atomic, write_json
@@ -227,6 +227,7 @@ def evaluate(
     scenes: Sequence[str] | None = None,
     batch_size: int = 32,
     device: str = "auto",
+    precision: str = "fp32",
     timing_images: int = 32,
     workers: int | None = None,
     make_plots: bool = True,
@@ -237,6 +238,7 @@ def evaluate(
     ``scenes``: ``DATASET/SCENE`` or ``SCENE`` names to evaluate (default: every scene in the
     packs, each of which the model must know). ``timing_images``: how many images to time at
     batch 1 (0 skips it). ``workers``: stream workers (default: the checkpoint's setting).
+    ``precision``: ``fp32`` or ``bf16`` (:func:`msapr.model.inference.for_inference`).
     """
     from msapr.train.checkpoint import load_model
 
@@ -246,6 +248,7 @@ def evaluate(
         raise MsaprError(f"--batch-size must be at least 1, got {batch_size}")
     dev = resolve_device(device)
     model, cfg, model_scenes = load_model(checkpoint, dev)
+    model = inference_model(model, precision)
     from msapr.pipeline.augment import Augmenter
     from msapr.pipeline.selection import select
     from msapr.pipeline.stream import SceneStream
@@ -276,6 +279,7 @@ def evaluate(
 
     runtime = {"device": str(dev), "device_name": device_description(dev),
                "synchronized": dev.type == "cuda", "batch_size": batch_size,
+               "precision": precision,
                "torch_version": torch.__version__, **timing,
                "ms_per_image_batch1": None, "ms_per_image_batch1_median": None,
                "n_timed_batch1": 0, "eval_seconds": wall,

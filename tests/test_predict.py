@@ -188,6 +188,21 @@ def test_predict_forced_scene(tiny_checkpoint, images):
                                                   rel=1e-5)
 
 
+def test_predict_in_bf16(tiny_checkpoint, images):
+    """bf16 runs and gives unit quaternions for the same files (how close it comes to fp32 is
+    a property of the trained model: test_model and docs/model.md)."""
+    path = tiny_checkpoint[0]
+    files = [images / "a.jpg", images / "c.png"]
+    fp32 = predict(path, files, device="cpu", on_skip=lambda p, r: None)
+    bf16 = predict(path, files, device="cpu", precision="bf16", on_skip=lambda p, r: None)
+    assert [r["file"] for r in bf16] == [r["file"] for r in fp32]
+    for r in bf16:
+        assert np.linalg.norm(r["orientation"]) == pytest.approx(1.0, abs=1e-5)
+        assert np.isfinite(r["position"]).all()
+    with pytest.raises(MsaprError, match="--precision 'fp16': choose fp32 or bf16"):
+        predict(path, files, device="cpu", precision="fp16")
+
+
 def test_scene_names(tiny_checkpoint):
     scenes = tiny_checkpoint[3]
     assert scene_index(scenes, f"{scenes[2][0]}/{scenes[2][1]}") == 2
