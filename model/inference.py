@@ -13,7 +13,8 @@ same function in eval mode:
   matrix products run several times faster than in float32, without autocast's per-call
   weight casts. Inputs are normalised in float32 and cast; the pose heads stay float32 (a
   bf16 coordinate of 50 m is only good to a quarter of a metre), so the cost is the rounding
-  of the features: expect errors to change in the third significant digit.
+  of the features: single poses move by centimetres, per-scene medians by a few percent
+  (docs/model.md), so evaluate in fp32 what you report.
 
 The result is for inference only (``train()`` on it raises nothing, but it has no
 BatchNorm left to train); its ``state_dict`` differs from a checkpoint's.
