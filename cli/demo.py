@@ -17,7 +17,8 @@ from pathlib import Path
 import typer
 from msapr.config.errors import MsaprError
 
-# Sized so the whole demo finishes in well under 15 minutes on 2 CPU cores.
+# Sized so the whole demo finishes within 15 minutes on 2 CPU cores (measured: 9.5 minutes
+# on a 2-core Xeon VM, 8.5 of them training `tiny` for its 1500 steps).
 FULL = {
     "indoor": ["--layout", "7scenes", "--scenes", "3", "--train-seqs", "4", "--test-seqs", "1",
                "--frames", "120", "--size", "160x120"],

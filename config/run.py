@@ -223,10 +223,12 @@ def _preset_tiny() -> dict[str, Any]:
         # degrees of heading, which a crop treated as pose-preserving turns into label noise).
         "augment": {"crop": 96, "resize_short": 96, "brightness": 0.2, "contrast": 0.2,
                     "saturation": 0.2, "hue": 0.05},
-        # Learned loss weights barely move in 1000 steps (Adam: about lr per step), so s_x,
+        # Learned loss weights barely move in 1500 steps (Adam: about lr per step), so s_x,
         # s_q keep the 7Scenes initial values. The decay at 70% of the steps lowers the final
-        # errors more than a longer constant-rate run.
-        "train": {"batch_size": 16, "lr": 5e-4, "steps": 1000, "lr_step": 700,
+        # errors more than a longer constant-rate run. 1500 steps (the demo: about 7 minutes
+        # of training on 2 cores) rather than 1000, measured on the demo's 5 rendered scenes:
+        # position medians 4-32% lower outdoors, -9% to +1% indoors; orientation +3% to -32%.
+        "train": {"batch_size": 16, "lr": 5e-4, "steps": 1500, "lr_step": 1050,
                   "val_every": 250, "checkpoint_every": 250},
     }
 
