@@ -213,7 +213,9 @@ def _preset_tiny() -> dict[str, Any]:
             "enc_layers_orientation": 2,
             "dec_layers_orientation": 2,
             # Measured on rendered scenes (bench/tiny_accuracy.py): a short run underfits, and
-            # dropout only slowed it (test errors 5-30% lower without).
+            # dropout only slowed it (test errors 5-30% lower without). Attention dropout 0.1
+            # alone, on the demo's 5 scenes: per-scene errors within +-10% of these, both ways,
+            # the same means (docs/model.md), so 0, the fused CPU attention kernel.
             "dropout": 0.0,
             "attn_dropout": 0.0,
             "head_hidden": 256,
