@@ -16,10 +16,12 @@ that comes and goes on a shared machine cancels out as far as it can; report the
 * fast variants: attention dropout 0, bf16 autocast (where the CPU has bf16 units); the
   fastest is reported as ``train_step_fast_s`` (msapr's backbone is channels-last in all);
 * scenes: the fast configuration with 4 and with 64 scenes;
-* inference: eval mode, one image, ``torch.inference_mode``: ``infer_b1_s`` as ``msapr eval``
-  and ``msapr predict`` run by default (fp32, BatchNorm folded into the convolutions by
-  ``msapr.model.inference.for_inference``), and the fastest variant as ``infer_b1_fast_s``
-  (bf16 weights where the CPU has bf16 units: ``--precision bf16``).
+* inference (timed first, in the fresh process; see ``main``): eval mode, one image,
+  ``torch.inference_mode``: ``infer_b1_s`` as ``msapr eval``
+  and ``msapr predict`` run by default (fp32, BatchNorm folded into the convolutions and
+  activations fused into them by ``msapr.model.inference.for_inference``), and the fastest
+  variant as ``infer_b1_fast_s`` (bf16 weights where the CPU has bf16 units:
+  ``--precision bf16``).
 
 The last line of ``--json`` output is one JSON object (keys listed in ``docs/model.md``).
 """
@@ -134,7 +136,7 @@ def make_batch(b, size, num_scenes, seed=0):
 
 
 def inference_configs(run_cfg, num_scenes, size, bf16):
-    from msapr.model.inference import for_inference
+    from msapr.model.inference import FusedConvActivation, for_inference
 
     x = torch.rand(1, 3, size, size)
     mcfg = run_cfg.model
@@ -158,18 +160,23 @@ def inference_configs(run_cfg, num_scenes, size, bf16):
     def run(m):
         return m(x)
 
+    def fused(model):
+        return "fused" if any(isinstance(m, FusedConvActivation) for m in model.modules()) else "no"
+
     folded = for_inference(ours)
     configs = [
         Config("reference", ref, infer(ref, lambda m: m((x - mean) / std)), {}),
         Config("msapr", folded, infer(folded, run),
-               {"dtype": "fp32", "batchnorm": "folded (msapr eval/predict)"}),
+               {"dtype": "fp32", "batchnorm": "folded", "activations": fused(folded),
+                "as": "msapr eval/predict"}),
         Config("msapr_unfolded", ours, infer(ours, run), {"dtype": "fp32"}),
     ]
     if bf16:
         half = for_inference(ours, torch.bfloat16)
         configs += [
             Config("msapr_bf16", half, infer(half, run),
-                   {"dtype": "bf16 weights", "batchnorm": "folded", "as": "--precision bf16"}),
+                   {"dtype": "bf16 weights", "batchnorm": "folded", "activations": fused(half),
+                    "as": "--precision bf16"}),
             Config("msapr_autocast", ours, infer(ours, run, amp=True),
                    {"dtype": "bf16 autocast"}),
         ]
@@ -204,12 +211,18 @@ def main(argv=None) -> dict:
     n = args.scenes
     batch = make_batch(args.batch, args.size, n)
     load_before = os.getloadavg()
+    # Inference first, in the fresh process an `msapr eval` is: after the training runs the
+    # C allocator keeps large blocks mapped (glibc raises its mmap threshold when big blocks
+    # are freed), which spares the reference's explicit attention weights (8 x 784 x 784
+    # floats per layer) their page faults and made its batch-1 time 25% shorter in one run.
+    infer = inference_configs(run_cfg, n, args.size, bf16)
+    time_inference(infer, args.infer_iters)
     if args.infer_only:
-        infer = inference_configs(run_cfg, n, args.size, bf16)
-        time_inference(infer, args.infer_iters)
         for c in infer:
             print(f"  {c.name:<12} {c.median:8.4f} {min(c.times):8.4f}  {c.ratio(infer[0]):6.3f}x")
         return {c.name: c.ratio(infer[0]) for c in infer}
+    for c in infer:
+        c.model = c.step = None
 
     train = [
         Config("reference", *reference_train(n, run_cfg.model, batch),
@@ -255,8 +268,6 @@ def main(argv=None) -> dict:
             if r < args.warmup:
                 c.times.clear()
 
-    infer = inference_configs(run_cfg, n, args.size, bf16)
-    time_inference(infer, args.infer_iters)
     load_after = os.getloadavg()
 
     ours_infer = infer[1]

@@ -150,14 +150,19 @@ class MBConvBlock(nn.Module):
             self._se_expand = nn.Conv2d(squeezed, mid, 1)
         self._project_conv = Conv2dSame(mid, spec.out_channels, 1)
         self._bn2 = _bn(spec.out_channels)
-        self.act = _activation(variant.activation)
+        # One activation module per site (they hold no parameters), so that an inference copy
+        # can fuse the expand and depthwise ones into their convolutions.
+        if spec.expand != 1:
+            self._act0 = _activation(variant.activation)
+        self._act1 = _activation(variant.activation)
+        self.act = _activation(variant.activation)  # inside the squeeze-excitation
         self.residual = spec.stride == 1 and spec.in_channels == spec.out_channels
 
     def forward(self, inputs: torch.Tensor) -> torch.Tensor:
         x = inputs
         if self.spec.expand != 1:
-            x = self.act(self._bn0(self._expand_conv(x)))
-        x = self.act(self._bn1(self._depthwise_conv(x)))
+            x = self._act0(self._bn0(self._expand_conv(x)))
+        x = self._act1(self._bn1(self._depthwise_conv(x)))
         if self.has_se:
             s = x.mean((2, 3), keepdim=True)
             s = self._se_expand(self.act(self._se_reduce(s)))
@@ -213,16 +218,18 @@ class EfficientNetTrunk(nn.Module):
                 out[self.level_of_block[i]] = x
         return out
 
-    def conv_bn_pairs(self) -> list[tuple[nn.Module, str, str]]:
-        """``(module, conv attribute, batch-norm attribute)`` for every convolution that a
-        BatchNorm follows directly (what :func:`msapr.model.inference.fold_batchnorm`
-        folds)."""
-        pairs: list[tuple[nn.Module, str, str]] = [(self, "_conv_stem", "_bn0")]
+    def conv_bn_sites(self) -> list[tuple[nn.Module, str, str, str | None]]:
+        """``(module, conv attribute, batch-norm attribute, activation attribute or None)``
+        for every convolution that a BatchNorm follows directly, and the activation after
+        that BatchNorm (what :mod:`msapr.model.inference` folds and fuses)."""
+        sites: list[tuple[nn.Module, str, str, str | None]] = [
+            (self, "_conv_stem", "_bn0", "act")]
         for block in self._blocks:
             if block.spec.expand != 1:
-                pairs.append((block, "_expand_conv", "_bn0"))
-            pairs += [(block, "_depthwise_conv", "_bn1"), (block, "_project_conv", "_bn2")]
-        return pairs
+                sites.append((block, "_expand_conv", "_bn0", "_act0"))
+            sites += [(block, "_depthwise_conv", "_bn1", "_act1"),
+                      (block, "_project_conv", "_bn2", None)]
+        return sites
 
     def load_efficientnet_pytorch(self, state_dict: dict[str, torch.Tensor],
                                   source: str) -> None:

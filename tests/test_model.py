@@ -231,9 +231,13 @@ def _with_random_batchnorm_statistics(model):
     return model
 
 
-@pytest.mark.parametrize("backbone", ["efficientnet-lite0", "efficientnet-b0"])
-def test_inference_copy_folds_batchnorm_and_computes_the_same(backbone):
-    from msapr.model.inference import for_inference
+@pytest.mark.parametrize("backbone,size", [("efficientnet-lite0", 112), ("efficientnet-b0", 112),
+                                           ("efficientnet-b0", 100)])
+def test_inference_copy_folds_batchnorm_and_computes_the_same(backbone, size):
+    """Folded BatchNorm, activations fused into the convolutions (CPU with oneDNN), same
+    outputs; 100 px gives odd maps (25, 13, 7), where TensorFlow's "same" padding is
+    symmetric, 112 px only even ones (asymmetric)."""
+    from msapr.model.inference import FusedConvActivation, for_inference
 
     torch.manual_seed(0)
     model = _with_random_batchnorm_statistics(
@@ -242,7 +246,10 @@ def test_inference_copy_folds_batchnorm_and_computes_the_same(backbone):
     fast = for_inference(model)
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.modules())
     assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules()) == n_bn  # a copy
-    x = images(3, seed=4)
+    if torch.backends.mkldnn.is_available():
+        fused = sum(isinstance(m, FusedConvActivation) for m in fast.modules())
+        assert fused == 1 + 2 * len(model.backbone.trunk._blocks) - 1  # stem, expand, depthwise
+    x = images(3, size=size, seed=4)
     with torch.no_grad():
         want, got = model(x), fast(x)
     for key in ("position", "orientation", "scene_log_probs"):
@@ -256,7 +263,7 @@ def test_bf16_inference_copy_keeps_float32_outputs_close():
     model = _with_random_batchnorm_statistics(
         build_model(small_cfg(), 3, load_backbone_weights=False).eval())
     fast = for_inference(model, "bf16")
-    assert fast.backbone.trunk._conv_stem.weight.dtype == torch.bfloat16
+    assert next(fast.backbone.parameters()).dtype == torch.bfloat16
     assert fast.position.head.fc_h.weight.dtype == torch.float32
     x = images(3, seed=4)
     with torch.no_grad():
