@@ -225,12 +225,13 @@ def _preset_tiny() -> dict[str, Any]:
         # degrees of heading, which a crop treated as pose-preserving turns into label noise).
         "augment": {"crop": 96, "resize_short": 96, "brightness": 0.2, "contrast": 0.2,
                     "saturation": 0.2, "hue": 0.05},
-        # Learned loss weights barely move in 1500 steps (Adam: about lr per step), so s_x,
+        # Learned loss weights barely move in 2000 steps (Adam: about lr per step), so s_x,
         # s_q keep the 7Scenes initial values. The decay at 70% of the steps lowers the final
-        # errors more than a longer constant-rate run. 1500 steps (the demo: about 7 minutes
-        # of training on 2 cores) rather than 1000, measured on the demo's 5 rendered scenes:
-        # position medians 4-32% lower outdoors, -9% to +1% indoors; orientation +3% to -32%.
-        "train": {"batch_size": 16, "lr": 5e-4, "steps": 1500, "lr_step": 1050,
+        # errors more than a longer constant-rate run. Measured on the demo's 5 rendered
+        # scenes (seed 0), test position / baseline: 1000 steps room00 0.54, 1500 steps room00
+        # 0.54 (the others 0.20-0.45), 2000 steps (about 7.5 minutes of training on 2 cores)
+        # every scene 0.20-0.44; orientation / baseline 0.09-0.19 at 1500 and at 2000.
+        "train": {"batch_size": 16, "lr": 5e-4, "steps": 2000, "lr_step": 1400,
                   "val_every": 250, "checkpoint_every": 250},
     }
 
