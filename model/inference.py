@@ -12,8 +12,8 @@ same function in eval mode:
   ReLU6 in Lite0: the stem, every expand and depthwise convolution) runs as one oneDNN
   convolution with the activation as its post-op (``torch.ops.mkldnn._convolution_pointwise``,
   the kernel ``torch.compile`` itself emits for this pattern on CPUs), which saves a pass over
-  the largest feature maps. Where the op is missing
-  (another device, a PyTorch built without oneDNN) the folded convolutions stay as they are;
+  the largest feature maps (3% of a batch-1 inference, ``bench/RESULTS.md``). Where the op is
+  missing (another device, a PyTorch built without oneDNN) the convolutions stay unfused;
 * ``dtype=torch.bfloat16`` also casts the backbone, the transformers and the scene
   classifier to bfloat16: on CPUs with bf16 units (AVX512-BF16, AMX) and on GPUs their
   matrix products run several times faster than in float32, without autocast's per-call

@@ -235,8 +235,8 @@ def _with_random_batchnorm_statistics(model):
                                            ("efficientnet-b0", 100)])
 def test_inference_copy_folds_batchnorm_and_computes_the_same(backbone, size):
     """Folded BatchNorm, activations fused into the convolutions (CPU with oneDNN), same
-    outputs; 100 px gives odd maps (25, 13, 7), where TensorFlow's "same" padding is
-    symmetric, 112 px only even ones (asymmetric)."""
+    outputs. At 112 px every strided convolution sees an even map (TensorFlow's "same"
+    padding is asymmetric there); at 100 px some see odd ones (25, 13: symmetric)."""
     from msapr.model.inference import FusedConvActivation, for_inference
 
     torch.manual_seed(0)
