@@ -17,11 +17,10 @@ that comes and goes on a shared machine cancels out as far as it can; report the
   fastest is reported as ``train_step_fast_s`` (msapr's backbone is channels-last in all);
 * scenes: the fast configuration with 4 and with 64 scenes;
 * inference (timed first, in the fresh process; see ``main``): eval mode, one image,
-  ``torch.inference_mode``: ``infer_b1_s`` as ``msapr eval``
-  and ``msapr predict`` run by default (fp32, BatchNorm folded into the convolutions and
-  activations fused into them by ``msapr.model.inference.for_inference``), and the fastest
-  variant as ``infer_b1_fast_s`` (bf16 weights where the CPU has bf16 units:
-  ``--precision bf16``).
+  ``torch.inference_mode``: ``infer_b1_s`` as ``msapr eval`` and ``msapr predict`` run by
+  default (fp32, BatchNorm folded into the convolutions and activations fused into them by
+  ``msapr.model.inference.for_inference``), and the fastest variant as ``infer_b1_fast_s``
+  (bf16 weights where the CPU has bf16 units: ``--precision bf16``).
 
 The last line of ``--json`` output is one JSON object (keys listed in ``docs/model.md``).
 """

@@ -214,8 +214,9 @@ def _preset_tiny() -> dict[str, Any]:
             "dec_layers_orientation": 2,
             # Measured on rendered scenes (bench/tiny_accuracy.py): a short run underfits, and
             # dropout only slowed it (test errors 5-30% lower without). Attention dropout 0.1
-            # alone, on the demo's 5 scenes: per-scene errors within +-10% of these, both ways,
-            # the same means (docs/model.md), so 0, the fused CPU attention kernel.
+            # alone, on the demo's 5 scenes: per-scene errors within +-10% of these both ways
+            # (one orientation 35% worse), the same means (docs/model.md): so 0, which also
+            # keeps the fused CPU attention kernel.
             "dropout": 0.0,
             "attn_dropout": 0.0,
             "head_hidden": 256,
@@ -230,7 +231,7 @@ def _preset_tiny() -> dict[str, Any]:
         # errors more than a longer constant-rate run. Measured on the demo's 5 rendered
         # scenes (seed 0), test position / baseline: 1000 steps room00 0.54, 1500 steps room00
         # 0.54 (the others 0.20-0.45), 2000 steps (about 7.5 minutes of training on 2 cores)
-        # every scene 0.20-0.44; orientation / baseline 0.09-0.19 at 1500 and at 2000.
+        # every scene 0.20-0.44; orientation / baseline 0.12-0.18 at 1500, 0.09-0.19 at 2000.
         "train": {"batch_size": 16, "lr": 5e-4, "steps": 2000, "lr_step": 1400,
                   "val_every": 250, "checkpoint_every": 250},
     }
