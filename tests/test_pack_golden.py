@@ -7,9 +7,10 @@ its commit.
 
 Two digests. ``content``: every tar member's name and every label JSON byte for byte, plus
 every manifest, registry and rejects row (image hashes left out): it depends only on msapr
-and numpy. ``files``: the sha256 of every file's bytes, which also depends on the image
-encoder (Pillow's libjpeg) and on pyarrow's Parquet writer, so it is compared only with the
-Pillow and pyarrow versions it was recorded with.
+and numpy. ``files``: the sha256 of every shard file's bytes, which also depends on the
+image encoder (Pillow's libjpeg), so it is compared only with the Pillow version it was
+recorded with. (Manifest files' bytes name the absolute source folder, a temporary one
+here, so their rows are pinned, not their bytes.)
 """
 
 from __future__ import annotations
@@ -20,7 +21,6 @@ import tarfile
 from pathlib import Path
 
 import PIL
-import pyarrow
 import pyarrow.parquet as pq
 import pytest
 from msapr.pipeline.pack import PackOptions, pack
@@ -28,8 +28,8 @@ from msapr.pipeline.sources import SourceOptions
 from msapr.pipeline.synth import write_dataset
 
 GOLDEN_CONTENT = "63ef0df4bfd3f1bb90c536d627cffaaae3fce384d28266fff29535cceff30947"
-GOLDEN_FILES = "2d0c56956f9f60e2236fb4910d0c37f7c5c1f104b602b73fe493c0730e9c269e"
-RECORDED_WITH = {"pillow": "13.0.0", "pyarrow": "26.0.1"}
+GOLDEN_FILES = "5310c2e1b8a9f24cb0bfeace3e9ca84431709cf230812d2ef530b49048c5232d"
+RECORDED_WITH = {"pillow": "13.0.0"}
 
 SMALL = {"scenes": 2, "train_seqs": 1, "test_seqs": 1, "frames": 5, "size": (40, 30)}
 
@@ -58,9 +58,9 @@ def _digests(out: Path) -> tuple[str, str]:
     content, files = hashlib.sha256(), hashlib.sha256()
     for p in sorted(q for q in out.rglob("*") if q.is_file()):
         rel = p.relative_to(out).as_posix()
-        files.update(f"{rel} {hashlib.sha256(p.read_bytes()).hexdigest()}\n".encode())
         content.update(f"{rel}\n".encode())
         if p.suffix == ".tar":
+            files.update(f"{rel} {hashlib.sha256(p.read_bytes()).hexdigest()}\n".encode())
             with tarfile.open(p) as tar:
                 for m in tar.getmembers():
                     content.update(f"{m.name}\n".encode())
@@ -95,7 +95,7 @@ def test_pack_content_is_pinned(golden_pack):
 
 
 def test_pack_bytes_are_pinned(golden_pack):
-    versions = {"pillow": PIL.__version__, "pyarrow": pyarrow.__version__}
+    versions = {"pillow": PIL.__version__}
     _, files = _digests(golden_pack)
     if versions != RECORDED_WITH:
         pytest.skip(f"file bytes were recorded with {RECORDED_WITH}, this is {versions}")
