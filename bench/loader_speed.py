@@ -217,7 +217,7 @@ def main() -> None:
     args = ap.parse_args()
 
     import torch
-    from msapr.pipeline.decode import decode_image
+    from msapr.manifests.images import decode_image
 
     torch.set_num_threads(1)  # one core per measured loader, as a DataLoader worker has
     out: dict = {"images": args.images, "recipe": "stored 341x256 JPEG q95 -> 224 crop",

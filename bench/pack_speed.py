@@ -31,7 +31,7 @@ from pathlib import Path
 def build_source(root: Path, scenes: int, frames: int, unique: int) -> Path:
     """A 7Scenes-layout dataset: ``scenes`` scenes x 3 sequences (2 train, 1 test) x
     ``frames`` frames of 640x480 PNG, images and poses reused from ``unique`` rendered frames."""
-    from msapr.pipeline.synth import write_dataset
+    from msapr.synth import write_dataset
 
     rendered = root / "rendered"
     if not rendered.exists():

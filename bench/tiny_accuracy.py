@@ -55,7 +55,7 @@ def _size(text: str) -> tuple[int, int]:
 
 def make_data(a: argparse.Namespace) -> tuple[Path, dict[str, float]]:
     from msapr.pipeline.pack import PackOptions, pack
-    from msapr.pipeline.synth import write_dataset
+    from msapr.synth import write_dataset
 
     data, pack_dir = a.work / "data", a.work / "pack"
     spec = {k: getattr(a, k) for k in ("outdoor", "scenes", "train_seqs", "frames",

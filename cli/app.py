@@ -1,4 +1,10 @@
-"""The `msapr` command line: one small module per command, each calling library functions."""
+"""The `msapr` command line: one small module per command, each calling library functions.
+
+Each command module imports the library it wires inside its command function: `msapr --help`
+imports every command module, and that keeps `--help` and the light commands (synth, pack,
+inspect, verify) from loading torch (seconds) or pyarrow before they need it. Nothing
+imports ``msapr.cli``.
+"""
 
 from __future__ import annotations
 

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import typer
+from msapr.config.errors import MsaprError
 
 
 def command(
@@ -41,7 +42,6 @@ def command(
     Per dataset: the average of the per-scene medians. Writes OUT/report.json, OUT/report.md,
     OUT/predictions.parquet (one row per image) and OUT/plots/*.png.
     """
-    from msapr.config.errors import MsaprError
     from msapr.evaluate.runner import evaluate
 
     if split not in ("test", "train"):

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
+from msapr.config.errors import MsaprError
 
 
 def command(
@@ -28,9 +29,8 @@ def command(
     """
     import importlib.util
 
-    from msapr.config.errors import MsaprError
     from msapr.evaluate.export import check_export, export_model
-    from msapr.train.checkpoint import load_model
+    from msapr.model.checkpoint import load_model
 
     if fmt not in ("onnx", "pt2"):
         raise MsaprError(f"--format {fmt!r}: choose onnx or pt2")

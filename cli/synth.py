@@ -43,7 +43,7 @@ def command(
 ) -> None:
     """Render N distinct textured scenes along smooth camera paths, in 7Scenes or Cambridge
     layout, with the exact pose of every frame. No download; same seed, same files."""
-    from msapr.pipeline.synth import write_dataset
+    from msapr.synth import write_dataset
 
     width, height = parse_size(size)
     t0 = time.perf_counter()

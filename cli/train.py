@@ -6,12 +6,13 @@ from pathlib import Path
 from typing import Any
 
 import typer
+from msapr.config.errors import MsaprError
+from msapr.config.run import resolve, run_config_from_dict
+from msapr.config.structured import load_file, merge, parse_overrides
 
 
 def _overrides(set_: list[str], **options: Any) -> dict[str, Any]:
     """``--set`` items, then the dedicated options (they win), as one nested dict."""
-    from msapr.config.structured import parse_overrides
-
     out = parse_overrides(set_)
     for dotted, value in options.items():
         if value is None or value == []:
@@ -64,10 +65,7 @@ def command(
     Each rank reads its own part of the stream with --batch-size images per step; only rank 0
     writes. Interrupted runs continue with --resume.
     """
-    from msapr.config.errors import MsaprError
-    from msapr.config.run import resolve, run_config_from_dict
-    from msapr.config.structured import load_file, merge
-    from msapr.train import checkpoint
+    from msapr.model.checkpoint import read_checkpoint
     from msapr.train.loop import train
 
     if steps is not None and epochs is not None:
@@ -87,7 +85,7 @@ def command(
         if preset is not None or config:
             raise MsaprError("--resume uses the run's saved settings; drop --preset/--config "
                              "(--set, --steps and --epochs may extend it)")
-        saved = checkpoint.read(out / "last.pt")
+        saved = read_checkpoint(out / "last.pt")
         cfg = merge(run_config_from_dict(saved["config"]), overrides)
     else:
         cfg = resolve(preset or "tiny", [load_file(p) for p in config], overrides)

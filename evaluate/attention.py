@@ -15,9 +15,7 @@ one minimum and maximum so that their strengths compare.
 
 from __future__ import annotations
 
-import json
 import math
-import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +26,9 @@ import torch.nn.functional as F
 from msapr.config.errors import MsaprError
 from msapr.evaluate.predict import Scenes, scene_names
 from msapr.evaluate.preprocess import Preprocessed, load_rgb, preprocess_pil
+from msapr.model.checkpoint import load_model
+from msapr.model.device import resolve_device
+from msapr.storage import atomic
 from PIL import Image, ImageDraw, ImageFont
 
 ALPHA = 0.5  # heat-map opacity over the image
@@ -179,15 +180,6 @@ def _slug(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_-]+", "_", name).strip("_") or "scene"
 
 
-def _save_png(img: Image.Image, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.png")
-    try:
-        img.save(tmp, format="PNG")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def render(img: Image.Image, pre: Preprocessed, maps: AttentionMaps,
            out_dir: Path) -> dict[str, Path]:
     """Write the figures for one image into ``out_dir``; returns ``{name: path}``.
@@ -206,7 +198,8 @@ def render(img: Image.Image, pre: Preprocessed, maps: AttentionMaps,
 
     def save(name: str, im: Image.Image) -> None:
         files[name] = out_dir / f"{name}.png"
-        _save_png(im, files[name])
+        with atomic.atomic_open(files[name]) as f:
+            im.save(f, format="PNG")
 
     pos = overlay(img, maps.position_encoder, pre.box)
     ori = overlay(img, maps.orientation_encoder, pre.box)
@@ -224,12 +217,11 @@ def render(img: Image.Image, pre: Preprocessed, maps: AttentionMaps,
     save("position_decoder", tile(panels, captions, cols=min(len(panels), 4)))
 
     files["maps"] = out_dir / "maps.npz"
-    tmp = out_dir / f".maps.tmp-{os.getpid()}.npz"
-    np.savez_compressed(tmp, position_encoder=maps.position_encoder,
-                        orientation_encoder=maps.orientation_encoder,
-                        position_decoder=maps.position_decoder,
-                        scene_probs=maps.scene_probs, scenes=np.array(maps.scenes))
-    os.replace(tmp, files["maps"])
+    with atomic.atomic_open(files["maps"]) as f:
+        np.savez_compressed(f, position_encoder=maps.position_encoder,
+                            orientation_encoder=maps.orientation_encoder,
+                            position_decoder=maps.position_decoder,
+                            scene_probs=maps.scene_probs, scenes=np.array(maps.scenes))
     summary = {
         "scenes": maps.scenes, "scene_probs": [float(p) for p in maps.scene_probs],
         "predicted_scene": maps.scenes[maps.scene], "image_size": list(pre.size),
@@ -237,9 +229,7 @@ def render(img: Image.Image, pre: Preprocessed, maps: AttentionMaps,
         "files": {k: p.name for k, p in files.items()},
     }
     files["summary"] = out_dir / "attention.json"
-    tmp = out_dir / f".attention.tmp-{os.getpid()}.json"
-    tmp.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
-    os.replace(tmp, files["summary"])
+    atomic.write_json(files["summary"], summary, indent=2)
     return files
 
 
@@ -247,9 +237,6 @@ def write_attention(checkpoint: str | Path, image: str | Path, out_dir: str | Pa
                     device: str = "auto") -> dict[str, Path]:
     """``msapr attention``: load the checkpoint, preprocess ``image`` as for prediction, and
     write the figures (see :func:`render`) into ``out_dir``."""
-    from msapr.evaluate.device import resolve_device
-    from msapr.train.checkpoint import load_model
-
     model, cfg, scenes = load_model(checkpoint, device=str(resolve_device(device)))
     img = load_rgb(image)
     pre = preprocess_pil(img, cfg.augment.crop, cfg.augment.resize_short)

@@ -23,10 +23,8 @@ import contextlib
 import importlib.util
 import json
 import logging
-import os
 import warnings
 from dataclasses import dataclass
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any, Literal
 
@@ -34,8 +32,12 @@ import numpy as np
 import torch
 from msapr.config.errors import MsaprError
 from msapr.config.structured import to_dict
+from msapr.config.version import MSAPR_VERSION
 from msapr.evaluate.predict import Scenes, scene_names
-from msapr.model.pose import POSE_CONVENTION, canonical_quat
+from msapr.geometry.pose import POSE_CONVENTION
+from msapr.geometry.pose_torch import canonical_quat
+from msapr.model.checkpoint import load_model
+from msapr.storage import atomic
 from torch import nn
 
 OUTPUT_NAMES = ("scene_log_probs", "position", "orientation")
@@ -59,19 +61,12 @@ class UInt8Model(nn.Module):
         return out["scene_log_probs"], out["position"], canonical_quat(out["orientation"])
 
 
-def _msapr_version() -> str:
-    try:
-        return version("msapr")
-    except PackageNotFoundError:
-        return "unknown"
-
-
 def export_metadata(cfg: Any, scenes: Scenes) -> dict[str, Any]:
     """The description stored in every exported file (plain JSON data)."""
     crop = cfg.augment.crop
     return {
         "format_version": FORMAT_VERSION,
-        "msapr_version": _msapr_version(),
+        "msapr_version": MSAPR_VERSION,
         "scenes": scene_names(scenes),
         "input": {"name": "images", "dtype": "uint8", "shape": ["batch", 3, crop, crop],
                   "layout": "RGB, channels first, 0..255"},
@@ -102,18 +97,10 @@ def export_program(model: nn.Module, crop: int) -> torch.export.ExportedProgram:
                                    dynamic_shapes={"images": {0: batch}}, strict=False)
 
 
-def _tmp_name(out: Path) -> Path:
-    # Keep the suffix: torch.export.save warns about archive names not ending in .pt2.
-    return out.with_name(f".{out.stem}.tmp-{os.getpid()}{out.suffix}")
-
-
 def save_pt2(program: torch.export.ExportedProgram, meta: dict[str, Any], out: Path) -> None:
-    tmp = _tmp_name(out)
-    try:
+    # The temporary name keeps the suffix: torch.export.save warns about other names.
+    with atomic.replacing(out, keep_suffix=True) as tmp:
         torch.export.save(program, tmp, extra_files={METADATA_FILE: json.dumps(meta)})
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def require_onnx(run: bool = False) -> None:
@@ -150,13 +137,9 @@ def save_onnx(program: torch.export.ExportedProgram, meta: dict[str, Any], out: 
         )
     onnx_program.model.metadata_props["msapr"] = json.dumps(meta)
     onnx_program.model.metadata_props["scenes"] = json.dumps(meta["scenes"])
-    tmp = _tmp_name(out)
-    try:
-        # Weights inline: one file a client can copy (ONNX allows that up to 2 GB).
+    # Weights inline: one file a client can copy (ONNX allows that up to 2 GB).
+    with atomic.replacing(out, keep_suffix=True) as tmp:
         onnx_program.save(tmp, external_data=False)
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def export_model(model: nn.Module, cfg: Any, scenes: Scenes,
@@ -182,8 +165,6 @@ def export_model(model: nn.Module, cfg: Any, scenes: Scenes,
 
 def export(checkpoint: str | Path, fmt: Literal["onnx", "pt2"], out: str | Path) -> Path:
     """Export the model of a checkpoint (``msapr export``); returns the written path."""
-    from msapr.train.checkpoint import load_model
-
     model, cfg, scenes = load_model(checkpoint, device="cpu")
     return export_model(model, cfg, scenes, fmt, out)
 

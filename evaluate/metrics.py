@@ -2,8 +2,9 @@
 
 Conventions: positions are camera centres in world coordinates (metres), shape ``(N, 3)``;
 orientations are quaternions ``(w, x, y, z)`` of the camera-to-world rotation, ``(N, 4)``
-(any sign, any norm: they are normalised and ``q`` equals ``-q``). The per-image errors come
-from :mod:`msapr.model.pose`, the only place pose math lives.
+(any sign, any norm: they are normalised and ``q`` equals ``-q``). The per-image errors are
+:func:`msapr.geometry.pose.position_error` and :func:`~msapr.geometry.pose.orientation_error_deg`,
+the only place pose math lives.
 
 Summaries follow the paper: the **median** per scene is the headline number, and a dataset's
 number is the **average over its scenes of the per-scene medians** (not the median of the
@@ -17,7 +18,6 @@ from collections.abc import Iterable, Sequence
 from typing import Any
 
 import numpy as np
-from msapr.model import pose
 
 # (name, metres, degrees): an image counts as localised when both errors are within bounds.
 # 5 cm/5 deg is the classic indoor threshold; the other three are the outdoor benchmark bands.
@@ -27,19 +27,6 @@ RECALL_THRESHOLDS: tuple[tuple[str, float, float], ...] = (
     ("50cm/5deg", 0.50, 5.0),
     ("5m/10deg", 5.0, 10.0),
 )
-
-
-def position_errors(x: np.ndarray, x_gt: np.ndarray) -> np.ndarray:
-    """``||x - x_gt||`` per image in metres: ``(N, 3), (N, 3) -> (N,)`` float64."""
-    return pose.np_position_error(x, x_gt)
-
-
-def orientation_errors_deg(q: np.ndarray, q_gt: np.ndarray) -> np.ndarray:
-    """``2 acos(|<q, q_gt>|)`` per image in degrees, argument clamped (never NaN).
-
-    ``(N, 4), (N, 4) -> (N,)`` float64; w-first quaternions, normalised here.
-    """
-    return pose.np_orientation_error_deg(q, q_gt)
 
 
 def _stat(fn, a: np.ndarray) -> float | None:

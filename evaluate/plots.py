@@ -7,16 +7,15 @@ state, no display needed, safe in worker processes and tests. Inputs are the per
 
 from __future__ import annotations
 
-import io
 import re
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-from msapr.evaluate.predictions import column_array
-from msapr.evaluate.report import write_atomic
-from msapr.model import pose
+from msapr.geometry import pose
+from msapr.manifests.io import column_array
+from msapr.storage import atomic
 
 _DPI = 130
 
@@ -28,9 +27,8 @@ def _figure(w: float, h: float):
 
 
 def _save(fig, path: Path) -> Path:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    write_atomic(path, buf.getvalue())
+    with atomic.atomic_open(path) as f:
+        fig.savefig(f, format="png")
     return path
 
 
@@ -122,7 +120,7 @@ def horizontal_basis(position: np.ndarray, orientation: np.ndarray) -> np.ndarra
     ``e1 x e2 = up``, so the plot is seen from above.
     """
     position = np.asarray(position, np.float64)
-    r = pose.np_quat_to_matrix(orientation)  # (N, 3, 3) c2w
+    r = pose.quat_to_matrix(orientation)  # (N, 3, 3) c2w
     up = -r[:, :, 1].mean(axis=0)
     centred = position - position.mean(axis=0)
     if np.linalg.norm(up) < 0.5:

@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
-import os
 import sys
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -21,9 +19,13 @@ from typing import Any
 
 import torch
 from msapr.config.errors import MsaprError
-from msapr.evaluate.device import inference_model, resolve_device
 from msapr.evaluate.preprocess import ImageReadError, expand_inputs, preprocess_file
-from msapr.model.pose import POSE_CONVENTION, canonical_quat
+from msapr.geometry.pose import POSE_CONVENTION
+from msapr.geometry.pose_torch import canonical_quat
+from msapr.model.checkpoint import load_model
+from msapr.model.device import resolve_device
+from msapr.model.inference import inference_model
+from msapr.storage import atomic
 
 CSV_COLUMNS = ("file", "dataset", "scene", "scene_prob", "x", "y", "z", "qw", "qx", "qy", "qz")
 
@@ -129,13 +131,6 @@ def predict_files(model: torch.nn.Module, scenes: Scenes, files: list[Path], *,
     return rows
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
-
-
 def rows_to_csv(rows: list[dict]) -> str:
     """The CSV text of prediction rows: one line per image, columns ``CSV_COLUMNS``."""
     buf = io.StringIO()
@@ -167,8 +162,6 @@ def predict(checkpoint: str | Path, inputs: list[str | Path], scene: str | None 
     preprocessing used and the skipped files. Both are written atomically. ``precision``:
     ``fp32`` or ``bf16`` (:func:`msapr.model.inference.for_inference`).
     """
-    from msapr.train.checkpoint import load_model
-
     files = expand_inputs(inputs)
     if not files:
         raise MsaprError("no input images: name image files or directories that hold some")
@@ -185,7 +178,7 @@ def predict(checkpoint: str | Path, inputs: list[str | Path], scene: str | None 
     rows = predict_files(model, scenes, files, crop=crop, resize_short=resize_short,
                          scene=forced, batch_size=batch_size, on_skip=skip)
     if out_csv is not None:
-        _write_atomic(Path(out_csv), rows_to_csv(rows))
+        atomic.write_text(Path(out_csv), rows_to_csv(rows))
     if out_json is not None:
         doc: dict[str, Any] = {
             "checkpoint": str(checkpoint),
@@ -195,5 +188,5 @@ def predict(checkpoint: str | Path, inputs: list[str | Path], scene: str | None 
             "predictions": rows,
             "skipped": skipped,
         }
-        _write_atomic(Path(out_json), json.dumps(doc, indent=2) + "\n")
+        atomic.write_json(Path(out_json), doc, indent=2)
     return rows

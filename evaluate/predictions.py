@@ -33,19 +33,15 @@ naming the entries of ``scene_probs`` (index = the model's scene index).
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-from msapr.evaluate.metrics import orientation_errors_deg, position_errors
-from msapr.model.pose import POSE_CONVENTION
-
-if TYPE_CHECKING:
-    from msapr.evaluate.baseline import SceneBaseline
+from msapr.geometry.pose import POSE_CONVENTION, orientation_error_deg, position_error
+from msapr.manifests.baseline import SceneBaseline
+from msapr.storage import atomic
 
 
 @dataclass
@@ -97,8 +93,8 @@ class Predictions:
 def to_table(pred: Predictions, baselines: dict[tuple[str, str], SceneBaseline]) -> pa.Table:
     """The full per-image table (columns in the module docstring), rows in input order."""
     n = len(pred.key)
-    pos_err = position_errors(pred.position, pred.position_gt)
-    ori_err = orientation_errors_deg(pred.orientation, pred.orientation_gt)
+    pos_err = position_error(pred.position, pred.position_gt)
+    ori_err = orientation_error_deg(pred.orientation, pred.orientation_gt)
     b_pos = np.full(n, np.nan)
     b_ori = np.full(n, np.nan)
     for scene in sorted(set(zip(pred.dataset, pred.scene, strict=True))):
@@ -143,21 +139,7 @@ def _fixed(a: np.ndarray, width: int) -> pa.FixedSizeListArray:
     )
 
 
-def column_array(table: pa.Table, name: str) -> np.ndarray:
-    """A column as numpy; fixed-size-list columns become ``(N, width)`` arrays."""
-    col = table.column(name).combine_chunks()
-    if pa.types.is_fixed_size_list(col.type):
-        width = col.type.list_size
-        return col.flatten().to_numpy(zero_copy_only=False).reshape(-1, width)
-    return col.to_numpy(zero_copy_only=False)
-
-
 def write_parquet(table: pa.Table, path: Path) -> None:
-    """Write ``table`` to ``path`` atomically (temporary name, then rename)."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        pq.write_table(table, tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    """Write ``table`` to ``path`` atomically."""
+    with atomic.atomic_open(path) as f:
+        pq.write_table(table, f)

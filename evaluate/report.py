@@ -8,9 +8,7 @@ The markdown is rendered from the JSON report alone. The schema is documented in
 
 from __future__ import annotations
 
-import json
 import math
-import os
 from collections.abc import Sequence
 from datetime import UTC, datetime
 from pathlib import Path
@@ -18,7 +16,6 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-from msapr.evaluate.baseline import SceneBaseline
 from msapr.evaluate.metrics import (
     RECALL_THRESHOLDS,
     average_of_medians,
@@ -26,8 +23,9 @@ from msapr.evaluate.metrics import (
     recalls,
     scene_summary,
 )
-from msapr.evaluate.predictions import column_array
-from msapr.model.pose import POSE_CONVENTION
+from msapr.geometry.pose import POSE_CONVENTION
+from msapr.manifests.baseline import SceneBaseline
+from msapr.manifests.io import column_array
 
 SCHEMA_VERSION = 1
 
@@ -128,22 +126,6 @@ def _group(name, entries, mask, pos, ori, correct) -> dict[str, Any]:
 
 
 # ----------------------------------------------------------------------------- writing
-
-
-def write_atomic(path: Path, data: bytes | str) -> None:
-    """Write ``data`` to ``path`` under a temporary name, then rename it into place."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        tmp.write_bytes(data.encode() if isinstance(data, str) else data)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def write_json(report: dict[str, Any], path: Path) -> None:
-    """``report.json``: strict JSON (no NaN), two-space indented."""
-    write_atomic(path, json.dumps(report, indent=2, allow_nan=False) + "\n")
 
 
 # ----------------------------------------------------------------------------- markdown

@@ -13,8 +13,6 @@ so ``out`` holds either the previous complete report or the new one, never half 
 
 from __future__ import annotations
 
-import os
-import shutil
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import replace
@@ -24,13 +22,21 @@ from typing import Any
 import numpy as np
 import torch
 from msapr.config.errors import MsaprError
+from msapr.config.version import MSAPR_VERSION
 from msapr.evaluate import plots
-from msapr.evaluate.baseline import SceneBaseline, baselines_from_packs
-from msapr.evaluate.device import inference_model, resolve_device
 from msapr.evaluate.metrics import confusion_matrix
-from msapr.evaluate.predictions import Predictions, column_array, to_table, write_parquet
-from msapr.evaluate.report import build_report, render_markdown, write_atomic, write_json
-from msapr.evaluate.rows import positions_by_scene, scene_rows
+from msapr.evaluate.predictions import Predictions, to_table, write_parquet
+from msapr.evaluate.report import build_report, render_markdown
+from msapr.manifests.baseline import SceneBaseline, baselines_from_packs
+from msapr.manifests.io import column_array, positions_by_scene, rows_of_scenes
+from msapr.model.checkpoint import load_model
+from msapr.model.device import resolve_device
+from msapr.model.inference import inference_model
+from msapr.model.predict import run_model, sync
+from msapr.pipeline.augment import Augmenter
+from msapr.pipeline.selection import select
+from msapr.pipeline.stream import SceneStream
+from msapr.storage import atomic
 
 REPORT_FILES = ("report.json", "report.md", "predictions.parquet")
 
@@ -55,12 +61,6 @@ def match_scenes(data_scenes: Sequence[tuple[str, str]],
     return np.array([index[(d, s)] for d, s in data_scenes], dtype=np.int64)
 
 
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
-@torch.inference_mode()
 def predict_batches(
     model: torch.nn.Module,
     batches: Iterable[dict[str, Any]],
@@ -69,32 +69,28 @@ def predict_batches(
     data_scenes: Sequence[tuple[str, str]],
     to_model_index: np.ndarray,
     prepare: Callable[[dict[str, Any]], dict[str, Any]],
-    device: torch.device,
     keep_for_timing: int = 0,
 ) -> tuple[Predictions, dict[str, Any], torch.Tensor | None]:
     """Run ``model`` over stream batches ``{image uint8 (B,3,H,W), position (B,3),
-    orientation (B,4), scene (B,) = index into data_scenes, key [B]}``.
+    orientation (B,4), scene (B,) = index into data_scenes, key [B]}``
+    (:func:`msapr.model.predict.run_model`, the loop validation uses too).
 
     ``prepare`` turns a stream batch into one whose ``image`` is the model's float ``[0, 1]``
-    input on ``device`` (the test-time centre crop).
-    The model picks the scene itself (argmax). Returns the predictions, the eval-batch timing
-    (the model's forward only, synchronised on GPU, the first batch left out as warm-up when
-    there are more), and up to ``keep_for_timing`` prepared images for the batch-1 timing.
+    input on the model's device (the test-time centre crop). The model picks the scene itself
+    (argmax). Returns the predictions, the eval-batch timing (the model's forward only,
+    synchronised on GPU, the first batch left out as warm-up when there are more), and up to
+    ``keep_for_timing`` prepared images for the batch-1 timing.
     """
     parts: list[Predictions] = []
     kept: list[torch.Tensor] = []
     n_kept = 0
     times: list[tuple[float, int]] = []
-    for batch in batches:
-        images = prepare(batch)["image"]
+    for batch, out, seconds in run_model(model, batches, prepare):
+        images = batch["image"]
         if n_kept < keep_for_timing:
             kept.append(images[: keep_for_timing - n_kept].clone())
             n_kept += len(kept[-1])
-        _sync(device)
-        t0 = time.perf_counter()
-        out = model(images)
-        _sync(device)
-        times.append((time.perf_counter() - t0, len(images)))
+        times.append((seconds, len(images)))
         data_index = batch["scene"].cpu().numpy().astype(np.int64)
         pairs = [data_scenes[i] for i in data_index]
         parts.append(Predictions(
@@ -126,10 +122,10 @@ def time_batch1(model: torch.nn.Module, images: torch.Tensor, device: torch.devi
         model(images[i : i + 1])
     ms = []
     for i in range(len(images)):
-        _sync(device)
+        sync(device)
         t0 = time.perf_counter()
         model(images[i : i + 1])
-        _sync(device)
+        sync(device)
         ms.append(1000 * (time.perf_counter() - t0))
     return {"ms_per_image_batch1": float(np.mean(ms)),
             "ms_per_image_batch1_median": float(np.median(ms)), "n_timed_batch1": len(ms)}
@@ -163,11 +159,8 @@ def write_outputs(
             f"--out {out} is a non-empty folder without an earlier report.json; give a new or "
             "empty folder (msapr replaces a report folder as a whole)"
         )
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    (tmp / "plots").mkdir(parents=True)
-    try:
+    with atomic.staged_dir(out, replace=True) as tmp:
+        (tmp / "plots").mkdir()
         table = to_table(pred, baselines)
         write_parquet(table, tmp / "predictions.parquet")
         report = build_report(table, pred.model_scenes, baselines, meta=meta, runtime=runtime)
@@ -175,11 +168,9 @@ def write_outputs(
                       if make_plots else [])
         report["files"] = {"predictions": "predictions.parquet", "markdown": "report.md",
                            "plots": plot_files}
-        write_atomic(tmp / "report.md", render_markdown(report))
-        write_json(report, tmp / "report.json")
-        _publish(tmp, out)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        atomic.write_text(tmp / "report.md", render_markdown(report))
+        # Strict JSON (no NaN), two-space indented.
+        atomic.write_json(tmp / "report.json", report, indent=2)
     return report
 
 
@@ -203,16 +194,6 @@ def _write_plots(root: Path, table, report, model_scenes, train_positions) -> li
                          [f"{d}/{s}" for d, s in model_scenes], root / "plots/confusion.png", rows)
     files.append("plots/confusion.png")
     return files
-
-
-def _publish(tmp: Path, out: Path) -> None:
-    """Swap the finished ``tmp`` folder in for ``out`` (two renames; the old report is removed
-    only after the new one is in place)."""
-    old = out.with_name(f".{out.name}.old-{os.getpid()}")
-    if out.exists():
-        os.replace(out, old)
-    os.replace(tmp, out)
-    shutil.rmtree(old, ignore_errors=True)
 
 
 # ----------------------------------------------------------------------------- evaluate
@@ -240,8 +221,6 @@ def evaluate(
     batch 1 (0 skips it). ``workers``: stream workers (default: the checkpoint's setting).
     ``precision``: ``fp32`` or ``bf16`` (:func:`msapr.model.inference.for_inference`).
     """
-    from msapr.train.checkpoint import load_model
-
     checkpoint = Path(checkpoint)
     packs = [Path(p) for p in packs]
     if batch_size < 1:
@@ -249,9 +228,6 @@ def evaluate(
     dev = resolve_device(device)
     model, cfg, model_scenes = load_model(checkpoint, dev)
     model = inference_model(model, precision)
-    from msapr.pipeline.augment import Augmenter
-    from msapr.pipeline.selection import select
-    from msapr.pipeline.stream import SceneStream
 
     # on_error="fail": a report must cover every test image; a malformed one is an error
     # naming its shard, never a silently smaller test set.
@@ -271,7 +247,7 @@ def evaluate(
     t0 = time.perf_counter()
     pred, timing, kept = predict_batches(
         model, stream.loader(), model_scenes=model_scenes, data_scenes=data_scenes,
-        to_model_index=to_model, prepare=lambda b: _centre_crop(augment, b, dev), device=dev,
+        to_model_index=to_model, prepare=lambda b: _centre_crop(augment, b, dev),
         keep_for_timing=timing_images)
     wall = time.perf_counter() - t0
     expected = _manifest_rows(packs, split, data_scenes)
@@ -288,11 +264,9 @@ def evaluate(
         runtime |= time_batch1(model, kept, dev)
 
     baselines = baselines_from_packs(packs, data_scenes)
-    train_pos = (positions_by_scene(scene_rows(packs, data_scenes, "train"))
+    train_pos = (positions_by_scene(rows_of_scenes(packs, data_scenes, "train"))
                  if make_plots else None)
     step, ck_version = _checkpoint_info(checkpoint)
-    from msapr.manifests.schema import MSAPR_VERSION
-
     meta = {
         "msapr_version": MSAPR_VERSION,
         "checkpoint": {"path": str(checkpoint), "step": step, "msapr_version": ck_version},
@@ -323,7 +297,7 @@ def _manifest_rows(packs: Sequence[Path], split: str, scenes: Sequence[tuple[str
                    ) -> dict[str, tuple[str, np.ndarray, np.ndarray]]:
     """``key -> (seq, position (3,), orientation (4,))`` (float64, as packed) of every
     manifest row of the selected scenes in ``split``."""
-    t = scene_rows(packs, scenes, split)
+    t = rows_of_scenes(packs, scenes, split)
     pos, ori = column_array(t, "position"), column_array(t, "orientation")
     return {k: (q, pos[i], ori[i]) for i, (k, q) in enumerate(
         zip(t.column("key").to_pylist(), t.column("seq").to_pylist(), strict=True))}

@@ -10,6 +10,8 @@ from collections import Counter, defaultdict
 from pathlib import Path
 
 import numpy as np
+from msapr.manifests.io import read_pack, read_rejects
+from msapr.manifests.schema import SPLITS
 
 
 def inspect_pack(root: Path) -> dict:
@@ -23,9 +25,6 @@ def inspect_pack(root: Path) -> dict:
 
     ``bytes`` are the shard files' sizes on disk (None for a missing file).
     """
-    from msapr.manifests.io import read_pack, read_rejects
-    from msapr.manifests.schema import SPLITS
-
     root = Path(root)
     scenes, manifest = read_pack(root)
     groups: dict[tuple[str, str, str], list[dict]] = defaultdict(list)

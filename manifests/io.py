@@ -13,12 +13,13 @@ Paths stored in a manifest (``shard``) are relative to the pack directory.
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import NamedTuple
 
+import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from msapr.config.errors import MsaprError
 from msapr.manifests.schema import (
@@ -28,6 +29,8 @@ from msapr.manifests.schema import (
     SCHEMA_VERSION,
     SPLITS,
 )
+from msapr.manifests.staging import pending_commits
+from msapr.storage import atomic
 
 SCENES_FILE = "scenes.parquet"
 MANIFESTS_DIR = "manifests"
@@ -68,14 +71,8 @@ def write_table(
     meta = dict(schema.metadata or {})
     meta.update(extra_metadata or {})
     table = table.replace_schema_metadata(meta)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
+    with atomic.atomic_open(path) as f:
         pq.write_table(table, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def read_table(path: Path, schema: pa.Schema) -> pa.Table:
@@ -117,8 +114,6 @@ def is_pack(root: Path) -> bool:
 
 
 def _require_pack(root: Path) -> Path:
-    from msapr.pipeline.staging import pending_commits
-
     root = Path(root)
     if not root.is_dir():
         raise NotAPackError(f"{root}: no such directory; make a pack with `msapr pack ... --out`")
@@ -198,3 +193,41 @@ def read_pack(
     not a complete pack. ``datasets``/``splits`` select manifest rows (default: all); the
     registry is always whole. Join shards with ``root / row["shard"]``."""
     return PackTables(read_scenes(root), read_manifests(root, datasets, splits))
+
+
+def column_array(table: pa.Table, name: str) -> np.ndarray:
+    """A column as numpy; fixed-size-list columns (poses) become ``(N, width)`` arrays."""
+    col = table.column(name).combine_chunks()
+    if pa.types.is_fixed_size_list(col.type):
+        width = col.type.list_size
+        return col.flatten().to_numpy(zero_copy_only=False).reshape(-1, width)
+    return col.to_numpy(zero_copy_only=False)
+
+
+def rows_of_scenes(packs: Sequence[Path], scenes: Iterable[tuple[str, str]], split: str
+                   ) -> pa.Table:
+    """Every manifest row (MANIFEST_SCHEMA) of ``split`` whose ``(dataset, scene)`` is in
+    ``scenes``, from every pack that has it, in pack then manifest order."""
+    wanted = set(scenes)
+    tables = []
+    for pack in packs:
+        in_pack = set(read_scenes(pack).column("dataset").to_pylist())
+        datasets = sorted({d for d, _ in wanted} & in_pack)
+        if not datasets:
+            continue
+        t = read_manifests(pack, datasets=datasets, splits=[split])
+        names = {f"{d}\x00{s}" for d, s in wanted}
+        ident = pc.binary_join_element_wise(t["dataset"], t["scene"], "\x00")
+        tables.append(t.filter(pc.is_in(ident, pa.array(sorted(names)))))
+    return pa.concat_tables(tables) if tables else MANIFEST_SCHEMA.empty_table()
+
+
+def positions_by_scene(rows: pa.Table) -> dict[tuple[str, str], np.ndarray]:
+    """``(dataset, scene) -> (N, 3)`` camera centres of manifest ``rows``."""
+    pos = column_array(rows, "position")
+    ident = list(zip(rows.column("dataset").to_pylist(), rows.column("scene").to_pylist(),
+                     strict=True))
+    out: dict[tuple[str, str], list[int]] = {}
+    for i, s in enumerate(ident):
+        out.setdefault(s, []).append(i)
+    return {s: pos[idx] for s, idx in out.items()}

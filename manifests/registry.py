@@ -40,7 +40,7 @@ def assign_scene_ids(
     return ids
 
 
-def scene_rows(dataset: str, scene_ids: dict[str, int], rows: Sequence[dict]) -> list[dict]:
+def registry_rows(dataset: str, scene_ids: dict[str, int], rows: Sequence[dict]) -> list[dict]:
     """One registry row per scene of ``dataset`` from its manifest rows.
 
     ``position_min/max/mean`` are over the scene's training samples (over all of its

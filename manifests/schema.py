@@ -13,18 +13,12 @@ Every file's schema metadata carries the pose convention and the msapr version.
 
 from __future__ import annotations
 
-from importlib.metadata import PackageNotFoundError, version
-
 import pyarrow as pa
-from msapr.model.convention import POSE_CONVENTION
+from msapr.config.version import MSAPR_VERSION
+from msapr.geometry.pose import POSE_CONVENTION
 
 SCHEMA_VERSION = "1"
 SPLITS = ("train", "test")
-
-try:
-    MSAPR_VERSION = version("msapr")
-except PackageNotFoundError:  # running from a source tree that is not installed
-    MSAPR_VERSION = "0+unknown"
 
 
 def metadata() -> dict[bytes, bytes]:

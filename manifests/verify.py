@@ -14,18 +14,27 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import re
 from collections import Counter, defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from msapr.config.errors import MsaprError
-
-IMAGE_EXTS = ("jpg", "png", "webp")
-LABEL_FIELDS = ("dataset", "scene", "scene_id", "split", "seq", "position", "orientation",
-                "width", "height", "source")
-_KEY = re.compile(r"[A-Za-z0-9_-]+")
+from msapr.manifests import sample
+from msapr.manifests.images import ImageFault, decode_image
+from msapr.manifests.io import (
+    SCENES_FILE,
+    SHARDS_DIR,
+    NotAPackError,
+    is_pack,
+    manifest_paths,
+    read_shard_index,
+    read_table,
+)
+from msapr.manifests.schema import MANIFEST_SCHEMA, SCENES_SCHEMA, SPLITS
+from msapr.manifests.shards import ShardReadError, iter_samples
+from msapr.manifests.staging import pending_commits
+from msapr.manifests.workers import WorkerPool, default_workers
 
 
 @dataclass(frozen=True)
@@ -60,8 +69,6 @@ def verify_pack(
     """Check the pack at ``root`` (see the module docstring); never raises for a fault in the
     pack, only for a directory that is not a pack at all. ``progress(done, total)`` is
     called per shard."""
-    from msapr.pipeline.workers import WorkerPool, default_workers
-
     root = Path(root)
     # The pool first, while this process has no other threads (its workers are forked).
     with WorkerPool(default_workers() if workers is None else workers) as pool:
@@ -80,18 +87,6 @@ def verify_pack(
 
 def _check_tables(root: Path, report: VerifyReport) -> dict[str, tuple[list[dict], dict]]:
     """Table-level checks; returns ``{shard: (manifest rows, shard index entry)}``."""
-    from msapr.manifests.io import (
-        SCENES_FILE,
-        SHARDS_DIR,
-        NotAPackError,
-        is_pack,
-        manifest_paths,
-        read_shard_index,
-        read_table,
-    )
-    from msapr.manifests.schema import MANIFEST_SCHEMA, SCENES_SCHEMA, SPLITS
-    from msapr.pipeline.staging import pending_commits
-
     bad = report.problems.append
     for dataset in pending_commits(root):
         bad(Problem(".staging", "", f"the commit of dataset {dataset!r} was interrupted; run "
@@ -128,7 +123,7 @@ def _check_tables(root: Path, report: VerifyReport) -> dict[str, tuple[list[dict
             if path.name != expected:
                 bad(Problem(rel, row["key"], f"row of {row['dataset']}/{row['split']} in a "
                             f"file that should be named {expected}"))
-            if not _KEY.fullmatch(row["key"]):
+            if not sample.is_key(row["key"]):
                 bad(Problem(rel, row["key"], "key has characters outside [A-Za-z0-9_-]"))
             if row["key"] in keys:
                 bad(Problem(rel, row["key"], f"key also in {keys[row['key']]}"))
@@ -169,9 +164,6 @@ def check_shard(task: tuple[str, str, list[dict], dict]) -> tuple[list[Problem],
 
     ``task`` is ``(absolute path, path relative to the pack, rows, shard index entry)``.
     """
-    from msapr.pipeline.shards import ShardReadError, read_shard
-    from PIL import Image
-
     path, rel, rows, entry = task
     problems: list[Problem] = []
     bad = problems.append
@@ -185,18 +177,20 @@ def check_shard(task: tuple[str, str, list[dict], dict]) -> tuple[list[Problem],
     seen: set[str] = set()
     n = 0
     try:
-        for key, members in read_shard(io.BytesIO(data)):
+        for found in iter_samples(io.BytesIO(data)):
             n += 1
+            key = found.key
+            if found.repeated:
+                bad(Problem(rel, key, "appears twice (its members are not adjacent, or one is "
+                            "repeated)"))
             if key in seen:
-                bad(Problem(rel, key, "appears twice (its members are not adjacent, or "
-                            "it is duplicated)"))
                 continue
             seen.add(key)
             row = expected.get(key)
             if row is None:
                 bad(Problem(rel, key, "sample in the shard but not in the manifest"))
                 continue
-            for what in _check_sample(row, members, Image):
+            for what in _check_sample(row, key, found.fields):
                 bad(Problem(rel, key, what))
     except ShardReadError as e:
         bad(Problem(rel, "", str(e)))
@@ -205,36 +199,28 @@ def check_shard(task: tuple[str, str, list[dict], dict]) -> tuple[list[Problem],
     return problems, n
 
 
-def _check_sample(row: dict, members: dict[str, bytes], image_module) -> list[str]:
+def _check_sample(row: dict, key: str, fields: dict[str, bytes]) -> list[str]:
+    why = sample.check_members(key, fields)
+    if why:
+        return [why]
     out = []
-    images = [e for e in members if e in IMAGE_EXTS]
-    extra = sorted(set(members) - set(IMAGE_EXTS) - {"json"})
-    if extra:
-        out.append(f"unexpected members {', '.join('.' + e for e in extra)}")
-    if len(images) != 1:
-        out.append(f"{len(images)} image members (expected one of .jpg .png .webp)")
-    else:
-        img = members[images[0]]
-        if hashlib.sha256(img).hexdigest() != row["sha256"]:
-            out.append("image sha256 differs from the manifest")
-        try:
-            im = image_module.open(io.BytesIO(img))
-            im.load()
-            if im.size != (row["width"], row["height"]):
-                out.append(f"image is {im.size[0]}x{im.size[1]}, the manifest says "
-                           f"{row['width']}x{row['height']}")
-        except Exception as e:  # whatever Pillow raises for a broken image
-            out.append(f"image does not decode ({type(e).__name__}: {e})")
-    if "json" not in members:
-        out.append("no .json member")
-        return out
+    ext = sample.image_ext(fields)
+    img = fields[ext]
+    if hashlib.sha256(img).hexdigest() != row["sha256"]:
+        out.append("image sha256 differs from the manifest")
     try:
-        label = json.loads(members["json"])
+        h, w = decode_image(img, ext).shape[:2]
+        if (w, h) != (row["width"], row["height"]):
+            out.append(f"image is {w}x{h}, the manifest says {row['width']}x{row['height']}")
+    except ImageFault as e:
+        out.append(f"image does not decode ({e})")
+    try:
+        label = json.loads(fields[sample.LABEL_EXT])
     except (ValueError, UnicodeDecodeError) as e:
         return [*out, f"JSON member does not parse ({e})"]
     if not isinstance(label, dict):
         return [*out, "JSON member is not an object"]
-    for name in LABEL_FIELDS:
+    for name in sample.LABEL_FIELDS:
         if name not in label:
             out.append(f"JSON lacks {name!r}")
         elif label[name] != row[name]:

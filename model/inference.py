@@ -32,6 +32,7 @@ import copy
 
 import torch
 import torch.nn.functional as F
+from msapr.config.errors import MsaprError
 from torch import nn
 
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
@@ -125,7 +126,7 @@ def for_inference(model: nn.Module, dtype: torch.dtype | str = torch.float32) ->
     """A copy of the MS-Transformer ``model`` in eval mode with BatchNorm folded (and, on a
     CPU, the activations fused into the convolutions), its body in
     ``dtype`` (``torch.float32``/``"fp32"`` or ``torch.bfloat16``/``"bf16"``); see the
-    module docstring. Call it on the model as loaded (:func:`msapr.train.checkpoint.load_model`),
+    module docstring. Call it on the model as loaded (:func:`msapr.model.checkpoint.load_model`),
     after moving it to its device."""
     if isinstance(dtype, str):
         if dtype not in DTYPES:
@@ -142,3 +143,11 @@ def for_inference(model: nn.Module, dtype: torch.dtype | str = torch.float32) ->
                     child.to(dtype)
     fuse_activations(fast)
     return fast
+
+
+def inference_model(model: torch.nn.Module, precision: str) -> torch.nn.Module:
+    """The loaded ``model`` as inference commands run it (``--precision fp32|bf16``):
+    BatchNorm folded, body in that precision (:func:`msapr.model.inference.for_inference`)."""
+    if precision not in DTYPES:
+        raise MsaprError(f"--precision {precision!r}: choose {' or '.join(DTYPES)}")
+    return for_inference(model, precision)

@@ -8,7 +8,7 @@
     selection: the given scene (training: the ground truth) else the argmax
     heads: MLP C_d -> 1024 -> 3 (position) and C_d -> 1024 -> 4 (quaternion, normalised)
 
-Outputs are in the pose convention of :mod:`msapr.model.pose`: position = camera centre in
+Outputs are in the pose convention of :mod:`msapr.geometry.pose`: position = camera centre in
 world coordinates, orientation = unit quaternion (w, x, y, z) of the camera-to-world rotation.
 The model does not force ``w >= 0``; errors compare ``|<q, q_gt>|``.
 

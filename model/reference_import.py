@@ -36,7 +36,14 @@ from typing import Any, Literal
 import torch
 from msapr.config.errors import MsaprError
 from msapr.config.run import ModelConfig
+from msapr.config.run import preset as get_preset
+from msapr.config.structured import to_dict
+from msapr.config.version import MSAPR_VERSION
+from msapr.geometry.pose_torch import quat_conjugate
+from msapr.model.checkpoint import save_checkpoint
 from msapr.model.efficientnet import _beyond_cut
+from msapr.model.loss import PoseLoss
+from msapr.model.ms_transformer import build_model
 
 _PREFIXES = (
     ("transformer_t.", "position.transformer."),
@@ -135,11 +142,9 @@ def convert_state_dict(sd: dict[str, torch.Tensor], frame: Literal["c2w", "w2c"]
         raise MsaprError(f"the reference state dict has tensors msapr does not know: "
                          f"{', '.join(unknown[:4])}")
     if frame == "w2c":
-        # q_c2w = conjugate(q_w2c): negate the vector part of the head's output.
-        sign = torch.tensor([1.0, -1.0, -1.0, -1.0])
+        # q_c2w = conjugate(q_w2c): conjugate the head's output rows (dimension 0).
         for name in ("orientation.head.fc_o.weight", "orientation.head.fc_o.bias"):
-            t = out[name]
-            out[name] = t * sign.to(t.dtype).view(-1, *([1] * (t.dim() - 1)))
+            out[name] = quat_conjugate(out[name].movedim(0, -1)).movedim(-1, 0)
     return out
 
 
@@ -163,8 +168,6 @@ def read_reference_checkpoint(path: str | Path) -> dict[str, torch.Tensor]:
 def import_reference(sd: dict[str, torch.Tensor], frame: Literal["c2w", "w2c"],
                      nhead: int = 8, base: ModelConfig | None = None):
     """``(model in eval mode, ModelConfig, num_scenes)`` from a reference state dict."""
-    from msapr.model.ms_transformer import build_model
-
     cfg, num_scenes = reference_model_config(sd, nhead=nhead, base=base)
     model = build_model(cfg, num_scenes, load_backbone_weights=False)
     converted = convert_state_dict(sd, frame, kept_blocks=len(model.backbone.trunk._blocks))
@@ -190,10 +193,6 @@ def write_msapr_checkpoint(src: str | Path, out: str | Path, scenes: list[dict[s
     ``msapr eval`` / ``load_model`` read. ``scenes``: ``[{"dataset", "scene"}, ...]`` in the
     reference's scene-index order (e.g. ``REFERENCE_SCENES``); the run config is ``preset``
     with the architecture read from the file."""
-    from msapr.config.run import preset as get_preset
-    from msapr.config.structured import to_dict
-    from msapr.model.loss import PoseLoss
-
     sd = read_reference_checkpoint(src)
     run = get_preset(preset)
     model, cfg, num_scenes = import_reference(sd, frame, nhead=nhead, base=run.model)
@@ -209,25 +208,11 @@ def write_msapr_checkpoint(src: str | Path, out: str | Path, scenes: list[dict[s
         "scheduler": None,
         "config": to_dict(run),
         "scenes": [{"dataset": s["dataset"], "scene": s["scene"]} for s in scenes],
-        "msapr_version": _version(),
+        "msapr_version": MSAPR_VERSION,
         "world_size": 1,
         "rng": None,
         "stream": None,
         "best_score": None,
         "imported_from": str(src),
     }
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")
-    torch.save(ckpt, tmp)
-    os.replace(tmp, out)
-    return out
-
-
-def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("msapr")
-    except PackageNotFoundError:
-        return "unknown"
+    return save_checkpoint(ckpt, Path(out))

@@ -40,7 +40,7 @@ from kornia.augmentation import ColorJiggle
 from kornia.geometry.transform import rotate
 from msapr.config.errors import MsaprError
 from msapr.config.run import AugmentConfig
-from msapr.model.pose import canonical_quat, quat_multiply
+from msapr.geometry.pose_torch import canonical_quat, quat_multiply
 
 
 class AugmentError(MsaprError):
@@ -153,5 +153,4 @@ class Augmenter:
         out["image"] = x.clamp_(0.0, 1.0).contiguous()
         return out
 
-    augment = __call__
 

@@ -1,9 +1,9 @@
 """Decode, resize and encode one source image: the per-sample work that `pack` runs in parallel.
 
-This module runs inside the worker processes, so it imports only Pillow and the standard
-library (no torch): a fresh worker starts in a fraction of a second. Everything here is
-deterministic: the same bytes and :class:`EncodeSpec` give the same output bytes (Pillow's
-JPEG, PNG and WebP encoders are deterministic at fixed settings).
+This module runs inside the worker processes; nothing it imports needs torch, so a fresh
+worker starts in a fraction of a second. Everything here is deterministic: the same bytes
+and :class:`EncodeSpec` give the same output bytes (Pillow's JPEG, PNG and WebP encoders
+are deterministic at fixed settings).
 """
 
 from __future__ import annotations
@@ -13,10 +13,10 @@ import io
 from dataclasses import dataclass
 from pathlib import Path
 
+from msapr.config.errors import MsaprError
+from msapr.manifests.images import IMAGE_FORMATS, ImageFault, open_image, resized_size, to_rgb
+from msapr.pipeline.sources.archives import read_member
 from PIL import Image
-
-# --image-format value -> Pillow format name
-IMAGE_FORMATS = {"jpg": "JPEG", "png": "PNG", "webp": "WEBP"}
 
 
 @dataclass(frozen=True)
@@ -33,8 +33,6 @@ class EncodeSpec:
     quality: int = 95
 
     def __post_init__(self) -> None:
-        from msapr.config.errors import MsaprError
-
         if self.image_format not in IMAGE_FORMATS:
             raise MsaprError(
                 f"--image-format {self.image_format!r}: use one of {', '.join(IMAGE_FORMATS)}"
@@ -55,46 +53,24 @@ class Encoded:
     sha256: str
 
 
-class ImageFault(Exception):
-    """A source image that cannot be used; the message says why (no file name: the caller
-    knows the record)."""
-
-
-def target_size(width: int, height: int, resize_short: int) -> tuple[int, int]:
-    """(width, height) with the shorter side at ``resize_short``, rounding the longer side.
-
-    Never upscales: an image whose shorter side is already at most ``resize_short`` (or
-    ``resize_short == 0``) keeps its size. 640x480 -> 341x256 at 256.
-    """
-    short = min(width, height)
-    if resize_short == 0 or short <= resize_short:
-        return width, height
-    scale = resize_short / short
-    if width <= height:
-        return resize_short, max(1, round(height * scale))
-    return max(1, round(width * scale)), resize_short
-
-
 def encode_image(data: bytes, spec: EncodeSpec) -> Encoded:
-    """Decode ``data`` fully (so truncation is caught), convert to RGB, resize, encode.
+    """Decode ``data`` fully (so truncation is caught), convert to 8-bit RGB
+    (:func:`msapr.manifests.images.to_rgb`), resize (:func:`~msapr.manifests.images.resized_size`),
+    encode.
 
     When no resize or conversion is needed and the source is already in the target format,
     the source bytes are stored as they are: re-encoding a JPEG would only lose quality.
+    Raises :class:`~msapr.manifests.images.ImageFault` for an unusable image.
     """
-    try:
-        im = Image.open(io.BytesIO(data))
-        source_format, source_mode = im.format, im.mode
-        im.load()
-    except Exception as e:  # Pillow raises OSError, SyntaxError, ValueError, zlib.error, ...
-        raise ImageFault(f"cannot decode image ({type(e).__name__}: {e})") from None
+    im = open_image(data)
+    source_format, source_mode = im.format, im.mode
     width, height = im.size
-    size = target_size(width, height, spec.resize_short)
+    size = resized_size(width, height, spec.resize_short)
     pil_format = IMAGE_FORMATS[spec.image_format]
     if size == (width, height) and source_format == pil_format and source_mode == "RGB":
         out = data
     else:
-        if im.mode != "RGB":
-            im = im.convert("RGB")
+        im = to_rgb(im)
         if size != (width, height):
             # Bilinear with Pillow's antialiasing support: what torchvision's Resize does.
             im = im.resize(size, Image.Resampling.BILINEAR)
@@ -109,13 +85,10 @@ def encode_image(data: bytes, spec: EncodeSpec) -> Encoded:
 
 def read_source(path: str, member: str | None) -> bytes:
     """The bytes of a record's image: the file ``path``, or the entry ``member`` of the zip
-    ``path`` (the same as :meth:`Record.read_bytes`, without importing the readers, whose
-    package pulls in torch, unless an archive needs them)."""
+    ``path`` (as :meth:`Record.read_bytes`, from plain values a worker can unpickle)."""
     if member is None:
         with open(path, "rb") as f:
             return f.read()
-    from msapr.pipeline.sources.archives import read_member
-
     return read_member(Path(path), member)
 
 

@@ -13,7 +13,7 @@ The output contract (layout, sample fields, manifest columns, guarantees) is in
    the pack or finished in the staging area with the same fingerprint (and intact bytes) is
    kept, the others are encoded by a process pool and written, in order, by this process;
 5. the new manifests, rejects and registry are staged, then published by one commit journal
-   (:mod:`msapr.pipeline.staging`).
+   (:mod:`msapr.manifests.staging`).
 """
 
 from __future__ import annotations
@@ -31,6 +31,8 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 from msapr.config.errors import MsaprError
+from msapr.geometry.checks import stored_pose_fault
+from msapr.manifests import sample
 from msapr.manifests.io import (
     SCENES_FILE,
     SHARD_INDEX_KEY,
@@ -46,21 +48,24 @@ from msapr.manifests.io import (
     shard_rel,
     write_table,
 )
-from msapr.manifests.registry import assign_scene_ids, replace_dataset, scene_rows
+from msapr.manifests.registry import assign_scene_ids, registry_rows, replace_dataset
 from msapr.manifests.schema import MANIFEST_SCHEMA, REJECTS_SCHEMA, SCENES_SCHEMA, SPLITS
-from msapr.pipeline.encode import Encoded, EncodeSpec, encode_task
-from msapr.pipeline.shards import ShardWriter, file_sha256
-from msapr.pipeline.sources.archives import display
-from msapr.pipeline.sources.base import OnError, Record, SourceResult
-from msapr.pipeline.staging import (
+from msapr.manifests.shards import ShardWriter, file_sha256
+from msapr.manifests.staging import (
     LOCK_NAME,
     STAGING_NAME,
     PackLock,
     Staging,
     recover,
-    write_json_atomic,
 )
-from msapr.pipeline.workers import WorkerPool, default_workers
+from msapr.manifests.workers import WorkerPool, default_workers
+from msapr.pipeline.encode import Encoded, EncodeSpec, encode_task
+from msapr.pipeline.sources import load_source
+from msapr.pipeline.sources.archives import display
+from msapr.pipeline.sources.base import OnError, Record, SourceResult
+from msapr.pipeline.sources.detect import parse_spec
+from msapr.pipeline.sources.faults import Faults
+from msapr.storage import atomic
 
 # Bumped when the bytes that the same inputs produce change, so old shards are not reused.
 PACK_FORMAT = 1
@@ -69,8 +74,6 @@ _PROBE = 8
 # Tar bytes per sample besides the image: two 512-byte headers, the JSON block, padding.
 _SAMPLE_OVERHEAD = 1536
 _NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9._-]*")
-_KEY_BAD = re.compile(r"[^A-Za-z0-9_-]+")
-_QUAT_TOL = 1e-3  # readers normalise; a norm this far from 1 means a reader bug
 
 
 @dataclass(frozen=True)
@@ -127,12 +130,6 @@ Log = Callable[[str], None]
 Progress = Callable[[str, int, int], None]  # (dataset, done, total) images encoded
 
 
-def sample_key(dataset: str, scene: str, seq: str, frame: str) -> str:
-    """``<dataset>_<scene>_<seq>_<frame>`` with every run of characters outside
-    ``[A-Za-z0-9_-]`` replaced by ``-`` (webdataset cuts keys at the first dot)."""
-    return "_".join(_KEY_BAD.sub("-", str(p)) for p in (dataset, scene, seq, frame))
-
-
 def pack(
     out: Path,
     sources: Iterable[str | SourceResult],
@@ -166,9 +163,6 @@ def pack(
             if isinstance(src, SourceResult):
                 result, how = src, "given"
             else:
-                from msapr.pipeline.sources import load_source
-                from msapr.pipeline.sources.detect import parse_spec
-
                 result = load_source(src, source_options)
                 forced = getattr(source_options, "format", None) or parse_spec(src)[0]
                 how = "forced" if forced else "detected"
@@ -207,6 +201,13 @@ def _check_name(name: str, what: str, hint: str) -> None:
         )
 
 
+def _reject(faults: Faults, record: Record, reason: str) -> list[str]:
+    """``[source, reason]`` of a bad sample under ``--on-error skip`` (raises under fail)."""
+    got = faults.sample(display(record.path, record.member), reason, record.source,
+                        record.scene)
+    return [got.source, got.reason]
+
+
 @dataclass
 class _Sample:
     record: Record
@@ -234,23 +235,6 @@ class _Done:
     in_place: bool = False  # already in the pack (else in the staging area)
 
 
-class _Faults:
-    """Applies the --on-error policy to one dataset's bad samples."""
-
-    def __init__(self, dataset: str, policy: OnError) -> None:
-        self.dataset, self.policy = dataset, policy
-
-    def __call__(self, record: Record, reason: str) -> list[str]:
-        where = display(record.path, record.member)
-        if self.policy == "fail":
-            raise MsaprError(
-                f"{where}: {reason} (dataset {self.dataset!r}; nothing of it was committed; "
-                "fix or remove the file, or pass --on-error skip to leave such samples out "
-                f"and list them in rejects/{self.dataset}.parquet)"
-            )
-        return [record.source, f"{where}: {reason}"]
-
-
 def _pack_dataset(
     root: Path,
     result: SourceResult,
@@ -262,7 +246,9 @@ def _pack_dataset(
     t0 = time.perf_counter()
     dataset = result.dataset
     _check_name(dataset, "dataset", "choose another with --name")
-    faults = _Faults(dataset, opts.on_error)
+    faults = Faults(dataset, opts.on_error, hint=(
+        f"dataset {dataset!r}; nothing of it was committed; fix or remove the file, or pass "
+        f"--on-error skip to leave such samples out and list them in rejects/{dataset}.parquet"))
     if result.rejects and opts.on_error == "fail":
         raise MsaprError(
             f"{result.rejects[0].reason} (dataset {dataset!r}: the reader skipped "
@@ -323,10 +309,9 @@ def _pack_dataset(
             "bytes": d.size,
             "rejects": d.rejects,
         }
-    source = {"format": result.format, "root": here}
-    _commit(
-        root, staging, dataset, plan, done, rows, index, rejects, registry, scene_ids, opts, source
-    )
+    outcome = _Outcome(dataset, plan, done, rows, index, rejects, scene_ids,
+                       {"format": result.format, "root": here})
+    _commit(root, staging, outcome, registry, opts)
     return DatasetReport(
         dataset=dataset,
         format=result.format,
@@ -342,7 +327,7 @@ def _pack_dataset(
 
 
 def _keyed_samples(
-    dataset: str, records: Sequence[Record], registry, faults: _Faults
+    dataset: str, records: Sequence[Record], registry, faults: Faults
 ) -> tuple[list[_Sample], list[list[str]]]:
     """Check records, give each its key and scene id; bad ones go through ``faults``."""
     rejects = []
@@ -353,14 +338,14 @@ def _keyed_samples(
         if r.dataset != dataset:
             raise MsaprError(f"{r.source}: record of dataset {r.dataset!r} inside {dataset!r}")
         _check_name(r.scene, "scene", f"from {r.source}")
-        reason = _pose_fault(r)
+        reason = stored_pose_fault(r.position, r.orientation)
         if reason:
-            rejects.append(faults(r, reason))
+            rejects.append(_reject(faults, r, reason))
         else:
             good.append(r)
     by_key: dict[str, list[Record]] = defaultdict(list)
     for r in sorted(good, key=lambda r: (r.scene, r.seq, r.frame, r.source)):
-        by_key[sample_key(dataset, r.scene, r.seq, r.frame)].append(r)
+        by_key[sample.sample_key(dataset, r.scene, r.seq, r.frame)].append(r)
     keyed: list[tuple[str, Record]] = []
     for key, group in by_key.items():
         first = group[0]
@@ -370,13 +355,9 @@ def _keyed_samples(
             if (r.scene, r.seq, r.frame) == (first.scene, first.seq, first.frame)
         ]
         for r in same:
-            rejects.append(
-                faults(
-                    r,
-                    f"duplicate frame: {first.source} has the same scene, "
-                    f"sequence and frame ({r.scene}/{r.seq}/{r.frame})",
-                )
-            )
+            rejects.append(_reject(
+                faults, r, f"duplicate frame: {first.source} has the same scene, sequence "
+                f"and frame ({r.scene}/{r.seq}/{r.frame})"))
         rest = [first] + [r for r in group[1:] if r not in same]
         if len(rest) == 1:
             keyed.append((key, first))
@@ -385,18 +366,6 @@ def _keyed_samples(
                 keyed.append((f"{key}-{hashlib.sha256(r.source.encode()).hexdigest()[:8]}", r))
     ids = assign_scene_ids(registry, dataset, {r.scene for _, r in keyed})
     return [_Sample(r, k, ids[r.scene]) for k, r in keyed], rejects
-
-
-def _pose_fault(r: Record) -> str | None:
-    p, q = r.position, r.orientation
-    if len(p) != 3 or len(q) != 4:
-        return f"pose has {len(p)} position and {len(q)} orientation values (expected 3 and 4)"
-    if not all(math.isfinite(v) for v in (*p, *q)):
-        return f"non-finite pose {list(p)} {list(q)}"
-    norm = math.sqrt(sum(v * v for v in q))
-    if abs(norm - 1.0) > _QUAT_TOL or q[0] < 0:
-        return f"orientation {list(q)} is not a unit quaternion with w >= 0 (norm {norm:.6f})"
-    return None
 
 
 def _check_keys_unique_in_pack(root: Path, dataset: str, samples: list[_Sample]) -> None:
@@ -581,29 +550,13 @@ def _reuse_staged(staging: Staging, shard: _Shard) -> _Done | None:
     return _Done(done["rows"], done["rejects"], done["sha256"], done["bytes"])
 
 
-def _label(s: _Sample, enc: Encoded) -> dict:
-    r = s.record
-    return {
-        "dataset": r.dataset,
-        "scene": r.scene,
-        "scene_id": s.scene_id,
-        "split": r.split,
-        "seq": r.seq,
-        "position": [float(v) for v in r.position],
-        "orientation": [float(v) for v in r.orientation],
-        "width": enc.width,
-        "height": enc.height,
-        "source": r.source,
-    }
-
-
 def _encode_shards(
     staging: Staging,
     todo: list[_Shard],
     spec: EncodeSpec,
     pool: WorkerPool,
     probed: dict[str, Encoded | str],
-    faults: _Faults,
+    faults: Faults,
     done: dict[str, _Done],
     progress: Progress | None,
 ) -> int:
@@ -625,24 +578,23 @@ def _encode_shards(
                 if progress is not None:
                     progress(dataset, n, total)
                 if isinstance(enc, str):
-                    rejects.append(faults(s.record, enc))
+                    rejects.append(_reject(faults, s.record, enc))
                     continue
-                label = _label(s, enc)
-                writer.add(
-                    s.key,
-                    [
-                        (spec.image_format, enc.data),
-                        ("json", json.dumps(label, separators=(",", ":")).encode()),
-                    ],
-                )
-                rows.append({"key": s.key, "shard": shard.rel, **label, "sha256": enc.sha256})
+                r = s.record
+                lab = sample.label(dataset=r.dataset, scene=r.scene, scene_id=s.scene_id,
+                                   split=r.split, seq=r.seq, position=r.position,
+                                   orientation=r.orientation, width=enc.width,
+                                   height=enc.height, source=r.source)
+                writer.add(s.key, [(spec.image_format, enc.data),
+                                   (sample.LABEL_EXT, sample.label_bytes(lab))])
+                rows.append({"key": s.key, "shard": shard.rel, **lab, "sha256": enc.sha256})
             if writer.samples:
                 sha, size = writer.commit()
             else:
                 writer.abort()
                 sha, size = None, 0
         d = _Done(rows, rejects, sha, size)
-        write_json_atomic(
+        atomic.write_json(
             staging.done_path(path),
             {
                 "fingerprint": shard.fingerprint,
@@ -651,26 +603,31 @@ def _encode_shards(
                 "rows": rows,
                 "rejects": rejects,
             },
+            sort_keys=True,
+            compact=True,
         )
         done[shard.rel] = d
     return n
 
 
-def _commit(
-    root: Path,
-    staging: Staging,
-    dataset: str,
-    plan: list[_Shard],
-    done: dict[str, _Done],
-    rows: dict[str, list[dict]],
-    index: dict[str, dict[str, dict]],
-    rejects: list[list[str]],
-    registry,
-    scene_ids: dict[str, int],
-    opts: PackOptions,
-    source: dict,
-) -> None:
+@dataclass
+class _Outcome:
+    """Everything one dataset's pack produced, ready to be committed."""
+
+    dataset: str
+    plan: list[_Shard]
+    done: dict[str, _Done]  # per shard
+    rows: dict[str, list[dict]]  # manifest rows per split
+    index: dict[str, dict[str, dict]]  # shard index per split
+    rejects: list[list[str]]  # [source, reason]
+    scene_ids: dict[str, int]
+    source: dict  # {"format", "root"}
+
+
+def _commit(root: Path, staging: Staging, outcome: _Outcome, registry,
+            opts: PackOptions) -> None:
     """Stage the tables, then publish shards, manifests, rejects and registry (last)."""
+    dataset, plan, done, rows = outcome.dataset, outcome.plan, outcome.done, outcome.rows
     moves: list[tuple[str, str]] = []
     for shard in plan:
         if not done[shard.rel].in_place and done[shard.rel].sha256 is not None:
@@ -679,21 +636,23 @@ def _commit(
     for split in SPLITS:
         rel = manifest_rel(dataset, split)
         meta = {
-            SHARD_INDEX_KEY: json.dumps(index[split], sort_keys=True).encode(),
-            SOURCE_KEY: json.dumps(source, sort_keys=True).encode(),
+            SHARD_INDEX_KEY: json.dumps(outcome.index[split], sort_keys=True).encode(),
+            SOURCE_KEY: json.dumps(outcome.source, sort_keys=True).encode(),
         }
         write_table(staging.file(rel), rows[split], MANIFEST_SCHEMA, meta)
         moves.append((staging.file(rel).relative_to(root).as_posix(), rel))
     deletes: list[str] = []
     rel = rejects_rel(dataset)
     if opts.on_error == "skip":
-        table = [{"dataset": dataset, "source": s, "reason": why} for s, why in sorted(rejects)]
+        table = [{"dataset": dataset, "source": s, "reason": why}
+                 for s, why in sorted(outcome.rejects)]
         write_table(staging.file(rel), table, REJECTS_SCHEMA)
         moves.append((staging.file(rel).relative_to(root).as_posix(), rel))
     else:
         deletes.append(rel)
     all_rows = rows["train"] + rows["test"]
-    new_registry = replace_dataset(registry, dataset, scene_rows(dataset, scene_ids, all_rows))
+    new_registry = replace_dataset(registry, dataset,
+                                   registry_rows(dataset, outcome.scene_ids, all_rows))
     write_table(staging.file(SCENES_FILE), new_registry, SCENES_SCHEMA)
     moves.append((staging.file(SCENES_FILE).relative_to(root).as_posix(), SCENES_FILE))
     keep = {s.rel for s in plan if done[s.rel].sha256 is not None}

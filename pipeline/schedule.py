@@ -44,6 +44,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
+from msapr.pipeline.selection import key_hash
 
 MODES = ("infinite", "epoch", "once")
 _U64 = 0xFFFFFFFFFFFFFFFF
@@ -158,8 +159,6 @@ class OnceIndex:
 
 def scene_tag(dataset: str, scene: str) -> int:
     """A stable 63-bit number for a scene identity (seeds its shard passes)."""
-    from msapr.pipeline.selection import key_hash
-
     return key_hash(f"{dataset}/{scene}") >> 1
 
 

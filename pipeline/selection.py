@@ -31,9 +31,9 @@ from pathlib import Path
 import pyarrow.parquet as pq
 from msapr.config.errors import MsaprError
 from msapr.config.run import DataConfig
+from msapr.geometry.pose import POSE_CONVENTION
 from msapr.manifests.io import SCENES_FILE, read_manifests, read_scenes
 from msapr.manifests.schema import SPLITS
-from msapr.model.pose import POSE_CONVENTION
 
 PARTS = ("train", "val", "all")
 HASH_END = 1 << 64  # one past the largest key hash

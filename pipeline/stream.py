@@ -31,7 +31,8 @@ import numpy as np
 import torch
 from msapr.config.errors import MsaprError
 from msapr.config.run import DataConfig
-from msapr.pipeline.decode import RawSample, ShardError, _resized, decode_sample, read_shard
+from msapr.manifests.images import resized_size
+from msapr.pipeline.decode import RawSample, ShardError, decode_sample, read_selected
 from msapr.pipeline.mixing import SceneDraws, epoch_samples, scene_probabilities
 from msapr.pipeline.schedule import MODES, OnceIndex, Schedule, make_schedule
 from msapr.pipeline.selection import Selection, select
@@ -213,7 +214,7 @@ class SceneStream:
             if info.n == 0:
                 continue
             for w, h in info.sizes:
-                delivered.setdefault(_resized(w, h, self.resize_short),
+                delivered.setdefault(resized_size(w, h, self.resize_short),
                                      f"{info.dataset}/{info.scene}")
         if self.image_size is not None:
             (w, h), where = min(delivered.items(), key=lambda kv: min(kv[0]))
@@ -329,7 +330,7 @@ class _StreamDataset(IterableDataset):
 
     def _reader(self, shard: int, skip: int) -> Iterator[RawSample]:
         sh = self.sel.shards[shard]
-        return read_shard(sh.path, sh.scene, functools.partial(self.sel.keeps, sh.scene),
+        return read_selected(sh.path, sh.scene, functools.partial(self.sel.keeps, sh.scene),
                           sh.n, skip=skip, on_error=self.on_error)
 
     def _shuffled(self, worker: int) -> Iterator[_Wire]:

@@ -19,7 +19,7 @@ def tiny_checkpoint(tmp_path_factory):
     from msapr.config.run import preset
     from msapr.config.structured import to_dict
     from msapr.model import build_model
-    from msapr.train.checkpoint import load_model, save_atomic
+    from msapr.model.checkpoint import load_model, save_checkpoint
 
     torch.manual_seed(0)
     cfg = preset("tiny")
@@ -27,7 +27,7 @@ def tiny_checkpoint(tmp_path_factory):
               {"dataset": "synth", "scene": "room_b"}]
     model = build_model(cfg.model, len(scenes), load_backbone_weights=True)
     path = tmp_path_factory.mktemp("ckpt") / "last.pt"
-    save_atomic({"step": 0, "model": model.state_dict(), "config": to_dict(cfg),
+    save_checkpoint({"step": 0, "model": model.state_dict(), "config": to_dict(cfg),
                  "scenes": scenes, "msapr_version": "test"}, path)
     model, cfg, scenes = load_model(path)
     return path, model, cfg, scenes
@@ -44,7 +44,7 @@ SYNTH_SIZE = (64, 48)
 def synth_7scenes(tmp_path_factory):
     """Root of a 7Scenes-layout dataset: scenes room00, room01; seq-01, seq-02 train,
     seq-03 test; 12 frames each at 64x48."""
-    from msapr.pipeline.synth import write_dataset
+    from msapr.synth import write_dataset
 
     root = tmp_path_factory.mktemp("synth") / "7scenes"
     return write_dataset(root, layout="7scenes", size=SYNTH_SIZE, **SYNTH_SMALL)
@@ -54,7 +54,7 @@ def synth_7scenes(tmp_path_factory):
 def synth_cambridge(tmp_path_factory):
     """Root of a Cambridge-layout dataset: scenes Plaza00, Plaza01; seq1, seq2 train, seq3
     test; 12 frames each at 64x48."""
-    from msapr.pipeline.synth import write_dataset
+    from msapr.synth import write_dataset
 
     root = tmp_path_factory.mktemp("synth") / "cambridge"
     return write_dataset(root, layout="cambridge", size=SYNTH_SIZE, **SYNTH_SMALL)
@@ -63,7 +63,7 @@ def synth_cambridge(tmp_path_factory):
 @pytest.fixture(scope="session")
 def synth_7scenes_plan():
     """The plan (names, splits, exact poses) of ``synth_7scenes``."""
-    from msapr.pipeline.synth import plan_dataset
+    from msapr.synth import plan_dataset
 
     return plan_dataset(layout="7scenes", **SYNTH_SMALL)
 
@@ -71,7 +71,7 @@ def synth_7scenes_plan():
 @pytest.fixture(scope="session")
 def synth_cambridge_plan():
     """The plan (names, splits, exact poses) of ``synth_cambridge``."""
-    from msapr.pipeline.synth import plan_dataset
+    from msapr.synth import plan_dataset
 
     return plan_dataset(layout="cambridge", **SYNTH_SMALL)
 

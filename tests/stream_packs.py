@@ -22,9 +22,12 @@ from PIL import Image
 
 
 def pose_of(i: int) -> tuple[list[float], list[float]]:
-    """A distinct, valid pose per sample number (position, w-first unit quaternion)."""
+    """A distinct, valid pose per sample number (position, w-first unit quaternion with
+    w >= 0, as the pack contract says)."""
     a = 0.01 * i
-    return [float(i), 0.5 * i, -0.25 * i], [float(np.cos(a)), 0.0, 0.0, float(np.sin(a))]
+    sign = 1.0 if np.cos(a) >= 0 else -1.0
+    return [float(i), 0.5 * i, -0.25 * i], [sign * float(np.cos(a)), 0.0, 0.0,
+                                            sign * float(np.sin(a))]
 
 
 def image_of(i: int, w: int, h: int) -> np.ndarray:

@@ -8,7 +8,7 @@ import pytest
 import torch
 from msapr.config.run import AugmentConfig
 from msapr.config.structured import ConfigError, from_dict
-from msapr.model.pose import canonical_quat, quat_to_matrix
+from msapr.geometry.pose_torch import canonical_quat, quat_to_matrix
 from msapr.pipeline.augment import Augmenter, AugmentError, rotate_in_plane
 
 NO_COLOUR = dict(brightness=0.0, contrast=0.0, saturation=0.0, hue=0.0)

@@ -9,13 +9,14 @@ import pytest
 import torch
 from msapr.config.errors import MsaprError
 from msapr.evaluate import metrics
-from msapr.evaluate.baseline import baselines_from_packs, chordal_mean_quat, fit_baseline
 from msapr.evaluate.plots import horizontal_basis
-from msapr.evaluate.predictions import column_array
 from msapr.evaluate.report import SCENE_KEYS, fmt_pose
 from msapr.evaluate.runner import match_scenes, predict_batches, write_outputs
+from msapr.geometry import pose, pose_torch
+from msapr.geometry.pose import chordal_mean_quat
+from msapr.manifests.baseline import baselines_from_packs, fit_baseline
+from msapr.manifests.io import column_array
 from msapr.manifests.schema import MANIFEST_SCHEMA
-from msapr.model import pose
 
 
 def _qz(deg):
@@ -30,26 +31,26 @@ def _qz(deg):
 def test_orientation_error_hand_values():
     q = np.stack([_qz(0), _qz(90), _qz(30)])
     q_gt = np.stack([_qz(0), _qz(0), _qz(-30)])
-    np.testing.assert_allclose(metrics.orientation_errors_deg(q, q_gt), [0, 90, 60], atol=1e-9)
+    np.testing.assert_allclose(pose.orientation_error_deg(q, q_gt), [0, 90, 60], atol=1e-9)
     # q and -q are the same rotation; the norm of the inputs does not matter.
-    np.testing.assert_allclose(metrics.orientation_errors_deg(-3 * q, q), 0, atol=1e-6)
+    np.testing.assert_allclose(pose.orientation_error_deg(-3 * q, q), 0, atol=1e-6)
     # 350 deg about z is 10 deg the other way.
-    assert metrics.orientation_errors_deg(_qz(350)[None], _qz(0)[None])[0] == pytest.approx(10)
+    assert pose.orientation_error_deg(_qz(350)[None], _qz(0)[None])[0] == pytest.approx(10)
 
 
 def test_orientation_error_nearly_equal_quaternions_is_finite():
     q = np.array([[0.5, 0.5, 0.5, 0.5]])
     for eps in (0.0, 1e-16, 1e-12, 1e-8):
-        e = metrics.orientation_errors_deg(q + eps, q)
+        e = pose.orientation_error_deg(q + eps, q)
         assert np.isfinite(e).all() and 0 <= e[0] < 1e-3
     # float32 inputs whose dot product rounds above 1 (the reference's NaN)
     t = torch.tensor([[0.9999999, 1e-4, 0.0, 0.0]], dtype=torch.float32)
-    assert torch.isfinite(pose.orientation_error_deg(t, t)).all()
+    assert torch.isfinite(pose_torch.orientation_error_deg(t, t)).all()
 
 
 def test_position_error_is_euclidean_distance_of_centres():
     np.testing.assert_allclose(
-        metrics.position_errors([[0, 0, 0], [1, 1, 1]], [[3, 4, 0], [1, 1, 1]]), [5, 0])
+        pose.position_error([[0, 0, 0], [1, 1, 1]], [[3, 4, 0], [1, 1, 1]]), [5, 0])
 
 
 def test_error_summary_and_recalls_by_hand():
@@ -148,7 +149,7 @@ def test_baselines_from_manifests_and_missing_scene_error(tmp_path):
 def test_horizontal_plane_from_camera_up():
     # Cameras looking along +x with world z up (Cambridge-like): c2w columns x_c, y_c, z_c.
     r = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0.0]])
-    q = np.repeat(pose.np_matrix_to_quat(r)[None], 50, 0)
+    q = np.repeat(pose.matrix_to_quat(r)[None], 50, 0)
     rng = np.random.default_rng(0)
     p = np.c_[rng.normal(0, 10, 50), rng.normal(0, 3, 50), rng.normal(0, 0.1, 50)]
     basis = horizontal_basis(p, q)
@@ -191,7 +192,7 @@ def _batches(rng, n_batches=4, bs=5):
         out.append({"image": img, "scene": torch.from_numpy(data_idx),
                     "position": torch.from_numpy(rng.normal(0, 5, (bs, 3)).astype(np.float32)),
                     "orientation": torch.from_numpy(
-                        pose.np_canonical_quat(rng.normal(size=(bs, 4))).astype(np.float32)),
+                        pose.canonical_quat(rng.normal(size=(bs, 4))).astype(np.float32)),
                     "key": [f"k{b:02d}_{i}" for i in range(bs)]})
     return out, to_model
 
@@ -203,7 +204,7 @@ def fake_report(tmp_path_factory):
     pred, timing, kept = predict_batches(
         FakeModel(), batches, model_scenes=MODEL_SCENES, data_scenes=DATA_SCENES,
         to_model_index=to_model, prepare=lambda b: {**b, "image": b["image"].float() / 255},
-        device=torch.device("cpu"), keep_for_timing=3)
+        keep_for_timing=3)
     assert kept.shape == (3, 3, 6, 6) and timing["n_timed_batch"] == 15
     baselines = {s: fit_baseline(rng.normal(0, 5, (10, 3)), rng.normal(size=(10, 4)))
                  for s in DATA_SCENES}
@@ -238,7 +239,7 @@ def test_report_medians_recomputed_from_predictions_parquet(fake_report):
     s = np.asarray(column_array(t, "scene"), dtype=object)
     probs = column_array(t, "scene_probs")
     np.testing.assert_allclose(probs.sum(1), 1, rtol=1e-3)
-    pos = metrics.position_errors(column_array(t, "position"), column_array(t, "position_gt"))
+    pos = pose.position_error(column_array(t, "position"), column_array(t, "position_gt"))
     np.testing.assert_allclose(pos, column_array(t, "position_error_m"))
     for e in report["scenes"]:
         m = (d == e["dataset"]) & (s == e["scene"])

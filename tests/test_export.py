@@ -9,7 +9,7 @@ import pytest
 import torch
 from msapr.config.errors import MsaprError
 from msapr.evaluate import export as ex
-from msapr.model.pose import canonical_quat
+from msapr.geometry.pose_torch import canonical_quat
 
 HAS_ONNX = all(importlib.util.find_spec(m) for m in ("onnx", "onnxscript"))
 HAS_ORT = importlib.util.find_spec("onnxruntime") is not None

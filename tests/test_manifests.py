@@ -22,10 +22,10 @@ from msapr.manifests.io import (
     read_table,
     write_table,
 )
-from msapr.manifests.registry import assign_scene_ids, replace_dataset, scene_rows
+from msapr.manifests.registry import assign_scene_ids, registry_rows, replace_dataset
 from msapr.manifests.schema import MANIFEST_SCHEMA, SCENES_SCHEMA
+from msapr.manifests.shards import ShardWriter, iter_samples
 from msapr.manifests.verify import verify_pack
-from msapr.pipeline.shards import ShardWriter, read_shard
 from stream_packs import write_pack
 
 
@@ -48,7 +48,7 @@ def test_registry_rows_use_training_positions_and_replace_one_dataset():
             {"scene": "x", "split": "train", "position": [2.0, 4.0, 6.0]},
             {"scene": "x", "split": "test", "position": [100.0, 100.0, 100.0]},
             {"scene": "y", "split": "test", "position": [1.0, 1.0, 1.0]}]
-    got = {r["scene"]: r for r in scene_rows("a", {"x": 3, "y": 4}, rows)}
+    got = {r["scene"]: r for r in registry_rows("a", {"x": 3, "y": 4}, rows)}
     assert got["x"]["position_mean"] == [1.0, 2.0, 3.0] and got["x"]["position_max"][0] == 2.0
     assert (got["x"]["n_train"], got["x"]["n_test"]) == (2, 1)
     assert got["y"]["position_min"] == [1.0, 1.0, 1.0]  # no training samples: all of them
@@ -126,7 +126,7 @@ def copy(packed, tmp_path):
 
 def _rewrite(shard, change):
     """Rewrite a shard with ``change(key, members) -> members or None (drop)``."""
-    samples = [(k, m) for k, m in read_shard(shard)]
+    samples = [(s.key, s.fields) for s in iter_samples(shard)]
     with ShardWriter(shard) as w:
         for key, members in samples:
             new = change(key, dict(members))

@@ -689,8 +689,8 @@ def test_reference_built_model_and_imported_model_agree():
 
 
 def test_written_msapr_checkpoint_loads(tmp_path):
+    from msapr.model.checkpoint import load_model
     from msapr.model.reference_import import write_msapr_checkpoint
-    from msapr.train.checkpoint import load_model
 
     torch.save(_reference_state_dict(), tmp_path / "ref.pth")
     scenes = [{"dataset": "7scenes", "scene": s} for s in ("chess", "fire", "heads")]

@@ -26,13 +26,16 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 from msapr.config.errors import MsaprError
+from msapr.manifests.images import resized_size
 from msapr.manifests.io import NotAPackError, read_pack, read_rejects
+from msapr.manifests.sample import sample_key
+from msapr.manifests.staging import PackLock, PackLockedError
 from msapr.manifests.verify import verify_pack
-from msapr.pipeline.encode import EncodeSpec, encode_image, target_size
-from msapr.pipeline.pack import PackOptions, pack, sample_key
+from msapr.pipeline.encode import EncodeSpec, encode_image
+from msapr.pipeline.pack import PackOptions, pack
 from msapr.pipeline.sources import SourceOptions, load_source
 from msapr.pipeline.sources.base import Record, SourceResult
-from msapr.pipeline.staging import PackLock, PackLockedError
+from msapr.storage import atomic
 from PIL import Image
 
 OPTS = PackOptions(resize_short=32, shard_samples=5, workers=0)
@@ -362,10 +365,10 @@ def test_unusable_names_and_directories_are_refused(tmp_path, synth_7scenes):
 
 
 def test_encode_never_upscales_and_keeps_same_format_bytes():
-    assert target_size(640, 480, 256) == (341, 256)
-    assert target_size(480, 640, 256) == (256, 341)
-    assert target_size(200, 100, 256) == (200, 100)
-    assert target_size(640, 480, 0) == (640, 480)
+    assert resized_size(640, 480, 256) == (341, 256)
+    assert resized_size(480, 640, 256) == (256, 341)
+    assert resized_size(200, 100, 256) == (200, 100)
+    assert resized_size(640, 480, 0) == (640, 480)
     png = _png(7, (20, 10))
     assert encode_image(png, EncodeSpec(256, "png")).data == png  # nothing to do
     enc = encode_image(png, EncodeSpec(5, "jpg"))
@@ -386,7 +389,7 @@ def test_second_pack_refused_then_stale_lock_taken_over(tmp_path, synth_cambridg
     out.mkdir()
     holder = _python(f"""
         import time
-        from msapr.pipeline.staging import PackLock
+        from msapr.manifests.staging import PackLock
         with PackLock({str(out)!r}):
             print("locked", flush=True)
             time.sleep(60)
@@ -409,7 +412,7 @@ def test_second_pack_refused_then_stale_lock_taken_over(tmp_path, synth_cambridg
 
 SLOW_PACK = """
     import sys, time
-    from msapr.pipeline import shards
+    from msapr.manifests import shards
     from msapr.pipeline.pack import PackOptions, pack
     real_add = shards.ShardWriter.add
     def add(self, key, members):  # slow enough for the test to kill it mid-way
@@ -461,8 +464,9 @@ def test_sigkill_while_staging_then_rerun_equals_an_uninterrupted_pack(
     proc.wait()
     assert proc.returncode == -signal.SIGKILL
     finished = len(list(staged.rglob("*.done.json")))
-    # being written (.partial), or renamed but not yet recorded as done (killed in between)
-    unfinished = len(list(staged.rglob("*.partial"))) + sum(
+    # being written (a temporary name), or renamed but not yet recorded as done (killed in
+    # between)
+    unfinished = sum(atomic.is_temp(p) for p in staged.rglob("*")) + sum(
         not p.with_name(p.name + ".done.json").exists() for p in staged.rglob("*.tar"))
     assert 3 <= finished < 16 and unfinished <= 1
     assert not (out / "shards" / "7scenes").exists()  # nothing of it visible

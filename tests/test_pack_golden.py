@@ -11,6 +11,12 @@ and numpy. ``files``: the sha256 of every shard file's bytes, which also depends
 image encoder (Pillow's libjpeg), so it is compared only with the Pillow version it was
 recorded with. (Manifest files' bytes name the absolute source folder, a temporary one
 here, so their rows are pinned, not their bytes.)
+
+History: recorded on 2026-12-16 before the layering refactor, then updated once by it: pose
+math moved from torch to numpy (readers and `synth` must not import torch), and numpy's
+float64 square root is correctly rounded where torch's vectorised one is not. Every key,
+order, shard cut, image and column stayed the same; 7 pose fields of 66 rows moved by 1 to
+3 ulp (at most 2.2e-16 in a quaternion component, 5.3e-15 m in a position).
 """
 
 from __future__ import annotations
@@ -25,10 +31,10 @@ import pyarrow.parquet as pq
 import pytest
 from msapr.pipeline.pack import PackOptions, pack
 from msapr.pipeline.sources import SourceOptions
-from msapr.pipeline.synth import write_dataset
+from msapr.synth import write_dataset
 
-GOLDEN_CONTENT = "63ef0df4bfd3f1bb90c536d627cffaaae3fce384d28266fff29535cceff30947"
-GOLDEN_FILES = "5310c2e1b8a9f24cb0bfeace3e9ca84431709cf230812d2ef530b49048c5232d"
+GOLDEN_CONTENT = "660dbe00e7e420a459f88e5c7c3af958a051704f3263aa8598988cd6a538cb30"
+GOLDEN_FILES = "925756ff4d4721e31acf4529705b78d7940df43cc06587555ef270506bbc1a37"
 RECORDED_WITH = {"pillow": "13.0.0"}
 
 SMALL = {"scenes": 2, "train_seqs": 1, "test_seqs": 1, "frames": 5, "size": (40, 30)}

@@ -18,7 +18,7 @@ from msapr.evaluate.preprocess import (
     preprocess_pil,
     resized_size,
 )
-from msapr.model.pose import canonical_quat
+from msapr.geometry.pose_torch import canonical_quat
 from PIL import Image
 
 

@@ -15,8 +15,8 @@ import torch
 from msapr.config.errors import MsaprError
 from msapr.config.run import AugmentConfig, DataConfig
 from msapr.config.structured import to_dict
+from msapr.manifests.images import decode_image
 from msapr.pipeline.augment import Augmenter
-from msapr.pipeline.decode import decode_image
 from msapr.pipeline.mixing import SceneDraws, epoch_samples, scene_probabilities
 from msapr.pipeline.schedule import make_schedule
 from msapr.pipeline.selection import SelectionError, key_hash, select

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from conftest import SYNTH_SIZE, SYNTH_SMALL
 from msapr.config.errors import MsaprError
-from msapr.pipeline.synth import (
+from msapr.synth import (
     Camera,
     Renderer,
     build_scene,
@@ -439,7 +439,7 @@ def test_refuses_a_non_empty_output_and_fills_an_empty_one(tmp_path):
 
 
 def test_a_failed_run_leaves_nothing_behind(tmp_path, monkeypatch):
-    from msapr.pipeline.synth import write as write_mod
+    from msapr.synth import write as write_mod
 
     calls = []
 

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 from msapr.config.errors import MsaprError
+from msapr.model.checkpoint import checkpoint_scenes, read_checkpoint, save_checkpoint
 from msapr.train import checkpoint, incremental
 from msapr.train.progress import MetricsLog, read_metrics
 
@@ -27,7 +28,7 @@ def test_rng_state_round_trips_through_a_weights_only_checkpoint(tmp_path):
     torch.manual_seed(3)
     state = checkpoint.capture_rng()
     expected = (random.random(), np.random.rand(), torch.rand(1).item())  # noqa: NPY002
-    checkpoint.save_atomic({"rng": [state]}, tmp_path / "c.pt")
+    save_checkpoint({"rng": [state]}, tmp_path / "c.pt")
     loaded = torch.load(tmp_path / "c.pt", weights_only=True)
     random.seed(9)
     np.random.seed(9)  # noqa: NPY002
@@ -48,13 +49,13 @@ def test_periodic_checkpoints_are_pruned_and_last_is_the_newest(tmp_path):
 
 def test_reading_a_file_that_is_not_a_checkpoint_says_so(tmp_path):
     with pytest.raises(MsaprError, match="does not exist"):
-        checkpoint.read(tmp_path / "missing.pt")
+        read_checkpoint(tmp_path / "missing.pt")
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(MsaprError, match="cannot be loaded safely"):
-        checkpoint.read(tmp_path / "junk.pt")
+        read_checkpoint(tmp_path / "junk.pt")
     torch.save({"step": 1}, tmp_path / "partial.pt")
     with pytest.raises(MsaprError, match="missing model, config, scenes"):
-        checkpoint.read(tmp_path / "partial.pt")
+        read_checkpoint(tmp_path / "partial.pt")
 
 
 def test_a_checkpoint_that_would_run_code_is_refused(tmp_path):
@@ -64,7 +65,7 @@ def test_a_checkpoint_that_would_run_code_is_refused(tmp_path):
 
     torch.save({"step": 0, "model": Evil(), "config": {}, "scenes": []}, tmp_path / "evil.pt")
     with pytest.raises(MsaprError, match="weights_only"):
-        checkpoint.read(tmp_path / "evil.pt")
+        read_checkpoint(tmp_path / "evil.pt")
 
 
 def test_metrics_log_drops_records_after_the_resume_step(tmp_path):
@@ -103,7 +104,7 @@ FAST = [
 def small_pack(tmp_path_factory):
     """A pack of two rendered rooms (7Scenes layout, 2 training sequences of 16 frames)."""
     from msapr.pipeline.pack import PackOptions, pack
-    from msapr.pipeline.synth import write_dataset
+    from msapr.synth import write_dataset
 
     root = tmp_path_factory.mktemp("train-data")
     raw = write_dataset(root / "synth", layout="7scenes", scenes=2, train_seqs=2, test_seqs=1,
@@ -148,7 +149,7 @@ def test_a_run_killed_after_a_checkpoint_resumes_with_the_same_losses(small_pack
         time.sleep(0.01)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    killed_at = checkpoint.read(cut / "last.pt")["step"]
+    killed_at = read_checkpoint(cut / "last.pt")["step"]
     assert killed_at < steps
 
     again = _msapr("train", "--data", str(small_pack), "--out", str(cut), "--resume",
@@ -157,8 +158,8 @@ def test_a_run_killed_after_a_checkpoint_resumes_with_the_same_losses(small_pack
     a, b = _losses(tmp_path / "whole"), _losses(cut)
     assert [s for s, _ in a] == [s for s, _ in b] == list(range(1, steps + 1))
     assert np.allclose([v for _, v in a], [v for _, v in b], rtol=0, atol=1e-6)
-    ckpt_a = checkpoint.read(tmp_path / "whole" / "last.pt")
-    ckpt_b = checkpoint.read(cut / "last.pt")
+    ckpt_a = read_checkpoint(tmp_path / "whole" / "last.pt")
+    ckpt_b = read_checkpoint(cut / "last.pt")
     for k, v in ckpt_a["model"].items():
         assert torch.allclose(v.float(), ckpt_b["model"][k].float(), atol=1e-6), k
 
@@ -202,7 +203,7 @@ def test_two_ranks_see_different_samples_and_end_with_the_same_weights(small_pac
     for k in w0:
         assert torch.equal(w0[k], w1[k]), k
     assert w0["criterion.s_q"].item() != pytest.approx(-3.0, abs=1e-6)  # learned, then synced
-    ckpt = checkpoint.read(tmp_path / "run" / "last.pt")
+    ckpt = read_checkpoint(tmp_path / "run" / "last.pt")
     assert ckpt["step"] == 4 and ckpt["world_size"] == 2 and len(ckpt["rng"]) == 2
     assert torch.equal(ckpt["criterion"]["s_x"], w0["criterion.s_x"])
 
@@ -224,7 +225,7 @@ def test_a_non_finite_loss_stops_the_run_with_a_clear_message(small_pack, tmp_pa
     with pytest.raises(NonFiniteLoss, match=r"not finite at step 2 .*train\.grad_clip"):
         train(_cfg("train.steps=3", "train.checkpoint_every=1"), [small_pack], tmp_path / "r",
               progress=False, on_batch=poison)
-    assert checkpoint.read(tmp_path / "r" / "last.pt")["step"] == 1  # the last good step
+    assert read_checkpoint(tmp_path / "r" / "last.pt")["step"] == 1  # the last good step
 
 
 def test_cli_refuses_what_would_make_a_different_run(small_pack, tmp_path):
@@ -268,7 +269,7 @@ def rooms(tmp_path_factory):
     """Packs: ``old`` (synth/room00, synth/room01) and ``new`` (annex/room00); 3 training
     sequences and 2 test sequences of 32 frames per room."""
     from msapr.pipeline.pack import PackOptions, pack
-    from msapr.pipeline.synth import write_dataset
+    from msapr.synth import write_dataset
 
     root = tmp_path_factory.mktemp("rooms")
     packs = {}
@@ -341,7 +342,7 @@ def test_a_new_scene_is_learnt_from_the_old_model_without_losing_the_old_ones(
     packs = [rooms["old"], rooms["new"]]
     grown = train(cfg, packs, tmp_path / "grown", init_from=base, progress=False)
     after = _test_errors(grown, packs, tmp_path / "report")
-    assert checkpoint.scenes_of(checkpoint.read(grown)) == [
+    assert checkpoint_scenes(read_checkpoint(grown)) == [
         ("synth", "room00"), ("synth", "room01"), ("annex", "room00")]  # old indices kept
 
     old = ("synth/room00", "synth/room01")

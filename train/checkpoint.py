@@ -1,4 +1,6 @@
-"""Checkpoints: plain dicts of tensors and plain data, written atomically, loaded safely.
+"""A run folder's checkpoints: the RNG states they carry, ``last.pt``, the periodic ones and
+their pruning. The file format itself, reading and rebuilding a model are
+:mod:`msapr.model.checkpoint` (below training and evaluation alike).
 
 A checkpoint loads with ``torch.load(path, weights_only=True)``, so a file from elsewhere cannot
 run code. Keys:
@@ -21,23 +23,17 @@ run code. Keys:
 
 from __future__ import annotations
 
-import os
 import random
 import re
-import shutil
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from msapr.config.errors import MsaprError
+from msapr.model.checkpoint import save_checkpoint
+from msapr.storage import atomic
 
 PERIODIC = re.compile(r"^step-(\d{7})\.pt$")
-
-
-class CheckpointError(MsaprError):
-    """A checkpoint file that is missing, unreadable, or not an msapr checkpoint."""
-
 
 # ----------------------------------------------------------------------------- RNG state
 
@@ -81,35 +77,6 @@ def restore_rng(state: dict[str, Any]) -> None:
 # ----------------------------------------------------------------------------- files
 
 
-def save_atomic(obj: dict[str, Any], path: Path) -> Path:
-    """``torch.save`` to a temporary name beside ``path``, flushed to disk, then renamed."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
-
-
-def link_atomic(src: Path, dst: Path) -> None:
-    """Make ``dst`` the same file as ``src`` (a hard link, else a copy), replacing it atomically."""
-    tmp = dst.with_name(f".{dst.name}.tmp-{os.getpid()}")
-    if tmp.exists():
-        tmp.unlink()
-    try:
-        os.link(src, tmp)
-    except OSError:  # file systems without hard links
-        shutil.copyfile(src, tmp)
-    os.replace(tmp, dst)
-
-
 def periodic_name(step: int) -> str:
     return f"step-{step:07d}.pt"
 
@@ -123,11 +90,11 @@ def write(run_dir: Path, ckpt: dict[str, Any], *, periodic: bool, keep: int) -> 
     run_dir = Path(run_dir)
     last = run_dir / "last.pt"
     if periodic and keep > 0:
-        step_file = save_atomic(ckpt, run_dir / periodic_name(int(ckpt["step"])))
-        link_atomic(step_file, last)
+        step_file = save_checkpoint(ckpt, run_dir / periodic_name(int(ckpt["step"])))
+        atomic.link(step_file, last)
         prune(run_dir, keep)
     else:
-        save_atomic(ckpt, last)
+        save_checkpoint(ckpt, last)
     return last
 
 
@@ -137,51 +104,3 @@ def prune(run_dir: Path, keep: int) -> None:
                    if (m := PERIODIC.match(p.name)))
     for _, p in found[: max(len(found) - keep, 0)]:
         p.unlink(missing_ok=True)
-
-
-def read(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """A checkpoint dict, loaded with ``weights_only=True`` (no code can run)."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint {path} does not exist")
-    try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as e:
-        raise CheckpointError(
-            f"checkpoint {path} cannot be loaded safely (weights_only=True): {e}. msapr reads "
-            "only its own checkpoints, which hold tensors and plain data"
-        ) from None
-    if not isinstance(ckpt, dict):
-        raise CheckpointError(f"{path} is not an msapr checkpoint (not a dict)")
-    missing = [k for k in ("step", "model", "config", "scenes") if k not in ckpt]
-    if missing:
-        raise CheckpointError(f"{path} is not an msapr checkpoint (missing {', '.join(missing)})")
-    return ckpt
-
-
-def scenes_of(ckpt: dict[str, Any]) -> list[tuple[str, str]]:
-    """The checkpoint's scene list as ``(dataset, scene)`` pairs in model index order."""
-    return [(s["dataset"], s["scene"]) for s in ckpt["scenes"]]
-
-
-def load_model(path: str | Path, device: str | torch.device = "cpu"):
-    """``(model, run_config, scenes)`` from a checkpoint alone, the model in eval mode.
-
-    ``scenes`` is a list of ``(dataset, scene)``; its position is the model's scene index. No
-    backbone weights are read from anywhere else: the checkpoint holds them all.
-    """
-    from msapr.config.run import run_config_from_dict
-    from msapr.model import build_model
-
-    ckpt = read(path)
-    try:
-        cfg = run_config_from_dict(ckpt["config"])
-    except MsaprError as e:
-        raise CheckpointError(f"checkpoint {path}: its saved config does not load: {e}") from None
-    scenes = scenes_of(ckpt)
-    model = build_model(cfg.model, num_scenes=len(scenes), load_backbone_weights=False)
-    try:
-        model.load_state_dict(ckpt["model"])
-    except RuntimeError as e:
-        raise CheckpointError(f"checkpoint {path}: weights do not fit its config: {e}") from None
-    return model.to(device).eval(), cfg, scenes

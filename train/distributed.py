@@ -59,26 +59,6 @@ def detect() -> DistEnv:
     return DistEnv(rank=rank, world_size=world, local_rank=local)
 
 
-def pick_device(setting: str, env: DistEnv) -> torch.device:
-    """``train.device``: "auto" picks this rank's GPU when CUDA is present, else the CPU."""
-    if setting == "auto":
-        if torch.cuda.is_available():
-            return torch.device("cuda", env.local_rank % torch.cuda.device_count())
-        return torch.device("cpu")
-    try:
-        device = torch.device(setting)
-    except RuntimeError:
-        raise MsaprError(
-            f"train.device={setting!r} is not a device; use auto, cpu or cuda") from None
-    if device.type == "cuda":
-        if not torch.cuda.is_available():
-            raise MsaprError("train.device=cuda but this machine has no usable CUDA GPU; "
-                             "use --set train.device=cpu")
-        if device.index is None:
-            device = torch.device("cuda", env.local_rank % torch.cuda.device_count())
-    return device
-
-
 def init(env: DistEnv, device: torch.device) -> None:
     """Join the process group (NCCL for CUDA, gloo for the CPU) when the job has several ranks."""
     if not env.distributed or dist.is_initialized():
@@ -130,12 +110,3 @@ def broadcast_buffers(module: torch.nn.Module, src: int = 0) -> None:
     if dist.is_available() and dist.is_initialized():
         for buf in module.buffers():
             dist.broadcast(buf, src=src)
-
-
-def broadcast_object(obj: Any, src: int = 0) -> Any:
-    """Rank ``src``'s ``obj`` on every rank."""
-    if dist.is_available() and dist.is_initialized():
-        box = [obj]
-        dist.broadcast_object_list(box, src=src)
-        return box[0]
-    return obj

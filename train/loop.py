@@ -14,7 +14,6 @@ position, so it reproduces the losses of an uninterrupted run.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import random
 from collections.abc import Callable, Sequence
@@ -26,11 +25,18 @@ import torch
 from msapr.config.errors import MsaprError
 from msapr.config.run import RunConfig, TrainConfig, run_config_from_dict
 from msapr.config.structured import to_dict
-from msapr.manifests.schema import MSAPR_VERSION
-from msapr.model.pose import orientation_error_deg, position_error
+from msapr.config.version import MSAPR_VERSION
+from msapr.geometry.pose_torch import orientation_error_deg, position_error
+from msapr.manifests.baseline import baselines_from_packs
+from msapr.model import PoseLoss, build_model
+from msapr.model.checkpoint import checkpoint_scenes, read_checkpoint, save_checkpoint
+from msapr.model.device import resolve_device
+from msapr.pipeline.augment import Augmenter
+from msapr.pipeline.stream import SceneStream
+from msapr.storage import atomic
 from msapr.train import checkpoint, distributed, incremental
 from msapr.train.progress import MetricsLog, Progress
-from msapr.train.validate import predict_batches, summarize
+from msapr.train.validation import collect, summarize
 from torch import nn
 
 Scene = tuple[str, str]
@@ -208,12 +214,6 @@ def _scene_dicts(scenes: Sequence[Scene]) -> list[dict[str, str]]:
     return [{"dataset": d, "scene": s} for d, s in scenes]
 
 
-def _write_json(path: Path, data: dict[str, Any]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
-    tmp.replace(path)
-
-
 def train(run_cfg: RunConfig | None, packs: Sequence[Path], out: Path, *, resume: bool = False,
           init_from: Path | None = None, progress: bool = True,
           on_batch: Callable[[int, dict[str, Any]], None] | None = None,
@@ -228,12 +228,12 @@ def train(run_cfg: RunConfig | None, packs: Sequence[Path], out: Path, *, resume
     :class:`PoseTask` (model and loss) on every rank: hooks for tests and tools.
     """
     env = distributed.detect()
-    saved = checkpoint.read(Path(out) / "last.pt") if resume else None
+    saved = read_checkpoint(Path(out) / "last.pt") if resume else None
     if saved is not None:
         cfg_device = run_config_from_dict(saved["config"]).train.device
     else:
         cfg_device = run_cfg.train.device if run_cfg is not None else "auto"
-    device = distributed.pick_device(cfg_device, env)
+    device = resolve_device(cfg_device, local_rank=env.local_rank, option="train.device")
     owns_group = env.distributed and not torch.distributed.is_initialized()
     distributed.init(env, device)
     try:
@@ -250,11 +250,6 @@ def _train(run_cfg: RunConfig | None, packs: list[Path], out: Path, env: distrib
            progress: bool,
            on_batch: Callable[[int, dict[str, Any]], None] | None,
            on_finish: Callable[[PoseTask], None] | None) -> Path:
-    from msapr.evaluate.baseline import baselines_from_packs
-    from msapr.model import PoseLoss, build_model
-    from msapr.pipeline.augment import Augmenter
-    from msapr.pipeline.stream import SceneStream
-
     resume = saved is not None
     if resume and init_from is not None:
         raise MsaprError("--resume continues a run, --init-from starts a new one: pass one")
@@ -282,13 +277,13 @@ def _train(run_cfg: RunConfig | None, packs: list[Path], out: Path, env: distrib
     data_scenes: list[Scene] = [tuple(s) for s in stream.scenes]
 
     source = saved if saved is not None else (
-        checkpoint.read(init_from) if init_from is not None else None)
+        read_checkpoint(init_from) if init_from is not None else None)
     if source is not None:
         src_cfg = run_config_from_dict(source["config"])
         if init_from is not None and src_cfg.model != run_cfg.model:
             # The architecture comes with the weights.
             run_cfg = dataclasses.replace(run_cfg, model=src_cfg.model)
-        old_scenes = checkpoint.scenes_of(source)
+        old_scenes = checkpoint_scenes(source)
         model = build_model(run_cfg.model, num_scenes=len(old_scenes),
                             load_backbone_weights=False)
         model.load_state_dict(source["model"])
@@ -349,7 +344,7 @@ def _train(run_cfg: RunConfig | None, packs: list[Path], out: Path, env: distrib
     log = None
     if env.is_main:
         out.mkdir(parents=True, exist_ok=True)
-        _write_json(out / "config.json", {
+        atomic.write_json(out / "config.json", indent=2, obj={
             "config": to_dict(run_cfg), "scenes": _scene_dicts(model_scenes),
             "msapr_version": MSAPR_VERSION, "world_size": env.world_size,
             "packs": [str(p) for p in packs], "total_steps": total,
@@ -383,7 +378,7 @@ def _train(run_cfg: RunConfig | None, packs: list[Path], out: Path, env: distrib
                 on_batch(step, raw)
             raw = to_device(raw, device)
             raw["scene"] = lut[raw["scene"]]
-            batch = augment.augment(raw, step=step, seed=tc.seed * 7919 + env.rank)
+            batch = augment(raw, step=step, seed=tc.seed * 7919 + env.rank)
             batch["image"] = batch["image"].contiguous(memory_format=layout)
             stats = train_one_step(net, optimizer, batch, step=step, amp=amp,
                                    grad_clip=tc.grad_clip)
@@ -421,10 +416,9 @@ def _train(run_cfg: RunConfig | None, packs: list[Path], out: Path, env: distrib
             if do_val and val_stream is not None:
                 with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
                     result = summarize(
-                        predict_batches(task.model, val_stream.loader(),
-                                        lambda b: test_view.augment(to_device(b, device),
-                                                                    step=0, seed=0),
-                                        lut, amp),
+                        collect(task.model, val_stream.loader(),
+                                lambda b: test_view(to_device(b, device), step=0, seed=0),
+                                lut, amp),
                         model_scenes, baselines)
                 log.write({"kind": "val", "step": step, **result})
                 score = result["score"]
@@ -438,9 +432,9 @@ def _train(run_cfg: RunConfig | None, packs: list[Path], out: Path, env: distrib
                     checkpoint.write(out, ckpt, periodic=True, keep=tc.keep_checkpoints)
                 if improved:
                     if do_ckpt:
-                        checkpoint.link_atomic(last, out / "best.pt")
+                        atomic.link(last, out / "best.pt")
                     else:
-                        checkpoint.save_atomic(ckpt, out / "best.pt")
+                        save_checkpoint(ckpt, out / "best.pt")
     finally:
         bar.close()
         if log is not None:

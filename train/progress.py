@@ -15,11 +15,12 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
 from typing import Any, TextIO
+
+from msapr.storage import atomic
 
 
 class MetricsLog:
@@ -46,9 +47,7 @@ class MetricsLog:
                     continue
                 if isinstance(record, dict) and record.get("step", math.inf) <= step:
                     kept.append(line)
-        tmp = self.path.with_name(f".{self.path.name}.tmp")
-        tmp.write_text("".join(f"{line}\n" for line in kept), encoding="utf-8")
-        os.replace(tmp, self.path)
+        atomic.write_text(self.path, "".join(f"{line}\n" for line in kept))
 
     def write(self, record: dict[str, Any]) -> None:
         self._file.write(json.dumps(record, allow_nan=True) + "\n")

@@ -16,8 +16,9 @@ from __future__ import annotations
 
 import importlib
 
-from msapr.pipeline.sources.base import Record, Reject, SourceError, SourceResult
+from msapr.pipeline.sources.base import Record, Reject, SourceResult
 from msapr.pipeline.sources.detect import Layout, detect, parse_spec, resolve
+from msapr.pipeline.sources.errors import SourceError
 from msapr.pipeline.sources.options import FORMATS, SourceOptions
 
 # Format -> reader module, imported on first use: the readers pull in torch (through

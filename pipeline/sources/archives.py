@@ -32,7 +32,8 @@ import zipfile
 from collections import OrderedDict
 from pathlib import Path
 
-from msapr.pipeline.sources.base import SourceError
+from msapr.pipeline.sources.errors import SourceError
+from msapr.storage import atomic
 
 SEP = "!/"
 CACHE_SUFFIX = ".msapr-cache"
@@ -121,17 +122,11 @@ def _extract_nested(outer: zipfile.ZipFile, path: Path, info: zipfile.ZipInfo) -
             return target
     except (OSError, ValueError):
         pass
-    tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
     try:
-        target.parent.mkdir(parents=True, exist_ok=True)
-        with outer.open(info) as src, open(tmp, "wb") as dst:
+        with outer.open(info) as src, atomic.atomic_open(target) as dst:
             shutil.copyfileobj(src, dst, 1 << 20)
-        os.replace(tmp, target)
-        stamp_tmp = tmp.with_name(tmp.name + ".stamp")
-        stamp_tmp.write_text(json.dumps(stamp))
-        os.replace(stamp_tmp, stamp_path)
+        atomic.write_json(stamp_path, stamp)
     except OSError as e:
-        tmp.unlink(missing_ok=True)
         raise SourceError(
             f"{display(path, info.filename)}: this compressed zip inside a zip must be "
             f"extracted to {cache}, which failed ({e}); make room there or unpack the "

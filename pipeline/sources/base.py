@@ -1,7 +1,7 @@
 """What every dataset reader returns: records in the project's pose convention.
 
 A reader parses a dataset's own files (labels, poses, split lists) and converts poses at the
-edge (see :mod:`msapr.model.pose`). It does not decode images: packing does that in parallel
+edge (see :mod:`msapr.geometry.pose`). It does not decode images: packing does that in parallel
 and reports unreadable images itself.
 """
 
@@ -11,13 +11,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from msapr.config.errors import MsaprError
+from msapr.pipeline.sources.archives import read_member
 
 OnError = Literal["fail", "skip"]
-
-
-class SourceError(MsaprError):
-    """A dataset file that cannot be read as its format says; names the file and line."""
 
 
 @dataclass(frozen=True)
@@ -47,8 +43,6 @@ class Record:
         if self.member is None:
             return self.path.read_bytes()
         # Archives stay open per process: reopening one per record re-parses its directory.
-        from msapr.pipeline.sources.archives import read_member
-
         return read_member(self.path, self.member)
 
 

@@ -20,15 +20,16 @@ import math
 from pathlib import PurePosixPath
 
 import numpy as np
-from msapr.model.pose import quat_c2w_from_w2c
-from msapr.pipeline.sources.base import Record, SourceError, SourceResult
+from msapr.geometry.checks import check_quaternions
+from msapr.geometry.pose import quat_c2w_from_w2c
+from msapr.pipeline.sources.base import Record, SourceResult
 from msapr.pipeline.sources.detect import Layout
+from msapr.pipeline.sources.errors import SourceError
 from msapr.pipeline.sources.faults import Faults, at
 from msapr.pipeline.sources.options import SourceOptions
 from msapr.pipeline.sources.records import Row, keep_good, to_records
 from msapr.pipeline.sources.scenefolders import load_scenes
 from msapr.pipeline.sources.tree import Tree
-from msapr.pipeline.sources.validate import check_quaternions
 
 SPLIT_FILES = {"train": "dataset_train.txt", "test": "dataset_test.txt"}
 HEADER_LINES = 3

@@ -20,9 +20,11 @@ import struct
 from pathlib import Path, PurePosixPath
 
 import numpy as np
-from msapr.model.pose import pose_from_w2c
-from msapr.pipeline.sources.base import Record, SourceError, SourceResult
+from msapr.geometry.checks import check_finite, check_quaternions
+from msapr.geometry.pose import pose_from_w2c
+from msapr.pipeline.sources.base import Record, SourceResult
 from msapr.pipeline.sources.detect import Layout, colmap_model
+from msapr.pipeline.sources.errors import SourceError
 from msapr.pipeline.sources.faults import Faults, at, earlier
 from msapr.pipeline.sources.options import SourceOptions
 from msapr.pipeline.sources.records import (
@@ -35,7 +37,6 @@ from msapr.pipeline.sources.records import (
     to_records,
 )
 from msapr.pipeline.sources.tree import DirTree
-from msapr.pipeline.sources.validate import check_finite, check_quaternions
 
 _IMAGE_HEAD = struct.Struct("<i4d3di")  # image_id, qvec, tvec, camera_id
 _POINT2D_BYTES = 24  # x, y (double), point3D_id (int64)

@@ -15,8 +15,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from msapr.pipeline.sources.base import SourceError, SourceResult
+from msapr.pipeline.sources.base import SourceResult
 from msapr.pipeline.sources.detect import REFERENCE_COLUMNS, Layout, is_reference_csv
+from msapr.pipeline.sources.errors import SourceError
 from msapr.pipeline.sources.options import SourceOptions
 from msapr.pipeline.sources.records import dataset_name
 from msapr.pipeline.sources.table import load_tables

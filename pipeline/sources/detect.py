@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from msapr.pipeline.sources.archives import CACHE_SUFFIX
-from msapr.pipeline.sources.base import SourceError
+from msapr.pipeline.sources.errors import SourceError
 from msapr.pipeline.sources.options import FORMATS
 from msapr.pipeline.sources.tree import DirTree, Tree, ZipTree
 

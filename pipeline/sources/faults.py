@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from collections import Counter
 
-from msapr.pipeline.sources.base import OnError, Reject, SourceError
+from msapr.pipeline.sources.base import OnError, Reject
+from msapr.pipeline.sources.errors import SourceError
 
 SKIP_HINT = "fix the file, or pass --on-error skip to leave such samples out"
 
@@ -24,27 +25,33 @@ def earlier(first: str, now: str) -> str:
 
 
 class Faults:
-    """Collects per-sample problems of one dataset according to its ``on_error`` policy.
+    """Collects per-sample problems of one dataset according to its ``on_error`` policy: the
+    readers' (a bad line, a missing image) and `pack`'s own (an image that does not decode,
+    a duplicate frame).
 
-    ``fail`` raises :class:`SourceError` at the first problem; ``skip`` keeps a
-    :class:`Reject` for each and lets the reader continue. Structural problems that leave
-    nothing to skip to (a missing split file, an empty scene) are raised by the readers
-    directly, whatever the policy.
+    ``fail`` raises :class:`SourceError` at the first problem, its message ending in
+    ``hint``; ``skip`` keeps a :class:`Reject` for each and lets the caller continue.
+    Structural problems that leave nothing to skip to (a missing split file, an empty scene)
+    are raised by the readers directly, whatever the policy.
     """
 
-    def __init__(self, dataset: str, on_error: OnError):
+    def __init__(self, dataset: str, on_error: OnError, hint: str = SKIP_HINT):
         if on_error not in ("fail", "skip"):
             raise SourceError(f"--on-error: {on_error!r} is not one of 'fail', 'skip'")
         self.dataset = dataset
         self.on_error = on_error
+        self.hint = hint
         self.rejects: list[Reject] = []
         self.per_scene: Counter[str] = Counter()
 
-    def sample(self, location: str, reason: str, source: str, scene: str | None = None) -> None:
-        """Report that the sample ``source`` (or the line at ``location``) is unusable."""
+    def sample(self, location: str, reason: str, source: str, scene: str | None = None) -> Reject:
+        """Report that the sample ``source`` (or the line at ``location``) is unusable:
+        raises under ``fail``; under ``skip`` records and returns its :class:`Reject`."""
         message = f"{location}: {reason}"
         if self.on_error == "fail":
-            raise SourceError(f"{message} ({SKIP_HINT})")
-        self.rejects.append(Reject(self.dataset, source, message))
+            raise SourceError(f"{message} ({self.hint})")
+        reject = Reject(self.dataset, source, message)
+        self.rejects.append(reject)
         if scene is not None:
             self.per_scene[scene] += 1
+        return reject

@@ -7,7 +7,8 @@ from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
 import numpy as np
-from msapr.pipeline.sources.base import Record, SourceError, SourceResult
+from msapr.pipeline.sources.base import Record, SourceResult
+from msapr.pipeline.sources.errors import SourceError
 from msapr.pipeline.sources.faults import Faults
 
 

@@ -18,15 +18,16 @@ import math
 import re
 
 import numpy as np
-from msapr.model.pose import pose_from_c2w_matrix
-from msapr.pipeline.sources.base import Record, SourceError, SourceResult
+from msapr.geometry.checks import check_c2w_matrices
+from msapr.geometry.pose import pose_from_c2w_matrix
+from msapr.pipeline.sources.base import Record, SourceResult
 from msapr.pipeline.sources.detect import Layout
+from msapr.pipeline.sources.errors import SourceError
 from msapr.pipeline.sources.faults import Faults, at
 from msapr.pipeline.sources.options import SourceOptions
 from msapr.pipeline.sources.records import Row, keep_good, to_records
 from msapr.pipeline.sources.scenefolders import load_scenes
 from msapr.pipeline.sources.tree import Tree
-from msapr.pipeline.sources.validate import check_c2w_matrices
 
 SPLIT_FILES = {"train": "TrainSplit.txt", "test": "TestSplit.txt"}
 _SPLIT_LINE = re.compile(r"^(?:sequence|seq-?)(\d+)$", re.IGNORECASE)

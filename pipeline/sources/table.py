@@ -28,9 +28,11 @@ from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
 import numpy as np
-from msapr.model.pose import np_canonical_quat, pose_from_w2c, quat_c2w_from_w2c
-from msapr.pipeline.sources.base import Record, SourceError, SourceResult
+from msapr.geometry.checks import check_finite, check_quaternions
+from msapr.geometry.pose import canonical_quat, pose_from_w2c, quat_c2w_from_w2c
+from msapr.pipeline.sources.base import Record, SourceResult
 from msapr.pipeline.sources.detect import Layout
+from msapr.pipeline.sources.errors import SourceError
 from msapr.pipeline.sources.faults import Faults, earlier
 from msapr.pipeline.sources.options import SourceOptions
 from msapr.pipeline.sources.records import (
@@ -44,7 +46,6 @@ from msapr.pipeline.sources.records import (
     to_records,
 )
 from msapr.pipeline.sources.tree import DirTree
-from msapr.pipeline.sources.validate import check_finite, check_quaternions
 
 LOGICAL = ("image", "scene", "split", "seq", "frame", "x", "y", "z", "q1", "q2", "q3", "q4")
 REQUIRED = ("image", "split", "x", "y", "z", "q1", "q2", "q3", "q4")
@@ -183,7 +184,7 @@ def convert_poses(
     q_w2c = q if convention == "w2c" else quat_c2w_from_w2c(q)
     if position == "translation":
         return pose_from_w2c(q_w2c, t)
-    q_c2w = np_canonical_quat(q) if convention == "c2w" else quat_c2w_from_w2c(q)
+    q_c2w = canonical_quat(q) if convention == "c2w" else quat_c2w_from_w2c(q)
     return np.asarray(t, np.float64), q_c2w
 
 

@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 
 from msapr.pipeline.sources import archives
-from msapr.pipeline.sources.base import SourceError
+from msapr.pipeline.sources.errors import SourceError
 
 
 class Tree:

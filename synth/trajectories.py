@@ -19,8 +19,8 @@ give the same path, denser.
 from __future__ import annotations
 
 import numpy as np
-from msapr.model.pose import np_matrix_to_quat
-from msapr.pipeline.synth.scenes import Scene, scene_rng
+from msapr.geometry.pose import matrix_to_quat
+from msapr.synth.scenes import Scene, scene_rng
 
 MAX_PITCH_DEG = 18.0
 MAX_ROLL_DEG = 4.0
@@ -93,4 +93,4 @@ def sequence_poses(scene: Scene, seed: int, seq: int, frames: int) -> tuple[np.n
     )
     roll = np.deg2rad(MAX_ROLL_DEG) * _wave(rng, t, (0.5, 2.0))
     r = camera_rotations(scene.up, walk.horizontal, heading, pitch, roll)
-    return position, np_matrix_to_quat(r)
+    return position, matrix_to_quat(r)

@@ -5,7 +5,7 @@ rendering) returns the scene names, sequences, file names and exact poses it use
 live in :mod:`.scenes`, camera paths in :mod:`.trajectories`, ray casting in :mod:`.render`.
 """
 
-from msapr.pipeline.synth.plan import (
+from msapr.synth.plan import (
     DatasetPlan,
     PlannedFrame,
     ScenePlan,
@@ -14,9 +14,9 @@ from msapr.pipeline.synth.plan import (
     plan_dataset,
     scene_names,
 )
-from msapr.pipeline.synth.render import Camera, Renderer
-from msapr.pipeline.synth.scenes import Scene, build_scene
-from msapr.pipeline.synth.write import CAMBRIDGE_HEADER, write_dataset
+from msapr.synth.render import Camera, Renderer
+from msapr.synth.scenes import Scene, build_scene
+from msapr.synth.write import CAMBRIDGE_HEADER, write_dataset
 
 __all__ = [
     "CAMBRIDGE_HEADER",

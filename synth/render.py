@@ -16,8 +16,8 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
-from msapr.pipeline.synth.scenes import Scene
-from msapr.pipeline.synth.textures import SKY_COLS, SKY_ELEVATION_DEG, SKY_ROWS, paint
+from msapr.synth.scenes import Scene
+from msapr.synth.textures import SKY_COLS, SKY_ELEVATION_DEG, SKY_ROWS, paint
 
 FOCAL_RATIO = 585.0 / 640.0
 # Pixels are traced in tiles; each tile only tests the quads inside its own frustum, so a

@@ -13,8 +13,11 @@ import hashlib
 import os
 import tarfile
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
+
+from msapr.storage import atomic
 
 _BLOCK = tarfile.BLOCKSIZE  # 512
 _RECORD = tarfile.RECORDSIZE  # 10240: tar files are padded to a whole record
@@ -31,8 +34,9 @@ def _header(name: str, size: int) -> bytes:
 
 
 class ShardWriter:
-    """Writes one shard to ``path`` through ``path.partial``, renamed into place by
-    :meth:`commit` after an fsync, so ``path`` never names a half-written shard.
+    """Writes one shard to ``path`` through a temporary name (:mod:`msapr.storage.atomic`),
+    renamed into place by :meth:`commit` after an fsync, so ``path`` never names a
+    half-written shard.
 
     Also computes the file's sha256 and size while writing (no second read).
     """
@@ -40,7 +44,7 @@ class ShardWriter:
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._partial = self.path.with_name(self.path.name + ".partial")
+        self._partial = atomic.temp_path(self.path)
         self._file = open(self._partial, "wb")
         self._hash = hashlib.sha256()
         self.size = 0
@@ -72,7 +76,7 @@ class ShardWriter:
         self._file.flush()
         os.fsync(self._file.fileno())
         self._file.close()
-        os.replace(self._partial, self.path)
+        atomic.commit(self._partial, self.path)
         return self._hash.hexdigest(), self.size
 
     def abort(self) -> None:
@@ -88,36 +92,66 @@ class ShardWriter:
 
 
 class ShardReadError(Exception):
-    """A shard that is not a readable tar file."""
+    """A shard that is not a readable tar file (truncated, corrupt)."""
 
 
-def read_shard(src: Path | BinaryIO) -> Iterator[tuple[str, dict[str, bytes]]]:
-    """Yield ``(key, {extension: bytes})`` for each run of adjacent members sharing a key,
-    from a shard file or an open binary file.
+@dataclass
+class TarSample:
+    """One sample as found in a shard: a run of adjacent members sharing ``key``.
 
-    A key that reappears later in the file, or a member repeated within a sample, starts a
-    new sample with the same key (the caller reports it), as webdataset would see it.
+    ``fields`` maps each member's extension (lower case, after the first dot) to its bytes.
+    ``repeated``: the key appeared earlier in the file (its members are not adjacent), or one
+    extension appears twice in the run; the caller reports it.
     """
+
+    key: str
+    fields: dict[str, bytes]
+    repeated: bool = False
+
+
+def iter_samples(src: str | Path | BinaryIO) -> Iterator[TarSample]:
+    """The samples of a shard file (or an open binary file), in tar order, not decoded.
+
+    The one reader of shards: the stream and `verify` both use it, so a sample means the
+    same thing to both. Only regular members count. A member name whose base has no dot
+    gets the extension ``""``; a ``/`` stays in the key (both fail the sample format's key
+    check). Raises :class:`ShardReadError` where the archive cannot be read further (the
+    samples before it are yielded first); ``FileNotFoundError`` for a missing file.
+    """
+    own = not hasattr(src, "read")
+    f = open(src, "rb") if own else src
     try:
-        is_file = hasattr(src, "read")
-        opened = tarfile.open(fileobj=src, mode="r:") if is_file else tarfile.open(src, "r:")
-        with opened as tar:
-            key, members = None, {}
-            for info in tar:
-                if not info.isfile():
-                    continue
-                base = info.name.rsplit("/", 1)[-1]
-                k, _, ext = base.partition(".")
-                if members and (k != key or ext in members):  # a repeated member: new sample
-                    yield key, members
-                    members = {}
-                key = k
-                f = tar.extractfile(info)
-                members[ext] = f.read() if f is not None else b""
-            if members:
-                yield key, members
-    except (tarfile.TarError, OSError, EOFError) as e:
-        raise ShardReadError(f"not a readable tar file ({e})") from None
+        key: str | None = None
+        fields: dict[str, bytes] = {}
+        repeated = False
+        seen: set[str] = set()
+        try:
+            with tarfile.open(fileobj=f, mode="r|") as tar:
+                for info in tar:
+                    if not info.isfile():
+                        continue
+                    member = tar.extractfile(info)
+                    data = member.read() if member is not None else b""
+                    base, _, ext = info.name.partition(".")
+                    ext = ext.lower()
+                    if base != key:
+                        if key is not None:
+                            yield TarSample(key, fields, repeated)
+                        repeated = base in seen
+                        seen.add(base)
+                        key, fields = base, {}
+                    if ext in fields:
+                        repeated = True
+                    fields[ext] = data
+        except FileNotFoundError:
+            raise
+        except Exception as e:  # tarfile's errors for a truncated or corrupt archive
+            raise ShardReadError(f"not a readable tar file ({type(e).__name__}: {e})") from None
+        if key is not None:
+            yield TarSample(key, fields, repeated)
+    finally:
+        if own:
+            f.close()
 
 
 def file_sha256(path: Path) -> str:

@@ -25,6 +25,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from msapr.config.errors import MsaprError
+from msapr.storage import atomic
 
 LOCK_NAME = ".lock"
 STAGING_NAME = ".staging"
@@ -95,21 +96,6 @@ class PackLock:
             self._fd = None
 
 
-def write_bytes_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary name, fsync, rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def write_json_atomic(path: Path, obj: object) -> None:
-    write_bytes_atomic(path, json.dumps(obj, sort_keys=True, separators=(",", ":")).encode())
-
-
 class Staging:
     """The staging area of one dataset in a pack directory."""
 
@@ -137,7 +123,7 @@ class Staging:
         if not shards.is_dir():
             return 0
         for p in sorted(shards.rglob("*")):
-            if p.name.endswith(".partial") or (p.name.startswith(".") and ".tmp-" in p.name):
+            if atomic.is_temp(p):
                 p.unlink()
                 n += 1
             elif p.suffix == ".tar" and not self.done_path(p).exists():
@@ -151,7 +137,8 @@ class Staging:
         ``moves``: ``(staged path, final path)`` pairs, relative to DIR, applied in order
         (shards first, the registry last); ``deletes``: files relative to DIR to remove.
         """
-        write_json_atomic(self.dir / JOURNAL_NAME, {"moves": moves, "deletes": deletes})
+        atomic.write_json(self.dir / JOURNAL_NAME, {"moves": moves, "deletes": deletes},
+                          sort_keys=True, compact=True)
         apply_journal(self.root, self.dir)
 
 

@@ -5,7 +5,7 @@ training frames, chosen by a hash of the key and never trained on); the test spl
 touched. Poses are predicted as at test time: the model picks the scene itself (argmax).
 
 Each scene's medians are compared with the do-nothing baseline of
-:mod:`msapr.evaluate.baseline` (the scene's mean training position and chordal-mean
+:mod:`msapr.manifests.baseline` (the scene's mean training position and chordal-mean
 rotation) on the same frames. The run's **score** is the mean over scenes of
 ``(median position / baseline's + median orientation / baseline's) / 2``: unit-free, so
 metres and degrees, rooms and streets weigh alike, and below 1 only when the model beats
@@ -19,42 +19,32 @@ from typing import Any
 
 import numpy as np
 import torch
-from msapr.evaluate.metrics import orientation_errors_deg, position_errors
+from msapr.geometry.pose import orientation_error_deg, position_error
+from msapr.model.predict import run_model
 
 Scene = tuple[str, str]
 
 
-@torch.no_grad()
-def predict_batches(model: torch.nn.Module, batches: Iterable[dict[str, Any]],
-                    prepare: Callable[[dict[str, Any]], dict[str, Any]],
-                    lut: torch.Tensor, amp_dtype: torch.dtype | None) -> dict[str, np.ndarray]:
-    """Run ``model`` (eval mode) over ``batches``; arrays of predictions and ground truth.
+def collect(model: torch.nn.Module, batches: Iterable[dict[str, Any]],
+            prepare: Callable[[dict[str, Any]], dict[str, Any]],
+            lut: torch.Tensor, amp_dtype: torch.dtype | None) -> dict[str, np.ndarray]:
+    """Predictions and ground truth over ``batches``, as arrays
+    (:func:`msapr.model.predict.run_model`, the loop ``msapr eval`` uses too).
 
     ``prepare`` turns a uint8 stream batch into a float one on the model's device (the test
     crop); ``lut`` maps stream scene indices to the model's. Returns ``position (N, 3)``,
     ``orientation (N, 4)`` (w-first, c2w), ``position_gt``, ``orientation_gt``, ``scene``
     (true model index) and ``scene_pred`` (N,).
     """
-    device = next(model.parameters()).device
-    lut = lut.to(device)
     parts: dict[str, list[np.ndarray]] = {k: [] for k in (
         "position", "orientation", "position_gt", "orientation_gt", "scene", "scene_pred")}
-    was_training = model.training
-    model.eval()
-    try:
-        for raw in batches:
-            batch = prepare(raw)
-            with torch.autocast(device.type, dtype=amp_dtype or torch.float32,
-                                enabled=amp_dtype is not None):
-                out = model(batch["image"])
-            parts["position"].append(out["position"].float().cpu().numpy())
-            parts["orientation"].append(out["orientation"].float().cpu().numpy())
-            parts["scene_pred"].append(out["scene"].cpu().numpy())
-            parts["position_gt"].append(batch["position"].cpu().numpy())
-            parts["orientation_gt"].append(batch["orientation"].cpu().numpy())
-            parts["scene"].append(lut[batch["scene"].to(device)].cpu().numpy())
-    finally:
-        model.train(was_training)
+    for batch, out, _ in run_model(model, batches, prepare, amp_dtype=amp_dtype):
+        parts["position"].append(out["position"].float().cpu().numpy())
+        parts["orientation"].append(out["orientation"].float().cpu().numpy())
+        parts["scene_pred"].append(out["scene"].cpu().numpy())
+        parts["position_gt"].append(batch["position"].cpu().numpy())
+        parts["orientation_gt"].append(batch["orientation"].cpu().numpy())
+        parts["scene"].append(lut.to(batch["scene"].device)[batch["scene"]].cpu().numpy())
     widths = {"position": 3, "orientation": 4, "position_gt": 3, "orientation_gt": 4}
 
     def cat(key: str, chunks: list[np.ndarray]) -> np.ndarray:
@@ -68,8 +58,8 @@ def predict_batches(model: torch.nn.Module, batches: Iterable[dict[str, Any]],
 def summarize(pred: dict[str, np.ndarray], model_scenes: Sequence[Scene],
               baselines: dict[Scene, Any]) -> dict[str, Any]:
     """Per-scene medians, ratios to the baseline, scene accuracy, and the overall score."""
-    pos_err = position_errors(pred["position"], pred["position_gt"])
-    ori_err = orientation_errors_deg(pred["orientation"], pred["orientation_gt"])
+    pos_err = position_error(pred["position"], pred["position_gt"])
+    ori_err = orientation_error_deg(pred["orientation"], pred["orientation_gt"])
     scenes: dict[str, dict[str, Any]] = {}
     ratios = []
     for idx in sorted(set(pred["scene"].tolist())):

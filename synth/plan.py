@@ -1,6 +1,6 @@
 """What a synthetic dataset holds: scene names, sequences, splits, file names and exact poses.
 
-:func:`plan_dataset` decides everything :func:`msapr.pipeline.synth.write_dataset` renders,
+:func:`plan_dataset` decides everything :func:`msapr.synth.write_dataset` renders,
 without rendering, so tests can compare what a reader returns with the poses the images were
 rendered from. The same arguments always give the same plan.
 """
@@ -13,9 +13,9 @@ from typing import Literal
 
 import numpy as np
 from msapr.config.errors import MsaprError
-from msapr.model.pose import c2w_matrix
-from msapr.pipeline.synth.scenes import Scene, WorldKind, build_scene
-from msapr.pipeline.synth.trajectories import sequence_poses
+from msapr.geometry.pose import c2w_matrix
+from msapr.synth.scenes import Scene, WorldKind, build_scene
+from msapr.synth.trajectories import sequence_poses
 
 Layout = Literal["7scenes", "cambridge"]
 WORLD: dict[str, WorldKind] = {"7scenes": "indoor", "cambridge": "outdoor"}

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from msapr.pipeline.synth.textures import hsv_to_rgb
+from msapr.synth.textures import hsv_to_rgb
 
 WorldKind = Literal["indoor", "outdoor"]
 WORLD_CODE = {"indoor": 7, "outdoor": 11}  # mixed into seeds so the two kinds never coincide

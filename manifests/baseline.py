@@ -1,9 +1,8 @@
 """The do-nothing baseline every report carries: one constant pose per scene.
 
 For each scene the baseline predicts the mean of its training camera centres and the
-**chordal L2 mean** of its training rotations: the rotation nearest (Frobenius norm) to the
-sum of the rotation matrices, i.e. its SVD projection onto SO(3). Unlike averaging
-quaternions it needs no sign alignment (``q`` and ``-q`` give the same matrix). A model
+**chordal L2 mean** of its training rotations (:func:`msapr.geometry.pose.chordal_mean_quat`:
+the rotation nearest, in Frobenius norm, to the sum of the rotation matrices). A model
 whose median errors are not well below this baseline's has learned nothing about the images.
 
 The training poses come from the pack's manifests (``DIR/manifests/<dataset>-train.parquet``),
@@ -18,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 from msapr.config.errors import MsaprError
-from msapr.evaluate.metrics import orientation_errors_deg, position_errors
-from msapr.model import pose
+from msapr.geometry.pose import chordal_mean_quat, orientation_error_deg, position_error
+from msapr.manifests.io import column_array, rows_of_scenes
 
 
 @dataclass(frozen=True)
@@ -36,21 +35,9 @@ class SceneBaseline:
         """Per-image (position m, orientation deg) errors of this constant prediction."""
         n = len(position_gt)
         return (
-            position_errors(np.tile(self.position, (n, 1)), position_gt),
-            orientation_errors_deg(np.tile(self.orientation, (n, 1)), orientation_gt),
+            position_error(np.tile(self.position, (n, 1)), position_gt),
+            orientation_error_deg(np.tile(self.orientation, (n, 1)), orientation_gt),
         )
-
-
-def chordal_mean_quat(q: np.ndarray) -> np.ndarray:
-    """Chordal L2 mean of rotations given as w-first quaternions ``(N, 4)`` -> ``(4,)``.
-
-    ``argmin_R sum_i ||R - R_i||_F^2`` over SO(3) = SVD projection of ``sum_i R_i``.
-    """
-    q = np.asarray(q, np.float64)
-    if q.ndim != 2 or q.shape[1] != 4 or not len(q):
-        raise ValueError(f"need a non-empty (N, 4) quaternion array, got shape {q.shape}")
-    summed = pose.np_quat_to_matrix(q).sum(axis=0)
-    return pose.np_matrix_to_quat(pose.orthonormalize(summed))
 
 
 def fit_baseline(position: np.ndarray, orientation: np.ndarray) -> SceneBaseline:
@@ -67,11 +54,8 @@ def baselines_from_packs(
     A scene with no training rows in any pack is an error (a report without its baseline
     would mislead).
     """
-    from msapr.evaluate.predictions import column_array
-    from msapr.evaluate.rows import scene_rows
-
     wanted = sorted(set(scenes))
-    rows = scene_rows(packs, wanted, "train")
+    rows = rows_of_scenes(packs, wanted, "train")
     pos, ori = column_array(rows, "position"), column_array(rows, "orientation")
     ident = list(zip(rows.column("dataset").to_pylist(), rows.column("scene").to_pylist(),
                      strict=True))

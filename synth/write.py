@@ -21,15 +21,15 @@ poses the images were rendered from. PNGs carry no timestamps: same arguments, s
 from __future__ import annotations
 
 import io
-import os
-import shutil
 from pathlib import Path
 
 import numpy as np
-from msapr.model.pose import np_matrix_to_quat, np_quat_to_matrix
-from msapr.pipeline.synth.plan import DatasetPlan, Layout, ScenePlan, SynthError, plan_dataset
-from msapr.pipeline.synth.render import Camera, Renderer
+from msapr.geometry.pose import matrix_to_quat, quat_to_matrix
+from msapr.storage import atomic
+from msapr.synth.plan import DatasetPlan, Layout, ScenePlan, SynthError, plan_dataset
+from msapr.synth.render import Camera, Renderer
 from PIL import Image
+from tqdm import tqdm
 
 CAMBRIDGE_HEADER = ("Visual Landmark Dataset V1", "ImageFile, Camera Position [X Y Z W P Q R]", "")
 MAX_SIDE = 4096
@@ -74,7 +74,7 @@ def _write_cambridge(
         seq_dir = scene_dir / seq.folder
         seq_dir.mkdir(parents=True)
         # Cambridge stores the world-to-camera rotation: the transpose of the camera-to-world.
-        q_w2c = np_matrix_to_quat(np.swapaxes(np_quat_to_matrix(seq.orientation), -1, -2))
+        q_w2c = matrix_to_quat(np.swapaxes(quat_to_matrix(seq.orientation), -1, -2))
         for i, (stem, m) in enumerate(zip(seq.frames, seq.c2w(), strict=True)):
             name = plan.image_name(stem)
             (seq_dir / name).write_bytes(png_bytes(renderer.render(m)))
@@ -129,15 +129,9 @@ def write_dataset(
             f"{out} already exists and is not an empty folder: "
             "choose a new output folder or remove this one"
         )
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
     camera = Camera.for_size(int(size[0]), int(size[1]))
     write = _write_7scenes if layout == "7scenes" else _write_cambridge
-    try:
-        from tqdm import tqdm
-
+    with atomic.staged_dir(out) as tmp:
         with tqdm(
             total=plan.num_frames,
             disable=not progress,
@@ -149,10 +143,4 @@ def write_dataset(
             for sc in plan.scenes:
                 bar.set_postfix_str(sc.name)
                 write(tmp, plan, sc, Renderer(sc.scene, camera), lambda: bar.update(1))
-        if out.exists():
-            out.rmdir()
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out

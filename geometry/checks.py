@@ -2,10 +2,12 @@
 
 Each check takes a whole file's (or sequence's) values at once and returns, per row, ``None``
 for a usable pose or the reason it is not; readers turn the reasons into faults and convert
-the usable rows in one batched call to :mod:`msapr.model.pose`.
+the usable rows in one batched call to :mod:`msapr.geometry.pose`.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -85,3 +87,26 @@ def check_c2w_matrices(m: np.ndarray) -> list[str | None]:
                 f"determinant {det[j]:.6g}; tolerance {ROTATION_TOL:g})"
             )
     return reasons
+
+
+# A stored pose (a record after its reader, a shard's label, a manifest row) is in the
+# canonical form msapr writes: unit quaternion to float rounding, w >= 0. Readers normalise
+# what they read, so a norm this far from 1 is a reader bug or a hand-made label.
+STORED_NORM_TOL = 1e-3
+
+
+def stored_pose_fault(position, orientation) -> str | None:
+    """Why ``(position (3,), orientation (4,) w-first c2w)`` is not a stored pose, or None.
+
+    Plain Python floats in, no array needed (one pose per call: labels and records)."""
+    p, q = list(position), list(orientation)
+    if len(p) != 3 or len(q) != 4:
+        return f"pose has {len(p)} position and {len(q)} orientation values (expected 3 and 4)"
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (*p, *q)):
+        return f"pose values are not all numbers ({p} {q})"
+    if not all(math.isfinite(v) for v in (*p, *q)):
+        return f"non-finite pose {p} {q}"
+    norm = math.sqrt(sum(v * v for v in q))
+    if abs(norm - 1.0) > STORED_NORM_TOL or q[0] < 0:
+        return f"orientation {q} is not a unit quaternion with w >= 0 (norm {norm:.6f})"
+    return None

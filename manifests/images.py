@@ -1,0 +1,155 @@
+"""The image rules of a pack, written once: stored formats, the short-side resize, the
+conversion of any image mode to 8-bit RGB, the pixel limit, and decoding to arrays.
+
+Used by `pack` (encode), the stream and `verify` (decode stored samples) and `predict`
+(users' own files), so every path sees the same pixels for the same file.
+
+Only Pillow, numpy and (when installed) kornia_rs: no torch, so `pack` and `verify` workers
+start in a fraction of a second.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import warnings
+from pathlib import Path
+from typing import BinaryIO
+
+import numpy as np
+from PIL import Image, UnidentifiedImageError
+
+try:  # kornia's libjpeg-turbo decoder, about 1.5x PIL's decode + copy on these images
+    from kornia_rs.io import ImageDecoder as _RsDecoder
+except ImportError:  # pragma: no cover - kornia_rs ships with kornia, but stay usable without
+    _RsDecoder = None
+_rs_decoder: dict[int, object] = {}  # one per process (a worker does not share its parent's)
+
+# Stored image member extension -> Pillow format name (`msapr pack --image-format`).
+IMAGE_FORMATS = {"jpg": "JPEG", "png": "PNG", "webp": "WEBP"}
+_MAGIC = {"jpg": (b"\xff\xd8\xff",), "png": (b"\x89PNG\r\n\x1a\n",), "webp": (b"RIFF",)}
+
+# Images with more pixels than this are refused everywhere (pack, stream, verify, predict):
+# Pillow's own decompression-bomb bound (about 89 megapixels; a 12-megapixel photo is far
+# below it). A tiny file may claim a huge size and take gigabytes to decode.
+MAX_PIXELS = Image.MAX_IMAGE_PIXELS or 89_478_485
+
+
+class ImageFault(ValueError):
+    """An image that cannot be used; the message says why (no file name: callers add it)."""
+
+
+def resized_size(width: int, height: int, short: int, min_short: int = 0) -> tuple[int, int]:
+    """``(width, height)`` after the pack's resize: the short side down to ``short`` when it
+    is longer (``0``: no resize; never enlarged), then, when ``min_short`` is set, up to
+    ``min_short`` when it is shorter (``predict``: a photo smaller than the crop). The short
+    side is exact, the long side rounded; 640x480 -> 341x256 at 256."""
+    s = min(width, height)
+    target = short if 0 < short < s else s
+    target = max(target, min_short)
+    if target == s:
+        return width, height
+    scale = target / s
+    if width <= height:
+        return target, max(target, round(height * scale))
+    return max(target, round(width * scale)), target
+
+
+def to_rgb(img: Image.Image) -> Image.Image:
+    """8-bit RGB in the stored pixel order, the one rule for every image mode.
+
+    16-bit greyscale keeps its top 8 bits (Pillow's ``convert`` would clip it to white);
+    transparent pixels become black (not whatever colour the file left under them); every
+    other mode goes through Pillow's ``convert("RGB")``. The EXIF orientation tag is
+    ignored on purpose: a pose's camera axes (x right, y down) refer to the stored pixels.
+    """
+    if img.mode in ("I;16", "I;16B", "I;16L", "I"):
+        a = np.asarray(img, dtype=np.uint32)
+        a = (a >> 8) if a.max() > 255 else a
+        img = Image.fromarray(a.astype(np.uint8), mode="L")
+    if img.mode == "RGB":
+        return img
+    if img.mode in ("RGBA", "LA", "PA") or (img.mode == "P" and "transparency" in img.info):
+        img = img.convert("RGBA")
+        out = Image.new("RGB", img.size)
+        out.paste(img, mask=img.getchannel("A"))
+        return out
+    return img.convert("RGB")
+
+
+def open_image(src: bytes | str | Path | BinaryIO, formats: list[str] | None = None,
+               draft_short: int = 0) -> Image.Image:
+    """Open and fully decode an image (so truncation is caught), within :data:`MAX_PIXELS`.
+
+    ``formats``: the Pillow formats to accept (default: any). ``draft_short > 0`` lets a JPEG
+    decode at a reduced DCT scale (1/2, 1/4, 1/8) while its short side stays at least that.
+    Raises :class:`ImageFault` for anything that is not such an image; the mode is the
+    file's (see :func:`to_rgb`).
+    """
+    fp = io.BytesIO(src) if isinstance(src, bytes) else src
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            img = Image.open(fp, formats=formats)
+            w, h = img.size
+            if w * h > MAX_PIXELS:
+                raise ImageFault(f"image is {w}x{h}, more than {MAX_PIXELS} pixels (a "
+                                 "decompression bomb, or a photo to shrink before use)")
+            if draft_short > 0 and img.format == "JPEG":
+                img.draft("RGB", (draft_short, draft_short))
+            img.load()
+    except ImageFault:
+        raise
+    except FileNotFoundError:
+        raise ImageFault("no such file") from None
+    except IsADirectoryError:
+        raise ImageFault("is a directory, not an image") from None
+    except UnidentifiedImageError:
+        raise ImageFault("cannot decode image (not an image Pillow can read)") from None
+    except Exception as e:  # Pillow raises OSError, SyntaxError, ValueError, zlib.error, ...
+        raise ImageFault(f"cannot decode image ({type(e).__name__}: {e})") from None
+    return img
+
+
+def has_signature(data: bytes, ext: str) -> bool:
+    """Whether ``data`` starts like a file of the stored format ``ext``."""
+    return data.startswith(_MAGIC[ext]) and (ext != "webp" or data[8:12] == b"WEBP")
+
+
+def decode_image(data: bytes, ext: str, *, resize_short: int = 0,
+                 draft: bool = True) -> np.ndarray:
+    """``(H, W, 3)`` uint8 RGB from stored image bytes of format ``ext`` (jpg, png, webp).
+
+    ``resize_short > 0`` shrinks the short side to that size by :func:`resized_size`
+    (bilinear); for JPEGs, ``draft`` first lets the decoder skip DCT detail the resize would
+    discard. Raises :class:`ImageFault` for bytes that are not a decodable image of ``ext``.
+    """
+    fmt = IMAGE_FORMATS[ext]
+    if not has_signature(data, ext):
+        raise ImageFault(f"the bytes are not a {fmt} file (wrong signature)")
+    if ext == "jpg" and resize_short <= 0 and _RsDecoder is not None:
+        dec = _rs_decoder.get(os.getpid())
+        if dec is None:
+            dec = _rs_decoder[os.getpid()] = _RsDecoder()
+        try:
+            return dec.decode(data)
+        except Exception as e:  # kornia_rs raises plain Exception (libjpeg-turbo's message)
+            raise ImageFault(f"cannot decode the {fmt} image ({e})") from None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+        try:
+            im = Image.open(io.BytesIO(data), formats=[fmt])
+            if im.size[0] * im.size[1] > MAX_PIXELS:
+                raise ImageFault(f"the {fmt} image is {im.size[0]}x{im.size[1]}, more than "
+                                 f"{MAX_PIXELS} pixels")
+            target = resized_size(*im.size, resize_short)
+            if ext == "jpg" and draft and target != im.size:
+                im.draft("RGB", (min(target), min(target)))
+            im = to_rgb(im)
+            if im.size != target:
+                im = im.resize(target, Image.Resampling.BILINEAR, reducing_gap=None)
+            return np.asarray(im)
+        except ImageFault:
+            raise
+        except Exception as e:  # OSError, SyntaxError, ValueError, Image.DecompressionBombError
+            raise ImageFault(f"cannot decode the {fmt} image ({e})") from None

@@ -1,0 +1,101 @@
+"""The sample format of a pack, written once (DESIGN.md "Pack layout"): keys, members, labels.
+
+A sample in a shard is two adjacent tar members with the same key:
+
+* ``<key>.jpg`` / ``.png`` / ``.webp``: the stored image (:mod:`msapr.manifests.images`);
+* ``<key>.json``: its label, UTF-8 JSON with exactly :data:`LABEL_FIELDS`.
+
+Keys match ``[A-Za-z0-9_-]+`` (webdataset cuts a member name at its first dot) and are built
+by :func:`sample_key`. `pack` writes samples with :func:`label` and :func:`label_bytes`; the
+stream and `verify` read them back with :func:`check_members` and :func:`parse_label`, so a
+sample means the same thing to every stage. Nothing here is ever unpickled.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Sequence
+
+from msapr.geometry.checks import stored_pose_fault
+from msapr.manifests.images import IMAGE_FORMATS
+
+KEY = re.compile(r"[A-Za-z0-9_-]+")
+_KEY_BAD = re.compile(r"[^A-Za-z0-9_-]+")
+IMAGE_EXTS = tuple(IMAGE_FORMATS)  # jpg, png, webp
+LABEL_EXT = "json"
+LABEL_FIELDS = ("dataset", "scene", "scene_id", "split", "seq", "position", "orientation",
+                "width", "height", "source")
+
+
+def sample_key(dataset: str, scene: str, seq: str, frame: str) -> str:
+    """``<dataset>_<scene>_<seq>_<frame>`` with every run of characters outside
+    ``[A-Za-z0-9_-]`` replaced by ``-``."""
+    return "_".join(_KEY_BAD.sub("-", str(p)) for p in (dataset, scene, seq, frame))
+
+
+def is_key(key: str) -> bool:
+    return KEY.fullmatch(key) is not None
+
+
+def label(*, dataset: str, scene: str, scene_id: int, split: str, seq: str,
+          position: Sequence[float], orientation: Sequence[float], width: int, height: int,
+          source: str) -> dict:
+    """A sample's label (the JSON member and, with ``key``, ``shard`` and ``sha256``, its
+    manifest row): position = camera centre (m, world), orientation = w, x, y, z of the
+    camera-to-world rotation, width/height of the stored image."""
+    return {"dataset": dataset, "scene": scene, "scene_id": scene_id, "split": split,
+            "seq": seq, "position": [float(v) for v in position],
+            "orientation": [float(v) for v in orientation], "width": width, "height": height,
+            "source": source}
+
+
+def label_bytes(lab: dict) -> bytes:
+    """The JSON member's bytes (compact, fields in :data:`LABEL_FIELDS` order)."""
+    return json.dumps(lab, separators=(",", ":")).encode()
+
+
+def check_members(key: str, fields: dict[str, bytes]) -> str | None:
+    """Why the members ``{extension: bytes}`` of sample ``key`` are not one image and one
+    label under a valid key, or None."""
+    if not is_key(key):
+        return "the key has characters outside [A-Za-z0-9_-]"
+    unexpected = sorted(set(fields) - set(IMAGE_EXTS) - {LABEL_EXT})
+    if unexpected:
+        return (f"member(s) {', '.join(f'{key}.{e}' for e in unexpected)} are not fields msapr "
+                "writes (one .jpg/.png/.webp image and one .json label); they were not decoded")
+    images = [e for e in fields if e in IMAGE_EXTS]
+    if len(images) != 1:
+        return f"expected one image member (.jpg, .png or .webp), found {len(images)}"
+    if LABEL_EXT not in fields:
+        return f"the label member {key}.json is missing"
+    return None
+
+
+def image_ext(fields: dict[str, bytes]) -> str:
+    """The extension of the image member of a checked sample."""
+    return next(e for e in fields if e in IMAGE_EXTS)
+
+
+def parse_label(data: bytes) -> dict:
+    """The label JSON as msapr writes it; raises ``ValueError`` naming the bad field."""
+    try:
+        lab = json.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"the label is not UTF-8 JSON ({e})") from None
+    if not isinstance(lab, dict):
+        raise ValueError("the label is not a JSON object")
+    for name, n in (("position", 3), ("orientation", 4)):
+        v = lab.get(name)
+        if not isinstance(v, list) or len(v) != n:
+            raise ValueError(f"label field {name!r} must be {n} finite numbers, got {v!r}")
+    fault = stored_pose_fault(lab["position"], lab["orientation"])
+    if fault:
+        raise ValueError(f"label pose: {fault}")
+    for name in ("dataset", "scene"):
+        if not isinstance(lab.get(name), str):
+            raise ValueError(f"label field {name!r} must be a string, got {lab.get(name)!r}")
+    for name in ("width", "height"):
+        if not isinstance(lab.get(name), int) or isinstance(lab.get(name), bool):
+            raise ValueError(f"label field {name!r} must be an integer, got {lab.get(name)!r}")
+    return lab

@@ -1,0 +1,160 @@
+"""Atomic outputs: a reader sees the old file or the new one, never half of one.
+
+Every file msapr writes is written to a temporary name beside its final one (hidden:
+``.<name>.tmp-<pid>``), flushed and fsync'ed, renamed over the final name, and the folder is
+fsync'ed so that the rename itself survives a crash. On any error the temporary file is
+removed. A process killed in the middle can leave a temporary file behind (never a final
+name): :func:`temp_files` finds them.
+
+* :func:`atomic_open` -- a file object for code that writes into one (Parquet, JSON, tar);
+* :func:`replacing` -- a temporary *path* for writers that want a file name (``torch.save``,
+  ``torch.export.save``, ONNX, PIL);
+* :func:`write_bytes`, :func:`write_text`, :func:`write_json` -- whole contents at once;
+* :func:`link` -- make ``dst`` the same file as ``src`` (hard link, else copy);
+* :func:`staged_dir` -- a whole folder, built aside and swapped in.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+from typing import IO, Any
+
+TMP_TAG = ".tmp-"
+
+
+def temp_path(path: Path, keep_suffix: bool = False) -> Path:
+    """The temporary name this process writes ``path`` under (``keep_suffix``: end it with
+    the final name's suffix, for writers that check it, e.g. ``.pt2``)."""
+    path = Path(path)
+    if keep_suffix:
+        return path.with_name(f".{path.stem}{TMP_TAG}{os.getpid()}{path.suffix}")
+    return path.with_name(f".{path.name}{TMP_TAG}{os.getpid()}")
+
+
+def is_temp(path: Path) -> bool:
+    """Whether ``path`` is named like a temporary file of this module."""
+    name = Path(path).name
+    return name.startswith(".") and TMP_TAG in name
+
+
+def temp_files(folder: Path) -> list[Path]:
+    """Temporary files left in ``folder`` (not recursive) by writers that were killed."""
+    folder = Path(folder)
+    return sorted(p for p in folder.iterdir() if is_temp(p)) if folder.is_dir() else []
+
+
+def fsync_dir(folder: Path) -> None:
+    """Make a rename or a new entry in ``folder`` durable (a no-op where unsupported)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _fsync_file(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def commit(tmp: Path, path: Path) -> None:
+    """Rename the finished, fsync'ed ``tmp`` over ``path`` and make the rename durable."""
+    os.replace(tmp, path)
+    fsync_dir(Path(path).parent)
+
+
+@contextlib.contextmanager
+def replacing(path: Path, *, keep_suffix: bool = False) -> Iterator[Path]:
+    """A temporary path to write ``path``'s new content to; on leaving the block without an
+    error it is fsync'ed and renamed over ``path``, otherwise removed."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temp_path(path, keep_suffix)
+    tmp.unlink(missing_ok=True)
+    try:
+        yield tmp
+        _fsync_file(tmp)
+        commit(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+@contextlib.contextmanager
+def atomic_open(path: Path, mode: str = "wb", encoding: str | None = None) -> Iterator[IO[Any]]:
+    """``open(path, mode)`` that takes effect only when the block ends without an error."""
+    if "w" not in mode:
+        raise ValueError(f"atomic_open writes a new file; mode {mode!r} has no 'w'")
+    if "b" not in mode and encoding is None:
+        encoding = "utf-8"
+    with replacing(path) as tmp, open(tmp, mode, encoding=encoding) as f:
+        yield f
+        f.flush()
+
+
+def write_bytes(path: Path, data: bytes) -> None:
+    with atomic_open(path, "wb") as f:
+        f.write(data)
+
+
+def write_text(path: Path, text: str) -> None:
+    write_bytes(path, text.encode("utf-8"))
+
+
+def write_json(path: Path, obj: Any, *, indent: int | None = None, sort_keys: bool = False,
+               compact: bool = False) -> None:
+    """``obj`` as strict JSON (NaN and infinities refused); ``compact``: no spaces."""
+    seps = (",", ":") if compact else None
+    text = json.dumps(obj, indent=indent, sort_keys=sort_keys, separators=seps,
+                      allow_nan=False)
+    write_text(path, text + ("\n" if indent is not None else ""))
+
+
+def link(src: Path, dst: Path) -> None:
+    """Make ``dst`` the same file as ``src`` (a hard link, else a copy), atomically."""
+    dst = Path(dst)
+    with replacing(dst) as tmp:
+        try:
+            os.link(src, tmp)
+        except OSError:  # file systems without hard links
+            shutil.copyfile(src, tmp)
+
+
+@contextlib.contextmanager
+def staged_dir(out: Path, *, replace: bool = False) -> Iterator[Path]:
+    """A fresh hidden folder beside ``out`` to build ``out``'s content in; when the block
+    ends without an error it takes ``out``'s place (an existing ``out`` is removed only
+    after the new one is in place when ``replace``; otherwise ``out`` must be absent or
+    empty). On an error the folder is removed and ``out`` stays as it was."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temp_path(out)
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        yield tmp
+        old = None
+        if out.exists():
+            if replace:
+                old = out.with_name(f".{out.name}.old-{os.getpid()}")
+                os.replace(out, old)
+            else:
+                out.rmdir()  # empty (checked by the caller); fails loudly otherwise
+        os.replace(tmp, out)
+        fsync_dir(out.parent)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
