@@ -17,9 +17,8 @@ from pathlib import Path
 import typer
 from msapr.config.errors import MsaprError
 
-# Sized so the whole demo finishes within 15 minutes on 2 CPU cores (measured on a 2-core Xeon
-# VM: 7.6 minutes, 7 of them training `tiny` for its 2000 steps; on a slower day the same VM
-# trained 1500 steps in 8.5 minutes, which puts 2000 at about 12.5 in all).
+# Sized so the whole demo finishes within about 15 minutes on 2 CPU cores, most of it training
+# `tiny` for its 2000 steps (timings: README).
 FULL = {
     "indoor": ["--layout", "7scenes", "--scenes", "3", "--train-seqs", "4", "--test-seqs", "1",
                "--frames", "120", "--size", "160x120"],

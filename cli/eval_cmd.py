@@ -57,30 +57,18 @@ def command(
 
 
 def _print(report: dict[str, Any], out: Path) -> None:
-    from msapr.evaluate.report import fmt_pct, fmt_pose, method_name
+    from msapr.evaluate.report import dataset_tables
     from rich.console import Console
     from rich.table import Table
 
     console = Console()
-    method = method_name(report)
-    for ds in report["datasets"]:
-        entries = [e for e in report["scenes"] if e["dataset"] == ds["dataset"]]
-        table = Table(title=f"{ds['dataset']}: median position/orientation error "
-                      f"({ds['n']} images)", title_justify="left")
-        table.add_column("")
-        for e in entries:
-            table.add_column(e["scene"], justify="right")
-        table.add_column("Average", justify="right", style="bold")
-        table.add_row(method, *[fmt_pose(e["median_position_m"], e["median_orientation_deg"])
-                                for e in entries],
-                      fmt_pose(ds["avg_median_position_m"], ds["avg_median_orientation_deg"]))
-        table.add_row("Mean-pose baseline",
-                      *[fmt_pose(e["baseline_median_position_m"],
-                                 e["baseline_median_orientation_deg"]) for e in entries],
-                      fmt_pose(ds["avg_baseline_median_position_m"],
-                               ds["avg_baseline_median_orientation_deg"]), style="dim")
-        table.add_row("Scene accuracy", *[fmt_pct(e["scene_accuracy"]) for e in entries],
-                      fmt_pct(ds["scene_accuracy"]))
+    for t in dataset_tables(report):
+        table = Table(title=t.title, title_justify="left")
+        for i, (name, a) in enumerate(zip(t.header, t.align, strict=True)):
+            table.add_column("" if i == 0 else name, justify="left" if a == "l" else "right",
+                             style="bold" if i == len(t.header) - 1 else None)
+        for i, row in enumerate(t.rows):
+            table.add_row(*row, style="dim" if i in t.dim else None)
         console.print(table)
     rt = report.get("runtime") or {}
     if rt.get("ms_per_image_batch") is not None:

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import typer
 from msapr.config.errors import MsaprError
+from msapr.pipeline.sources.registry import FORMATS, formats_using
 
 
 class ImageFormat(StrEnum):
@@ -16,7 +17,7 @@ class ImageFormat(StrEnum):
     webp = "webp"
 
 
-class OnError(StrEnum):
+class OnErrorChoice(StrEnum):
     fail = "fail"
     skip = "skip"
 
@@ -37,6 +38,11 @@ class QuatOrder(StrEnum):
 
 
 _UNITS = {"": 1, "k": 1 << 10, "m": 1 << 20, "g": 1 << 30}
+
+
+def _for(option: str) -> str:
+    """``"csv/table: "``: the formats whose reader reads ``option`` (from the registry)."""
+    return "/".join(formats_using(option)) + ": "
 
 
 def parse_bytes(text: str) -> int:
@@ -74,7 +80,7 @@ def command(
         metavar="SOURCE",
         help="A dataset root (7Scenes, Cambridge: folders or their official zips), a single "
         "scene folder or zip (needs --name), a labels file or COLMAP model, or FORMAT:PATH to "
-        "force the format (7scenes, cambridge, csv, colmap, table).",
+        f"force the format ({', '.join(FORMATS)}; docs/sources.md says what each reads).",
     ),
     out: Path = typer.Option(
         ..., "--out", "-o", help="Pack directory: new, empty, or an existing pack to add to."
@@ -82,27 +88,36 @@ def command(
     name: str = typer.Option(
         None, help="Dataset name (default: the root folder's name). One SOURCE only."
     ),
-    fmt: str = typer.Option(None, "--format", help="Force the format of every SOURCE."),
-    root: Path = typer.Option(None, help="csv/table: the folder image paths are relative to."),
+    fmt: str = typer.Option(
+        None, "--format", help=f"Force the format of every SOURCE: {', '.join(FORMATS)}."),
+    root: Path = typer.Option(
+        None, help=_for("root") + "the folder image paths are relative to."),
     convention: Convention = typer.Option(
-        None, help="csv/table: the quaternions are c2w (camera-to-world) or w2c. Required for csv."
+        None, help=_for("convention") + "the quaternions are c2w (camera-to-world) or w2c. "
+        "Required for csv."
     ),
     position: Position = typer.Option(
-        Position.centre, help="table: x,y,z are the camera centre, or the w2c translation t."
+        Position.centre, help=_for("position") + "x,y,z are the camera centre, or the w2c "
+        "translation t."
     ),
     quat_order: QuatOrder = typer.Option(
-        QuatOrder.wxyz, help="table: order of the quaternion columns."
+        QuatOrder.wxyz, help=_for("quat_order") + "order of the quaternion columns."
     ),
     column: list[str] = typer.Option(
-        [], "--column", metavar="LOGICAL=ACTUAL", help="table: read a logical column "
-        "(image, scene, split, seq, frame, x, y, z, q1..q4) from another column. Repeatable."
+        [], "--column", metavar="LOGICAL=ACTUAL", help=_for("columns") + "read a logical "
+        "column (image, scene, split, seq, frame, x, y, z, q1..q4) from another column. "
+        "Repeatable."
     ),
-    test_every: int = typer.Option(0, help="colmap: every K-th image (by name) is test."),
-    train_list: Path = typer.Option(None, help="colmap: file listing the training images."),
-    test_list: Path = typer.Option(None, help="colmap: file listing the test images."),
-    images: Path = typer.Option(None, help="colmap: the image folder."),
+    test_every: int = typer.Option(
+        0, help=_for("test_every") + "every K-th image (by name) is test."),
+    train_list: Path = typer.Option(
+        None, help=_for("train_list") + "file listing the training images."),
+    test_list: Path = typer.Option(
+        None, help=_for("test_list") + "file listing the test images."),
+    images: Path = typer.Option(None, help=_for("images") + "the image folder."),
     scenes: list[str] = typer.Option(
-        [], "--scenes", help="Pack only these scenes (comma-separated or repeated)."
+        [], "--scenes", help="Pack only these scenes (comma-separated or repeated; "
+        + _for("scenes").rstrip(": ") + ")."
     ),
     resize_short: int = typer.Option(
         256, min=0, help="Shorter side of stored images in pixels (the paper's training "
@@ -120,8 +135,8 @@ def command(
     workers: int = typer.Option(
         None, min=0, help="Processes decoding/resizing/encoding (default: every core; 0: none)."
     ),
-    on_error: OnError = typer.Option(
-        OnError.fail, help="fail: a bad sample stops the pack and nothing of the dataset is "
+    on_error: OnErrorChoice = typer.Option(
+        OnErrorChoice.fail, help="fail: a bad sample stops the pack and nothing of the dataset is "
         "committed; skip: leave bad samples out, listed in DIR/rejects/<dataset>.parquet."
     ),
     seed: int = typer.Option(0, help="Seed of the sample order within each scene."),
@@ -134,7 +149,7 @@ def command(
     is refused. See docs/pack.md for the layout.
     """
     from msapr.pipeline.pack import PackOptions, pack
-    from msapr.pipeline.sources import SourceOptions
+    from msapr.pipeline.sources.options import SourceOptions
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 

@@ -14,6 +14,7 @@ checkpoint alone rebuilds the model. Presets:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -21,6 +22,16 @@ from msapr.config.structured import ConfigError, from_dict, merge
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def _require(ok: bool, setting: str, value: Any, what: str) -> None:
+    """A ConfigError naming the setting and its value unless ``ok``."""
+    if not ok:
+        raise ConfigError(f"{setting}={value!r} {what}")
+
+
+def _finite(v: float) -> bool:
+    return isinstance(v, (int, float)) and math.isfinite(v)
 
 
 @dataclass
@@ -88,6 +99,14 @@ class LossConfig:
     beta_q: float = 1.0
     scene_weight: float = 1.0  # weight of the scene NLL term
 
+    def validate(self) -> None:
+        for name in ("s_x", "s_q"):
+            _require(_finite(getattr(self, name)), f"loss.{name}", getattr(self, name),
+                     "must be a finite number")
+        for name in ("beta_x", "beta_q", "scene_weight"):
+            v = getattr(self, name)
+            _require(_finite(v) and v >= 0, f"loss.{name}", v, "must be a finite number >= 0")
+
 
 @dataclass
 class AugmentConfig:
@@ -108,6 +127,21 @@ class AugmentConfig:
     hue: float = 0.2
     color_p: float = 1.0  # probability of colour jitter per sample
     rotate_deg: float = 0.0  # max in-plane rotation about the optical axis; labels follow
+
+    def validate(self) -> None:
+        _require(self.crop >= 1, "augment.crop", self.crop, "must be at least 1")
+        _require(self.resize_short >= 0, "augment.resize_short", self.resize_short,
+                 "must be >= 0 (0: as stored)")
+        _require(0 <= self.brightness <= 1, "augment.brightness", self.brightness,
+                 "must be in [0, 1] (ColorJiggle's brightness factor range [1 - b, 1 + b] "
+                 "within [0, 2])")
+        for name in ("contrast", "saturation"):
+            _require(getattr(self, name) >= 0, f"augment.{name}", getattr(self, name),
+                     "must be >= 0")
+        _require(0 <= self.hue <= 0.5, "augment.hue", self.hue, "must be in [0, 0.5]")
+        _require(0 <= self.color_p <= 1, "augment.color_p", self.color_p, "must be in [0, 1]")
+        _require(0 <= self.rotate_deg <= 180, "augment.rotate_deg", self.rotate_deg,
+                 "must be in [0, 180]")
 
 
 @dataclass
@@ -134,6 +168,20 @@ class DataConfig:
     # drops them from their batch and counts them (the stream's `skipped`).
     on_error: Literal["fail", "skip"] = "fail"
 
+    def validate(self) -> None:
+        _require(self.workers >= 0, "data.workers", self.workers, "must be >= 0")
+        _require(self.shuffle_buffer >= 1, "data.shuffle_buffer", self.shuffle_buffer,
+                 "must be at least 1")
+        _require(0 <= self.val_fraction < 1, "data.val_fraction", self.val_fraction,
+                 "must be in [0, 1)")
+        _require(_finite(self.temperature) and self.temperature > 0, "data.temperature",
+                 self.temperature, "must be > 0")
+        _require(self.epoch_samples >= 0, "data.epoch_samples", self.epoch_samples,
+                 "must be >= 0 (0: one pass as the mixing defines it)")
+        for key, value in self.weights.items():
+            _require(_finite(value) and value >= 0, f"data.weights.{key}", value,
+                     "must be a finite number >= 0")
+
 
 @dataclass
 class TrainConfig:
@@ -153,8 +201,8 @@ class TrainConfig:
     epochs: float = 0.0
     grad_clip: float = 0.0  # max gradient norm; 0 disables
     amp: Literal["none", "bf16"] = "none"
-    # NHWC activations for the backbone's convolutions: measured 1.4x faster training steps
-    # on CPU (oneDNN), and the layout GPU convolutions prefer; the numbers are the same math.
+    # NHWC activations for the backbone's convolutions: faster CPU steps (oneDNN; timings in
+    # bench/RESULTS.md) and the layout GPU convolutions prefer; the same math.
     channels_last: bool = True
     device: str = "auto"  # auto: cuda when present, else cpu
     seed: int = 0
@@ -165,6 +213,28 @@ class TrainConfig:
     # Train only these parameter groups (empty: all). Cambridge's second stage trains the
     # position branch only: ["position"].
     train_only: list[str] = field(default_factory=list)
+
+    def validate(self) -> None:
+        for name in ("batch_size", "log_every"):
+            _require(getattr(self, name) >= 1, f"train.{name}", getattr(self, name),
+                     "must be at least 1")
+        _require(_finite(self.lr) and self.lr > 0, "train.lr", self.lr, "must be > 0")
+        _require(_finite(self.eps) and self.eps > 0, "train.eps", self.eps, "must be > 0")
+        for name in ("beta1", "beta2"):
+            _require(0 <= getattr(self, name) < 1, f"train.{name}", getattr(self, name),
+                     "must be in [0, 1)")
+        _require(_finite(self.weight_decay) and self.weight_decay >= 0, "train.weight_decay",
+                 self.weight_decay, "must be >= 0")
+        _require(0 < self.lr_gamma <= 1, "train.lr_gamma", self.lr_gamma, "must be in (0, 1]")
+        _require(_finite(self.epochs) and self.epochs >= 0, "train.epochs", self.epochs,
+                 "must be >= 0 (0: use train.steps)")
+        _require(self.steps >= 1 or self.epochs > 0, "train.steps", self.steps,
+                 "must be at least 1 (or set train.epochs)")
+        _require(_finite(self.grad_clip) and self.grad_clip >= 0, "train.grad_clip",
+                 self.grad_clip, "must be >= 0 (0: no clipping)")
+        for name in ("lr_step", "val_every", "checkpoint_every", "keep_checkpoints"):
+            _require(getattr(self, name) >= 0, f"train.{name}", getattr(self, name),
+                     "must be >= 0 (0: off)")
 
 
 @dataclass
@@ -212,26 +282,21 @@ def _preset_tiny() -> dict[str, Any]:
             "dec_layers_position": 2,
             "enc_layers_orientation": 2,
             "dec_layers_orientation": 2,
-            # Measured on rendered scenes (bench/tiny_accuracy.py): a short run underfits, and
-            # dropout only slowed it (test errors 5-30% lower without). Attention dropout 0.1
-            # alone, on the demo's 5 scenes: per-scene errors within +-10% of these both ways
-            # (one orientation 35% worse), the same means (docs/model.md): so 0, which also
-            # keeps the fused CPU attention kernel.
+            # A short run underfits rather than overfits: no dropout (which also keeps the
+            # fused CPU attention kernel). Measurements: bench/RESULTS.md, docs/model.md.
             "dropout": 0.0,
             "attn_dropout": 0.0,
             "head_hidden": 256,
         },
-        # 96 px crops of images packed at --resize-short 96 (128x96 renders): 0.73x the cost
-        # of 112 px for the same errors; the random crop's shift stays within +-16 px (a few
-        # degrees of heading, which a crop treated as pose-preserving turns into label noise).
+        # 96 px crops of images packed at --resize-short 96: cheaper than 112 px for the same
+        # errors, and the random crop's shift stays within +-16 px (a few degrees of heading,
+        # which a crop treated as pose-preserving turns into label noise).
         "augment": {"crop": 96, "resize_short": 96, "brightness": 0.2, "contrast": 0.2,
                     "saturation": 0.2, "hue": 0.05},
         # Learned loss weights barely move in 2000 steps (Adam: about lr per step), so s_x,
-        # s_q keep the 7Scenes initial values. The decay at 70% of the steps lowers the final
-        # errors more than a longer constant-rate run. Measured on the demo's 5 rendered
-        # scenes (seed 0), test position / baseline: 1000 steps room00 0.54, 1500 steps room00
-        # 0.54 (the others 0.20-0.45), 2000 steps (about 7.5 minutes of training on 2 cores)
-        # every scene 0.20-0.44; orientation / baseline 0.12-0.18 at 1500, 0.09-0.19 at 2000.
+        # s_q keep the 7Scenes initial values. A decay at 70% of the steps lowers the final
+        # errors more than a longer constant-rate run; the step counts tried are in
+        # bench/RESULTS.md ("tiny accuracy on rendered scenes").
         "train": {"batch_size": 16, "lr": 5e-4, "steps": 2000, "lr_step": 1400,
                   "val_every": 250, "checkpoint_every": 250},
     }

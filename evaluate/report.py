@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -157,11 +158,103 @@ def method_name(report: dict[str, Any]) -> str:
     return "MS-Transformer" + (f" (step {step})" if step is not None else "")
 
 
-def _table(header: list[str], rows: list[list[str]], align: str) -> list[str]:
-    out = ["| " + " | ".join(header) + " |",
-           "|" + "|".join(":--" if a == "l" else "--:" for a in align) + "|"]
-    out += ["| " + " | ".join(r) + " |" for r in rows]
-    return [*out, ""]
+@dataclass(frozen=True)
+class ReportTable:
+    """One table of a report, as text cells: ``report.md`` renders it as markdown, the
+    terminal (``msapr eval``) with rich. ``align``: ``l``/``r`` per column; ``dim``: rows
+    drawn faint in the terminal (the baseline)."""
+
+    title: str
+    header: list[str]
+    rows: list[list[str]]
+    align: str
+    dim: tuple[int, ...] = ()
+
+    def markdown(self) -> list[str]:
+        out = ["| " + " | ".join(self.header) + " |",
+               "|" + "|".join(":--" if a == "l" else "--:" for a in self.align) + "|"]
+        out += ["| " + " | ".join(r) + " |" for r in self.rows]
+        return [*out, ""]
+
+
+def dataset_tables(report: dict[str, Any]) -> list[ReportTable]:
+    """Per dataset, the paper's table: a column per scene and the average of the per-scene
+    medians last; rows for the model, the mean-pose baseline and scene accuracy."""
+    method = method_name(report)
+    tables = []
+    for ds in report["datasets"]:
+        entries = [e for e in report["scenes"] if e["dataset"] == ds["dataset"]]
+        header = ["Method", *[e["scene"] for e in entries], "Average"]
+        rows = [
+            [method, *[fmt_pose(e["median_position_m"], e["median_orientation_deg"])
+                       for e in entries],
+             fmt_pose(ds["avg_median_position_m"], ds["avg_median_orientation_deg"])],
+            ["Mean-pose baseline",
+             *[fmt_pose(e["baseline_median_position_m"], e["baseline_median_orientation_deg"])
+               for e in entries],
+             fmt_pose(ds["avg_baseline_median_position_m"],
+                      ds["avg_baseline_median_orientation_deg"])],
+            ["Scene accuracy", *[fmt_pct(e["scene_accuracy"]) for e in entries],
+             fmt_pct(ds["scene_accuracy"])],
+        ]
+        tables.append(ReportTable(
+            f"{ds['dataset']}: median position/orientation error ({ds['n']} images)",
+            header, rows, "l" + "r" * (len(header) - 1), dim=(1,)))
+    return tables
+
+
+def summary_table(report: dict[str, Any]) -> ReportTable | None:
+    """One row per dataset and one for all (only when there are several datasets)."""
+    if len(report["datasets"]) < 2:
+        return None
+    ov = report["overall"]
+    rows = [[d["dataset"], str(d["n_scenes"]),
+             fmt_pose(d["avg_median_position_m"], d["avg_median_orientation_deg"]),
+             fmt_pose(d["avg_baseline_median_position_m"],
+                      d["avg_baseline_median_orientation_deg"]),
+             fmt_pct(d["scene_accuracy"])] for d in report["datasets"]]
+    rows.append(["all", str(ov["n_scenes"]),
+                 fmt_pose(ov["avg_median_position_m"], ov["avg_median_orientation_deg"]),
+                 fmt_pose(ov["avg_baseline_median_position_m"],
+                          ov["avg_baseline_median_orientation_deg"]),
+                 fmt_pct(ov["scene_accuracy"])])
+    return ReportTable("All datasets", ["Dataset", "Scenes", method_name(report),
+                                        "Mean-pose baseline", "Scene accuracy"], rows, "lrrrr")
+
+
+def detail_table(report: dict[str, Any]) -> ReportTable:
+    """Per scene: median, mean and 90th percentile, the split by scene classification, and
+    the recalls."""
+    names = [t["name"] for t in report["recall_thresholds"]]
+    header = ["Scene", "n", "Median", "Mean", "P90", "Right", "Wrong", *names]
+    rows = []
+    for e in report["scenes"]:
+        r, w = e["scene_right"], e["scene_wrong"]
+        rows.append([
+            f"{e['dataset']}/{e['scene']}", str(e["n"]),
+            fmt_pose(e["median_position_m"], e["median_orientation_deg"]),
+            fmt_pose(e["mean_position_m"], e["mean_orientation_deg"]),
+            fmt_pose(e["p90_position_m"], e["p90_orientation_deg"]),
+            f"{fmt_pose(r['median_position_m'], r['median_orientation_deg'])} ({r['n']})",
+            f"{fmt_pose(w['median_position_m'], w['median_orientation_deg'])} ({w['n']})"
+            if w["n"] else "- (0)",
+            *[fmt_pct(e["recall"][n]) for n in names],
+        ])
+    return ReportTable("Per-scene details", header, rows, "l" + "r" * (len(header) - 1))
+
+
+def runtime_table(report: dict[str, Any]) -> ReportTable | None:
+    rt = report.get("runtime") or {}
+    rows = []
+    if rt.get("ms_per_image_batch1") is not None:
+        rows.append(["1", f"{rt['ms_per_image_batch1']:.1f}",
+                     f"{rt.get('n_timed_batch1', '?')} images"])
+    if rt.get("ms_per_image_batch") is not None:
+        rows.append([str(rt.get("batch_size", "?")), f"{rt['ms_per_image_batch']:.1f}",
+                     f"{rt.get('n_timed_batch', '?')} images"])
+    if not rows:
+        return None
+    return ReportTable("Inference time", ["Batch", "ms / image", "measured on"], rows, "rrl")
 
 
 def render_markdown(report: dict[str, Any]) -> str:
@@ -181,75 +274,22 @@ def render_markdown(report: dict[str, Any]) -> str:
         "mean training position and chordal-mean training rotation.",
         "",
     ]
-    method = method_name(report)
-    for ds in report["datasets"]:
-        entries = [e for e in report["scenes"] if e["dataset"] == ds["dataset"]]
-        header = ["Method", *[e["scene"] for e in entries], "Average"]
-        rows = [
-            [method, *[fmt_pose(e["median_position_m"], e["median_orientation_deg"])
-                       for e in entries],
-             fmt_pose(ds["avg_median_position_m"], ds["avg_median_orientation_deg"])],
-            ["Mean-pose baseline",
-             *[fmt_pose(e["baseline_median_position_m"], e["baseline_median_orientation_deg"])
-               for e in entries],
-             fmt_pose(ds["avg_baseline_median_position_m"],
-                      ds["avg_baseline_median_orientation_deg"])],
-            ["Scene accuracy", *[fmt_pct(e["scene_accuracy"]) for e in entries],
-             fmt_pct(ds["scene_accuracy"])],
-        ]
-        lines += [f"## {ds['dataset']}", ""]
-        lines += _table(header, rows, "l" + "r" * (len(header) - 1))
-
-    if len(report["datasets"]) > 1:
-        ov = report["overall"]
-        lines += ["## All datasets", ""]
-        rows = [[d["dataset"], str(d["n_scenes"]),
-                 fmt_pose(d["avg_median_position_m"], d["avg_median_orientation_deg"]),
-                 fmt_pose(d["avg_baseline_median_position_m"],
-                          d["avg_baseline_median_orientation_deg"]),
-                 fmt_pct(d["scene_accuracy"])] for d in report["datasets"]]
-        rows.append(["all", str(ov["n_scenes"]),
-                     fmt_pose(ov["avg_median_position_m"], ov["avg_median_orientation_deg"]),
-                     fmt_pose(ov["avg_baseline_median_position_m"],
-                              ov["avg_baseline_median_orientation_deg"]),
-                     fmt_pct(ov["scene_accuracy"])])
-        lines += _table(["Dataset", "Scenes", method, "Mean-pose baseline", "Scene accuracy"],
-                        rows, "lrrrr")
-
-    names = [t["name"] for t in report["recall_thresholds"]]
+    for t in dataset_tables(report):
+        lines += [f"## {t.title.split(':')[0]}", "", *t.markdown()]
+    summary = summary_table(report)
+    if summary is not None:
+        lines += [f"## {summary.title}", "", *summary.markdown()]
     lines += ["## Per-scene details", "",
               "Errors as position/orientation. *Right*/*wrong*: median over the images whose "
               "scene the model classified right/wrong (count in brackets). Recall: share of "
-              "images within both thresholds.", ""]
-    header = ["Scene", "n", "Median", "Mean", "P90", "Right", "Wrong", *names]
-    rows = []
-    for e in report["scenes"]:
-        r, w = e["scene_right"], e["scene_wrong"]
-        rows.append([
-            f"{e['dataset']}/{e['scene']}", str(e["n"]),
-            fmt_pose(e["median_position_m"], e["median_orientation_deg"]),
-            fmt_pose(e["mean_position_m"], e["mean_orientation_deg"]),
-            fmt_pose(e["p90_position_m"], e["p90_orientation_deg"]),
-            f"{fmt_pose(r['median_position_m'], r['median_orientation_deg'])} ({r['n']})",
-            f"{fmt_pose(w['median_position_m'], w['median_orientation_deg'])} ({w['n']})"
-            if w["n"] else "- (0)",
-            *[fmt_pct(e["recall"][n]) for n in names],
-        ])
-    lines += _table(header, rows, "l" + "r" * (len(header) - 1))
-
-    rt = report.get("runtime") or {}
-    if rt:
-        lines += ["## Inference time", ""]
-        rows = []
-        if rt.get("ms_per_image_batch1") is not None:
-            rows.append(["1", f"{rt['ms_per_image_batch1']:.1f}",
-                         f"{rt.get('n_timed_batch1', '?')} images"])
-        if rt.get("ms_per_image_batch") is not None:
-            rows.append([str(rt.get("batch_size", "?")), f"{rt['ms_per_image_batch']:.1f}",
-                         f"{rt.get('n_timed_batch', '?')} images"])
-        lines += [f"Model forward pass only (after the crop), on {rt.get('device_name', '?')}"
-                  f"{' with device synchronisation' if rt.get('synchronized') else ''}.", ""]
-        lines += _table(["Batch", "ms / image", "measured on"], rows, "rrl")
+              "images within both thresholds.", "", *detail_table(report).markdown()]
+    runtime = runtime_table(report)
+    if runtime is not None:
+        rt = report["runtime"]
+        lines += ["## Inference time", "",
+                  f"Model forward pass only (after the crop), on {rt.get('device_name', '?')}"
+                  f"{' with device synchronisation' if rt.get('synchronized') else ''}.", "",
+                  *runtime.markdown()]
     files = report.get("files") or {}
     if files.get("plots"):
         lines += ["## Plots", ""]

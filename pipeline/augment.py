@@ -47,23 +47,6 @@ class AugmentError(MsaprError):
     """An augmentation setting or input that cannot work; names the option."""
 
 
-def _check(cfg: AugmentConfig) -> None:
-    if cfg.crop < 1:
-        raise AugmentError(f"augment.crop={cfg.crop} must be at least 1")
-    if not 0 <= cfg.brightness <= 1:
-        raise AugmentError(f"augment.brightness={cfg.brightness} must be in [0, 1] "
-                           "(ColorJiggle's brightness factor range [1 - b, 1 + b] within [0, 2])")
-    for name in ("contrast", "saturation"):
-        if getattr(cfg, name) < 0:
-            raise AugmentError(f"augment.{name}={getattr(cfg, name)} must be >= 0")
-    if not 0 <= cfg.hue <= 0.5:
-        raise AugmentError(f"augment.hue={cfg.hue} must be in [0, 0.5]")
-    if not 0 <= cfg.color_p <= 1:
-        raise AugmentError(f"augment.color_p={cfg.color_p} must be in [0, 1]")
-    if not 0 <= cfg.rotate_deg <= 180:
-        raise AugmentError(f"augment.rotate_deg={cfg.rotate_deg} must be in [0, 180]")
-
-
 def step_seed(seed: int, step: int) -> int:
     """The torch seed of one batch's augmentation, from the run's seed and the step."""
     words = np.random.SeedSequence([int(seed) & (2**64 - 1), int(step) & (2**64 - 1), 0xA6])
@@ -107,7 +90,7 @@ class Augmenter:
     """
 
     def __init__(self, cfg: AugmentConfig, train: bool):
-        _check(cfg)
+        cfg.validate()
         self.cfg, self.train = cfg, train
         self.jiggle = None
         if train and (cfg.brightness or cfg.contrast or cfg.saturation or cfg.hue):

@@ -46,8 +46,6 @@ def scene_probabilities(cfg: DataConfig, scenes: Sequence[tuple[str, str]],
     elif cfg.mixing == "uniform":
         w = has.astype(np.float64)
     elif cfg.mixing == "temperature":
-        if not cfg.temperature > 0:
-            raise MsaprError(f"data.temperature={cfg.temperature} must be > 0")
         w = np.where(has, n ** (1.0 / cfg.temperature), 0.0)
     elif cfg.mixing == "weights":
         w = _explicit_weights(cfg.weights, scenes, n)

@@ -150,8 +150,6 @@ def select(packs: Sequence[Path], cfg: DataConfig, split: str = "train",
         raise SelectionError(f"part {part!r} exists only in the train split; use part='all'")
     if not packs:
         raise SelectionError("no pack given: pass at least one --data DIR made by `msapr pack`")
-    if not 0 <= cfg.val_fraction < 1:
-        raise SelectionError(f"data.val_fraction={cfg.val_fraction} must be in [0, 1)")
 
     owner: dict[Scene, Path] = {}
     seen_datasets: set[str] = set()

@@ -99,10 +99,7 @@ class SceneStream:
             raise StreamError(f"batch_size={batch_size} must be at least 1")
         if not 0 <= rank < world_size:
             raise StreamError(f"rank={rank} is not in 0..world_size-1 (world_size={world_size})")
-        if cfg.workers < 0:
-            raise StreamError(f"data.workers={cfg.workers} must be >= 0")
-        if cfg.on_error not in ("fail", "skip"):
-            raise StreamError(f"data.on_error={cfg.on_error!r} must be 'fail' or 'skip'")
+        cfg.validate()
         if crop not in ("auto", "random", "center"):
             raise StreamError(f"crop={crop!r} must be 'auto', 'random' or 'center'")
         self.cfg = cfg

@@ -152,7 +152,7 @@ def test_flips_and_zoom_are_not_offered_and_bad_values_are_named():
         with pytest.raises(ConfigError, match=f"unknown setting {name}"):
             from_dict(AugmentConfig, {name: True})
     for field, value in (("brightness", 1.5), ("hue", 0.7), ("crop", 0), ("rotate_deg", -1.0)):
-        with pytest.raises(AugmentError, match=f"augment.{field}"):
+        with pytest.raises(ConfigError, match=f"augment.{field}"):
             Augmenter(AugmentConfig(**{field: value}), train=True)
     with pytest.raises(AugmentError, match="uint8"):
         Augmenter(AugmentConfig(crop=4), train=False)({"image": torch.zeros(1, 3, 8, 8)}, 0, 0)

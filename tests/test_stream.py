@@ -17,6 +17,7 @@ from msapr.config.run import AugmentConfig, DataConfig
 from msapr.config.structured import to_dict
 from msapr.manifests.images import decode_image
 from msapr.pipeline.augment import Augmenter
+from msapr.pipeline.decode import ShardError
 from msapr.pipeline.mixing import SceneDraws, epoch_samples, scene_probabilities
 from msapr.pipeline.schedule import make_schedule
 from msapr.pipeline.selection import SelectionError, key_hash, select
@@ -476,7 +477,7 @@ def test_pickle_members_are_never_unpickled(tmp_path, on_error):
     pack = _bad_pack(tmp_path, "000002", lambda k, m: {**m, "pyd": payload})
     s = SceneStream([pack], cfg(val_fraction=0, on_error=on_error), batch_size=4, mode="once")
     if on_error == "fail":
-        with pytest.raises(Exception, match=r"d_s_seq-00_000002.*\.pyd are not fields msapr "
+        with pytest.raises(ShardError, match=r"d_s_seq-00_000002.*\.pyd are not fields msapr "
                                             r"writes.*not decoded"):
             list(s.loader())
     else:
@@ -492,7 +493,7 @@ def test_truncated_and_miscounted_shards(tmp_path):
     data = shard.read_bytes()
     shard.write_bytes(data[: len(data) // 2])
     s = SceneStream([pack], cfg(val_fraction=0), batch_size=4, mode="once")
-    with pytest.raises(Exception, match=r"train-000001.tar (cannot be read past sample|holds \d "
+    with pytest.raises(ShardError, match=r"train-000001.tar (cannot be read past sample|holds \d "
                                         r"samples of the selected part, its manifest lists 5)"):
         list(s.loader())
     skip = SceneStream([pack], cfg(val_fraction=0, on_error="skip"), batch_size=4, mode="once")

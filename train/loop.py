@@ -119,7 +119,8 @@ def trainable_parameters(task: PoseTask, train_only: Sequence[str]) -> list[nn.P
     return chosen
 
 
-def amp_dtype(cfg: TrainConfig, device: torch.device) -> torch.dtype | None:
+def amp_dtype(cfg: TrainConfig) -> torch.dtype | None:
+    """The autocast dtype of ``train.amp`` (None: full precision); bf16 runs on CPUs and GPUs."""
     return torch.bfloat16 if cfg.amp == "bf16" else None
 
 
@@ -262,9 +263,7 @@ def _train(run_cfg: RunConfig | None, packs: list[Path], out: Path, env: distrib
     if run_cfg is None:
         raise MsaprError("train() needs a RunConfig unless it resumes")
     tc = run_cfg.train
-    for name in ("log_every", "batch_size"):
-        if getattr(tc, name) < 1:
-            raise MsaprError(f"train.{name}={getattr(tc, name)} must be at least 1")
+    tc.validate()
 
     # Same seed on every rank for the model's initial weights (DDP also broadcasts rank 0's).
     seed_everything(tc.seed)
@@ -339,7 +338,7 @@ def _train(run_cfg: RunConfig | None, packs: list[Path], out: Path, env: distrib
                                  batch_size=tc.batch_size, seed=tc.seed, rank=0, world_size=1,
                                  mode="once", **geometry)
     baselines = (baselines_from_packs(packs, data_scenes) if val_stream is not None else {})
-    amp = amp_dtype(tc, device)
+    amp = amp_dtype(tc)
 
     log = None
     if env.is_main:

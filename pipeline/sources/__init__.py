@@ -14,25 +14,15 @@ presence is checked. Bad samples follow ``options.on_error``: ``fail`` raises
 
 from __future__ import annotations
 
-import importlib
-
-from msapr.pipeline.sources.base import Record, Reject, SourceResult
-from msapr.pipeline.sources.detect import Layout, detect, parse_spec, resolve
+from msapr.pipeline.sources.base import Layout, Record, Reject, SourceResult
+from msapr.pipeline.sources.detect import detect, parse_spec, resolve
 from msapr.pipeline.sources.errors import SourceError
-from msapr.pipeline.sources.options import FORMATS, SourceOptions
-
-# Format -> reader module, imported on first use: the readers pull in torch (through
-# msapr.model.pose), which the packer's workers, reading images via .archives, never need.
-READERS = {
-    "7scenes": "sevenscenes",
-    "cambridge": "cambridge",
-    "csv": "csvref",
-    "colmap": "colmap",
-    "table": "table",
-}
+from msapr.pipeline.sources.options import SourceOptions
+from msapr.pipeline.sources.registry import FORMATS, READERS, reader
 
 __all__ = [
     "FORMATS",
+    "READERS",
     "Layout",
     "Record",
     "Reject",
@@ -59,5 +49,4 @@ def load_source(spec: str, options: SourceOptions | None = None) -> SourceResult
             raise SourceError(f"{spec}: says format {fmt!r} but --format is {options.format!r}")
         fmt = options.format
     layout = resolve(fmt, path)
-    reader = importlib.import_module(f"{__name__}.{READERS[layout.format]}")
-    return reader.load(layout, options)
+    return reader(layout.format).load(layout, options)

@@ -17,6 +17,15 @@ OnError = Literal["fail", "skip"]
 
 
 @dataclass(frozen=True)
+class Layout:
+    """What detection found: a format, the path to read, and whether it is one scene."""
+
+    format: str
+    path: Path
+    single_scene: bool
+
+
+@dataclass(frozen=True)
 class Record:
     """One image with its pose.
 

@@ -17,26 +17,40 @@ rotation (camera-to-world, ``w >= 0``).
 from __future__ import annotations
 
 import math
-from pathlib import PurePosixPath
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 from msapr.geometry.checks import check_quaternions
 from msapr.geometry.pose import quat_c2w_from_w2c
-from msapr.pipeline.sources.base import Record, SourceResult
-from msapr.pipeline.sources.detect import Layout
+from msapr.pipeline.sources.base import Layout, Record, SourceResult
 from msapr.pipeline.sources.errors import SourceError
 from msapr.pipeline.sources.faults import Faults, at
 from msapr.pipeline.sources.options import SourceOptions
 from msapr.pipeline.sources.records import Row, keep_good, to_records
-from msapr.pipeline.sources.scenefolders import load_scenes
+from msapr.pipeline.sources.scenefolders import detect_scene, load_scenes, resolve_scene_format
 from msapr.pipeline.sources.tree import Tree
 
+FORMAT = "cambridge"
+OPTIONS = ("scenes",)  # SourceOptions fields this reader uses (besides name, on_error)
+DESCRIPTION = ("a Cambridge Landmarks scene folder or zip (dataset_train.txt, dataset_test.txt), "
+               "or a root of them")
 SPLIT_FILES = {"train": "dataset_train.txt", "test": "dataset_test.txt"}
+MARKERS = tuple(SPLIT_FILES.values())
 HEADER_LINES = 3
 
 
+def detect(path: Path) -> Layout | None:
+    """``path`` as one Cambridge Landmarks scene (folder or zip), else ``None``."""
+    return detect_scene(FORMAT, MARKERS, path)
+
+
+def resolve(path: Path) -> Layout:
+    """``cambridge:PATH``: one scene, or a root of them."""
+    return resolve_scene_format(FORMAT, MARKERS, path)
+
+
 def load(layout: Layout, options: SourceOptions) -> SourceResult:
-    return load_scenes(layout, options, "cambridge", read_scene)
+    return load_scenes(layout, options, FORMAT, MARKERS, read_scene)
 
 
 def _parse_line(tokens: list[str]) -> list[float] | None:

@@ -22,8 +22,7 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 from msapr.geometry.checks import check_finite, check_quaternions
 from msapr.geometry.pose import pose_from_w2c
-from msapr.pipeline.sources.base import Record, SourceResult
-from msapr.pipeline.sources.detect import Layout, colmap_model
+from msapr.pipeline.sources.base import Layout, Record, SourceResult
 from msapr.pipeline.sources.errors import SourceError
 from msapr.pipeline.sources.faults import Faults, at, earlier
 from msapr.pipeline.sources.options import SourceOptions
@@ -41,6 +40,39 @@ from msapr.pipeline.sources.tree import DirTree
 _IMAGE_HEAD = struct.Struct("<i4d3di")  # image_id, qvec, tvec, camera_id
 _POINT2D_BYTES = 24  # x, y (double), point3D_id (int64)
 
+
+FORMAT = "colmap"
+# SourceOptions fields this reader uses (besides name, on_error).
+OPTIONS = ("test_every", "train_list", "test_list", "images", "scenes")
+DESCRIPTION = ("a COLMAP model (images.bin or images.txt; in the folder, sparse/0/ or sparse/), "
+               "or a folder of such projects")
+COLMAP_FILES = ("images.bin", "images.txt")
+
+
+def colmap_model(folder: Path) -> Path | None:
+    """Where ``folder``'s COLMAP model is: itself, ``sparse/0`` or ``sparse``; else ``None``."""
+    for candidate in (folder, folder / "sparse" / "0", folder / "sparse"):
+        if any((candidate / name).is_file() for name in COLMAP_FILES):
+            return candidate
+    return None
+
+
+def detect(path: Path) -> Layout | None:
+    """``images.bin``/``images.txt`` itself, or a folder holding a model: one scene."""
+    if path.is_file():
+        return Layout(FORMAT, path.parent, True) if path.name in COLMAP_FILES else None
+    if path.is_dir() and colmap_model(path) is not None:
+        return Layout(FORMAT, path, True)
+    return None
+
+
+def resolve(path: Path) -> Layout:
+    """``colmap:PATH``: one model, or a folder of projects."""
+    if path.is_file() and path.name in COLMAP_FILES:
+        return Layout(FORMAT, path.parent, True)
+    if path.is_dir():
+        return Layout(FORMAT, path, colmap_model(path) is not None)
+    raise SourceError(f"{path}: not a COLMAP model folder (images.bin or images.txt)")
 
 def read_images_txt(file: Path, faults: Faults, scene: str) -> list[tuple]:
     """``(name, numbers[7], location)`` per image of an ``images.txt``.
@@ -190,8 +222,6 @@ def _check_lists(lists, known: set[str], ignored: tuple[str, ...], faults: Fault
 
 def load(layout: Layout, options: SourceOptions) -> SourceResult:
     path = layout.path
-    if options.test_every < 0:
-        raise SourceError(f"--test-every: {options.test_every} must be >= 1")
     has_lists = options.train_list is not None or options.test_list is not None
     if options.test_every and has_lists:
         raise SourceError("colmap: give either --test-every or --train-list/--test-list, not both")

@@ -13,15 +13,20 @@ train and test files of one dataset).
 
 from __future__ import annotations
 
+import csv
 from pathlib import Path
 
-from msapr.pipeline.sources.base import SourceResult
-from msapr.pipeline.sources.detect import REFERENCE_COLUMNS, Layout, is_reference_csv
+from msapr.pipeline.sources.base import Layout, SourceResult
 from msapr.pipeline.sources.errors import SourceError
 from msapr.pipeline.sources.options import SourceOptions
 from msapr.pipeline.sources.records import dataset_name
 from msapr.pipeline.sources.table import load_tables
 
+FORMAT = "csv"
+OPTIONS = ("root", "convention", "scenes")  # SourceOptions fields this reader uses
+DESCRIPTION = ("the reference implementation's labels CSV (scene,split,seq,img_path,t1..t3,"
+               "q1..q4), or a folder of them")
+REFERENCE_COLUMNS = ("scene", "split", "seq", "img_path", "t1", "t2", "t3", "q1", "q2", "q3", "q4")
 MAPPING = {
     "scene": "scene",
     "split": "split",
@@ -35,6 +40,35 @@ MAPPING = {
     "q3": "q3",
     "q4": "q4",
 }
+
+
+def is_reference_csv(path: Path) -> bool:
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as f:
+            header = next(csv.reader(f), [])
+    except (OSError, UnicodeDecodeError):
+        return False
+    return set(REFERENCE_COLUMNS) <= {h.strip() for h in header}
+
+
+def detect(path: Path) -> Layout | None:
+    """A ``.csv`` file with the reference's header."""
+    if path.is_file() and path.suffix.lower() == ".csv" and is_reference_csv(path):
+        return Layout(FORMAT, path, False)
+    return None
+
+
+def detect_folder(path: Path) -> Layout | None:
+    """A folder holding such CSVs (tried after every other rule, see
+    :mod:`msapr.pipeline.sources.detect`)."""
+    if any(is_reference_csv(p) for p in sorted(path.glob("*.csv"))):
+        return Layout(FORMAT, path, False)
+    return None
+
+
+def resolve(path: Path) -> Layout:
+    """``csv:PATH``: one CSV or a folder of them."""
+    return Layout(FORMAT, path, False)
 
 
 def _files(path: Path) -> list[Path]:

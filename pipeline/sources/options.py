@@ -6,14 +6,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-FORMATS = ("7scenes", "cambridge", "csv", "colmap", "table")
+from msapr.pipeline.sources.errors import SourceError
 
 
 @dataclass
 class SourceOptions:
     """Options of :func:`msapr.pipeline.sources.load_source`; each says which format uses it."""
 
-    format: str | None = None  # one of FORMATS; None: detect from the files
+    format: str | None = None  # a registered format; None: detect from the files
     name: str | None = None  # dataset name; default: the dataset root folder's name
     root: Path | None = None  # csv/table: the folder img_path is relative to (default: its own)
     # csv/table: which rotation the quaternions are. csv: required (the reference
@@ -30,3 +30,16 @@ class SourceOptions:
     images: Path | None = None  # colmap: the image folder (default: found beside the model)
     scenes: list[str] = field(default_factory=list)  # read only these scenes (empty: all)
     on_error: Literal["fail", "skip"] = "fail"
+
+    def __post_init__(self) -> None:
+        for name, value, choices in (
+            ("--convention", self.convention, (None, "c2w", "w2c")),
+            ("--position", self.position, ("centre", "translation")),
+            ("--quat-order", self.quat_order, ("wxyz", "xyzw")),
+            ("--on-error", self.on_error, ("fail", "skip")),
+        ):
+            if value not in choices:
+                shown = ", ".join(repr(c) for c in choices if c is not None)
+                raise SourceError(f"{name}: {value!r} is not one of {shown}")
+        if self.test_every < 0:
+            raise SourceError(f"--test-every: {self.test_every} must be >= 1 (or 0: not used)")

@@ -16,26 +16,40 @@ from __future__ import annotations
 
 import math
 import re
+from pathlib import Path
 
 import numpy as np
 from msapr.geometry.checks import check_c2w_matrices
 from msapr.geometry.pose import pose_from_c2w_matrix
-from msapr.pipeline.sources.base import Record, SourceResult
-from msapr.pipeline.sources.detect import Layout
+from msapr.pipeline.sources.base import Layout, Record, SourceResult
 from msapr.pipeline.sources.errors import SourceError
 from msapr.pipeline.sources.faults import Faults, at
 from msapr.pipeline.sources.options import SourceOptions
 from msapr.pipeline.sources.records import Row, keep_good, to_records
-from msapr.pipeline.sources.scenefolders import load_scenes
+from msapr.pipeline.sources.scenefolders import detect_scene, load_scenes, resolve_scene_format
 from msapr.pipeline.sources.tree import Tree
 
+FORMAT = "7scenes"
+OPTIONS = ("scenes",)  # SourceOptions fields this reader uses (besides name, on_error)
+DESCRIPTION = "a 7Scenes scene folder or zip (TrainSplit.txt, TestSplit.txt), or a root of them"
 SPLIT_FILES = {"train": "TrainSplit.txt", "test": "TestSplit.txt"}
+MARKERS = tuple(SPLIT_FILES.values())
 _SPLIT_LINE = re.compile(r"^(?:sequence|seq-?)(\d+)$", re.IGNORECASE)
 _FRAME_FILE = re.compile(r"^(frame-\d+)\.(color\.png|pose\.txt)$")
 
 
+def detect(path: Path) -> Layout | None:
+    """``path`` as one 7Scenes scene (folder or zip), else ``None``."""
+    return detect_scene(FORMAT, MARKERS, path)
+
+
+def resolve(path: Path) -> Layout:
+    """``7scenes:PATH``: one scene, or a root of them."""
+    return resolve_scene_format(FORMAT, MARKERS, path)
+
+
 def load(layout: Layout, options: SourceOptions) -> SourceResult:
-    return load_scenes(layout, options, "7scenes", read_scene)
+    return load_scenes(layout, options, FORMAT, MARKERS, read_scene)
 
 
 def _split_sequences(tree: Tree, faults: Faults) -> list[tuple[str, str]]:

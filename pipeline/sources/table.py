@@ -30,8 +30,7 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 from msapr.geometry.checks import check_finite, check_quaternions
 from msapr.geometry.pose import canonical_quat, pose_from_w2c, quat_c2w_from_w2c
-from msapr.pipeline.sources.base import Record, SourceResult
-from msapr.pipeline.sources.detect import Layout
+from msapr.pipeline.sources.base import Layout, Record, SourceResult
 from msapr.pipeline.sources.errors import SourceError
 from msapr.pipeline.sources.faults import Faults, earlier
 from msapr.pipeline.sources.options import SourceOptions
@@ -47,6 +46,11 @@ from msapr.pipeline.sources.records import (
 )
 from msapr.pipeline.sources.tree import DirTree
 
+FORMAT = "table"
+# SourceOptions fields this reader uses (besides name, on_error).
+OPTIONS = ("root", "convention", "position", "quat_order", "columns", "scenes")
+DESCRIPTION = "a table of images and poses (.csv, .parquet or .pq)"
+SUFFIXES = (".csv", ".parquet", ".pq")
 LOGICAL = ("image", "scene", "split", "seq", "frame", "x", "y", "z", "q1", "q2", "q3", "q4")
 REQUIRED = ("image", "split", "x", "y", "z", "q1", "q2", "q3", "q4")
 NUMERIC = ("x", "y", "z", "q1", "q2", "q3", "q4")
@@ -329,18 +333,27 @@ def load_tables(
     return finish(dataset, fmt, root, records, faults, {s: scenes[s] for s in chosen})
 
 
+def detect(path: Path) -> Layout | None:
+    """A ``.csv`` (other than the reference's), ``.parquet`` or ``.pq`` file (the reference
+    CSV's reader comes first in the registry)."""
+    if path.is_file() and path.suffix.lower() in SUFFIXES:
+        return Layout(FORMAT, path, False)
+    return None
+
+
+def resolve(path: Path) -> Layout:
+    """``table:PATH``: one table file."""
+    if not (path.is_file() and path.suffix.lower() in SUFFIXES):
+        raise SourceError(f"{path}: a table is one .csv, .parquet or .pq file")
+    return Layout(FORMAT, path, False)
+
+
 def load(layout: Layout, options: SourceOptions) -> SourceResult:
     """A generic table; see the module docstring for its columns and conventions."""
     file = layout.path
     root = (options.root or file.parent).expanduser()
     name = dataset_name(options.name, root, False, "table", file)
-    if options.quat_order not in ("wxyz", "xyzw"):
-        raise SourceError(f"--quat-order: {options.quat_order!r} is not 'wxyz' or 'xyzw'")
-    if options.position not in ("centre", "translation"):
-        raise SourceError(f"--position: {options.position!r} is not 'centre' or 'translation'")
     convention = options.convention or "c2w"
-    if convention not in ("c2w", "w2c"):
-        raise SourceError(f"--convention: {convention!r} is not 'c2w' or 'w2c'")
     return load_tables(
         [file],
         root=root,
