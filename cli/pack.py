@@ -8,6 +8,7 @@ from pathlib import Path
 
 import typer
 from msapr.config.errors import MsaprError
+from msapr.pipeline.sources.options import SourceOptions
 from msapr.pipeline.sources.registry import FORMATS, formats_using
 
 
@@ -149,7 +150,6 @@ def command(
     is refused. See docs/pack.md for the layout.
     """
     from msapr.pipeline.pack import PackOptions, pack
-    from msapr.pipeline.sources.options import SourceOptions
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 

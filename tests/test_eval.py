@@ -346,6 +346,7 @@ def e2e(trained, packed, tmp_path_factory):
     return out, report
 
 
+@pytest.mark.slow
 def test_e2e_report_lists_every_scene_of_the_data(e2e, packed):
     from msapr.manifests.io import read_manifests
 
@@ -379,6 +380,7 @@ def test_e2e_report_lists_every_scene_of_the_data(e2e, packed):
         assert (out / rel).is_file()
 
 
+@pytest.mark.slow
 def test_e2e_subset_keeps_the_models_scene_index(e2e, trained, packed, tmp_path):
     from msapr.evaluate.runner import evaluate
 

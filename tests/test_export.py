@@ -39,6 +39,7 @@ def exported(tiny_checkpoint, tmp_path_factory):
     return files
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fmt", ["pt2", "onnx"])
 def test_export_matches_pytorch(fmt, exported, tiny_checkpoint):
     _, model, cfg, scenes = tiny_checkpoint
@@ -61,6 +62,7 @@ def test_export_matches_pytorch(fmt, exported, tiny_checkpoint):
         assert np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-5) and (q[:, 0] >= 0).all()
 
 
+@pytest.mark.slow
 def test_onnx_metadata_props(exported, tiny_checkpoint):
     if "onnx" not in exported:
         pytest.skip("onnx/onnxscript not installed")
@@ -95,6 +97,7 @@ def test_load_exported_bad_files(tmp_path):
         ex.load_exported(tmp_path / "junk.pt2")
 
 
+@pytest.mark.slow
 def test_cli_export(tiny_checkpoint, exported, tmp_path, monkeypatch):
     import shutil
 

@@ -367,6 +367,7 @@ def test_shared_positional_tables_are_one_parameter():
 # ----------------------------------------------------------------------------- export
 
 
+@pytest.mark.slow
 def test_torch_export_matches_eager():
     torch.manual_seed(0)
     cfg = small_cfg(enc_layers_position=1, dec_layers_position=1, enc_layers_orientation=1,

@@ -133,6 +133,7 @@ def _losses(run: Path) -> list[tuple[int, float]]:
     return [(r["step"], r["loss"]) for r in read_metrics(run / "metrics.jsonl", "train")]
 
 
+@pytest.mark.slow
 def test_a_run_killed_after_a_checkpoint_resumes_with_the_same_losses(small_pack, tmp_path):
     steps, every = 8, 3
     whole = _msapr(*_train_args(small_pack, tmp_path / "whole", steps, every))
@@ -186,6 +187,7 @@ train(cfg, [pack], out, progress=False, on_batch=lambda step, b: keys.extend(b["
 """
 
 
+@pytest.mark.slow
 def test_two_ranks_see_different_samples_and_end_with_the_same_weights(small_pack, tmp_path):
     script = tmp_path / "ddp_train.py"
     script.write_text(DDP_SCRIPT)
@@ -228,6 +230,7 @@ def test_a_non_finite_loss_stops_the_run_with_a_clear_message(small_pack, tmp_pa
     assert read_checkpoint(tmp_path / "r" / "last.pt")["step"] == 1  # the last good step
 
 
+@pytest.mark.slow
 def test_cli_refuses_what_would_make_a_different_run(small_pack, tmp_path):
     run = tmp_path / "run"
     first = _msapr(*_train_args(small_pack, run, 2, 2))

@@ -30,7 +30,7 @@ class MetricsLog:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if resume_step is None:
-            self.path.write_text("")
+            atomic.write_text(self.path, "")
         else:
             self._truncate_after(resume_step)
         self._file: TextIO = open(self.path, "a", encoding="utf-8")
