@@ -15,6 +15,7 @@ checkpoint alone rebuilds the model. Presets:
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -28,6 +29,12 @@ def _require(ok: bool, setting: str, value: Any, what: str) -> None:
     """A ConfigError naming the setting and its value unless ``ok``."""
     if not ok:
         raise ConfigError(f"{setting}={value!r} {what}")
+
+
+# Storage option names that hold secrets (s3fs key/secret/token, adlfs account_key,
+# sas_token, connection_string, client_secret, password).
+_SECRET = re.compile(r"(^key$|secret|token|password|passwd|account_key|connection_string|"
+                     r"credential)", re.IGNORECASE)
 
 
 def _finite(v: float) -> bool:
@@ -165,11 +172,29 @@ class DataConfig:
     # at least as often as it has samples (max_s n_s / p_s; natural: the sample count).
     epoch_samples: int = 0
     # Malformed samples in a shard: "fail" stops with an error naming shard and key; "skip"
-    # drops them from their batch and counts them (the stream's `skipped`).
+    # drops them from their batch and counts them (the stream's `skipped`), as it does with
+    # the samples of a remote shard that stays unreadable after its retries.
     on_error: Literal["fail", "skip"] = "fail"
+    # Packs at URLs (s3://, gs://, az://, https://, pipe:): keyword arguments of the fsspec
+    # file system (endpoint_url, anon, profile, ...). Saved with the run, so credentials
+    # belong in the protocol's environment variables or config files instead.
+    storage_options: dict[str, Any] = field(default_factory=dict)
+    # Node-local folder for remote shards, each downloaded once and checked against the
+    # sha256 the pack records; "" streams them with range requests and keeps nothing.
+    cache_dir: str = ""
+    cache_max_gb: float = 50.0  # the cache's size cap (least recently used out); 0: none
+    io_retries: int = 6  # retries of a transient storage error (with backoff) before failing
 
     def validate(self) -> None:
         _require(self.workers >= 0, "data.workers", self.workers, "must be >= 0")
+        _require(_finite(self.cache_max_gb) and self.cache_max_gb >= 0, "data.cache_max_gb",
+                 self.cache_max_gb, "must be >= 0 (0: no cap)")
+        _require(self.io_retries >= 0, "data.io_retries", self.io_retries, "must be >= 0")
+        for key in self.storage_options:
+            _require(not _SECRET.search(key), f"data.storage_options.{key}", "...",
+                     "looks like a credential, and settings are saved with the run: put it "
+                     "in the protocol's environment variables or config file instead (e.g. "
+                     "AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY, or a profile)")
         _require(self.shuffle_buffer >= 1, "data.shuffle_buffer", self.shuffle_buffer,
                  "must be at least 1")
         _require(0 <= self.val_fraction < 1, "data.val_fraction", self.val_fraction,

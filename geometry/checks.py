@@ -110,3 +110,14 @@ def stored_pose_fault(position, orientation) -> str | None:
     if abs(norm - 1.0) > STORED_NORM_TOL or q[0] < 0:
         return f"orientation {q} is not a unit quaternion with w >= 0 (norm {norm:.6f})"
     return None
+
+
+def stored_pose_faults(position: np.ndarray, orientation: np.ndarray) -> list[int]:
+    """The rows of ``position (N, 3)``, ``orientation (N, 4)`` that :func:`stored_pose_fault`
+    would reject, checked in one pass (a pack's manifest); use that function for the reason."""
+    p = np.asarray(position, np.float64).reshape(-1, 3)
+    q = np.asarray(orientation, np.float64).reshape(-1, 4)
+    finite = np.isfinite(p).all(axis=1) & np.isfinite(q).all(axis=1)
+    norm = np.sqrt((np.where(finite[:, None], q, 0.0) ** 2).sum(axis=1))
+    ok = finite & (np.abs(norm - 1.0) <= STORED_NORM_TOL) & (q[:, 0] >= 0)
+    return np.flatnonzero(~ok).tolist()

@@ -10,11 +10,12 @@ from collections import Counter, defaultdict
 from pathlib import Path
 
 import numpy as np
-from msapr.manifests.io import read_pack, read_rejects
-from msapr.manifests.schema import SPLITS
+from msapr.manifests.io import manifest_rel, read_optional, read_pack, read_rejects, shard_index
+from msapr.manifests.schema import MANIFEST_SCHEMA, SPLITS
+from msapr.storage.remote import RemotePath, location
 
 
-def inspect_pack(root: Path) -> dict:
+def inspect_pack(root: Path | RemotePath | str, storage_options: dict | None = None) -> dict:
     """A JSON-ready summary of the pack at ``root``::
 
         {"root", "totals": {datasets, scenes, samples, shards, bytes},
@@ -23,10 +24,19 @@ def inspect_pack(root: Path) -> dict:
                  "shard_samples": [min, max], "shard_bytes": [min, max],
                  "image_sizes": {"341x256": n}, "position_min": [3], "position_max": [3]}}}]}]}
 
-    ``bytes`` are the shard files' sizes on disk (None for a missing file).
+    ``bytes`` are the shard files' sizes on disk (None for a missing file); for a pack at a
+    URL (read with ``storage_options``), the sizes its manifests' shard index records (no
+    request per shard).
     """
-    root = Path(root)
+    root = location(root, storage_options)
     scenes, manifest = read_pack(root)
+    recorded = {}
+    if isinstance(root, RemotePath):
+        for dataset in sorted(set(scenes.column("dataset").to_pylist())):
+            for split in SPLITS:
+                table = read_optional(root / manifest_rel(dataset, split), MANIFEST_SCHEMA)
+                if table is not None:
+                    recorded.update({k: v.get("bytes") for k, v in shard_index(table).items()})
     groups: dict[tuple[str, str, str], list[dict]] = defaultdict(list)
     for row in manifest.select(["dataset", "scene", "split", "shard", "position", "width",
                                 "height"]).to_pylist():
@@ -40,7 +50,7 @@ def inspect_pack(root: Path) -> dict:
         for split in SPLITS:
             rows = groups.get((reg["dataset"], reg["scene"], split), [])
             if rows:
-                splits[split] = _split_summary(root, rows)
+                splits[split] = _split_summary(root, rows, recorded)
                 totals["samples"] += len(rows)
                 totals["shards"] += splits[split]["shards"]
                 totals["bytes"] += sum(b for b in [splits[split]["bytes"]] if b is not None)
@@ -53,10 +63,13 @@ def inspect_pack(root: Path) -> dict:
     return {"root": str(root), "totals": totals, "datasets": list(datasets.values())}
 
 
-def _split_summary(root: Path, rows: list[dict]) -> dict:
+def _split_summary(root: Path | RemotePath, rows: list[dict], recorded: dict) -> dict:
     per_shard = Counter(r["shard"] for r in rows)
     sizes = {}
     for shard in per_shard:
+        if isinstance(root, RemotePath):
+            sizes[shard] = recorded.get(shard)
+            continue
         p = root / shard
         sizes[shard] = p.stat().st_size if p.is_file() else None
     known = [s for s in sizes.values() if s is not None]

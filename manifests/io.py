@@ -8,6 +8,11 @@ everything that consumes a pack (stream, train, eval) is :func:`read_pack`::
     train = manifest.filter(pc.equal(manifest["split"], "train"))
 
 Paths stored in a manifest (``shard``) are relative to the pack directory.
+
+A pack is read where it lies: ``root`` is a local folder or a URL (``s3://bucket/pack``,
+``https://host/pack``, ``pipe:...``; :func:`msapr.storage.remote.location`), each file
+fetched whole in one request with the storage layer's retries. Only local packs are written
+here (`pack` to a URL stages a local pack and uploads it: :mod:`msapr.manifests.publish`).
 """
 
 from __future__ import annotations
@@ -31,6 +36,9 @@ from msapr.manifests.schema import (
 )
 from msapr.manifests.staging import pending_commits
 from msapr.storage import atomic
+from msapr.storage.remote import RemotePath, StorageError, location
+
+Location = Path | RemotePath
 
 SCENES_FILE = "scenes.parquet"
 MANIFESTS_DIR = "manifests"
@@ -75,11 +83,24 @@ def write_table(
         pq.write_table(table, f)
 
 
-def read_table(path: Path, schema: pa.Schema) -> pa.Table:
-    """Read a pack file and check it against ``schema`` (extra columns are dropped)."""
-    path = Path(path)
+def _parquet(path: Location) -> pa.Table:
+    if isinstance(path, RemotePath):
+        try:
+            data = path.read_bytes()
+        except StorageError as e:
+            if e.missing:
+                raise FileNotFoundError(str(path)) from None
+            raise
+        return pq.read_table(pa.BufferReader(data))
+    return pq.read_table(path)
+
+
+def read_table(path: Location | str, schema: pa.Schema) -> pa.Table:
+    """Read a pack file and check it against ``schema`` (extra columns are dropped). The
+    table keeps the file's schema metadata (pose convention, versions, shard index)."""
+    path = location(path)
     try:
-        table = pq.read_table(path)
+        table = _parquet(path)
     except FileNotFoundError:
         raise NotAPackError(f"{path}: missing") from None
     except (OSError, pa.ArrowException) as e:
@@ -99,22 +120,44 @@ def read_table(path: Path, schema: pa.Schema) -> pa.Table:
                 f"{path}: column {field.name!r} has type {table.schema.field(field.name).type}, "
                 f"expected {field.type}; repack the dataset"
             )
-    return table.select(schema.names).cast(schema)
+    return table.select(schema.names).cast(schema).replace_schema_metadata(meta)
 
 
-def read_shard_index(path: Path) -> dict[str, dict]:
-    """The shard index stored in a manifest's metadata: ``{shard: {fingerprint, sha256,
-    bytes, rejects}}`` (empty for a manifest without one)."""
-    meta = pq.read_schema(path).metadata or {}
+def shard_index(table: pa.Table) -> dict[str, dict]:
+    """The shard index in a manifest table's metadata (as :func:`read_table` returns it):
+    ``{shard: {fingerprint, sha256, bytes, rejects}}``, empty for a manifest without one."""
+    meta = table.schema.metadata or {}
     return json.loads(meta[SHARD_INDEX_KEY]) if SHARD_INDEX_KEY in meta else {}
 
 
-def is_pack(root: Path) -> bool:
-    return (Path(root) / SCENES_FILE).is_file()
+def read_shard_index(path: Location | str) -> dict[str, dict]:
+    """The shard index stored in a manifest file's metadata (see :func:`shard_index`)."""
+    path = location(path)
+    if isinstance(path, RemotePath):
+        meta = pq.read_schema(pa.BufferReader(path.read_bytes())).metadata or {}
+    else:
+        meta = pq.read_schema(path).metadata or {}
+    return json.loads(meta[SHARD_INDEX_KEY]) if SHARD_INDEX_KEY in meta else {}
 
 
-def _require_pack(root: Path) -> Path:
-    root = Path(root)
+def read_optional(path: Location, schema: pa.Schema) -> pa.Table | None:
+    """:func:`read_table`, or None for a file that does not exist (one request remotely)."""
+    if isinstance(path, RemotePath):
+        try:
+            return read_table(path, schema)
+        except NotAPackError:
+            return None
+    return read_table(path, schema) if path.is_file() else None
+
+
+def is_pack(root: Location | str) -> bool:
+    return (location(root) / SCENES_FILE).is_file()
+
+
+def _require_pack(root: Location | str) -> Location:
+    root = location(root)
+    if isinstance(root, RemotePath):
+        return root  # reading its registry says whether it is one
     if not root.is_dir():
         raise NotAPackError(f"{root}: no such directory; make a pack with `msapr pack ... --out`")
     pending = pending_commits(root)
@@ -131,20 +174,41 @@ def _require_pack(root: Path) -> Path:
     return root
 
 
-def read_scenes(root: Path) -> pa.Table:
+def _registry(root: Location) -> pa.Table:
+    try:
+        return read_table(root / SCENES_FILE, SCENES_SCHEMA)
+    except NotAPackError:
+        if isinstance(root, RemotePath):
+            raise NotAPackError(
+                f"{root}: not a msapr pack (no {SCENES_FILE} there); check the URL, or make "
+                f"one with `msapr pack SOURCE --out {root}`") from None
+        raise
+
+
+def read_scenes(root: Location | str) -> pa.Table:
     """The scene registry (SCENES_SCHEMA), sorted by ``scene_id``."""
     root = _require_pack(root)
-    return read_table(root / SCENES_FILE, SCENES_SCHEMA).sort_by("scene_id")
+    return _registry(root).sort_by("scene_id")
 
 
-def manifest_paths(root: Path) -> list[Path]:
-    """Every ``DIR/manifests/<dataset>-<split>.parquet``, sorted by name."""
-    d = Path(root) / MANIFESTS_DIR
+def manifest_paths(root: Location | str) -> list[Location]:
+    """Every ``DIR/manifests/<dataset>-<split>.parquet``, sorted by name (a remote pack that
+    cannot be listed: those its registry's datasets would have)."""
+    root = location(root)
+    d = root / MANIFESTS_DIR
+    if isinstance(root, RemotePath):
+        found = d.files()
+        if found is None:
+            datasets = sorted(set(_registry(root).column("dataset").to_pylist()))
+            return [root / manifest_rel(ds, sp) for ds in datasets for sp in SPLITS]
+        return sorted((p for p in found if p.name.endswith(".parquet")
+                       and "/" not in p.relative_to(d).as_posix()), key=lambda p: p.name)
     return sorted(d.glob("*.parquet")) if d.is_dir() else []
 
 
 def read_manifests(
-    root: Path, datasets: Iterable[str] | None = None, splits: Iterable[str] | None = None
+    root: Location | str, datasets: Iterable[str] | None = None,
+    splits: Iterable[str] | None = None
 ) -> pa.Table:
     """All manifest rows of a pack (MANIFEST_SCHEMA), optionally only some datasets/splits.
 
@@ -153,7 +217,7 @@ def read_manifests(
     root = _require_pack(root)
     want_d = None if datasets is None else set(datasets)
     want_s = set(SPLITS if splits is None else splits)
-    registry = read_table(root / SCENES_FILE, SCENES_SCHEMA)
+    registry = _registry(root)
     known = set(registry.column("dataset").to_pylist())
     if want_d is not None and want_d - known:
         raise MsaprError(
@@ -165,18 +229,18 @@ def read_manifests(
         for split in SPLITS:
             if split not in want_s:
                 continue
-            path = root / manifest_rel(dataset, split)
-            if path.is_file():  # `pack` writes both; a pack made otherwise may lack a split
-                tables.append(read_table(path, MANIFEST_SCHEMA))
+            # `pack` writes both; a pack made otherwise may lack a split
+            table = read_optional(root / manifest_rel(dataset, split), MANIFEST_SCHEMA)
+            if table is not None:
+                tables.append(table.replace_schema_metadata(MANIFEST_SCHEMA.metadata))
     if not tables:
         return MANIFEST_SCHEMA.empty_table()
     return pa.concat_tables(tables)
 
 
-def read_rejects(root: Path, dataset: str) -> pa.Table | None:
+def read_rejects(root: Location | str, dataset: str) -> pa.Table | None:
     """The samples that `pack --on-error skip` left out of ``dataset``, or None."""
-    path = Path(root) / rejects_rel(dataset)
-    return read_table(path, REJECTS_SCHEMA) if path.is_file() else None
+    return read_optional(location(root) / rejects_rel(dataset), REJECTS_SCHEMA)
 
 
 class PackTables(NamedTuple):
@@ -187,7 +251,8 @@ class PackTables(NamedTuple):
 
 
 def read_pack(
-    root: Path, datasets: Iterable[str] | None = None, splits: Iterable[str] | None = None
+    root: Location | str, datasets: Iterable[str] | None = None,
+    splits: Iterable[str] | None = None
 ) -> PackTables:
     """Read a pack's registry and manifests; a clear :class:`NotAPackError` if ``root`` is
     not a complete pack. ``datasets``/``splits`` select manifest rows (default: all); the
@@ -204,8 +269,8 @@ def column_array(table: pa.Table, name: str) -> np.ndarray:
     return col.to_numpy(zero_copy_only=False)
 
 
-def rows_of_scenes(packs: Sequence[Path], scenes: Iterable[tuple[str, str]], split: str
-                   ) -> pa.Table:
+def rows_of_scenes(packs: Sequence[Location | str], scenes: Iterable[tuple[str, str]],
+                   split: str) -> pa.Table:
     """Every manifest row (MANIFEST_SCHEMA) of ``split`` whose ``(dataset, scene)`` is in
     ``scenes``, from every pack that has it, in pack then manifest order."""
     wanted = set(scenes)

@@ -7,8 +7,11 @@ A sample in a shard is two adjacent tar members with the same key:
 
 Keys match ``[A-Za-z0-9_-]+`` (webdataset cuts a member name at its first dot) and are built
 by :func:`sample_key`. `pack` writes samples with :func:`label` and :func:`label_bytes`; the
-stream and `verify` read them back with :func:`check_members` and :func:`parse_label`, so a
-sample means the same thing to every stage. Nothing here is ever unpickled.
+stream and `verify` read them back with :func:`check_members` and compare the label with
+the manifest row (:func:`label_disagrees`, `verify`'s field checks), so a sample means the
+same thing to every stage. The image member comes first, the label right after it; the
+manifest records where the image's bytes lie (``offset``, ``size``). Nothing here is ever
+unpickled.
 """
 
 from __future__ import annotations
@@ -17,7 +20,6 @@ import json
 import re
 from collections.abc import Sequence
 
-from msapr.geometry.checks import stored_pose_fault
 from msapr.manifests.images import IMAGE_FORMATS
 
 KEY = re.compile(r"[A-Za-z0-9_-]+")
@@ -77,25 +79,33 @@ def image_ext(fields: dict[str, bytes]) -> str:
     return next(e for e in fields if e in IMAGE_EXTS)
 
 
-def parse_label(data: bytes) -> dict:
-    """The label JSON as msapr writes it; raises ``ValueError`` naming the bad field."""
+def label_disagrees(data: bytes, identity: tuple[str, str], position: Sequence[float],
+                    orientation: Sequence[float], width: int, height: int) -> str | None:
+    """Why the label member ``data`` is not the JSON object msapr writes for a sample of
+    scene ``identity`` whose manifest row holds this pose and stored size, or None.
+
+    The label a reader uses is the manifest row's (validated with the whole manifest); this
+    checks that the shard says the same, field by field, without re-deriving the pose."""
     try:
         lab = json.loads(data.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ValueError(f"the label is not UTF-8 JSON ({e})") from None
+        return f"the label is not UTF-8 JSON ({e})"
     if not isinstance(lab, dict):
-        raise ValueError("the label is not a JSON object")
+        return "the label is not a JSON object"
     for name, n in (("position", 3), ("orientation", 4)):
         v = lab.get(name)
         if not isinstance(v, list) or len(v) != n:
-            raise ValueError(f"label field {name!r} must be {n} finite numbers, got {v!r}")
-    fault = stored_pose_fault(lab["position"], lab["orientation"])
-    if fault:
-        raise ValueError(f"label pose: {fault}")
+            return f"label field {name!r} must be {n} finite numbers, got {v!r}"
     for name in ("dataset", "scene"):
         if not isinstance(lab.get(name), str):
-            raise ValueError(f"label field {name!r} must be a string, got {lab.get(name)!r}")
-    for name in ("width", "height"):
-        if not isinstance(lab.get(name), int) or isinstance(lab.get(name), bool):
-            raise ValueError(f"label field {name!r} must be an integer, got {lab.get(name)!r}")
-    return lab
+            return f"label field {name!r} must be a string, got {lab.get(name)!r}"
+    if (lab["dataset"], lab["scene"]) != tuple(identity):
+        return (f"the label says scene {lab['dataset']}/{lab['scene']}, the shard belongs to "
+                f"{identity[0]}/{identity[1]}")
+    row = {"position": [float(v) for v in position],
+           "orientation": [float(v) for v in orientation], "width": width, "height": height}
+    for name, want in row.items():
+        if lab.get(name) != want:
+            return (f"the label's {name} {lab.get(name)!r} differs from the manifest's "
+                    f"{want!r}: the shard and its manifest disagree")
+    return None

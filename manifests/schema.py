@@ -17,7 +17,8 @@ import pyarrow as pa
 from msapr.config.version import MSAPR_VERSION
 from msapr.geometry.pose import POSE_CONVENTION
 
-SCHEMA_VERSION = "1"
+# 2: manifests record where each image's bytes lie in its shard (offset, size).
+SCHEMA_VERSION = "2"
 SPLITS = ("train", "test")
 
 
@@ -33,6 +34,10 @@ MANIFEST_SCHEMA = pa.schema(
     [
         pa.field("key", pa.string(), nullable=False),  # webdataset key, no dot, unique in pack
         pa.field("shard", pa.string(), nullable=False),  # path relative to the pack root
+        # The image member's bytes are shard[offset : offset + size]; its tar header is the
+        # 512 bytes before, and the label member follows it.
+        pa.field("offset", pa.int64(), nullable=False),
+        pa.field("size", pa.int64(), nullable=False),
         pa.field("dataset", pa.string(), nullable=False),
         pa.field("scene", pa.string(), nullable=False),
         pa.field("scene_id", pa.int32(), nullable=False),  # stable number within this pack

@@ -13,10 +13,12 @@ import hashlib
 import os
 import tarfile
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import BinaryIO
+from typing import BinaryIO, Protocol
 
+from msapr.manifests.images import IMAGE_FORMATS, has_signature
+from msapr.manifests.sample import LABEL_EXT
 from msapr.storage import atomic
 
 _BLOCK = tarfile.BLOCKSIZE  # 512
@@ -49,23 +51,29 @@ class ShardWriter:
         self._hash = hashlib.sha256()
         self.size = 0
         self.samples = 0
+        self.last: dict[str, tuple[int, int]] = {}
 
     def _write(self, data: bytes) -> None:
         self._file.write(data)
         self._hash.update(data)
         self.size += len(data)
 
-    def add(self, key: str, members: Sequence[tuple[str, bytes]]) -> None:
-        """Append one sample: ``members`` are ``(extension, bytes)`` pairs, written in order."""
+    def add(self, key: str, members: Sequence[tuple[str, bytes]]) -> dict[str, tuple[int, int]]:
+        """Append one sample: ``members`` are ``(extension, bytes)`` pairs, written in order.
+        Returns ``{extension: (offset, size)}``, where each member's bytes lie in the file
+        (also kept as :attr:`last`)."""
         if "." in key or "/" in key:
             raise ValueError(f"shard key {key!r} contains '.' or '/'")
+        where = self.last = {}
         for ext, data in members:
             self._write(_header(f"{key}.{ext}", len(data)))
+            where[ext] = (self.size, len(data))
             self._write(data)
             pad = -len(data) % _BLOCK
             if pad:
                 self._write(b"\0" * pad)
         self.samples += 1
+        return where
 
     def commit(self) -> tuple[str, int]:
         """Finish the archive, make it durable, move it into place; returns (sha256, size)."""
@@ -95,6 +103,10 @@ class ShardReadError(Exception):
     """A shard that is not a readable tar file (truncated, corrupt)."""
 
 
+class ShardTruncated(ShardReadError):
+    """A shard that ends before a sample its manifest places in it does."""
+
+
 @dataclass
 class TarSample:
     """One sample as found in a shard: a run of adjacent members sharing ``key``.
@@ -107,6 +119,7 @@ class TarSample:
     key: str
     fields: dict[str, bytes]
     repeated: bool = False
+    offsets: dict[str, int] = field(default_factory=dict)  # extension -> byte offset of data
 
 
 def iter_samples(src: str | Path | BinaryIO) -> Iterator[TarSample]:
@@ -123,6 +136,7 @@ def iter_samples(src: str | Path | BinaryIO) -> Iterator[TarSample]:
     try:
         key: str | None = None
         fields: dict[str, bytes] = {}
+        offsets: dict[str, int] = {}
         repeated = False
         seen: set[str] = set()
         try:
@@ -136,22 +150,168 @@ def iter_samples(src: str | Path | BinaryIO) -> Iterator[TarSample]:
                     ext = ext.lower()
                     if base != key:
                         if key is not None:
-                            yield TarSample(key, fields, repeated)
+                            yield TarSample(key, fields, repeated, offsets)
                         repeated = base in seen
                         seen.add(base)
-                        key, fields = base, {}
+                        key, fields, offsets = base, {}, {}
                     if ext in fields:
                         repeated = True
                     fields[ext] = data
+                    offsets[ext] = info.offset_data
         except FileNotFoundError:
             raise
         except Exception as e:  # tarfile's errors for a truncated or corrupt archive
             raise ShardReadError(f"not a readable tar file ({type(e).__name__}: {e})") from None
         if key is not None:
-            yield TarSample(key, fields, repeated)
+            yield TarSample(key, fields, repeated, offsets)
     finally:
         if own:
             f.close()
+
+
+class _Source(Protocol):
+    where: str
+
+    def read(self, start: int, n: int) -> bytes: ...
+
+
+_NUL_BLOCK = bytes(_BLOCK)
+_REGULAR = (b"0", b"\0", b"7")
+_MAX_LABEL = 1 << 20  # a label member larger than this is not read (it is malformed)
+
+
+def _padded(n: int) -> int:
+    return n + (-n % _BLOCK)
+
+
+def _parse_header(block: bytes, at: int) -> tuple[str, int, bytes]:
+    """``(name, size, type)`` of the tar header ``block`` found at byte ``at``."""
+    try:
+        field = block[124:136]
+        size = (int.from_bytes(field[1:], "big") if field[0] & 0x80
+                else int(field.replace(b"\0", b" ").strip() or b"0", 8))
+    except (ValueError, IndexError):
+        raise ShardReadError(f"no tar member header at byte {at}") from None
+    name = block[:100].split(b"\0", 1)[0]
+    if block[257:263] == b"ustar\0":  # POSIX ustar: leading folders may be in the prefix
+        prefix = block[345:500].split(b"\0", 1)[0]
+        if prefix:
+            name = prefix + b"/" + name
+    return name.decode("utf-8", "surrogateescape"), size, block[156:157]
+
+
+class _Window:
+    """Bytes of a source around a position, fetched in as few reads as the layout allows."""
+
+    def __init__(self, src: _Source, start: int, n: int):
+        self.src, self.start = src, start
+        self.buf = src.read(start, n)
+
+    def get(self, at: int, n: int) -> bytes:
+        if at < self.start or at + n > self.start + len(self.buf):
+            self.start, self.buf = at, self.src.read(at, max(n, 4 * _BLOCK))
+        return self.buf[at - self.start:at - self.start + n]
+
+
+def read_sample_at(src: _Source, key: str, offset: int, size: int) -> TarSample:
+    """The sample ``key`` whose image member has its ``size`` bytes at ``offset`` of the
+    shard ``src`` (the manifest's ``offset``/``size``), without parsing the tar from its
+    start: the image, then the members that follow it under the same key (their extensions,
+    and the bytes of the label member; other members are never read).
+
+    Raises :class:`ShardReadError` when the bytes there are not that sample: a header that
+    names another member or size (the manifest and the shard disagree), or a shard that
+    ends before the sample does (truncated).
+    """
+    start = offset - _BLOCK
+    if start < 0:
+        raise ShardReadError(f"the manifest places sample {key!r} at byte {offset}, before "
+                             "any tar member")
+    win = _Window(src, start, _BLOCK + _padded(size) + 4 * _BLOCK)
+    block = win.get(start, _BLOCK)
+    if len(block) < _BLOCK:
+        raise ShardTruncated(f"the file ends before sample {key!r} (at byte {start}: "
+                             "truncated?)")
+    name, found, kind = _parse_header(block, start)
+    base, _, ext = name.partition(".")
+    # A name longer than the header holds (GNU long names) is cut at 100 bytes.
+    cut = len(name) >= 99 and (key + ".").startswith(name[:len(key) + 1])
+    if kind not in _REGULAR or found != size or not (base == key or cut):
+        raise ShardReadError(
+            f"the manifest places sample {key!r} ({size} bytes) at byte {offset}, but the "
+            f"tar member there is {name!r} ({found} bytes): the shard and its manifest "
+            "disagree")
+    image = win.get(offset, size)
+    if len(image) < size:
+        raise ShardTruncated(f"the file ends inside sample {key!r} (at byte "
+                             f"{offset + len(image)}: truncated?)")
+    ext = ext.lower() if base == key else _sniff(image)
+    fields, offsets = {ext: image}, {ext: offset}
+    repeated = False
+    pos = offset + _padded(size)
+    long_name: str | None = None
+    pax: dict[str, str] = {}
+    while True:
+        block = win.get(pos, _BLOCK)
+        if len(block) < _BLOCK or block == _NUL_BLOCK:
+            break  # the end of the archive (a truncated end is `verify`'s to report)
+        name, n, kind = _parse_header(block, pos)
+        data_at = pos + _BLOCK
+        pos = data_at + _padded(n)
+        if kind == b"L":  # GNU long name of the next member
+            long_name = win.get(data_at, n).split(b"\0", 1)[0].decode("utf-8", "surrogateescape")
+            continue
+        if kind == b"x":  # POSIX extended header of the next member
+            pax = _pax_records(win.get(data_at, n))
+            continue
+        if kind == b"g":
+            continue
+        name = pax.get("path", long_name or name)
+        if "size" in pax:
+            n = int(pax["size"])
+            pos = data_at + _padded(n)
+        long_name, pax = None, {}
+        base, _, member_ext = name.partition(".")
+        if base != key:
+            break  # the next sample
+        if kind not in _REGULAR:
+            continue
+        member_ext = member_ext.lower()
+        if member_ext in fields:
+            repeated = True
+        data = b""
+        if member_ext == LABEL_EXT and n <= _MAX_LABEL:
+            data = win.get(data_at, n)
+            if len(data) < n:
+                raise ShardTruncated(f"the file ends inside sample {key!r} (at byte "
+                                     f"{data_at + len(data)}: truncated?)")
+        fields[member_ext] = data
+        offsets[member_ext] = data_at
+    return TarSample(key, fields, repeated, offsets)
+
+
+def _sniff(image: bytes) -> str:
+    """The image extension of bytes whose member name was cut (their signature's)."""
+    return next((e for e in IMAGE_FORMATS if has_signature(image, e)), "")
+
+
+def _pax_records(data: bytes) -> dict[str, str]:
+    out, i = {}, 0
+    while i < len(data):
+        sp = data.find(b" ", i)
+        if sp < 0:
+            break
+        try:
+            length = int(data[i:sp])
+        except ValueError:
+            break
+        if length <= 0:
+            break
+        rec = data[sp + 1:i + length - 1].decode("utf-8", "surrogateescape")
+        k, _, v = rec.partition("=")
+        out[k] = v
+        i += length
+    return out
 
 
 def file_sha256(path: Path) -> str:

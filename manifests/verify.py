@@ -3,10 +3,15 @@
 Checked, per pack: manifests and registry readable with their schemas; manifest file names
 match their rows; keys valid (``[A-Za-z0-9_-]``) and unique; every row's scene registered
 under its ``scene_id``; registry counts equal the manifests'; no interrupted commit; no
-shard file on disk that no manifest names. Per shard (in parallel): the file's sha256
-against the manifest's shard index; per sample: present, exactly one image and one JSON
-member, adjacent; image bytes' sha256; the image decodes at the stored width x height; every
+shard file on disk that no manifest names. Per shard (in parallel): the file's sha256 and
+size against the manifest's shard index; per sample: present, exactly one image and one
+JSON member, adjacent, the image first; the image's bytes where the manifest's ``offset``
+and ``size`` say; image bytes' sha256; the image decodes at the stored width x height; every
 JSON label equal to the manifest row (poses bit for bit); no sample the manifest lacks.
+
+A pack at a URL is checked the same way, each shard downloaded once (with retries); the
+check for files no manifest names needs a listing, which ``pipe:`` and most web servers do
+not give (it is then left out).
 """
 
 from __future__ import annotations
@@ -28,13 +33,14 @@ from msapr.manifests.io import (
     NotAPackError,
     is_pack,
     manifest_paths,
-    read_shard_index,
     read_table,
+    shard_index,
 )
 from msapr.manifests.schema import MANIFEST_SCHEMA, SCENES_SCHEMA, SPLITS
 from msapr.manifests.shards import ShardReadError, iter_samples
 from msapr.manifests.staging import pending_commits
 from msapr.manifests.workers import WorkerPool, default_workers
+from msapr.storage.remote import RemotePath, location
 
 
 @dataclass(frozen=True)
@@ -62,19 +68,20 @@ class VerifyReport:
 
 
 def verify_pack(
-    root: Path,
+    root: Path | RemotePath | str,
     workers: int | None = None,
     progress: Callable[[int, int], None] | None = None,
+    storage_options: dict | None = None,
 ) -> VerifyReport:
-    """Check the pack at ``root`` (see the module docstring); never raises for a fault in the
-    pack, only for a directory that is not a pack at all. ``progress(done, total)`` is
-    called per shard."""
-    root = Path(root)
+    """Check the pack at ``root`` (a folder or a URL read with ``storage_options``; see the
+    module docstring); never raises for a fault in the pack, only for a location that is not
+    a pack at all. ``progress(done, total)`` is called per shard."""
+    root = location(root, storage_options)
     # The pool first, while this process has no other threads (its workers are forked).
     with WorkerPool(default_workers() if workers is None else workers) as pool:
         report = VerifyReport(root)
         shards = _check_tables(root, report)
-        tasks = [(str(root / rel), rel, rows, entry) for rel, (rows, entry) in
+        tasks = [(root / rel, rel, rows, entry) for rel, (rows, entry) in
                  sorted(shards.items())]
         for i, (problems, n) in enumerate(pool.imap(check_shard, tasks, len(tasks))):
             report.problems += problems
@@ -85,10 +92,11 @@ def verify_pack(
     return report
 
 
-def _check_tables(root: Path, report: VerifyReport) -> dict[str, tuple[list[dict], dict]]:
+def _check_tables(root: Path | RemotePath, report: VerifyReport
+                  ) -> dict[str, tuple[list[dict], dict]]:
     """Table-level checks; returns ``{shard: (manifest rows, shard index entry)}``."""
     bad = report.problems.append
-    for dataset in pending_commits(root):
+    for dataset in ([] if isinstance(root, RemotePath) else pending_commits(root)):
         bad(Problem(".staging", "", f"the commit of dataset {dataset!r} was interrupted; run "
                     "any `msapr pack` into this directory to finish it"))
     if not is_pack(root):
@@ -112,8 +120,8 @@ def _check_tables(root: Path, report: VerifyReport) -> dict[str, tuple[list[dict
     for path in manifest_paths(root):
         rel = path.relative_to(root).as_posix()
         try:
-            rows = read_table(path, MANIFEST_SCHEMA).to_pylist()
-            index = read_shard_index(path)
+            table = read_table(path, MANIFEST_SCHEMA)
+            rows, index = table.to_pylist(), shard_index(table)
         except MsaprError as e:
             bad(Problem(rel, "", str(e)))
             continue
@@ -151,7 +159,12 @@ def _check_tables(root: Path, report: VerifyReport) -> dict[str, tuple[list[dict
                 bad(Problem(SCENES_FILE, "", f"{dataset}/{scene}: n_{split} = "
                             f"{reg[f'n_{split}']}, the manifests hold {n}"))
     on_disk = root / SHARDS_DIR
-    if on_disk.is_dir():
+    if isinstance(on_disk, RemotePath):
+        for p in on_disk.files() or []:  # None: the location cannot be listed
+            rel = p.relative_to(root).as_posix()
+            if rel not in shards:
+                bad(Problem(rel, "", "file under shards/ that no manifest lists"))
+    elif on_disk.is_dir():
         for p in sorted(on_disk.rglob("*")):
             rel = p.relative_to(root).as_posix()
             if p.is_file() and rel not in shards:
@@ -159,20 +172,28 @@ def _check_tables(root: Path, report: VerifyReport) -> dict[str, tuple[list[dict
     return shards
 
 
-def check_shard(task: tuple[str, str, list[dict], dict]) -> tuple[list[Problem], int]:
+def check_shard(task: tuple[Path | RemotePath | str, str, list[dict], dict]
+                ) -> tuple[list[Problem], int]:
     """Check one shard against its manifest rows; returns (problems, samples read).
 
-    ``task`` is ``(absolute path, path relative to the pack, rows, shard index entry)``.
+    ``task`` is ``(the file's path or URL, path relative to the pack, rows, shard index
+    entry)``.
     """
     path, rel, rows, entry = task
+    path = location(path)
     problems: list[Problem] = []
     bad = problems.append
     try:
-        data = Path(path).read_bytes()
+        data = path.read_bytes()
     except FileNotFoundError:
         return [Problem(rel, "", f"shard file is missing ({len(rows)} samples)")], 0
+    except MsaprError as e:  # a remote file (after retries)
+        return [Problem(rel, "", f"shard file cannot be read ({e})")], 0
     if entry.get("sha256") and hashlib.sha256(data).hexdigest() != entry["sha256"]:
         bad(Problem(rel, "", "file sha256 differs from the manifest's shard index"))
+    if entry.get("bytes") is not None and len(data) != entry["bytes"]:
+        bad(Problem(rel, "", f"file is {len(data)} bytes, the manifest's shard index says "
+                    f"{entry['bytes']}"))
     expected = {r["key"]: r for r in rows}
     seen: set[str] = set()
     n = 0
@@ -190,13 +211,29 @@ def check_shard(task: tuple[str, str, list[dict], dict]) -> tuple[list[Problem],
             if row is None:
                 bad(Problem(rel, key, "sample in the shard but not in the manifest"))
                 continue
-            for what in _check_sample(row, key, found.fields):
+            for what in _check_sample(row, key, found.fields) + _check_place(row, found):
                 bad(Problem(rel, key, what))
     except ShardReadError as e:
         bad(Problem(rel, "", str(e)))
     for key in sorted(set(expected) - seen):
         bad(Problem(rel, key, "in the manifest but not in the shard"))
     return problems, n
+
+
+def _check_place(row: dict, found) -> list[str]:
+    """The manifest's offset and size of the image against where its bytes are, and the
+    member order readers rely on (the image first, the label after it)."""
+    if sample.check_members(found.key, found.fields):
+        return []  # reported by _check_sample
+    ext = sample.image_ext(found.fields)
+    at, size = found.offsets[ext], len(found.fields[ext])
+    out = []
+    if (row["offset"], row["size"]) != (at, size):
+        out.append(f"the manifest places the image at offset {row['offset']}, size "
+                   f"{row['size']}; its bytes are at offset {at}, size {size}")
+    if found.offsets[sample.LABEL_EXT] < at:
+        out.append("the label member comes before the image (readers expect the image first)")
+    return out
 
 
 def _check_sample(row: dict, key: str, fields: dict[str, bytes]) -> list[str]:

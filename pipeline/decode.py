@@ -1,14 +1,24 @@
 """Reading the samples the stream schedules from their shards, safely, and decoding them.
 
-Shards are untrusted input. A sample must be what the sample format says
-(:mod:`msapr.manifests.sample`): one image and one label member under a valid key, nothing
+A sample is fetched where its manifest row says its image lies (``offset``, ``size``:
+one local read, or part of one range request), without parsing the tar from its start; its
+label is the manifest row's (:class:`msapr.pipeline.selection.SampleIndex`).
+
+Shards are untrusted input. The tar header before the image must name the sample's image
+member with the row's size, and the members that follow it under the same key must be what
+the sample format says (:mod:`msapr.manifests.sample`): one image and one label, nothing
 else (webdataset's decoders are not used: their defaults unpickle ``.pyd``/``.pth``
-members; nothing is ever unpickled here). A missing, duplicated or unknown member, an image
-whose signature is not its extension's format or that does not decode, a label that is not
-the JSON object msapr writes, or an image whose size differs from its label's makes the
-sample malformed. Under ``on_error="fail"`` (the default) the first one raises
-:class:`ShardError` naming the shard, the key and what is wrong; under ``"skip"`` the sample
-is dropped from its batch and counted, and the stream goes on.
+members; nothing is ever unpickled here, other members are not even read). The label
+member must be the JSON object msapr writes and agree with the row; an image whose
+signature is not its extension's format, that does not decode, or whose size differs from
+the row's makes the sample malformed too; read from a remote store without a cache, its
+bytes must also have the row's sha256. Under ``on_error="fail"`` (the default) the first
+malformed sample raises :class:`ShardError` naming the shard, the key and what is wrong;
+under ``"skip"`` the sample is dropped from its batch and counted, and the stream goes on.
+A shard that cannot be read at all (a remote one that stays unreadable after its retries, a
+missing one, one whose sha256 differs from the pack's record) fails the same way, or under
+``"skip"`` turns each of its samples into a skipped one, so every later sample keeps its
+place in the schedule.
 
 Images decode with :func:`msapr.manifests.images.decode_image` (libjpeg-turbo for JPEGs,
 reduced-size DCT decoding where the stream's resize allows).
@@ -16,14 +26,18 @@ reduced-size DCT decoding where the stream's resize allows).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+import hashlib
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
 from msapr.config.errors import MsaprError
 from msapr.manifests import sample
 from msapr.manifests.images import ImageFault, decode_image, resized_size
-from msapr.manifests.shards import ShardReadError, iter_samples
+from msapr.manifests.shards import ShardReadError, ShardTruncated, read_sample_at
+from msapr.pipeline.selection import Shard
+from msapr.storage.reader import ByteSource, open_source
+from msapr.storage.remote import DEFAULT_RETRY, Retry
 
 _HINT = ('re-pack the data with `msapr pack` (or check it with `msapr verify`), or set '
          'data.on_error="skip" to skip such samples')
@@ -35,97 +49,116 @@ class ShardError(MsaprError):
 
 @dataclass
 class RawSample:
-    """A sample as read from its shard, not decoded: ``fields`` maps extension to bytes.
-    ``error`` is set (and ``fields`` may be empty) for a malformed sample under the skip
-    policy: it keeps its place in the schedule and is dropped when batches are made."""
+    """A sample as read from its shard, not decoded: ``fields`` maps extension to bytes;
+    ``row`` is its place in the shard's :class:`~msapr.pipeline.selection.SampleIndex`
+    (its label). ``error`` is set (and ``fields`` may be empty) for a malformed sample under
+    the skip policy: it keeps its place in the schedule and is dropped when batches are
+    made."""
 
     key: str
     shard: str
     scene: int
     fields: dict[str, bytes] = field(default_factory=dict)
     error: str | None = None
+    index: object = None  # the shard's SampleIndex
+    row: int = -1
 
 
 def _malformed(shard: str, key: str, why: str) -> str:
     return f"shard {shard}: sample {key!r}: {why}"
 
 
-def read_selected(path: str, scene: int, keep: Callable[[str], bool], expected: int, *,
-                  skip: int = 0, on_error: str = "fail") -> Iterator[RawSample]:
-    """The samples of shard ``path`` for which ``keep(key)`` holds, in tar order, undecoded.
+def read_selected(shard: Shard, *, skip: int = 0, on_error: str = "fail",
+                  cache: object | None = None, retry: Retry = DEFAULT_RETRY
+                  ) -> Iterator[RawSample]:
+    """The selected samples of ``shard`` (its ``samples`` index) from the ``skip``-th on,
+    in tar order, undecoded, each fetched at its recorded offset (see the module docstring).
 
-    Members are checked (see the module docstring), the first ``skip`` kept samples are
-    passed over (read, not returned), and the number of kept samples must be ``expected``
-    (the manifest's count): a shard that ends early, or holds more, is an error naming it.
-    Under ``on_error="skip"`` a malformed sample is returned with ``error`` set, missing
-    samples are returned as such placeholders and extra ones dropped, so the count (and every
-    later sample's place in the schedule) stays as the manifest says.
+    ``cache``: a :class:`~msapr.storage.cache.ShardCache` for remote shards. Under
+    ``on_error="skip"`` a malformed or unreadable sample is returned with ``error`` set, so
+    the count (and every later sample's place in the schedule) stays as the manifest says.
     """
-    kept = 0
-    last = "(none yet)"
-
-    def emit(raw: RawSample) -> Iterator[RawSample]:
-        nonlocal kept
-        if on_error == "fail" and raw.error:
-            raise ShardError(f"{raw.error}; {_HINT}")
-        kept += 1
-        if kept > skip and kept <= expected:
-            yield raw
-
+    index = shard.samples
+    path = shard.path
+    src: ByteSource | None = None
     try:
-        for found in iter_samples(path):
-            last = found.key
-            if not keep(found.key):
+        try:
+            src = open_source(shard.loc, sha256=shard.sha256, size=shard.bytes, cache=cache,
+                              retry=retry)
+        except FileNotFoundError:
+            raise ShardError(f"shard {path} does not exist; check the pack with `msapr "
+                             "verify`") from None
+        except MsaprError as e:  # a remote shard that cannot be had (after retries)
+            raise ShardError(f"shard {path}: {e}") from None
+        check_digest = src.remote
+        dead: str | None = None  # a remote read failed for good: the rest is not tried
+        for i in range(skip, shard.n):
+            key = index.keys[i]
+            if dead is not None:
+                yield RawSample(key, path, shard.scene, {}, dead)
                 continue
-            why = sample.check_members(found.key, found.fields)
-            if found.repeated:
-                why = ("a member is repeated, or the sample's members are not adjacent in the "
-                       "tar")
-            error = _malformed(path, found.key, why) if why else None
-            yield from emit(RawSample(found.key, path, scene, found.fields, error))
-    except FileNotFoundError:
-        raise ShardError(f"shard {path} does not exist; check the pack with `msapr verify`") \
-            from None
-    except ShardReadError as e:
-        why = f"cannot be read past sample {last!r} ({e})"
+            try:
+                found = read_sample_at(src, key, int(index.offset[i]), int(index.size[i]))
+            except ShardTruncated as e:
+                last = index.keys[i - 1] if i else "(none yet)"
+                raw = RawSample(key, path, shard.scene, {},
+                                f"shard {path} cannot be read past sample {last!r} ({e})")
+            except ShardReadError as e:
+                raw = RawSample(key, path, shard.scene, {}, _malformed(path, key, str(e)))
+            except MsaprError as e:  # a remote read that failed for good mid-shard
+                dead = f"shard {path}: {e}"
+                raw = RawSample(key, path, shard.scene, {}, dead)
+            else:
+                why = sample.check_members(key, found.fields)
+                if found.repeated:
+                    why = "a member is repeated"
+                if why is None and check_digest:
+                    image = found.fields[sample.image_ext(found.fields)]
+                    if hashlib.sha256(image).hexdigest() != index.sha256[i]:
+                        why = ("the image bytes differ from the manifest's sha256 (the object "
+                               "was changed or corrupted after packing)")
+                raw = RawSample(key, path, shard.scene, found.fields,
+                                _malformed(path, key, why) if why else None, index, i)
+            if raw.error and on_error == "fail":
+                raise ShardError(f"{raw.error}; {_HINT}")
+            yield raw
+    except ShardError as e:
         if on_error == "fail":
-            raise ShardError(f"shard {path} {why}; {_HINT}") from None
-        while kept < expected:
-            yield from emit(RawSample(f"{last}+{kept}", path, scene, {}, f"shard {path} {why}"))
-    if kept != expected:
-        msg = (f"shard {path} holds {kept} samples of the selected part, its manifest lists "
-               f"{expected}: the shard and the manifest disagree; re-pack the data or check it "
-               "with `msapr verify`")
-        if on_error == "fail":
-            raise ShardError(msg)
-        while kept < expected:
-            yield from emit(RawSample(f"{last}+{kept}", path, scene, {}, msg))
+            raise
+        for i in range(skip, shard.n):  # nothing of it yielded yet: open_source failed
+            yield RawSample(index.keys[i], path, shard.scene, {}, str(e))
+    finally:
+        if src is not None:
+            src.close()
 
 
 @dataclass
 class Decoded:
     image: np.ndarray  # (H, W, 3) uint8
-    position: list[float]
-    orientation: list[float]  # w, x, y, z, camera-to-world
+    position: np.ndarray  # (3,) float64
+    orientation: np.ndarray  # (4,) float64, w, x, y, z, camera-to-world
 
 
 def decode_sample(raw: RawSample, identity: tuple[str, str], *, resize_short: int = 0,
                   draft: bool = True) -> Decoded:
-    """Decode one checked sample of scene ``identity``; raises :class:`ShardError` naming
-    the shard and key when its content is malformed."""
+    """Decode one checked sample of scene ``identity``, its label from the manifest row
+    (checked against the shard's label member); raises :class:`ShardError` naming the
+    shard and key when its content is malformed."""
+    index, i = raw.index, raw.row
+    width, height = int(index.width[i]), int(index.height[i])
+    position, orientation = index.position[i], index.orientation[i]
     try:
-        label = sample.parse_label(raw.fields[sample.LABEL_EXT])
-        if (label["dataset"], label["scene"]) != identity:
-            raise ValueError(f"the label says scene {label['dataset']}/{label['scene']}, the "
-                             f"shard belongs to {identity[0]}/{identity[1]}")
+        why = sample.label_disagrees(raw.fields[sample.LABEL_EXT], identity, position,
+                                     orientation, width, height)
+        if why:
+            raise ValueError(why)
         ext = sample.image_ext(raw.fields)
         image = decode_image(raw.fields[ext], ext, resize_short=resize_short, draft=draft)
-        w, h = resized_size(label["width"], label["height"], resize_short)
+        w, h = resized_size(width, height, resize_short)
         if image.shape != (h, w, 3):
-            raise ValueError(f"the image decodes to shape {image.shape}, the label's "
-                             f"{label['width']}x{label['height']} RGB"
-                             + (f" resized to {w}x{h}" if (w, h) != (label["width"],
-                                                                 label["height"]) else ""))
+            raise ValueError(f"the image decodes to shape {image.shape}, the manifest's "
+                             f"{width}x{height} RGB"
+                             + (f" resized to {w}x{h}" if (w, h) != (width, height) else ""))
     except (ValueError, ImageFault) as e:
         raise ShardError(_malformed(raw.shard, raw.key, str(e))) from None
-    return Decoded(image=image, position=label["position"], orientation=label["orientation"])
+    return Decoded(image=image, position=position, orientation=orientation)

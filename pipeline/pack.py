@@ -49,7 +49,13 @@ from msapr.manifests.io import (
     write_table,
 )
 from msapr.manifests.registry import assign_scene_ids, registry_rows, replace_dataset
-from msapr.manifests.schema import MANIFEST_SCHEMA, REJECTS_SCHEMA, SCENES_SCHEMA, SPLITS
+from msapr.manifests.schema import (
+    MANIFEST_SCHEMA,
+    REJECTS_SCHEMA,
+    SCENES_SCHEMA,
+    SCHEMA_VERSION,
+    SPLITS,
+)
 from msapr.manifests.shards import ShardWriter, file_sha256
 from msapr.manifests.staging import (
     LOCK_NAME,
@@ -68,7 +74,7 @@ from msapr.pipeline.sources.faults import Faults
 from msapr.storage import atomic
 
 # Bumped when the bytes that the same inputs produce change, so old shards are not reused.
-PACK_FORMAT = 1
+PACK_FORMAT = 2  # 2: manifest rows record each image's offset and size
 # Samples per shard-size estimate when --shard-bytes is given (encoded first, reused after).
 _PROBE = 8
 # Tar bytes per sample besides the image: two 512-byte headers, the JSON block, padding.
@@ -184,6 +190,13 @@ def pack(
 
 def _check_out_dir(out: Path) -> None:
     if is_pack(out):
+        meta = pq.read_schema(out / SCENES_FILE).metadata or {}
+        found = meta.get(b"msapr.schema_version", b"?").decode()
+        if found != SCHEMA_VERSION:
+            raise MsaprError(
+                f"--out {out}: a pack of schema version {found}, written by another msapr; "
+                f"this one writes version {SCHEMA_VERSION} and cannot add to it: pack into a "
+                f"new directory (or delete {out} and pack everything again)")
         return
     others = sorted(p.name for p in out.iterdir() if p.name not in (LOCK_NAME, STAGING_NAME))
     if others:
@@ -587,7 +600,9 @@ def _encode_shards(
                                    height=enc.height, source=r.source)
                 writer.add(s.key, [(spec.image_format, enc.data),
                                    (sample.LABEL_EXT, sample.label_bytes(lab))])
-                rows.append({"key": s.key, "shard": shard.rel, **lab, "sha256": enc.sha256})
+                offset, size = writer.last[spec.image_format]
+                rows.append({"key": s.key, "shard": shard.rel, "offset": offset, "size": size,
+                             **lab, "sha256": enc.sha256})
             if writer.samples:
                 sha, size = writer.commit()
             else:

@@ -28,12 +28,22 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import pyarrow.parquet as pq
+import numpy as np
+import pyarrow as pa
 from msapr.config.errors import MsaprError
 from msapr.config.run import DataConfig
+from msapr.geometry.checks import stored_pose_fault, stored_pose_faults
 from msapr.geometry.pose import POSE_CONVENTION
-from msapr.manifests.io import SCENES_FILE, read_manifests, read_scenes
-from msapr.manifests.schema import SPLITS
+from msapr.manifests.io import (
+    SCENES_FILE,
+    column_array,
+    manifest_rel,
+    read_optional,
+    read_scenes,
+    shard_index,
+)
+from msapr.manifests.schema import MANIFEST_SCHEMA, SPLITS
+from msapr.storage.remote import RemotePath, location
 
 PARTS = ("train", "val", "all")
 HASH_END = 1 << 64  # one past the largest key hash
@@ -50,16 +60,39 @@ def key_hash(key: str) -> int:
     return int.from_bytes(hashlib.blake2b(key.encode(), digest_size=8).digest(), "little")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
+class SampleIndex:
+    """The selected samples of one shard in tar order, from its manifest rows: where each
+    image's bytes lie (``offset``, ``size``) and its label. Readers fetch a sample directly
+    at its offset and take the label from here."""
+
+    keys: tuple[str, ...]
+    offset: np.ndarray  # (n,) int64
+    size: np.ndarray  # (n,) int64
+    position: np.ndarray  # (n, 3) float64, camera centre, world
+    orientation: np.ndarray  # (n, 4) float64, w, x, y, z camera-to-world
+    width: np.ndarray  # (n,) stored image size
+    height: np.ndarray
+    sha256: tuple[str, ...]  # of the image bytes
+
+
+@dataclass(frozen=True, eq=False)
 class Shard:
-    """One tar file of one scene. ``n``: samples of the selected part in it (in tar order the
-    reader keeps those for which :meth:`Selection.keeps` is true); ``n_all``: every sample
-    the manifest lists for it."""
+    """One tar file of one scene. ``n``: samples of the selected part in it (``samples``,
+    in tar order); ``n_all``: every sample the manifest lists for it. ``path``: the file or
+    URL as messages show it; ``rel``: its path inside the pack; ``loc``: where to read it;
+    ``sha256``/``bytes``: the whole file's, from the manifest's shard index (None for a
+    pack without one)."""
 
     path: str
     scene: int  # model scene index
     n: int
     n_all: int
+    rel: str = ""
+    loc: Path | RemotePath | None = None
+    sha256: str | None = None
+    bytes: int | None = None
+    samples: SampleIndex | None = None
 
 
 @dataclass(frozen=True)
@@ -103,8 +136,8 @@ class Selection:
         return held_out if self.part == "val" else not held_out
 
 
-def _check_convention(path: Path) -> None:
-    meta = pq.read_schema(path).metadata or {}
+def _check_convention(table: pa.Table, path: object) -> None:
+    meta = table.schema.metadata or {}
     got = meta.get(b"msapr.pose_convention")
     if got is not None and got.decode() != POSE_CONVENTION:
         raise SelectionError(
@@ -129,7 +162,7 @@ def _matches(wanted: Sequence[str], dataset: str, scene: str) -> set[str]:
     return {w for w in wanted if w in (f"{dataset}/{scene}", scene)}
 
 
-def select(packs: Sequence[Path], cfg: DataConfig, split: str = "train",
+def select(packs: Sequence[Path | RemotePath | str], cfg: DataConfig, split: str = "train",
            part: str | None = None) -> Selection:
     """Read the packs' registries and manifests and select what ``cfg`` asks for.
 
@@ -151,12 +184,13 @@ def select(packs: Sequence[Path], cfg: DataConfig, split: str = "train",
     if not packs:
         raise SelectionError("no pack given: pass at least one --data DIR made by `msapr pack`")
 
-    owner: dict[Scene, Path] = {}
+    packs = [location(p, cfg.storage_options) for p in packs]
+    owner: dict[Scene, Path | RemotePath] = {}
     seen_datasets: set[str] = set()
     seen_scenes: set[str] = set()
-    for pack in map(Path, packs):
+    for pack in packs:
         registry = read_scenes(pack)  # a clear error for a folder that is not a pack
-        _check_convention(pack / SCENES_FILE)
+        _check_convention(registry, pack / SCENES_FILE)
         for d, s in zip(registry.column("dataset").to_pylist(),
                         registry.column("scene").to_pylist(), strict=True):
             seen_datasets.add(d)
@@ -184,7 +218,7 @@ def select(packs: Sequence[Path], cfg: DataConfig, split: str = "train",
     if not identities:
         raise SelectionError(f"no scenes selected from {', '.join(map(str, packs))}")
 
-    found: dict[Scene, dict] = {ident: {"keys": {}, "sizes": set()} for ident in identities}
+    found: dict[Scene, dict] = {ident: {"shards": {}, "sizes": set()} for ident in identities}
     for pack in dict.fromkeys(owner.values()):
         for dataset in sorted({d for (d, _), p in owner.items() if p == pack}):
             _collect(pack, dataset, split, owner, found)
@@ -193,28 +227,34 @@ def select(packs: Sequence[Path], cfg: DataConfig, split: str = "train",
     shards: list[Shard] = []
     for index, ident in enumerate(identities):
         pack = owner[ident]
-        keys_by_shard: dict[str, list[str]] = found[ident]["keys"]
+        groups: dict[str, _Group] = found[ident]["shards"]
         below = 0
         if split == "train" and part != "all":
-            below = _val_threshold([k for ks in keys_by_shard.values() for k in ks],
+            below = _val_threshold([k for g in groups.values() for k in g.keys],
                                    cfg.val_fraction)
         members: list[int] = []
-        for rel in sorted(keys_by_shard):
-            keys = keys_by_shard[rel]
+        for rel in sorted(groups):
+            g = groups[rel]
             path = pack / rel
-            if not path.is_file():
+            # A remote pack's shards are not checked one by one here (a request each): a
+            # missing one is an error naming it when it is read.
+            if not isinstance(path, RemotePath) and not path.is_file():
                 raise SelectionError(
                     f"{path} is listed in {pack / 'manifests'} but does not exist; "
                     f"check the pack with `msapr verify {pack}`"
                 )
             if part == "all":
-                n = len(keys)
+                kept = np.ones(len(g.keys), bool)
             else:
-                n_val = sum(key_hash(k) < below for k in keys)
-                n = n_val if part == "val" else len(keys) - n_val
+                held_out = np.fromiter((key_hash(k) < below for k in g.keys), bool,
+                                       len(g.keys))
+                kept = held_out if part == "val" else ~held_out
+            n = int(kept.sum())
             if n:  # a shard without samples of the part is never opened
                 members.append(len(shards))
-                shards.append(Shard(path=str(path), scene=index, n=n, n_all=len(keys)))
+                shards.append(Shard(path=str(path), scene=index, n=n, n_all=len(g.keys),
+                                    rel=rel, loc=path, sha256=g.sha256, bytes=g.bytes,
+                                    samples=g.index(kept)))
         scenes.append(SceneInfo(dataset=ident[0], scene=ident[1], pack=str(pack),
                                 n=sum(shards[i].n for i in members), shards=tuple(members),
                                 val_below=below, sizes=tuple(sorted(found[ident]["sizes"]))))
@@ -229,16 +269,59 @@ def select(packs: Sequence[Path], cfg: DataConfig, split: str = "train",
     return selection
 
 
-def _collect(pack: Path, dataset: str, split: str, owner: dict[Scene, Path],
-             found: dict[Scene, dict]) -> None:
-    """Add the keys (grouped by shard) and image sizes of one manifest's selected scenes."""
-    table = read_manifests(pack, [dataset], [split])
+@dataclass
+class _Group:
+    """One shard's manifest rows (tar order) while selecting; ``cols``: the manifest's
+    columns as arrays, shared by its shards."""
+
+    cols: dict
+    rows: np.ndarray
+    keys: list[str]
+    sha256: str | None
+    bytes: int | None
+
+    def index(self, kept: np.ndarray) -> SampleIndex:
+        rows, c = self.rows[kept], self.cols
+        return SampleIndex(
+            keys=tuple(k for k, keep in zip(self.keys, kept.tolist(), strict=True) if keep),
+            offset=c["offset"][rows], size=c["size"][rows], position=c["position"][rows],
+            orientation=c["orientation"][rows], width=c["width"][rows],
+            height=c["height"][rows], sha256=tuple(c["sha256"][i] for i in rows.tolist()))
+
+
+def _collect(pack: Path | RemotePath, dataset: str, split: str,
+             owner: dict[Scene, Path | RemotePath], found: dict[Scene, dict]) -> None:
+    """Add the shards (rows grouped in tar order) and image sizes of one manifest's
+    selected scenes."""
+    path = pack / manifest_rel(dataset, split)
+    table = read_optional(path, MANIFEST_SCHEMA)  # a pack made otherwise may lack a split
+    if table is None or table.num_rows == 0:
+        return
+    index = shard_index(table)
+    arrays = {c: column_array(table, c) for c in ("offset", "size", "position", "orientation",
+                                                   "width", "height")}
+    arrays["offset"] = arrays["offset"].astype(np.int64)
+    arrays["size"] = arrays["size"].astype(np.int64)
+    bad = stored_pose_faults(arrays["position"], arrays["orientation"])
+    if bad:
+        row = table.slice(bad[0], 1).to_pylist()[0]
+        fault = stored_pose_fault(row["position"], row["orientation"])
+        raise SelectionError(f"{path}: sample {row['key']!r}: {fault} ({len(bad)} such "
+                             "rows); re-pack the dataset with `msapr pack`")
     cols = {c: table.column(c).to_pylist()
-            for c in ("key", "shard", "dataset", "scene", "width", "height")}
-    for key, rel, d, s, w, h in zip(cols["key"], cols["shard"], cols["dataset"], cols["scene"],
-                                   cols["width"], cols["height"], strict=True):
+            for c in ("key", "shard", "dataset", "scene", "width", "height", "sha256")}
+    arrays["sha256"] = cols["sha256"]
+    rows_of: dict[tuple[Scene, str], list[int]] = {}
+    for i, (rel, d, s, w, h) in enumerate(zip(cols["shard"], cols["dataset"], cols["scene"],
+                                              cols["width"], cols["height"], strict=True)):
         if owner.get((d, s)) != pack:
             continue  # a scene that was not selected
-        info = found[(d, s)]
-        info["keys"].setdefault(rel, []).append(key)
-        info["sizes"].add((w, h))
+        rows_of.setdefault(((d, s), rel), []).append(i)
+        found[(d, s)]["sizes"].add((w, h))
+    for (ident, rel), rows in rows_of.items():
+        rows = np.asarray(rows, np.int64)
+        rows = rows[np.argsort(arrays["offset"][rows], kind="stable")]  # tar order
+        entry = index.get(rel, {})
+        found[ident]["shards"][rel] = _Group(
+            arrays, rows, [cols["key"][i] for i in rows.tolist()], entry.get("sha256"),
+            entry.get("bytes"))

@@ -20,7 +20,6 @@ and the conversion to float happen on the training device
 
 from __future__ import annotations
 
-import functools
 import hashlib
 import json
 from collections.abc import Iterator, Sequence
@@ -36,6 +35,8 @@ from msapr.pipeline.decode import RawSample, ShardError, decode_sample, read_sel
 from msapr.pipeline.mixing import SceneDraws, epoch_samples, scene_probabilities
 from msapr.pipeline.schedule import MODES, OnceIndex, Schedule, make_schedule
 from msapr.pipeline.selection import Selection, select
+from msapr.storage.cache import ShardCache
+from msapr.storage.remote import RemotePath, Retry
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 STATE_FORMAT = 1
@@ -51,7 +52,10 @@ class SceneStream:
     """Batches of the selected scenes, deterministic, resumable, the same count on every rank.
 
     Args:
-        packs: pack folders made by ``msapr pack`` (``--data DIR``, repeatable).
+        packs: packs made by ``msapr pack`` (``--data``, repeatable): local folders or URLs
+            (``s3://bucket/pack``, ``gs://``, ``az://``, ``https://``, ``pipe:...``; read
+            with ``cfg.storage_options``, remote shards through ``cfg.cache_dir``), mixed
+            freely. Where a pack lies changes nothing in the data or the state.
         cfg: what to select and how to mix (``DataConfig``; ``cfg.workers`` DataLoader workers).
         split: ``"train"`` or ``"test"``.
         part: ``"train"`` / ``"val"`` (the held-out part of the train split) / ``"all"``;
@@ -89,10 +93,11 @@ class SceneStream:
     all) and needs the same packs, seed, world size, workers, batch size and shuffle buffer.
     """
 
-    def __init__(self, packs: Sequence[Path | str], cfg: DataConfig, *, split: str = "train",
-                 part: str | None = None, batch_size: int = 8, seed: int = 0, rank: int = 0,
-                 world_size: int = 1, mode: str = "infinite", image_size: int | None = None,
-                 crop: str = "auto", resize_short: int = 0, pin_memory: bool | None = None):
+    def __init__(self, packs: Sequence[Path | RemotePath | str], cfg: DataConfig, *,
+                 split: str = "train", part: str | None = None, batch_size: int = 8,
+                 seed: int = 0, rank: int = 0, world_size: int = 1, mode: str = "infinite",
+                 image_size: int | None = None, crop: str = "auto", resize_short: int = 0,
+                 pin_memory: bool | None = None):
         if mode not in MODES:
             raise StreamError(f"mode={mode!r} is not one of {', '.join(MODES)}")
         if batch_size < 1:
@@ -111,7 +116,7 @@ class SceneStream:
         self.crop = ("center" if mode == "once" else "random") if crop == "auto" else crop
         self.resize_short = int(resize_short)
         self.pin_memory = torch.cuda.is_available() if pin_memory is None else pin_memory
-        self.selection: Selection = select([Path(p) for p in packs], cfg, split, part)
+        self.selection: Selection = select(list(packs), cfg, split, part)
         sizes = [s.n for s in self.selection.scenes]
         if mode == "once":
             self.probs = [n / sum(sizes) for n in sizes]
@@ -194,8 +199,7 @@ class SceneStream:
             digest.update(f"{info.dataset}/{info.scene}\n".encode())
             for i in info.shards:
                 sh = sel.shards[i]
-                rel = Path(sh.path).relative_to(info.pack).as_posix()
-                digest.update(f"{rel} {sh.n}\n".encode())
+                digest.update(f"{sh.rel} {sh.n}\n".encode())
         digest.update(json.dumps([round(p, 12) for p in self.probs]).encode())
         digest.update(str(self.epoch_samples).encode())
         return {"mode": self.mode, "seed": self.seed, "batch_size": self.batch_size,
@@ -233,9 +237,12 @@ class SceneStream:
         return h, w
 
     def _dataset(self, start: int, end: int | None) -> _StreamDataset:
+        cfg = self.cfg
+        cache = (ShardCache(cfg.cache_dir, int(cfg.cache_max_gb * 1e9)) if cfg.cache_dir
+                 else None)
         return _StreamDataset(self.selection, self.schedule, start, end, self.image_size,
-                              self.crop, self.resize_short, self.cfg.decode_scale,
-                              self.cfg.on_error)
+                              self.crop, self.resize_short, cfg.decode_scale, cfg.on_error,
+                              cache, Retry(attempts=cfg.io_retries + 1))
 
 
 class _Loader:
@@ -306,12 +313,13 @@ class _StreamDataset(IterableDataset):
 
     def __init__(self, selection: Selection, schedule: Schedule, start: int, end: int | None,
                  image_size: int | None, crop: str, resize_short: int, draft: bool,
-                 on_error: str):
+                 on_error: str, cache: ShardCache | None = None, retry: Retry | None = None):
         super().__init__()
         self.sel, self.sched = selection, schedule
         self.start, self.end = start, end
         self.image_size, self.crop = image_size, crop
         self.resize_short, self.draft, self.on_error = resize_short, draft, on_error
+        self.cache, self.retry = cache, retry or Retry()
 
     def __iter__(self) -> Iterator[_Wire]:
         info = get_worker_info()
@@ -326,9 +334,8 @@ class _StreamDataset(IterableDataset):
             yield _Wire(error=str(e))
 
     def _reader(self, shard: int, skip: int) -> Iterator[RawSample]:
-        sh = self.sel.shards[shard]
-        return read_selected(sh.path, sh.scene, functools.partial(self.sel.keeps, sh.scene),
-                          sh.n, skip=skip, on_error=self.on_error)
+        return read_selected(self.sel.shards[shard], skip=skip, on_error=self.on_error,
+                             cache=self.cache, retry=self.retry)
 
     def _shuffled(self, worker: int) -> Iterator[_Wire]:
         sched = self.sched
@@ -465,10 +472,6 @@ class _OnceCursor:
 
     def read(self, lo: int, hi: int) -> list[RawSample]:
         k, offset = self.index.find(lo)
-        if self.reader is not None and k == self.k + 1 and lo == self.pos:
-            for _ in self.reader:  # read to its end: the shard's sample count is checked there
-                pass
-            self.reader = None
         if self.reader is None or k != self.k or lo < self.pos:
             self.k, self.pos = k, lo
             self.reader = self.ds._reader(self.index.order[k], offset)

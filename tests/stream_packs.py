@@ -64,6 +64,7 @@ def write_pack(root: Path, scenes: dict[tuple[str, str], list[int]], *, split: s
     """
     root = Path(root)
     rows: dict[str, list[dict]] = {}
+    where: dict[str, tuple[int, int]] = {}  # member name -> (offset of its bytes, size)
     registry = []
     i = start
     for scene_id, ((dataset, scene), counts) in enumerate(sorted(scenes.items())):
@@ -87,12 +88,15 @@ def write_pack(root: Path, scenes: dict[tuple[str, str], list[int]], *, split: s
                     for ext, data in members.items():
                         add_member(tar, f"{key}.{ext}", data)
                     rows.setdefault(dataset, []).append({
-                        "key": key, "shard": rel, "dataset": dataset, "scene": scene,
+                        "key": key, "shard": rel, "member": f"{key}.{fmt}",
+                        "dataset": dataset, "scene": scene,
                         "scene_id": scene_id, "split": split, "seq": f"seq-{s:02d}",
                         "position": pos, "orientation": ori, "width": w, "height": h,
                         "sha256": hashlib.sha256(img).hexdigest(), "source": label["source"]})
                     positions.append(pos)
                     i += 1
+            with tarfile.open(root / rel) as tar:  # where each member's bytes landed
+                where.update({m.name: (m.offset_data, m.size) for m in tar.getmembers()})
         p = np.asarray(positions or [[0.0, 0.0, 0.0]])
         registry.append({"scene_id": scene_id, "dataset": dataset, "scene": scene,
                          "n_train": sum(counts) if split == "train" else 0,
@@ -100,6 +104,9 @@ def write_pack(root: Path, scenes: dict[tuple[str, str], list[int]], *, split: s
                          "position_min": p.min(0).tolist(), "position_max": p.max(0).tolist(),
                          "position_mean": p.mean(0).tolist()})
     (root / "manifests").mkdir(parents=True, exist_ok=True)
+    for r in rows.values():
+        for row in r:
+            row["offset"], row["size"] = where.get(row.pop("member"), (0, 0))
     for dataset, r in rows.items():
         pq.write_table(pa.Table.from_pylist(r, schema=MANIFEST_SCHEMA),
                        root / "manifests" / f"{dataset}-{split}.parquet")

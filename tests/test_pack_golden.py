@@ -16,7 +16,11 @@ History: recorded on 2026-12-16 before the layering refactor, then updated once 
 math moved from torch to numpy (readers and `synth` must not import torch), and numpy's
 float64 square root is correctly rounded where torch's vectorised one is not. Every key,
 order, shard cut, image and column stayed the same; 7 pose fields of 66 rows moved by 1 to
-3 ulp (at most 2.2e-16 in a quaternion component, 5.3e-15 m in a position).
+3 ulp (at most 2.2e-16 in a quaternion component, 5.3e-15 m in a position). Then, for
+readers that fetch a sample at its place in the shard (schema version 2), manifest rows
+gained ``offset`` and ``size`` (where each image's bytes lie): ``content`` changed by those
+two columns alone (without them it is the previous digest, 660dbe00...cb30), ``files`` not
+at all (the shards are byte for byte the same).
 """
 
 from __future__ import annotations
@@ -33,7 +37,7 @@ from msapr.pipeline.pack import PackOptions, pack
 from msapr.pipeline.sources import SourceOptions
 from msapr.synth import write_dataset
 
-GOLDEN_CONTENT = "660dbe00e7e420a459f88e5c7c3af958a051704f3263aa8598988cd6a538cb30"
+GOLDEN_CONTENT = "60bd4ae9ef2fbebe54948f3c900ba608b46af0ed86c21dda55accf05afee31ee"
 GOLDEN_FILES = "925756ff4d4721e31acf4529705b78d7940df43cc06587555ef270506bbc1a37"
 RECORDED_WITH = {"pillow": "13.0.0"}
 
