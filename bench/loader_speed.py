@@ -32,7 +32,6 @@ import io
 import json
 import os
 import platform
-import tarfile
 import tempfile
 import time
 from pathlib import Path
@@ -62,12 +61,14 @@ def synthetic_photo(rng: np.random.Generator, w: int = 640, h: int = 480) -> np.
 
 def make_data(root: Path, n: int, n_png: int) -> tuple[list[Path], list[bytes], Path]:
     """PNG files of the first ``n_png`` images (PNG encoding is what makes set-up slow), the
-    stored JPEG bytes of all ``n``, and a one-scene pack holding those JPEGs."""
+    stored JPEG bytes of all ``n``, and a one-scene pack holding those JPEGs (written with
+    the packer's shard writer and schemas, shard index included)."""
     import hashlib
 
-    import pyarrow as pa
-    import pyarrow.parquet as pq
+    from msapr.manifests.io import SHARD_INDEX_KEY, write_table
+    from msapr.manifests.sample import label, label_bytes
     from msapr.manifests.schema import MANIFEST_SCHEMA, SCENES_SCHEMA
+    from msapr.manifests.shards import ShardWriter
 
     rng = np.random.default_rng(0)
     pngs, jpgs, rows = [], [], []
@@ -83,33 +84,28 @@ def make_data(root: Path, n: int, n_png: int) -> tuple[list[Path], list[bytes], 
         buf = io.BytesIO()
         img.resize((341, 256), Image.Resampling.BILINEAR).save(buf, "JPEG", quality=95)
         jpgs.append(buf.getvalue())
+    index = {}
     for s in range(0, n, shard_size):
         rel = f"shards/bench/room/train-{s // shard_size:06d}.tar"
-        (pack / rel).parent.mkdir(parents=True, exist_ok=True)
-        with tarfile.open(pack / rel, "w") as tar:
+        with ShardWriter(pack / rel) as writer:
             for i in range(s, min(s + shard_size, n)):
                 key = f"bench_room_seq-01_{i:06d}"
-                label = {"dataset": "bench", "scene": "room", "scene_id": 0, "split": "train",
-                         "seq": "seq-01", "position": [0.01 * i, 0.0, 0.0],
-                         "orientation": [1.0, 0.0, 0.0, 0.0], "width": 341, "height": 256,
-                         "source": f"frame-{i:06d}.color.png"}
-                for ext, data in (("jpg", jpgs[i]), ("json", json.dumps(label).encode())):
-                    info = tarfile.TarInfo(f"{key}.{ext}")
-                    info.size = len(data)
-                    tar.addfile(info, io.BytesIO(data))
-                rows.append({"key": key, "shard": rel, "dataset": "bench", "scene": "room",
-                             "scene_id": 0, "split": "train", "seq": "seq-01",
-                             "position": label["position"], "orientation": label["orientation"],
-                             "width": 341, "height": 256,
-                             "sha256": hashlib.sha256(jpgs[i]).hexdigest(),
-                             "source": f"frame-{i:06d}.color.png"})
-    (pack / "manifests").mkdir(parents=True, exist_ok=True)
-    pq.write_table(pa.Table.from_pylist(rows, schema=MANIFEST_SCHEMA),
-                   pack / "manifests" / "bench-train.parquet")
-    pq.write_table(pa.Table.from_pylist([{
+                lab = label(dataset="bench", scene="room", scene_id=0, split="train",
+                            seq="seq-01", position=[0.01 * i, 0.0, 0.0],
+                            orientation=[1.0, 0.0, 0.0, 0.0], width=341, height=256,
+                            source=f"frame-{i:06d}.color.png")
+                writer.add(key, [("jpg", jpgs[i]), ("json", label_bytes(lab))])
+                offset, size = writer.last["jpg"]
+                rows.append({"key": key, "shard": rel, "offset": offset, "size": size, **lab,
+                             "sha256": hashlib.sha256(jpgs[i]).hexdigest()})
+            sha, size = writer.commit()
+        index[rel] = {"sha256": sha, "bytes": size, "fingerprint": "", "rejects": []}
+    write_table(pack / "manifests" / "bench-train.parquet", rows, MANIFEST_SCHEMA,
+                {SHARD_INDEX_KEY: json.dumps(index, sort_keys=True).encode()})
+    write_table(pack / "scenes.parquet", [{
         "scene_id": 0, "dataset": "bench", "scene": "room", "n_train": n, "n_test": 0,
         "position_min": [0.0] * 3, "position_max": [0.01 * n, 0, 0], "position_mean": [0.0] * 3,
-    }], schema=SCENES_SCHEMA), pack / "scenes.parquet")
+    }], SCENES_SCHEMA)
     return pngs, jpgs, pack
 
 

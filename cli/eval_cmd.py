@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import typer
+from msapr.cli.storage import check_data, parse_storage_options, storage_option
 from msapr.config.errors import MsaprError
 
 
@@ -14,8 +15,9 @@ def command(
     checkpoint: Path = typer.Argument(..., help="Checkpoint written by `msapr train` "
                                       "(RUN/best.pt or RUN/last.pt); it alone rebuilds the "
                                       "model."),
-    data: list[Path] = typer.Option(..., "--data", help="Pack directory (msapr pack); repeat "
-                                    "for several packs."),
+    data: list[str] = typer.Option(..., "--data", help="Pack (msapr pack): a folder or a URL "
+                                   "(s3://bucket/pack, gs://, az://, https://, pipe:); repeat "
+                                   "for several packs."),
     out: Path = typer.Option(..., "--out", help="Report folder to create (or an earlier "
                              "report folder to replace)."),
     split: str = typer.Option("test", help="Split to evaluate: test, or train."),
@@ -33,6 +35,7 @@ def command(
     workers: int = typer.Option(None, min=0, help="Stream worker processes (default: the "
                                 "checkpoint's data.workers)."),
     plots: bool = typer.Option(True, "--plots/--no-plots", help="Draw the PNG plots."),
+    storage_option: list[str] = storage_option(),
 ) -> None:
     """Evaluate a checkpoint per scene, the way the MS-Transformer paper reports it.
 
@@ -46,13 +49,12 @@ def command(
 
     if split not in ("test", "train"):
         raise MsaprError(f"--split {split!r}: choose test or train")
-    for d in data:
-        if not d.is_dir():
-            raise MsaprError(f"--data {d}: no such directory; pass a pack made by msapr pack")
+    check_data(data)
     report = evaluate(checkpoint, list(data), out, split=split, scenes=list(scene) or None,
                       batch_size=batch_size, device=device, precision=precision,
                       timing_images=timing_images,
-                      workers=workers, make_plots=plots)
+                      workers=workers, make_plots=plots,
+                      storage_options=parse_storage_options(storage_option))
     _print(report, out)
 
 

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import typer
+from msapr.cli.storage import parse_storage_options, storage_option
 
 
 def _mb(n: int | None) -> str:
@@ -17,8 +17,10 @@ def _extent(lo: list[float], hi: list[float]) -> list[str]:
 
 
 def command(
-    pack_dir: Path = typer.Argument(..., metavar="DIR", help="A pack made by `msapr pack`."),
+    pack_dir: str = typer.Argument(..., metavar="DIR", help="A pack made by `msapr pack`: a "
+                                   "folder or a URL (s3://bucket/pack, https://host/pack, ...)."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+    storage_option: list[str] = storage_option(),
 ) -> None:
     """Per dataset, scene and split: samples, shards (count x samples each, MB), stored
     image sizes and the camera centres' extent (x, y, z in metres). Reads only the
@@ -28,7 +30,7 @@ def command(
     from rich.console import Console
     from rich.table import Table
 
-    summary = inspect_pack(pack_dir)
+    summary = inspect_pack(pack_dir, parse_storage_options(storage_option))
     if as_json:
         typer.echo(json.dumps(summary, indent=2))
         return

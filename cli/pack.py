@@ -7,6 +7,7 @@ from enum import StrEnum
 from pathlib import Path
 
 import typer
+from msapr.cli.storage import parse_storage_options, storage_option
 from msapr.config.errors import MsaprError
 from msapr.pipeline.sources.options import SourceOptions
 from msapr.pipeline.sources.registry import FORMATS, formats_using
@@ -83,9 +84,16 @@ def command(
         "scene folder or zip (needs --name), a labels file or COLMAP model, or FORMAT:PATH to "
         f"force the format ({', '.join(FORMATS)}; docs/sources.md says what each reads).",
     ),
-    out: Path = typer.Option(
-        ..., "--out", "-o", help="Pack directory: new, empty, or an existing pack to add to."
+    out: str = typer.Option(
+        ..., "--out", "-o", help="Pack directory: new, empty, or an existing pack to add to; "
+        "or an object store URL (s3://bucket/pack, gs://, az://): packed in --stage, then "
+        "uploaded (shards first, the registry last; a rerun uploads only what changed)."
     ),
+    stage: Path = typer.Option(
+        None, help="With a URL --out: the local folder the pack is built in (default: one "
+        "per URL under ~/.cache/msapr/stage), kept so that reruns reuse its shards."
+    ),
+    storage_option: list[str] = storage_option(),
     name: str = typer.Option(
         None, help="Dataset name (default: the root folder's name). One SOURCE only."
     ),
@@ -194,7 +202,8 @@ def command(
 
     with progress:
         report = pack(out, sources, options, source_options, log=err.print,
-                      progress=on_progress)
+                      progress=on_progress, stage=stage,
+                      storage_options=parse_storage_options(storage_option))
     _summary(report)
 
 

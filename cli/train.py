@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Any
 
 import typer
+from msapr.cli.storage import check_data, parse_storage_options, storage_option
 from msapr.config.errors import MsaprError
 from msapr.config.run import resolve, run_config_from_dict
 from msapr.config.structured import load_file, merge, parse_overrides
@@ -23,8 +24,9 @@ def _overrides(set_: list[str], **options: Any) -> dict[str, Any]:
 
 
 def command(
-    data: list[Path] = typer.Option(..., "--data", help="Pack directory (msapr pack); repeat "
-                                    "for several packs. Scenes from all packs train together."),
+    data: list[str] = typer.Option(..., "--data", help="Pack (msapr pack): a folder or a URL "
+                                   "(s3://bucket/pack, gs://, az://, https://, pipe:); repeat "
+                                   "for several packs. Scenes from all packs train together."),
     out: Path = typer.Option(..., "--out", help="Run directory: last.pt, best.pt, step-*.pt, "
                              "config.json, metrics.jsonl."),
     preset: str = typer.Option(None, help="Settings to start from: tiny (default), paper, "
@@ -54,6 +56,7 @@ def command(
                                    "checkpoint's weights; scenes it does not know get new "
                                    "queries (incremental scenes)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show progress."),
+    storage_option: list[str] = storage_option(),
 ) -> None:
     """Train one MS-Transformer for every selected scene of the packs.
 
@@ -70,9 +73,7 @@ def command(
 
     if steps is not None and epochs is not None:
         raise MsaprError("--steps and --epochs both given: pass one")
-    for d in data:
-        if not d.is_dir():
-            raise MsaprError(f"--data {d}: no such directory; pass a pack made by msapr pack")
+    check_data(data)
     overrides = _overrides(
         set_, **{
             "train.steps": steps, "train.epochs": epochs if epochs is not None else (
@@ -80,6 +81,7 @@ def command(
             "train.batch_size": batch_size, "train.seed": seed,
             "train.checkpoint_every": checkpoint_every, "train.device": device,
             "data.datasets": dataset, "data.scenes": scene, "data.mixing": mixing,
+            "data.storage_options": parse_storage_options(storage_option) or None,
         })
     if resume:
         if preset is not None or config:

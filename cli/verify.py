@@ -2,18 +2,19 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import typer
+from msapr.cli.storage import parse_storage_options, storage_option
 
 _SHOWN = 50  # problems listed in full; the rest are counted
 
 
 def command(
-    pack_dir: Path = typer.Argument(..., metavar="DIR", help="A pack made by `msapr pack`."),
+    pack_dir: str = typer.Argument(..., metavar="DIR", help="A pack made by `msapr pack`: a "
+                                   "folder or a URL (s3://bucket/pack, https://host/pack, ...)."),
     workers: int = typer.Option(
         None, min=0, help="Processes reading shards (default: every core; 0: none)."
     ),
+    storage_option: list[str] = storage_option(),
 ) -> None:
     """Check every sample of every shard against its manifest row: present, image sha256,
     image decodes at the stored size, pose and labels equal, no extra samples or shards;
@@ -30,7 +31,8 @@ def command(
         task = progress.add_task("verify", total=None)
         report = verify_pack(pack_dir, workers,
                              lambda done, total: progress.update(task, completed=done,
-                                                                 total=total))
+                                                                 total=total),
+                             parse_storage_options(storage_option))
     console = Console()
     if report.ok:
         console.print(f"[green]OK[/]: {report.samples} samples in {report.shards} shards of "

@@ -37,6 +37,7 @@ from msapr.pipeline.augment import Augmenter
 from msapr.pipeline.selection import select
 from msapr.pipeline.stream import SceneStream
 from msapr.storage import atomic
+from msapr.storage.remote import location
 
 REPORT_FILES = ("report.json", "report.md", "predictions.parquet")
 
@@ -201,7 +202,7 @@ def _write_plots(root: Path, table, report, model_scenes, train_positions) -> li
 
 def evaluate(
     checkpoint: Path,
-    packs: list[Path],
+    packs: list[Path | str],
     out: Path,
     *,
     split: str = "test",
@@ -212,6 +213,7 @@ def evaluate(
     timing_images: int = 32,
     workers: int | None = None,
     make_plots: bool = True,
+    storage_options: dict | None = None,
 ) -> dict[str, Any]:
     """Evaluate ``checkpoint`` on ``packs`` and write the report folder ``out``; returns the
     report (the content of ``report.json``).
@@ -220,9 +222,11 @@ def evaluate(
     packs, each of which the model must know). ``timing_images``: how many images to time at
     batch 1 (0 skips it). ``workers``: stream workers (default: the checkpoint's setting).
     ``precision``: ``fp32`` or ``bf16`` (:func:`msapr.model.inference.for_inference`).
+    ``packs`` are folders or URLs; ``storage_options`` (over the checkpoint's
+    ``data.storage_options``) configure the file systems of URLs. Remote shards are streamed
+    (each test shard is read once), never cached.
     """
     checkpoint = Path(checkpoint)
-    packs = [Path(p) for p in packs]
     if batch_size < 1:
         raise MsaprError(f"--batch-size must be at least 1, got {batch_size}")
     dev = resolve_device(device)
@@ -232,7 +236,10 @@ def evaluate(
     # on_error="fail": a report must cover every test image; a malformed one is an error
     # naming its shard, never a silently smaller test set.
     data_cfg = replace(cfg.data, datasets=[], scenes=list(scenes or []), on_error="fail",
-                       workers=cfg.data.workers if workers is None else workers)
+                       workers=cfg.data.workers if workers is None else workers,
+                       storage_options={**cfg.data.storage_options, **(storage_options or {})},
+                       cache_dir="")
+    packs = [location(p, data_cfg.storage_options) for p in packs]
     # Scenes first: a model of other scenes is the real problem, whatever else may not fit.
     data_scenes = [tuple(s) for s in select(packs, data_cfg, split, "all").identities]
     to_model = match_scenes(data_scenes, model_scenes, checkpoint)

@@ -48,6 +48,7 @@ from msapr.manifests.io import (
     shard_rel,
     write_table,
 )
+from msapr.manifests.publish import default_stage, publish, pull_tables
 from msapr.manifests.registry import assign_scene_ids, registry_rows, replace_dataset
 from msapr.manifests.schema import (
     MANIFEST_SCHEMA,
@@ -72,6 +73,7 @@ from msapr.pipeline.sources.base import OnError, Record, SourceResult
 from msapr.pipeline.sources.detect import parse_spec
 from msapr.pipeline.sources.faults import Faults
 from msapr.storage import atomic
+from msapr.storage.remote import is_url, location
 
 # Bumped when the bytes that the same inputs produce change, so old shards are not reused.
 PACK_FORMAT = 2  # 2: manifest rows record each image's offset and size
@@ -128,7 +130,7 @@ class DatasetReport:
 
 @dataclass
 class PackReport:
-    root: Path
+    root: Path | str  # the pack: a folder, or the URL it was uploaded to
     datasets: list[DatasetReport] = field(default_factory=list)
 
 
@@ -137,20 +139,30 @@ Progress = Callable[[str, int, int], None]  # (dataset, done, total) images enco
 
 
 def pack(
-    out: Path,
+    out: Path | str,
     sources: Iterable[str | SourceResult],
     options: PackOptions | None = None,
     source_options: object | None = None,
     *,
     log: Log | None = None,
     progress: Progress | None = None,
+    stage: Path | None = None,
+    storage_options: dict | None = None,
 ) -> PackReport:
     """Pack each source (a SOURCE spec read with ``source_options``, or records already read)
     into the pack directory ``out``, one dataset after another, each committed when complete.
 
+    ``out`` may be a URL of an object store (``s3://bucket/pack``, written with
+    ``storage_options``): the pack is then built in the local folder ``stage`` (default:
+    :func:`msapr.manifests.publish.default_stage`) and uploaded, shards first and the
+    registry last (:mod:`msapr.manifests.publish`).
+
     Rerunning with the same inputs is idempotent; rerunning after a kill finishes the job.
     Raises :class:`MsaprError` on bad input and when another `pack` holds ``out``.
     """
+    if is_url(out):
+        return _pack_to_url(str(out), sources, options, source_options, log=log,
+                            progress=progress, stage=stage, storage_options=storage_options)
     options = options or PackOptions()
     log = log or (lambda _msg: None)
     out = Path(out)
@@ -186,6 +198,31 @@ def pack(
             packed[result.dataset] = str(src if isinstance(src, str) else result.root)
             report.datasets.append(_pack_dataset(out, result, options, pool, log, progress))
     return report
+
+
+def _pack_to_url(url: str, sources: Iterable[str | SourceResult], options, source_options,
+                 *, log: Log | None, progress: Progress | None, stage: Path | None,
+                 storage_options: dict | None) -> PackReport:
+    log = log or (lambda _msg: None)
+    remote = location(url, storage_options)
+    remote.check_writable()
+    stage = Path(stage) if stage is not None else default_stage(remote.url)
+    stage.mkdir(parents=True, exist_ok=True)
+    log(f"{remote.url}: packing in the staging folder {stage}, then uploading")
+    # The staging folder's own lock is taken by the local pack; this one also covers pulling
+    # the bucket's tables into it and uploading from it.
+    with _publish_lock(stage, log):
+        pulled = pull_tables(remote, stage, log)
+        report = pack(stage, sources, options, source_options, log=log, progress=progress)
+        publish(stage, remote, pulled, log)
+    report.root = remote.url
+    return report
+
+
+def _publish_lock(stage: Path, log: Log) -> PackLock:
+    folder = stage.parent / f".{stage.name}.publish"
+    folder.mkdir(parents=True, exist_ok=True)
+    return PackLock(folder, log)
 
 
 def _check_out_dir(out: Path) -> None:

@@ -77,7 +77,8 @@ class ShardCache:
         except FileNotFoundError:
             return None
         with contextlib.suppress(OSError):
-            os.utime(fd)  # last use, for the LRU order
+            now = time.time_ns()  # the clock's resolution, not the file system's coarser one
+            os.utime(fd, ns=(now, now))  # last use, for the LRU order
         return LocalSource(final, fd, where=f"{remote.url} (cached as {final})")
 
     @contextlib.contextmanager

@@ -376,6 +376,13 @@ class RemotePath:
     def _fs(self) -> tuple[Any, str]:
         return filesystem(self.url, self.options)
 
+    def _fresh_fs(self) -> tuple[Any, str]:
+        """The file system with its listings cache dropped (a listing made before an upload
+        must not answer for after it)."""
+        fs, path = self._fs()
+        fs.invalidate_cache()
+        return fs, path
+
     def read_bytes(self, retry: Retry = DEFAULT_RETRY) -> bytes:
         def once() -> bytes:
             if self.protocol == "pipe":
@@ -410,7 +417,7 @@ class RemotePath:
             return len(self.read_bytes(retry))
 
         def once() -> int:
-            fs, path = self._fs()
+            fs, path = self._fresh_fs()
             return int(fs.info(path)["size"])
 
         return retrying("reading its size", self.url, once, retry)
@@ -424,7 +431,7 @@ class RemotePath:
                 return False
 
         def once() -> bool:
-            fs, path = self._fs()
+            fs, path = self._fresh_fs()
             return bool(fs.exists(path))
 
         return retrying("checking that it exists", self.url, once, retry)
@@ -434,7 +441,7 @@ class RemotePath:
             return self.exists(retry)
 
         def once() -> bool:
-            fs, path = self._fs()
+            fs, path = self._fresh_fs()
             try:
                 return fs.info(path).get("type") == "file"
             except FileNotFoundError:
@@ -449,7 +456,7 @@ class RemotePath:
             return True
 
         def once() -> bool:
-            fs, path = self._fs()
+            fs, path = self._fresh_fs()
             try:
                 return bool(fs.isdir(path))
             except FileNotFoundError:
@@ -464,7 +471,7 @@ class RemotePath:
             return None
 
         def once() -> list[str]:
-            fs, path = self._fs()
+            fs, path = self._fresh_fs()
             try:
                 return sorted(fs.find(path))
             except FileNotFoundError:
@@ -501,7 +508,7 @@ class RemotePath:
     def put_file(self, local: Path, retry: Retry = DEFAULT_RETRY) -> None:
         """Upload a local file to this location (one object: readers see the old or the
         new one)."""
-        self._writable()
+        self.check_writable()
 
         def once() -> None:
             fs, path = self._fs()
@@ -510,7 +517,7 @@ class RemotePath:
         retrying("uploading", self.url, once, retry)
 
     def delete(self, retry: Retry = DEFAULT_RETRY) -> None:
-        self._writable()
+        self.check_writable()
 
         def once() -> None:
             fs, path = self._fs()
@@ -521,7 +528,7 @@ class RemotePath:
 
         retrying("deleting", self.url, once, retry)
 
-    def _writable(self) -> None:
+    def check_writable(self) -> None:
         if self.protocol in ("pipe", "http", "https"):
             raise MsaprError(f"{self.base}: {self.protocol} locations are read-only; write "
                              "packs to a local folder or an object store (s3://, gs://, az://)")

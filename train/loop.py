@@ -34,6 +34,7 @@ from msapr.model.device import resolve_device
 from msapr.pipeline.augment import Augmenter
 from msapr.pipeline.stream import SceneStream
 from msapr.storage import atomic
+from msapr.storage.remote import location
 from msapr.train import checkpoint, distributed, incremental
 from msapr.train.progress import MetricsLog, Progress
 from msapr.train.validation import collect, summarize
@@ -238,7 +239,7 @@ def train(run_cfg: RunConfig | None, packs: Sequence[Path], out: Path, *, resume
     owns_group = env.distributed and not torch.distributed.is_initialized()
     distributed.init(env, device)
     try:
-        return _train(run_cfg, [Path(p) for p in packs], Path(out), env, device,
+        return _train(run_cfg, list(packs), Path(out), env, device,
                       saved=saved, init_from=init_from, progress=progress,
                       on_batch=on_batch, on_finish=on_finish)
     finally:
@@ -264,6 +265,7 @@ def _train(run_cfg: RunConfig | None, packs: list[Path], out: Path, env: distrib
         raise MsaprError("train() needs a RunConfig unless it resumes")
     tc = run_cfg.train
     tc.validate()
+    packs = [location(p, run_cfg.data.storage_options) for p in packs]  # folders or URLs
 
     # Same seed on every rank for the model's initial weights (DDP also broadcasts rank 0's).
     seed_everything(tc.seed)
