@@ -14,6 +14,12 @@ implementation reads) and in a pack as 341x256 JPEGs (quality 95, ``msapr pack``
   in the worker, augmentation off since it runs on the GPU) with 0 / 1 / 2 DataLoader
   workers, timed from the first batch on (worker start-up reported separately);
   ``images_per_s`` is the one-worker figure;
+* ``s3_warm_images_per_s``, ``s3_cold_images_per_s``, ``s3_stream_images_per_s``: the same
+  one-worker stream reading the pack from a loopback S3 server (moto's standalone server, in
+  its own process, on 127.0.0.1): warm, with every shard already in ``data.cache_dir``;
+  cold, with a cache capped below one shard, so that every shard visit downloads the shard
+  (and checks its sha256) as a first epoch does; and without a cache (range requests,
+  each image checked against its sha256). ``s3_*_vs_local``: each over ``images_per_s``;
 * ``augment_cpu_images_per_s``: the train augmentation (ColorJiggle on the 224 crops) on the
   CPU, for machines without a GPU.
 
@@ -28,10 +34,14 @@ run, not numbers across runs.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import io
 import json
 import os
 import platform
+import socket
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -163,13 +173,15 @@ def per_file_sample(path: Path, rng: np.random.Generator) -> np.ndarray:
     return ((arr - MEAN) / STD).transpose(2, 0, 1)
 
 
-def stream_rate(pack: Path, workers: int, batches: int) -> dict[str, float]:
+def stream_rate(pack: Path | str, workers: int, batches: int, **data: object
+                ) -> dict[str, float]:
     """SceneStream's images per wall second after the first batch, per CPU second of its
-    workers (of the main process when ``workers=0``), and the seconds to the first batch."""
+    workers (of the main process when ``workers=0``), and the seconds to the first batch.
+    ``data``: more ``DataConfig`` settings (storage options, cache)."""
     from msapr.config.run import DataConfig
     from msapr.pipeline.stream import SceneStream
 
-    cfg = DataConfig(workers=workers, val_fraction=0.0, shuffle_buffer=256)
+    cfg = DataConfig(workers=workers, val_fraction=0.0, shuffle_buffer=256, **data)
     stream = SceneStream([pack], cfg, batch_size=8, mode="infinite", image_size=224)
     t0 = time.perf_counter()
     it = iter(stream.loader())
@@ -184,6 +196,35 @@ def stream_rate(pack: Path, workers: int, batches: int) -> dict[str, float]:
     return {"wall": n / (t2 - t1), "startup": t1 - t0,
             "worker_cpu": n / ((k2 - k1) if workers else (c2 - c1)),
             "main_cpu_s_per_image": (c2 - c1) / n}
+
+
+@contextlib.contextmanager
+def loopback_s3(pack: Path):
+    """``(url of the pack, storage options)`` on a moto S3 server started in its own process
+    on 127.0.0.1 (its CPU is not this process's), stopped afterwards."""
+    import s3fs
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    creds = {"AWS_ACCESS_KEY_ID": "bench", "AWS_SECRET_ACCESS_KEY": "bench",
+             "AWS_DEFAULT_REGION": "us-east-1"}
+    os.environ.update(creds)
+    proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p",
+                             str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    endpoint = f"http://127.0.0.1:{port}"
+    try:
+        for _ in range(300):
+            with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port)):
+                break
+            time.sleep(0.1)
+        fs = s3fs.S3FileSystem(endpoint_url=endpoint)
+        fs.mkdir("bench")
+        fs.put(f"{pack}/", "bench/pack/", recursive=True)
+        yield "s3://bench/pack", {"endpoint_url": endpoint}
+    finally:
+        proc.terminate()
+        proc.wait()
 
 
 def augment_rate(seconds: float) -> float:
@@ -210,6 +251,7 @@ def main() -> None:
     ap.add_argument("--batches", type=int, default=120, help="stream batches per worker count")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds (default 3)")
     ap.add_argument("--json", action="store_true", help="print a JSON object as the last line")
+    ap.add_argument("--no-s3", action="store_true", help="leave out the loopback S3 rows")
     args = ap.parse_args()
 
     import torch
@@ -220,9 +262,14 @@ def main() -> None:
                  "cpu_count": os.cpu_count(), "python": platform.python_version(),
                  "torch": torch.__version__}
     rounds: list[dict[str, float]] = []
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp, contextlib.ExitStack() as stack:
         t = time.perf_counter()
         pngs, jpgs, pack = make_data(Path(tmp), args.images, max(20, args.images // 6))
+        remote = None if args.no_s3 else stack.enter_context(loopback_s3(pack))
+        if remote is not None:
+            url, options = remote
+            warm = {"storage_options": options, "cache_dir": f"{tmp}/cache-warm"}
+            stream_rate(url, 0, args.images // 8 * 3, **warm)  # fills the cache
         out["setup_s"] = round(time.perf_counter() - t, 1)
         out["png_kib"] = round(sum(p.stat().st_size for p in pngs) / len(pngs) / 1024, 1)
         out["jpg_kib"] = round(sum(map(len, jpgs)) / len(jpgs) / 1024, 1)
@@ -244,6 +291,16 @@ def main() -> None:
                 r[f"stream_w{w}_images_per_worker_cpu_s"] = m["worker_cpu"]
                 r[f"stream_w{w}_startup_s"] = m["startup"]
                 r[f"stream_w{w}_main_cpu_ms_per_image"] = 1e3 * m["main_cpu_s_per_image"]
+            if remote is not None:
+                kinds = {"warm": warm,
+                         "cold": {"storage_options": options, "cache_max_gb": 1e-9,
+                                  "cache_dir": f"{tmp}/cache-cold-{len(rounds)}"},
+                         "stream": {"storage_options": options}}
+                for name, data in kinds.items():
+                    m = stream_rate(url, 1, args.batches, **data)
+                    r[f"s3_{name}_images_per_s"] = m["wall"]
+                    r[f"s3_{name}_images_per_worker_cpu_s"] = m["worker_cpu"]
+                    r[f"s3_{name}_vs_local"] = m["wall"] / r["stream_w1_images_per_s"]
             r["ratio_w1_vs_decode_only"] = (r["stream_w1_images_per_s"]
                                             / r["decode_only_images_per_s"])
             r["ratio_w1_vs_per_file"] = r["stream_w1_images_per_s"] / r["per_file_images_per_s"]

@@ -120,24 +120,29 @@ def from_dict(cls: type[T], data: dict[str, Any], path: str = "") -> T:
 
 
 def merge(obj: T, data: dict[str, Any], path: str = "") -> T:
-    """A copy of dataclass ``obj`` with the (nested) values of ``data`` replacing its own."""
+    """A copy of dataclass ``obj`` with the (nested) values of ``data`` replacing its own.
+    A setting that is itself a table (``data.weights``, ``data.storage_options``) takes the
+    given keys over its own: ``{"data": {"weights": {"d1": 2}}}`` sets one weight."""
     current = to_dict(obj)
 
-    def deep(base: dict, over: dict, where: str) -> dict:
+    def deep(base: dict, over: dict, where: str, cls: Any) -> dict:
         out = dict(base)
+        hints = get_type_hints(cls) if dataclasses.is_dataclass(cls) else {}
         for k, v in over.items():
             key = f"{where}.{k}" if where else k
-            if k not in base:
+            if hints and k not in base:
                 raise ConfigError(
                     f"unknown setting {key}; known settings here: {', '.join(sorted(base))}"
                 )
-            if isinstance(v, dict) and isinstance(base[k], dict):
-                out[k] = deep(base[k], v, key)
+            if isinstance(v, dict) and isinstance(base.get(k), dict):
+                sub = hints.get(k)
+                out[k] = (deep(base[k], v, key, sub) if dataclasses.is_dataclass(sub)
+                          else {**base[k], **v})
             else:
                 out[k] = v
         return out
 
-    return from_dict(type(obj), deep(current, data, path), path)
+    return from_dict(type(obj), deep(current, data, path, type(obj)), path)
 
 
 def parse_value(text: str) -> Any:

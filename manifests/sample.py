@@ -102,10 +102,15 @@ def label_disagrees(data: bytes, identity: tuple[str, str], position: Sequence[f
     if (lab["dataset"], lab["scene"]) != tuple(identity):
         return (f"the label says scene {lab['dataset']}/{lab['scene']}, the shard belongs to "
                 f"{identity[0]}/{identity[1]}")
-    row = {"position": [float(v) for v in position],
-           "orientation": [float(v) for v in orientation], "width": width, "height": height}
+    row = {"position": _floats(position), "orientation": _floats(orientation), "width": width,
+           "height": height}
     for name, want in row.items():
         if lab.get(name) != want:
             return (f"the label's {name} {lab.get(name)!r} differs from the manifest's "
                     f"{want!r}: the shard and its manifest disagree")
     return None
+
+
+def _floats(values: Sequence[float]) -> list[float]:
+    tolist = getattr(values, "tolist", None)  # numpy rows: one call, not one per value
+    return tolist() if tolist is not None else [float(v) for v in values]

@@ -21,7 +21,10 @@ and the conversion to float happen on the training device
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
+import mmap
+import sys
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -236,13 +239,14 @@ class SceneStream:
         (w, h), = delivered
         return h, w
 
-    def _dataset(self, start: int, end: int | None) -> _StreamDataset:
+    def _dataset(self, start: int, end: int | None, ring: _Ring | None = None
+                 ) -> _StreamDataset:
         cfg = self.cfg
         cache = (ShardCache(cfg.cache_dir, int(cfg.cache_max_gb * 1e9)) if cfg.cache_dir
                  else None)
         return _StreamDataset(self.selection, self.schedule, start, end, self.image_size,
                               self.crop, self.resize_short, cfg.decode_scale, cfg.on_error,
-                              cache, Retry(attempts=cfg.io_retries + 1))
+                              cache, Retry(attempts=cfg.io_retries + 1), ring)
 
 
 class _Loader:
@@ -259,18 +263,74 @@ class _Loader:
         if s._batches != self._start:
             raise StreamError("this loader was already used; call stream.loader() again")
         workers = s.cfg.workers
+        ring = _Ring.make(workers, _PREFETCH, s.batch_size, s.image_hw)
         loader = DataLoader(
-            s._dataset(self._start, self._end), batch_size=None, collate_fn=_as_made,
+            s._dataset(self._start, self._end, ring), batch_size=None, collate_fn=_as_made,
             num_workers=workers,
-            pin_memory=s.pin_memory, prefetch_factor=2 if workers else None,
+            pin_memory=s.pin_memory, prefetch_factor=_PREFETCH if workers else None,
             # Its own generator: iterating never draws from (and shifts) the global RNG.
             generator=torch.Generator().manual_seed(s.seed))
-        for wire in loader:
-            if wire.error is not None:
-                raise ShardError(wire.error)
-            s.skipped.extend(wire.skipped)
-            s._batches += 1
-            yield wire.tensors()
+        try:
+            for wire in loader:
+                if wire.error is not None:
+                    raise ShardError(wire.error)
+                s.skipped.extend(wire.skipped)
+                s._batches += 1
+                yield wire.tensors()
+        finally:
+            if ring is not None:
+                _RINGS.pop(ring.id, None)
+
+
+_PREFETCH = 2  # batches each DataLoader worker makes ahead
+_RINGS: dict[int, _Ring] = {}  # the rings of this process's running loaders, by id
+_RING_IDS = itertools.count()
+
+
+class _Ring:
+    """Shared memory for the images of the batches in flight from the DataLoader workers:
+    an anonymous shared mapping made before the workers fork, ``slots`` batch images per
+    worker. A worker collates its ``c``-th batch straight into its slot ``c % slots`` and
+    sends the rest of the batch (small) through its pipe; the main process (or the pin
+    thread) copies the image out when the batch arrives. A worker is never more than
+    ``prefetch`` batches ahead of the batch the main process is taking, so with ``slots =
+    prefetch + 3`` a slot is never rewritten before it is read; each slot's header holds the
+    batch number written into it, checked before and after the copy. Measured here this
+    saves the worker the pickling and the pipe transfer of the images (a tenth of its time).
+    Only with forked workers (Linux' default), where the mapping is inherited."""
+
+    def __init__(self, workers: int, slots: int, shape: tuple[int, ...]):
+        self.id = next(_RING_IDS)
+        self.workers, self.slots, self.shape = workers, slots, shape
+        self.slot_bytes = int(np.prod(shape))
+        self.head = 64 * (-(-8 * workers * slots // 64))
+        self.buf = mmap.mmap(-1, self.head + workers * slots * self.slot_bytes)
+        self._headers: np.ndarray | None = None
+        _RINGS[self.id] = self
+
+    @classmethod
+    def make(cls, workers: int, prefetch: int, batch: int, hw: tuple[int, int]
+             ) -> _Ring | None:
+        method = torch.multiprocessing.get_start_method(allow_none=True)
+        if workers < 1 or not sys.platform.startswith("linux") or method not in (None,
+                                                                                  "fork"):
+            return None
+        return cls(workers, prefetch + 3, (batch, *hw, 3))
+
+    def __getstate__(self):
+        raise TypeError("the loader's shared ring reaches workers by fork only")
+
+    def headers(self) -> np.ndarray:
+        if self._headers is None:
+            self._headers = np.frombuffer(self.buf, np.int64, self.workers * self.slots)
+        return self._headers
+
+    def slot(self, worker: int, index: int) -> tuple[int, np.ndarray]:
+        """``(header index, the slot's (B, H, W, 3) array)``."""
+        k = worker * self.slots + index % self.slots
+        data = np.frombuffer(self.buf, np.uint8, self.slot_bytes,
+                             self.head + k * self.slot_bytes).reshape(self.shape)
+        return k, data
 
 
 def _as_made(batch: _Wire) -> _Wire:
@@ -286,14 +346,32 @@ class _Wire:
     :meth:`tensors` makes the tensors in the main process."""
 
     def __init__(self, arrays: dict[str, Any] | None = None, keys: list[str] | None = None,
-                 skipped: list[str] | None = None, error: str | None = None):
+                 skipped: list[str] | None = None, error: str | None = None,
+                 ring: tuple[int, int, int, int] | None = None):
         self.arrays, self.keys = arrays or {}, keys or []
         self.skipped, self.error = skipped or [], error
+        self.ring = ring  # (ring id, slot, batch number, images): the image is in a _Ring
         self._tensors: dict[str, Any] | None = None
+
+    def _image_from_ring(self) -> None:
+        ring_id, k, number, n = self.ring
+        ring = _RINGS.get(ring_id)
+        if ring is None:
+            raise StreamError("a batch arrived after its loader was closed")
+        headers = ring.headers()
+        _, data = ring.slot(k // ring.slots, k % ring.slots)
+        image = np.array(data[:n]) if headers[k] == number else None
+        if image is None or headers[k] != number:
+            raise StreamError(f"batch {number}'s image was overwritten before it was read "
+                              "(a loader bug); set data.workers=0 and report it")
+        self.arrays["image"] = image
+        self.ring = None
 
     def tensors(self) -> dict[str, Any]:
         """The batch in the documented format; the image is channels-last in memory."""
         if self._tensors is None:
+            if self.ring is not None:
+                self._image_from_ring()
             t = {k: torch.from_numpy(v) for k, v in self.arrays.items()}
             t["image"] = t["image"].permute(0, 3, 1, 2)  # (B, H, W, 3) -> (B, 3, H, W)
             t["key"] = self.keys
@@ -313,8 +391,12 @@ class _StreamDataset(IterableDataset):
 
     def __init__(self, selection: Selection, schedule: Schedule, start: int, end: int | None,
                  image_size: int | None, crop: str, resize_short: int, draft: bool,
-                 on_error: str, cache: ShardCache | None = None, retry: Retry | None = None):
+                 on_error: str, cache: ShardCache | None = None, retry: Retry | None = None,
+                 ring: _Ring | None = None):
         super().__init__()
+        self.ring = ring
+        self._made = 0  # batches this worker has made (its ring slot is _made % slots)
+        self._worker = 0
         self.sel, self.sched = selection, schedule
         self.start, self.end = start, end
         self.image_size, self.crop = image_size, crop
@@ -324,6 +406,9 @@ class _StreamDataset(IterableDataset):
     def __iter__(self) -> Iterator[_Wire]:
         info = get_worker_info()
         worker = info.id if info is not None else 0
+        self._worker = worker
+        if info is None:
+            self.ring = None  # in the main process: no copy to save
         try:
             if self.sched.mode == "once":
                 yield from self._once(worker)
@@ -346,7 +431,7 @@ class _StreamDataset(IterableDataset):
         emitter = _Emitter(self, consumer, (batches.start // sched.workers) * sched.batch_size)
         for g in batches:
             j = g // sched.workers
-            yield self._batch(emitter.take(sched.batch_size), sched.crop_rng(consumer, j))
+            yield self._batch(emitter.take(sched.batch_size), sched.crop_rng(consumer, j), g)
 
     def _once(self, worker: int) -> Iterator[_Wire]:
         sched = self.sched
@@ -354,9 +439,9 @@ class _StreamDataset(IterableDataset):
         cursor = _OnceCursor(self)
         for g in sched.worker_batches(self.start, self.end, worker):
             lo, hi = a + g * sched.batch_size, min(a + (g + 1) * sched.batch_size, b)
-            yield self._batch(cursor.read(lo, hi), sched.crop_rng(sched.rank, g))
+            yield self._batch(cursor.read(lo, hi), sched.crop_rng(sched.rank, g), g)
 
-    def _batch(self, samples: list[RawSample], rng: np.random.Generator) -> _Wire:
+    def _batch(self, samples: list[RawSample], rng: np.random.Generator, g: int) -> _Wire:
         """Decode, crop and collate; the crop draws depend on the slots, not on skips."""
         u = rng.random((len(samples), 2))
         images, positions, orientations, scenes, keys, skipped = [], [], [], [], [], []
@@ -386,18 +471,29 @@ class _StreamDataset(IterableDataset):
             orientations.append(d.orientation)
             scenes.append(raw.scene)
             keys.append(raw.key)
-        return _Wire({"image": _collate_images(images),
-                      "position": np.asarray(positions, np.float32).reshape(-1, 3),
-                      "orientation": np.asarray(orientations, np.float32).reshape(-1, 4),
-                      "scene": np.asarray(scenes, np.int64)}, keys, skipped)
+        arrays = {"position": np.asarray(positions, np.float32).reshape(-1, 3),
+                  "orientation": np.asarray(orientations, np.float32).reshape(-1, 4),
+                  "scene": np.asarray(scenes, np.int64)}
+        ring = None
+        if self.ring is not None and images:
+            k, slot = self.ring.slot(self._worker, self._made)
+            self._made += 1
+            _collate_images(images, slot)
+            self.ring.headers()[k] = g
+            ring = (self.ring.id, k, g, len(images))
+        else:
+            arrays["image"] = _collate_images(images)
+        return _Wire(arrays, keys, skipped, ring=ring)
 
 
-def _collate_images(images: list[np.ndarray]) -> np.ndarray:
+def _collate_images(images: list[np.ndarray], out: np.ndarray | None = None) -> np.ndarray:
     """``(B, H, W, 3)`` uint8: one plain copy of each decoded image's rows (the ``(B, 3, H,
-    W)`` view is taken in the main process; no transposition on the CPU)."""
+    W)`` view is taken in the main process; no transposition on the CPU), into ``out``
+    (a ring slot) when given."""
     if not images:
         return np.zeros((0, 0, 0, 3), np.uint8)
-    out = np.empty((len(images), *images[0].shape), np.uint8)
+    if out is None:
+        out = np.empty((len(images), *images[0].shape), np.uint8)
     for i, img in enumerate(images):
         out[i] = img
     return out

@@ -134,7 +134,9 @@ try:
 except SystemExit as e:
     if e.code:
         raise
-heavy = sorted(m for m in ("torch", "kornia", "matplotlib") if m in sys.modules)
+# fsspec and its protocols: only for URLs (a local-only user may not have them).
+heavy = sorted(m for m in ("torch", "kornia", "matplotlib", "fsspec", "s3fs", "aiohttp")
+               if m in sys.modules)
 sys.exit(f"loaded {heavy}" if heavy else 0)
 """
 
@@ -153,8 +155,9 @@ def light_pack(tmp_path_factory):
     ["verify", "{root}/p", "--workers", "0"],
 ], ids=lambda a: a[0])
 def test_light_commands_never_import_torch(light_pack, argv):
-    """synth, pack, inspect and verify run without torch (each a fresh process, in order:
-    the later ones read what the earlier ones wrote)."""
+    """synth, pack, inspect and verify run without torch, and on local folders without
+    fsspec (each a fresh process, in order: the later ones read what the earlier ones
+    wrote)."""
     args = [a.format(root=light_pack) for a in argv]
     proc = subprocess.run([sys.executable, "-c", LIGHT, *args], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr + proc.stdout

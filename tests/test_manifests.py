@@ -209,3 +209,59 @@ def test_shard_writer_never_leaves_a_named_partial_shard(tmp_path):
     assert size % 10240 == 0 and sha == hashlib.sha256(path.read_bytes()).hexdigest()
     with pytest.raises(ValueError, match="contains"):
         ShardWriter(tmp_path / "x.tar").add("a.b", [("json", b"{}")])
+
+
+def test_verify_checks_the_recorded_offsets(copy):
+    path = copy / "manifests" / "7scenes-train.parquet"
+    table = read_table(path, MANIFEST_SCHEMA)
+    rows = table.to_pylist()
+    rows[2]["offset"] += 512  # points at the wrong bytes
+    rows[3]["size"] -= 1
+    write_table(path, rows, MANIFEST_SCHEMA, {k: v for k, v in table.schema.metadata.items()
+                                               if k.startswith(b"msapr.s")})
+    found = _problems(copy)
+    for row in rows[2:4]:
+        assert any(row["key"] in p and f"places the image at offset {row['offset']}, size "
+                   f"{row['size']}" in p for p in found), found
+    assert len(found) == 2
+
+
+def test_a_sample_is_read_at_its_offset_whatever_its_name_length(tmp_path):
+    """Offsets from the writer, the tar parsed from there: long names (GNU long-name
+    members) and a label member that is missing or followed by an extra member."""
+    from msapr.manifests.shards import ShardReadError, read_sample_at
+    from msapr.storage.reader import LocalSource
+
+    long_key = "k" * 150
+    path = tmp_path / "t.tar"
+    with ShardWriter(path) as w:
+        where = {}
+        for key, members in (("a", [("jpg", b"\xff\xd8\xff1"), ("json", b"{}")]),
+                             (long_key, [("png", b"\x89PNG\r\n\x1a\n2"), ("json", b"[1]")]),
+                             ("c", [("jpg", b"\xff\xd8\xff3")]),
+                             ("d", [("jpg", b"\xff\xd8\xff4"), ("json", b"{}"),
+                                    ("txt", b"x")])):
+            w.add(key, members)
+            where[key] = w.last[members[0][0]]
+        w.commit()
+    src = LocalSource(path)
+    got = {k: read_sample_at(src, k, *where[k]) for k in where}
+    assert got["a"].fields == {"jpg": b"\xff\xd8\xff1", "json": b"{}"}
+    assert got[long_key].fields == {"png": b"\x89PNG\r\n\x1a\n2", "json": b"[1]"}
+    assert got["c"].fields == {"jpg": b"\xff\xd8\xff3"}  # the label is missing
+    assert set(got["d"].fields) == {"jpg", "json", "txt"} and got["d"].fields["txt"] == b""
+    with pytest.raises(ShardReadError, match=r"places sample 'd' .*the tar member there is "
+                                             r"'a.jpg' \(4 bytes\)"):
+        read_sample_at(src, "d", *where["a"])
+    with pytest.raises(ShardReadError, match="ends before sample"):
+        read_sample_at(src, "z", 10 ** 6, 4)
+
+
+def test_stock_webdataset_reads_a_packed_shard(packed):
+    import webdataset as wds
+
+    rows = read_pack(packed).manifest.to_pylist()
+    shard = rows[0]["shard"]
+    want = [r["key"] for r in rows if r["shard"] == shard]
+    got = [s["__key__"] for s in wds.WebDataset(str(packed / shard), shardshuffle=False)]
+    assert got == want

@@ -10,6 +10,7 @@ written to the bucket equals a local pack byte for byte, and rerunning uploads n
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import multiprocessing
 import os
@@ -93,7 +94,9 @@ def bucket_pack(s3_server, packed):
 
 
 def cfg(s3: S3 | None = None, **kw) -> DataConfig:
-    base = {"workers": 2, "shuffle_buffer": 16, "val_fraction": 0.1, "io_retries": 4,
+    """Settings of the tests' streams: in-process unless ``workers`` is given (a worker
+    count changes the data order, so local and remote runs compare at the same count)."""
+    base = {"workers": 0, "shuffle_buffer": 16, "val_fraction": 0.1, "io_retries": 4,
             "storage_options": s3.options if s3 else {}}
     return DataConfig(**{**base, **kw})
 
@@ -113,14 +116,14 @@ def run(packs, config: DataConfig, batches: int | None = None, **kw) -> tuple[li
 
 
 def test_bucket_gives_the_local_keys_order_and_state(s3, packed, bucket_pack, tmp_path):
-    local = run([packed], cfg(), 9)
-    assert run([bucket_pack], cfg(s3), 9) == local  # streamed, no cache
-    assert run([bucket_pack], cfg(s3, cache_dir=str(tmp_path / "c")), 9) == local
+    local = run([packed], cfg(workers=2), 9)
+    assert run([bucket_pack], cfg(s3, workers=2), 9) == local  # streamed, no cache
+    assert run([bucket_pack], cfg(s3, workers=2, cache_dir=str(tmp_path / "c")), 9) == local
     once = run([packed], cfg(), mode="once", part="all", split="test")
     assert run([bucket_pack], cfg(s3), mode="once", part="all", split="test") == once
     # A resumed stream reading the bucket continues the local one exactly.
-    s = SceneStream([bucket_pack], cfg(s3), batch_size=4, seed=3, image_size=32)
-    s.load_state_dict(run([packed], cfg(), 4)[1])
+    s = SceneStream([bucket_pack], cfg(s3, workers=2), batch_size=4, seed=3, image_size=32)
+    s.load_state_dict(run([packed], cfg(workers=2), 4)[1])
     rest = [k for _, b in zip(range(5), s.loader(), strict=False) for k in b["key"]]
     assert rest == local[0][16:]
 
@@ -156,7 +159,7 @@ def test_two_torchrun_ranks_read_the_bucket_like_local(s3, packed, bucket_pack, 
                     str(cache)], check=True, capture_output=True, timeout=300)
     for rank in range(2):
         got = json.loads((tmp_path / f"rank{rank}.json").read_text())
-        want = run([packed], cfg(), rank=rank, world_size=2, mode="epoch")
+        want = run([packed], cfg(workers=2), rank=rank, world_size=2, mode="epoch")
         assert (got["keys"], got["state"]) == (want[0], want[1])
     # Each shard the two ranks read was downloaded once, whole, and checked.
     shards = {s.path.split("?")[0] for s in s3.proxy.requests("/shards/", "GET")}
@@ -168,16 +171,17 @@ def test_two_torchrun_ranks_read_the_bucket_like_local(s3, packed, bucket_pack, 
 
 
 def test_warm_cache_epoch_makes_no_requests(s3, packed, bucket_pack, tmp_path):
-    config = cfg(s3, cache_dir=str(tmp_path / "c"))
+    config = cfg(s3, workers=2, cache_dir=str(tmp_path / "c"))  # workers share the cache
     s = SceneStream([bucket_pack], config, batch_size=4, seed=3, image_size=32, mode="epoch")
     first = [k for b in s.loader() for k in b["key"]]
     assert s3.proxy.requests("/shards/", "GET")
     # An epoch need not visit every shard; once every one has been read, none is fetched.
-    run([bucket_pack], config, mode="once", part="all")
+    run([bucket_pack], dataclasses.replace(config, workers=0), mode="once", part="all")
     seen = len(s3.proxy.log)
     second = [k for b in s.loader() for k in b["key"]]
     assert len(s3.proxy.log) == seen  # not one request, of any kind
-    local = SceneStream([packed], cfg(), batch_size=4, seed=3, image_size=32, mode="epoch")
+    local = SceneStream([packed], cfg(workers=2), batch_size=4, seed=3, image_size=32,
+                        mode="epoch")
     assert [first, second] == [[k for b in local.loader() for k in b["key"]] for _ in "12"]
 
 
@@ -397,3 +401,26 @@ def test_http_server_and_pipe_command(packed):
         assert verify_pack(url, workers=0).ok
     pipe = f"pipe:cat {packed}/{{}}"
     assert run([pipe], cfg(), 6) == local
+
+
+@pytest.mark.slow
+def test_cli_train_and_eval_straight_from_the_bucket(s3, packed, bucket_pack, tmp_path):
+    from msapr.cli.app import app
+    from typer.testing import CliRunner
+
+    runner = CliRunner(env={"COLUMNS": "200"})
+    option = ["--storage-option", f"endpoint_url={s3.endpoint}"]
+    sets = ["--set=augment.crop=32", "--set=train.batch_size=4", "--set=data.workers=1",
+            "--set=train.val_every=0", f"--set=data.cache_dir={tmp_path / 'cache'}"]
+    r = runner.invoke(app, ["train", "--data", bucket_pack, "--out", str(tmp_path / "run"),
+                            "--steps", "2", "--device", "cpu", "--no-progress", *sets,
+                            *option])
+    assert r.exit_code == 0, r.output
+    assert any((tmp_path / "cache" / "shards").iterdir())
+    r = runner.invoke(app, ["eval", str(tmp_path / "run" / "last.pt"), "--data", bucket_pack,
+                            "--out", str(tmp_path / "report"), "--device", "cpu",
+                            "--timing-images", "0", "--no-plots", "--workers", "0", *option])
+    assert r.exit_code == 0, r.output
+    report = json.loads((tmp_path / "report" / "report.json").read_text())
+    assert report["overall"]["n"] == read_manifests(packed, splits=["test"]).num_rows
+    assert report["packs"] == [bucket_pack]
