@@ -68,6 +68,12 @@ def _malformed(shard: str, key: str, why: str) -> str:
     return f"shard {shard}: sample {key!r}: {why}"
 
 
+def _about(shard: str, e: Exception) -> str:
+    """A storage error's message, naming the shard once."""
+    text = str(e)
+    return f"shard {text}" if text.startswith(shard) else f"shard {shard}: {text}"
+
+
 def read_selected(shard: Shard, *, skip: int = 0, on_error: str = "fail",
                   cache: object | None = None, retry: Retry = DEFAULT_RETRY
                   ) -> Iterator[RawSample]:
@@ -89,7 +95,7 @@ def read_selected(shard: Shard, *, skip: int = 0, on_error: str = "fail",
             raise ShardError(f"shard {path} does not exist; check the pack with `msapr "
                              "verify`") from None
         except MsaprError as e:  # a remote shard that cannot be had (after retries)
-            raise ShardError(f"shard {path}: {e}") from None
+            raise ShardError(_about(path, e)) from None
         check_digest = src.remote
         dead: str | None = None  # a remote read failed for good: the rest is not tried
         for i in range(skip, shard.n):
@@ -106,7 +112,7 @@ def read_selected(shard: Shard, *, skip: int = 0, on_error: str = "fail",
             except ShardReadError as e:
                 raw = RawSample(key, path, shard.scene, {}, _malformed(path, key, str(e)))
             except MsaprError as e:  # a remote read that failed for good mid-shard
-                dead = f"shard {path}: {e}"
+                dead = _about(path, e)
                 raw = RawSample(key, path, shard.scene, {}, dead)
             else:
                 why = sample.check_members(key, found.fields)

@@ -246,7 +246,7 @@ class SceneStream:
                  else None)
         return _StreamDataset(self.selection, self.schedule, start, end, self.image_size,
                               self.crop, self.resize_short, cfg.decode_scale, cfg.on_error,
-                              cache, Retry(attempts=cfg.io_retries + 1), ring)
+                              cache, Retry(attempts=cfg.io_retries + 1), ring, self.image_hw)
 
 
 class _Loader:
@@ -392,9 +392,10 @@ class _StreamDataset(IterableDataset):
     def __init__(self, selection: Selection, schedule: Schedule, start: int, end: int | None,
                  image_size: int | None, crop: str, resize_short: int, draft: bool,
                  on_error: str, cache: ShardCache | None = None, retry: Retry | None = None,
-                 ring: _Ring | None = None):
+                 ring: _Ring | None = None, hw: tuple[int, int] = (0, 0)):
         super().__init__()
-        self.ring = ring
+        self.ring, self.hw = ring, hw  # hw: the delivered (H, W) of every image
+        self.identities = selection.identities
         self._made = 0  # batches this worker has made (its ring slot is _made % slots)
         self._worker = 0
         self.sel, self.sched = selection, schedule
@@ -442,13 +443,21 @@ class _StreamDataset(IterableDataset):
             yield self._batch(cursor.read(lo, hi), sched.crop_rng(sched.rank, g), g)
 
     def _batch(self, samples: list[RawSample], rng: np.random.Generator, g: int) -> _Wire:
-        """Decode, crop and collate; the crop draws depend on the slots, not on skips."""
+        """Decode, crop and collate; the crop draws depend on the slots, not on skips. Each
+        image is copied into the batch (a ring slot with workers) right after it is decoded,
+        while it is still in the CPU's cache."""
         u = rng.random((len(samples), 2))
-        images, positions, orientations, scenes, keys, skipped = [], [], [], [], [], []
+        positions, orientations, scenes, keys, skipped = [], [], [], [], []
+        if self.ring is not None:
+            k, out = self.ring.slot(self._worker, self._made)
+        else:
+            out = np.empty((len(samples), *self.hw, 3), np.uint8)
+        n = 0
+        identities = self.identities
         for (ux, uy), raw in zip(u, samples, strict=True):
             if raw.error is None:
                 try:
-                    d = decode_sample(raw, self.sel.identities[raw.scene],
+                    d = decode_sample(raw, identities[raw.scene],
                                       resize_short=self.resize_short, draft=self.draft)
                 except ShardError as e:
                     if self.on_error == "fail":
@@ -466,37 +475,24 @@ class _StreamDataset(IterableDataset):
                 else:
                     y, x = int(uy * (h - s + 1)), int(ux * (w - s + 1))
                 img = img[y:y + s, x:x + s]
-            images.append(img)
+            out[n] = img
+            n += 1
             positions.append(d.position)
             orientations.append(d.orientation)
             scenes.append(raw.scene)
             keys.append(raw.key)
+            del d, img  # the decoder's next output reuses this memory, still in cache
         arrays = {"position": np.asarray(positions, np.float32).reshape(-1, 3),
                   "orientation": np.asarray(orientations, np.float32).reshape(-1, 4),
                   "scene": np.asarray(scenes, np.int64)}
         ring = None
-        if self.ring is not None and images:
-            k, slot = self.ring.slot(self._worker, self._made)
+        if self.ring is not None and n:
             self._made += 1
-            _collate_images(images, slot)
             self.ring.headers()[k] = g
-            ring = (self.ring.id, k, g, len(images))
+            ring = (self.ring.id, k, g, n)
         else:
-            arrays["image"] = _collate_images(images)
+            arrays["image"] = out[:n] if self.ring is None else out[:0].copy()
         return _Wire(arrays, keys, skipped, ring=ring)
-
-
-def _collate_images(images: list[np.ndarray], out: np.ndarray | None = None) -> np.ndarray:
-    """``(B, H, W, 3)`` uint8: one plain copy of each decoded image's rows (the ``(B, 3, H,
-    W)`` view is taken in the main process; no transposition on the CPU), into ``out``
-    (a ring slot) when given."""
-    if not images:
-        return np.zeros((0, 0, 0, 3), np.uint8)
-    if out is None:
-        out = np.empty((len(images), *images[0].shape), np.uint8)
-    for i, img in enumerate(images):
-        out[i] = img
-    return out
 
 
 class _Emitter:

@@ -168,7 +168,7 @@ def retrying(what: str, url: str, fn: Callable[[], T], retry: Retry = DEFAULT_RE
     for k in range(retry.attempts):
         try:
             return fn()
-        except StorageError:
+        except MsaprError:  # already says what to do (a missing package, a bad option)
             raise
         except Exception as e:
             if not is_transient(e):
