@@ -17,14 +17,15 @@ image, so attention maps can be drawn back onto the photo the user gave.
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from msapr.config.errors import MsaprError
-from PIL import Image, UnidentifiedImageError
+from msapr.manifests.images import ImageFault, open_image, resized_size, to_rgb
+from msapr.pipeline.augment import centre_offset
+from PIL import Image
 
 # Suffixes `expand_inputs` picks from a directory (lower case). Files named explicitly are
 # tried whatever their suffix.
@@ -50,34 +51,17 @@ class Preprocessed:
     box: tuple[float, float, float, float]
 
 
-def resized_size(width: int, height: int, resize_short: int, crop: int) -> tuple[int, int]:
-    """Size ``(w, h)`` after step 1 above (aspect ratio kept, rounded to whole pixels)."""
-    short = min(width, height)
-    target = short
-    if resize_short > 0 and short > resize_short:
-        target = resize_short
-    target = max(target, crop)
-    if target == short:
-        return width, height
-    scale = target / short
-    # The short side gets exactly `target`; the long side is rounded (as PIL-based resizes do).
-    if width <= height:
-        return target, max(target, round(height * scale))
-    return max(target, round(width * scale)), target
-
-
 def load_rgb(path: str | Path, min_short: int = 0) -> Image.Image:
-    """Open an image file as 8-bit RGB, in the file's stored pixel order.
-
-    The EXIF orientation tag is ignored on purpose, as ``msapr pack`` ignores it: a pose's
-    camera axes (x right, y down) refer to the stored pixels, so turning a photo upright
-    without turning its pose would feed the model a rolled view.
+    """Open an image file as 8-bit RGB, in the file's stored pixel order, by the pack's own
+    rules (:func:`msapr.manifests.images.to_rgb`: the EXIF orientation tag is ignored, as a
+    pose's camera axes refer to the stored pixels; 16-bit and transparent images convert as
+    `msapr pack` converts them).
 
     ``min_short > 0`` lets a JPEG decode at a reduced scale (1/2, 1/4, 1/8, in the DCT) as
     long as its short side stays at least ``min_short``: a 12-megapixel photo headed for a
     256-pixel resize then decodes several times faster, and the resize that follows still
-    only shrinks. Raises :class:`ImageReadError` naming the file for anything PIL cannot
-    decode (missing file, not an image, truncated data).
+    only shrinks. Raises :class:`ImageReadError` naming the file for anything that cannot be
+    decoded (missing file, not an image, truncated data, more than the pixel limit).
     """
     return _load(path, min_short)[0]
 
@@ -87,37 +71,10 @@ def _load(path: str | Path, min_short: int) -> tuple[Image.Image, tuple[int, int
     decode does not have)."""
     path = Path(path)
     try:
-        with warnings.catch_warnings():
-            # A decompression-bomb warning is not a reason to refuse a user's own photo.
-            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-            img = Image.open(path)
-            full = img.size
-            if min_short > 0 and img.format == "JPEG":
-                img.draft("RGB", (min_short, min_short))
-            img.load()
-    except FileNotFoundError:
-        raise ImageReadError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise ImageReadError(f"{path}: is a directory, not an image") from None
-    except UnidentifiedImageError:
-        raise ImageReadError(f"{path}: not an image PIL can read") from None
-    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as e:
-        raise ImageReadError(f"{path}: cannot decode the image ({e})") from None
-    if img.mode in ("I;16", "I;16B", "I;16L", "I"):
-        # 16-bit greyscale: PIL's convert("RGB") clips at 255; keep the top 8 bits instead.
-        a = np.asarray(img, dtype=np.uint32)
-        a = (a >> 8) if a.max() > 255 else a
-        img = Image.fromarray(a.astype(np.uint8), mode="L")
-    if img.mode != "RGB":
-        if img.mode in ("RGBA", "LA", "PA") or (img.mode == "P" and "transparency" in img.info):
-            # Transparent pixels become black, not whatever colour the file left under them.
-            img = img.convert("RGBA")
-            bg = Image.new("RGB", img.size)
-            bg.paste(img, mask=img.getchannel("A"))
-            img = bg
-        else:
-            img = img.convert("RGB")
-    return img, full
+        img = open_image(path, draft_short=min_short)
+    except ImageFault as e:
+        raise ImageReadError(f"{path}: {e}") from None
+    return to_rgb(img), img.info["full_size"]
 
 
 def preprocess_pil(img: Image.Image, crop: int, resize_short: int,
@@ -125,10 +82,10 @@ def preprocess_pil(img: Image.Image, crop: int, resize_short: int,
     """Steps 1 and 2 above on an RGB PIL image. ``full_size``: the original's size when
     ``img`` was decoded at a reduced scale (the box is reported in the original's pixels)."""
     width, height = img.size
-    new_w, new_h = resized_size(width, height, resize_short, crop)
+    new_w, new_h = resized_size(width, height, resize_short, min_short=crop)
     if (new_w, new_h) != (width, height):
         img = img.resize((new_w, new_h), Image.Resampling.BILINEAR, reducing_gap=None)
-    left, top = (new_w - crop) // 2, (new_h - crop) // 2
+    left, top = centre_offset(new_w, crop), centre_offset(new_h, crop)
     img = img.crop((left, top, left + crop, top + crop))
     image = torch.from_numpy(np.asarray(img, dtype=np.uint8).copy()).permute(2, 0, 1)
     full_w, full_h = full_size or (width, height)

@@ -84,7 +84,8 @@ def open_image(src: bytes | str | Path | BinaryIO, formats: list[str] | None = N
     ``formats``: the Pillow formats to accept (default: any). ``draft_short > 0`` lets a JPEG
     decode at a reduced DCT scale (1/2, 1/4, 1/8) while its short side stays at least that.
     Raises :class:`ImageFault` for anything that is not such an image; the mode is the
-    file's (see :func:`to_rgb`).
+    file's (see :func:`to_rgb`). ``img.info["full_size"]`` keeps the ``(width, height)``
+    before a reduced-scale decode.
     """
     fp = io.BytesIO(src) if isinstance(src, bytes) else src
     try:
@@ -98,6 +99,7 @@ def open_image(src: bytes | str | Path | BinaryIO, formats: list[str] | None = N
             if draft_short > 0 and img.format == "JPEG":
                 img.draft("RGB", (draft_short, draft_short))
             img.load()
+            img.info["full_size"] = (w, h)
     except ImageFault:
         raise
     except FileNotFoundError:

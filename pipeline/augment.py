@@ -1,13 +1,18 @@
-"""Augmentation on the training device: uint8 stream batches in, float ``[0, 1]`` crops out.
+"""The augmentation recipe, all of it: where the crop lies, colour jitter and rotation on the
+training device, and the test-time view. uint8 stream batches in, float ``[0, 1]`` crops out.
 
 Recipes (``AugmentConfig``, paper sec. 4 / the reference implementation):
 
-* train: random ``crop x crop`` window per sample, then kornia's ``ColorJiggle`` with
-  ``brightness``, ``contrast``, ``saturation``, ``hue`` (per sample with probability
-  ``color_p``); optionally an in-plane rotation first (``rotate_deg``);
-* test: the centre ``crop x crop`` window (``(H - crop) // 2``, ``(W - crop) // 2``, as
-  :mod:`msapr.evaluate.preprocess` does for single images).
+* train: a ``crop x crop`` window per sample, random (``train_crop="random"``, the
+  reference's RandomCrop) or central (``"centre"``, the test transform its Cambridge stage 1
+  trains with), then colour jitter with torchvision's ``ColorJitter`` semantics
+  (:mod:`msapr.pipeline.color`; ``brightness``, ``contrast``, ``saturation``, ``hue``, per
+  sample with probability ``color_p``; ``color_jitter="jiggle"`` takes kornia's ColorJiggle
+  instead, as `tiny` does); optionally an in-plane rotation first;
+* test (validation, evaluation, predict): the centre window, :func:`centre_offset`.
 
+The window is cut in the stream's loader workers when images differ in size
+(:func:`stream_crop` says which kind for a split); the same offsets otherwise here.
 Normalisation is not part of either: the model normalises with its backbone's statistics.
 
 Poses. A crop is treated as pose-preserving, as the paper does (it moves the principal point
@@ -20,19 +25,15 @@ optical axis: the camera-to-world orientation becomes ``q * q_z(theta)`` (w-firs
 ``q_z = (cos theta/2, 0, 0, sin theta/2)``), the position is unchanged. It is exact for a
 camera whose principal point is the image centre; corners without data are black.
 
-ColorJiggle, not ColorJitter: kornia maintains ColorJiggle; its brightness is additive (a
-shift of up to ``brightness`` of the full range) where torchvision's ColorJitter multiplies,
-so the same numbers give somewhat stronger brightness changes than the reference had.
-
-Determinism: kornia draws its random parameters from torch's global CPU generator whatever
-the image's device. Each call seeds that generator from ``(seed, step)`` inside
-``torch.random.fork_rng`` (the caller's RNG state is left as it was), so a resumed run
-augments step ``k`` exactly as the uninterrupted run did.
+Determinism: every random parameter is drawn from torch's global CPU generator, seeded from
+``(seed, step)`` inside ``torch.random.fork_rng`` (the caller's RNG state is left as it
+was), whatever the images' device, so a resumed run augments step ``k`` exactly as the
+uninterrupted run did.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -41,10 +42,31 @@ from kornia.geometry.transform import rotate
 from msapr.config.errors import MsaprError
 from msapr.config.run import AugmentConfig
 from msapr.geometry.pose_torch import canonical_quat, quat_multiply
+from msapr.pipeline.color import color_jitter, sample_jitter
 
 
 class AugmentError(MsaprError):
     """An augmentation setting or input that cannot work; names the option."""
+
+
+def centre_offset(size: int, crop: int) -> int:
+    """Where a centred ``crop`` starts along a side of ``size`` pixels (the test view)."""
+    return (size - crop) // 2
+
+
+def random_offset(size: int, crop: int, u):
+    """Where a random ``crop`` starts along a side of ``size`` pixels, for ``u`` uniform in
+    ``[0, 1)`` (a float, or an array or tensor of them): every start equally likely."""
+    return u * (size - crop + 1) // 1
+
+
+def stream_crop(cfg: AugmentConfig, train: bool) -> Literal["random", "centre"]:
+    """Where the stream's workers cut the crop of a training (``train``) or test batch."""
+    return cfg.train_crop if train else "centre"
+
+
+def has_jitter(cfg: AugmentConfig) -> bool:
+    return bool(cfg.brightness or cfg.contrast or cfg.saturation or cfg.hue)
 
 
 def step_seed(seed: int, step: int) -> int:
@@ -92,8 +114,9 @@ class Augmenter:
     def __init__(self, cfg: AugmentConfig, train: bool):
         cfg.validate()
         self.cfg, self.train = cfg, train
+        self.jitter = train and has_jitter(cfg)
         self.jiggle = None
-        if train and (cfg.brightness or cfg.contrast or cfg.saturation or cfg.hue):
+        if self.jitter and cfg.color_jitter == "jiggle":
             self.jiggle = ColorJiggle(brightness=cfg.brightness, contrast=cfg.contrast,
                                       saturation=cfg.saturation, hue=cfg.hue, p=cfg.color_p)
         self.last_params: dict[str, torch.Tensor] = {}
@@ -122,17 +145,23 @@ class Augmenter:
             if self.train and self.cfg.rotate_deg > 0:
                 angle = (torch.rand(b) * 2 - 1) * self.cfg.rotate_deg
                 x, out["orientation"] = rotate_in_plane(x, batch["orientation"], angle)
-            if self.train:
-                top = (torch.rand(b) * (h - c + 1)).floor().long().clamp_(max=h - c)
-                left = (torch.rand(b) * (w - c + 1)).floor().long().clamp_(max=w - c)
+            if self.train and self.cfg.train_crop == "random":
+                top = random_offset(h, c, torch.rand(b)).long().clamp_(max=h - c)
+                left = random_offset(w, c, torch.rand(b)).long().clamp_(max=w - c)
             else:
-                top = torch.full((b,), (h - c) // 2, dtype=torch.long)
-                left = torch.full((b,), (w - c) // 2, dtype=torch.long)
+                top = torch.full((b,), centre_offset(h, c), dtype=torch.long)
+                left = torch.full((b,), centre_offset(w, c), dtype=torch.long)
             if (h, w) != (c, c):
                 x = crop_batch(x, top, left, c)
+            factors = torch.tensor([[1.0, 1.0, 1.0, 0.0]]).expand(b, 4)
             if self.jiggle is not None and b:
                 x = self.jiggle(x)
-        self.last_params = {"top": top, "left": left, "angle_deg": angle}
+            elif self.jitter and b:
+                cfg = self.cfg
+                factors, order = sample_jitter(b, cfg.brightness, cfg.contrast,
+                                               cfg.saturation, cfg.hue, cfg.color_p)
+                x = color_jitter(x, factors, order)
+        self.last_params = {"top": top, "left": left, "angle_deg": angle, "jitter": factors}
         out["image"] = x.clamp_(0.0, 1.0).contiguous()
         return out
 

@@ -32,6 +32,7 @@ import torch
 from msapr.config.errors import MsaprError
 from msapr.config.run import DataConfig
 from msapr.manifests.images import resized_size
+from msapr.pipeline.augment import centre_offset, random_offset
 from msapr.pipeline.decode import RawSample, ShardError, decode_sample, read_selected
 from msapr.pipeline.mixing import SceneDraws, epoch_samples, scene_probabilities
 from msapr.pipeline.schedule import MODES, OnceIndex, Schedule, make_schedule
@@ -70,7 +71,8 @@ class SceneStream:
             paper's recipe, whose random crop is then done here. ``None``: images come at
             their stored size, which must then be the same for all selected samples, and
             the augmenter crops them on the device.
-        crop: ``"auto"``, ``"random"`` or ``"center"``: where the ``image_size`` crop lies.
+        crop: ``"auto"``, ``"random"`` or ``"centre"``: where the ``image_size`` crop lies
+            (:func:`msapr.pipeline.augment.stream_crop` says which for a recipe).
         resize_short: shrink each image's short side to this size first (``0``: as stored;
             never enlarges). Pass ``augment.resize_short`` when the pack keeps larger images
             than training should see; JPEGs then decode at a reduced DCT scale where the
@@ -100,15 +102,15 @@ class SceneStream:
         if not 0 <= rank < world_size:
             raise StreamError(f"rank={rank} is not in 0..world_size-1 (world_size={world_size})")
         cfg.validate()
-        if crop not in ("auto", "random", "center"):
-            raise StreamError(f"crop={crop!r} must be 'auto', 'random' or 'center'")
+        if crop not in ("auto", "random", "centre"):
+            raise StreamError(f"crop={crop!r} must be 'auto', 'random' or 'centre'")
         self.cfg = cfg
         self.mode = mode
         self.batch_size = batch_size
         self.seed = int(seed)
         self.rank, self.world_size = rank, world_size
         self.image_size = image_size
-        self.crop = ("center" if mode == "once" else "random") if crop == "auto" else crop
+        self.crop = ("centre" if mode == "once" else "random") if crop == "auto" else crop
         self.resize_short = int(resize_short)
         self.pin_memory = torch.cuda.is_available() if pin_memory is None else pin_memory
         self.selection: Selection = select([Path(p) for p in packs], cfg, split, part)
@@ -369,10 +371,10 @@ class _StreamDataset(IterableDataset):
             if self.image_size is not None:
                 s = self.image_size
                 h, w = img.shape[:2]
-                if self.crop == "center":
-                    y, x = (h - s) // 2, (w - s) // 2
+                if self.crop == "centre":
+                    y, x = centre_offset(h, s), centre_offset(w, s)
                 else:
-                    y, x = int(uy * (h - s + 1)), int(ux * (w - s + 1))
+                    y, x = int(random_offset(h, s, uy)), int(random_offset(w, s, ux))
                 img = img[y:y + s, x:x + s]
             images.append(img)
             positions.append(d.position)

@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import colorsys
 import math
 
+import numpy as np
 import pytest
 import torch
 from msapr.config.run import AugmentConfig
 from msapr.config.structured import ConfigError, from_dict
 from msapr.geometry.pose_torch import canonical_quat, quat_to_matrix
 from msapr.pipeline.augment import Augmenter, AugmentError, rotate_in_plane
+from msapr.pipeline.color import color_jitter, sample_jitter
 
 NO_COLOUR = dict(brightness=0.0, contrast=0.0, saturation=0.0, hue=0.0)
 
@@ -164,3 +167,56 @@ def test_empty_batch_and_rotation_angle_range():
                "orientation": torch.zeros(0, 4)}, step=1, seed=0)
     assert out["image"].shape == (0, 3, 4, 4)
     assert math.isclose(aug.cfg.rotate_deg, 5.0)
+
+
+# ----------------------------------------------------------------------------- colour jitter
+
+
+def _torchvision_formulas(img: np.ndarray, factors, order) -> np.ndarray:
+    """torchvision's adjust_brightness/contrast/saturation/hue on one float image (H, W, 3)
+    in [0, 1], written from its formulas, pixel by pixel for the hue (colorsys)."""
+    b, c, s, h = factors
+    for op in order:
+        gray = img @ np.array([0.2989, 0.587, 0.114])
+        if op == 0:
+            img = np.clip(b * img, 0, 1)
+        elif op == 1:
+            img = np.clip(c * img + (1 - c) * gray.mean(), 0, 1)
+        elif op == 2:
+            img = np.clip(s * img + (1 - s) * gray[..., None], 0, 1)
+        else:
+            out = np.empty_like(img)
+            for (y, x), _ in np.ndenumerate(img[..., 0]):
+                hh, ss, vv = colorsys.rgb_to_hsv(*img[y, x])
+                out[y, x] = colorsys.hsv_to_rgb((hh + h) % 1.0, ss, vv)
+            img = out
+    return img
+
+
+@pytest.mark.parametrize("select", [False, True], ids=["subsets", "whole-batch"])
+def test_color_jitter_follows_torchvision_formulas(select):
+    rng = np.random.default_rng(0)
+    images = rng.uniform(size=(4, 7, 9, 3))
+    images[0, :2, :2] = 0.5  # grey pixels: hue undefined, saturation 0
+    factors = np.array([[1.4, 0.6, 1.3, 0.15], [0.7, 1.5, 0.5, -0.2], [1.0, 1.0, 1.0, 0.0],
+                        [1.2, 0.8, 0.0, 0.5]])
+    orders = np.array([[0, 1, 2, 3], [3, 2, 1, 0], [1, 3, 0, 2], [2, 0, 3, 1]])
+    x = torch.from_numpy(images).permute(0, 3, 1, 2)
+    got = color_jitter(x, torch.from_numpy(factors), torch.from_numpy(orders), select=select)
+    for i in range(4):
+        want = _torchvision_formulas(images[i], factors[i], orders[i])
+        np.testing.assert_allclose(got[i].permute(1, 2, 0).numpy(), want, atol=1e-9)
+
+
+def test_jitter_draws_torchvision_ranges_and_no_jitter_is_identity():
+    torch.manual_seed(0)
+    factors, order = sample_jitter(2000, 0.5, 0.5, 0.5, 0.2)
+    assert factors[:, :3].min() >= 0.5 and factors[:, :3].max() <= 1.5
+    assert factors[:, 3].abs().max() <= 0.2 and factors[:, 3].abs().max() > 0.19
+    assert (order.sort(dim=1).values == torch.arange(4)).all()
+    assert len({tuple(o) for o in order.tolist()}) == 24  # every order occurs
+    off = AugmentConfig(crop=8, brightness=0, contrast=0, saturation=0, hue=0)
+    batch = {"image": torch.randint(0, 256, (3, 3, 8, 8), dtype=torch.uint8),
+             "orientation": torch.tensor([[1.0, 0, 0, 0]] * 3)}
+    out = Augmenter(off, train=True)(batch, step=1, seed=0)
+    assert torch.equal(out["image"], batch["image"].float() / 255)

@@ -16,9 +16,9 @@ from msapr.evaluate.preprocess import (
     load_rgb,
     preprocess_file,
     preprocess_pil,
-    resized_size,
 )
 from msapr.geometry.pose_torch import canonical_quat
+from msapr.manifests.images import resized_size
 from PIL import Image
 
 
@@ -42,7 +42,7 @@ def _photo(w: int, h: int, seed: int = 0) -> Image.Image:
     ],
 )
 def test_resized_size(size, resize_short, crop, want):
-    assert resized_size(*size, resize_short, crop) == want
+    assert resized_size(*size, resize_short, min_short=crop) == want
 
 
 def test_centre_crop_and_box():
