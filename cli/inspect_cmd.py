@@ -57,5 +57,10 @@ def command(
         if d["rejects"]:
             table.add_row(f"[yellow]{d['dataset']}: {d['rejects']} samples rejected[/] (see "
                           f"rejects/{d['dataset']}.parquet)", *[""] * 9)
+        renorm = [f"{sc['scene']}/{split} {s['renormalised']}" for sc in d["scenes"]
+                  for split, s in sc["splits"].items() if s.get("renormalised")]
+        if renorm:
+            table.add_row(f"[yellow]{d['dataset']}: label quaternions renormalised[/] "
+                          f"({', '.join(renorm)})", *[""] * 9)
         table.add_section()
     Console().print(table)

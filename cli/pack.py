@@ -212,4 +212,12 @@ def _summary(report) -> None:
         table.add_row(d.dataset, d.format, str(d.samples["train"]), str(d.samples["test"]),
                       str(d.rejects), f"{d.shards} ({d.reused} kept)", str(d.encoded), span,
                       f"{d.seconds:.1f} s", rate)
-    Console().print(table)
+    console = Console()
+    console.print(table)
+    for d in report.datasets:
+        if d.renormalised:
+            counts = ", ".join(f"{scene}/{split} {n}" for (scene, split), n
+                               in sorted(d.renormalised.items()))
+            console.print(f"{d.dataset}: {sum(d.renormalised.values())} label quaternions "
+                          f"were not of unit norm (off by more than 1e-3) and were "
+                          f"normalised: {counts}")

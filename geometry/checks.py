@@ -11,9 +11,10 @@ import math
 
 import numpy as np
 
-# A stored unit quaternion printed with 6+ digits is within ~1e-6 of norm 1; anything
-# beyond 1e-2 is not rounding but a wrong column, a wrong order or a corrupt line.
-QUAT_NORM_TOL = 1e-2
+# Label files' quaternions are normalised whatever their norm (as PoseNet-style code does:
+# Cambridge's own lists hold norms from 0.98 to 2.0); a norm further than this from 1 is
+# more than print rounding, and such rows are counted so that a user sees them.
+RENORM_TOL = 1e-3
 # Singular values of a stored rotation block: 7Scenes' matrices drift from orthonormal by
 # far less than this; a block further off is not a rotation (a scale, a shear, garbage).
 ROTATION_TOL = 1e-2
@@ -23,28 +24,26 @@ def _fmt(values: np.ndarray) -> str:
     return " ".join(f"{v:.6g}" for v in values)
 
 
-def check_quaternions(q: np.ndarray) -> tuple[np.ndarray, list[str | None]]:
-    """Normalise quaternions (N, 4) whose norm is within ``QUAT_NORM_TOL`` of 1.
+def check_quaternions(q: np.ndarray) -> tuple[np.ndarray, list[str | None], np.ndarray]:
+    """Normalise quaternions (N, 4) of any finite, non-zero norm.
 
-    Returns the normalised array (bad rows left as they were) and one reason or ``None``
-    per row. The component order does not matter here.
+    Returns the normalised array (bad rows left as they were), one reason or ``None`` per
+    row (a zero or non-finite quaternion is no rotation), and the mask of the usable rows
+    whose norm was more than :data:`RENORM_TOL` from 1. The component order does not matter.
     """
     q = np.asarray(q, dtype=np.float64).reshape(-1, 4)
     reasons: list[str | None] = [None] * len(q)
     finite = np.isfinite(q).all(axis=1)
     norm = np.linalg.norm(np.where(finite[:, None], q, 0.0), axis=1)
-    far = finite & (np.abs(norm - 1.0) > QUAT_NORM_TOL)
+    zero = finite & (norm < 1e-12)
     for i in np.flatnonzero(~finite):
         reasons[i] = f"quaternion is not finite ({_fmt(q[i])})"
-    for i in np.flatnonzero(far):
-        reasons[i] = (
-            f"quaternion ({_fmt(q[i])}) has norm {norm[i]:.6g}, more than {QUAT_NORM_TOL:g} "
-            "from 1: not a rotation (wrong columns or order?)"
-        )
-    ok = finite & ~far
+    for i in np.flatnonzero(zero):
+        reasons[i] = f"quaternion ({_fmt(q[i])}) is zero: not a rotation"
+    ok = finite & ~zero
     out = q.copy()
     out[ok] = q[ok] / norm[ok, None]
-    return out, reasons
+    return out, reasons, ok & (np.abs(norm - 1.0) > RENORM_TOL)
 
 
 def check_finite(values: np.ndarray, what: str) -> list[str | None]:

@@ -10,7 +10,7 @@ from collections import Counter, defaultdict
 from pathlib import Path
 
 import numpy as np
-from msapr.manifests.io import read_pack, read_rejects
+from msapr.manifests.io import read_pack, read_rejects, read_renormalised
 from msapr.manifests.schema import SPLITS
 
 
@@ -21,7 +21,11 @@ def inspect_pack(root: Path) -> dict:
          "datasets": [{"dataset", "rejects", "scenes": [{"scene", "scene_id",
              "splits": {"train"|"test": {"samples", "shards", "bytes",
                  "shard_samples": [min, max], "shard_bytes": [min, max],
-                 "image_sizes": {"341x256": n}, "position_min": [3], "position_max": [3]}}}]}]}
+                 "image_sizes": {"341x256": n}, "position_min": [3], "position_max": [3],
+                 "renormalised": n}}}]}]}
+
+    ``renormalised``: samples whose label quaternion's norm was off 1 by more than print
+    rounding (the reader normalised it).
 
     ``bytes`` are the shard files' sizes on disk (None for a missing file).
     """
@@ -49,6 +53,10 @@ def inspect_pack(root: Path) -> dict:
     for name, d in datasets.items():
         rejects = read_rejects(root, name)
         d["rejects"] = 0 if rejects is None else rejects.num_rows
+        renorm = read_renormalised(root, name)
+        for sc in d["scenes"]:
+            for split, summary in sc["splits"].items():
+                summary["renormalised"] = renorm.get((sc["scene"], split), 0)
     totals["datasets"] = len(datasets)
     return {"root": str(root), "totals": totals, "datasets": list(datasets.values())}
 

@@ -41,6 +41,9 @@ REJECTS_DIR = "rejects"
 SHARD_INDEX_KEY = b"msapr.shards"
 # ... and says what the dataset was packed from: {"format", "root"} (absolute path).
 SOURCE_KEY = b"msapr.source"
+# ... and how many of the split's samples per scene had a label quaternion whose norm was
+# off 1 by more than print rounding, normalised by the reader: {scene: count}.
+RENORMALISED_KEY = b"msapr.renormalised"
 
 
 class NotAPackError(MsaprError):
@@ -107,6 +110,18 @@ def read_shard_index(path: Path) -> dict[str, dict]:
     bytes, rejects}}`` (empty for a manifest without one)."""
     meta = pq.read_schema(path).metadata or {}
     return json.loads(meta[SHARD_INDEX_KEY]) if SHARD_INDEX_KEY in meta else {}
+
+
+def read_renormalised(root: Path, dataset: str) -> dict[tuple[str, str], int]:
+    """``(scene, split) -> count`` of samples whose label quaternion the reader renormalised
+    (see :data:`RENORMALISED_KEY`; empty for a dataset packed without the count)."""
+    out: dict[tuple[str, str], int] = {}
+    for split in SPLITS:
+        path = Path(root) / manifest_rel(dataset, split)
+        meta = pq.read_schema(path).metadata or {} if path.is_file() else {}
+        for scene, n in json.loads(meta.get(RENORMALISED_KEY, b"{}")).items():
+            out[(scene, split)] = int(n)
+    return out
 
 
 def is_pack(root: Path) -> bool:

@@ -34,6 +34,7 @@ from msapr.config.errors import MsaprError
 from msapr.geometry.checks import stored_pose_fault
 from msapr.manifests import sample
 from msapr.manifests.io import (
+    RENORMALISED_KEY,
     SCENES_FILE,
     SHARD_INDEX_KEY,
     SHARDS_DIR,
@@ -113,6 +114,8 @@ class DatasetReport:
     root: Path
     samples: dict[str, int]  # per split, in the pack
     rejects: int  # left out (--on-error skip), reader's and ours
+    # Samples whose label quaternion the reader renormalised, per (scene, split).
+    renormalised: dict[tuple[str, str], int]
     shards: int
     reused: int  # shards kept from the pack or from an interrupted run
     encoded: int  # images decoded and encoded in this run
@@ -310,7 +313,7 @@ def _pack_dataset(
             "rejects": d.rejects,
         }
     outcome = _Outcome(dataset, plan, done, rows, index, rejects, scene_ids,
-                       {"format": result.format, "root": here})
+                       {"format": result.format, "root": here}, result.renormalised)
     _commit(root, staging, outcome, registry, opts)
     return DatasetReport(
         dataset=dataset,
@@ -318,6 +321,7 @@ def _pack_dataset(
         root=Path(result.root),
         samples={split: len(rows[split]) for split in SPLITS},
         rejects=len(rejects),
+        renormalised=dict(result.renormalised),
         shards=sum(1 for s in plan if done[s.rel].sha256 is not None),
         reused=len(plan) - len(todo),
         encoded=encoded,
@@ -622,6 +626,7 @@ class _Outcome:
     rejects: list[list[str]]  # [source, reason]
     scene_ids: dict[str, int]
     source: dict  # {"format", "root"}
+    renormalised: dict[tuple[str, str], int]
 
 
 def _commit(root: Path, staging: Staging, outcome: _Outcome, registry,
@@ -638,6 +643,8 @@ def _commit(root: Path, staging: Staging, outcome: _Outcome, registry,
         meta = {
             SHARD_INDEX_KEY: json.dumps(outcome.index[split], sort_keys=True).encode(),
             SOURCE_KEY: json.dumps(outcome.source, sort_keys=True).encode(),
+            RENORMALISED_KEY: json.dumps({s: n for (s, sp), n in sorted(
+                outcome.renormalised.items()) if sp == split}, sort_keys=True).encode(),
         }
         write_table(staging.file(rel), rows[split], MANIFEST_SCHEMA, meta)
         moves.append((staging.file(rel).relative_to(root).as_posix(), rel))

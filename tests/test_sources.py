@@ -15,6 +15,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from msapr.manifests.inspect import inspect_pack
+from msapr.manifests.io import read_renormalised
+from msapr.pipeline.pack import PackOptions, pack
 from msapr.pipeline.sources import SourceError, SourceOptions, load_source
 from msapr.pipeline.sources.archives import CACHE_SUFFIX
 from PIL import Image
@@ -455,8 +458,8 @@ def _fault_camb_inf(root):
 
 
 def _fault_camb_quat_norm(root):
-    _rewrite(root / "KingsCollege/dataset_train.txt", f"{S} 0.0 0.0", "1.0 1.0 0.0")
-    return r"dataset_train.txt:4: quaternion \(1 1 0 -0.707107\) has norm 1.58114", 1
+    _rewrite(root / "KingsCollege/dataset_train.txt", f"{S} 0.0 0.0 {-S}", "0 0 0 0")
+    return r"dataset_train.txt:4: quaternion \(0 0 0 0\) is zero: not a rotation", 1
 
 
 def _fault_camb_duplicate(root):
@@ -507,8 +510,8 @@ def _fault_csv_split(root):
 
 
 def _fault_colmap_quat(root):
-    _rewrite(root / "office/sparse/0/images.txt", f"2 {S}", "2 3.0")
-    return r"images.txt:5: quaternion \(3 0 0 -0.707107\) has norm 3.08", 1
+    _rewrite(root / "office/sparse/0/images.txt", f"2 {S} 0.0 0.0 {-S}", "2 0 0 0 0")
+    return r"images.txt:5: quaternion \(0 0 0 0\) is zero: not a rotation", 1
 
 
 def _fault_colmap_missing_image(root):
@@ -609,15 +612,25 @@ def test_fault_fails_or_is_skipped_with_file_and_line(tmp_path, fmt, fault):
     assert {r.source for r in res.records} <= {r.source for r in clean.records}
 
 
-def test_quaternion_within_tolerance_is_normalised(tmp_path):
-    root = write_cambridge(tmp_path / "c", scenes=("KingsCollege",), frames=1)
-    _rewrite(
-        root / "KingsCollege/dataset_train.txt",
-        f"{S} 0.0 0.0 {-S}",
-        f"{S * 1.008} 0 0 {-S * 1.008}",
-    )
+@pytest.mark.parametrize("scale", [1.008, 0.98, 2.0])
+def test_label_quaternions_of_any_norm_are_normalised_and_counted(tmp_path, scale):
+    """Cambridge's own lists hold norms from 0.98 to 2.0: every such test frame counts in
+    the paper's medians, so readers normalise them (and count them) instead of refusing."""
+    root = write_cambridge(tmp_path / "c", scenes=("KingsCollege", "ShopFacade"), frames=2)
+    for scene in ("KingsCollege",):
+        _rewrite(root / f"{scene}/dataset_test.txt", f"{S} 0.0 0.0 {-S}",
+                 f"{S * scale} 0 0 {-S * scale}")
     res = load_source(str(root))
-    _assert_pose(res.records[0], centre=_shift(1))
+    test = [r for r in res.records if r.split == "test" and r.scene == "KingsCollege"]
+    _assert_pose(test[0], centre=_shift(1))
+    assert res.renormalised == {("KingsCollege", "test"): 1}
+    out = tmp_path / "pack"
+    report = pack(out, [res], PackOptions(resize_short=0, workers=0))
+    assert report.datasets[0].renormalised == {("KingsCollege", "test"): 1}
+    assert read_renormalised(out, "c") == {("KingsCollege", "test"): 1}
+    splits = {sc["scene"]: sc["splits"] for sc in inspect_pack(out)["datasets"][0]["scenes"]}
+    assert splits["KingsCollege"]["test"]["renormalised"] == 1
+    assert splits["ShopFacade"]["test"]["renormalised"] == 0
 
 
 def test_empty_scene_fails_even_with_skip(tmp_path):

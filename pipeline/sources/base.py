@@ -71,3 +71,6 @@ class SourceResult:
     root: Path
     records: list[Record] = field(default_factory=list)
     rejects: list[Reject] = field(default_factory=list)
+    # Records whose label quaternion's norm was off 1 by more than print rounding (then
+    # normalised), per (scene, split): shown by `pack` and `inspect`, kept in the manifests.
+    renormalised: dict[tuple[str, str], int] = field(default_factory=dict)

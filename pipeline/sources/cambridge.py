@@ -122,8 +122,9 @@ def read_scene(tree: Tree, dataset: str, faults: Faults) -> list[Record]:
         if not rows:
             continue
         arr = np.asarray(values, dtype=np.float64)
-        quats, reasons = check_quaternions(arr[:, 3:])
+        quats, reasons, renormalised = check_quaternions(arr[:, 3:])
         keep = keep_good(rows, reasons, faults)
+        faults.note_renormalised(rows, renormalised & keep)
         if not keep.any():
             continue
         rows = [r for r, k in zip(rows, keep, strict=True) if k]

@@ -304,9 +304,10 @@ def _scene_records(dataset, scene, root, images: Path, entries, options, lists, 
     if not rows:
         return []
     arr = np.asarray(numbers, dtype=np.float64)
-    quats, q_reasons = check_quaternions(arr[:, :4])
+    quats, q_reasons, renormalised = check_quaternions(arr[:, :4])
     reasons = merge_reasons(q_reasons, check_finite(arr[:, 4:], "translation"))
     keep = keep_good(rows, reasons, faults)
+    faults.note_renormalised(rows, renormalised & keep)
     if not keep.any():
         return []
     positions, orientations = pose_from_w2c(quats[keep], arr[keep, 4:])

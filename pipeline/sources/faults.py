@@ -43,6 +43,14 @@ class Faults:
         self.hint = hint
         self.rejects: list[Reject] = []
         self.per_scene: Counter[str] = Counter()
+        # Usable rows whose label quaternion had to be renormalised, per (scene, split).
+        self.renormalised: Counter[tuple[str, str]] = Counter()
+
+    def note_renormalised(self, rows, mask) -> None:
+        """Count the rows (with ``scene`` and ``split``) where ``mask`` is true."""
+        for row, m in zip(rows, mask, strict=True):
+            if m:
+                self.renormalised[(row.scene, row.split)] += 1
 
     def sample(self, location: str, reason: str, source: str, scene: str | None = None) -> Reject:
         """Report that the sample ``source`` (or the line at ``location``) is unusable:

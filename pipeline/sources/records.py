@@ -118,9 +118,8 @@ def finish(
                 "usable image with a pose (fix its files, or leave it out with --scenes)"
             )
     records.sort(key=lambda r: (r.scene, r.seq, r.frame))
-    return SourceResult(
-        dataset=dataset, format=fmt, root=root, records=records, rejects=faults.rejects
-    )
+    return SourceResult(dataset=dataset, format=fmt, root=root, records=records,
+                        rejects=faults.rejects, renormalised=dict(faults.renormalised))
 
 
 def dataset_name(

@@ -320,10 +320,11 @@ def load_tables(
     if rows:
         arr = np.asarray(numbers, dtype=np.float64)
         q = arr[:, 3:] if quat_order == "wxyz" else arr[:, [6, 3, 4, 5]]
-        quats, q_reasons = check_quaternions(q)
+        quats, q_reasons, renormalised = check_quaternions(q)
         keep = keep_good(
             rows, merge_reasons(check_finite(arr[:, :3], "position"), q_reasons), faults
         )
+        faults.note_renormalised(rows, renormalised & keep)
         if keep.any():
             kept = [r for r, k in zip(rows, keep, strict=True) if k]
             positions, orientations = convert_poses(
