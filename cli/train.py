@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
 import typer
 from msapr.config.errors import MsaprError
-from msapr.config.run import resolve, run_config_from_dict
-from msapr.config.structured import load_file, merge, parse_overrides
+from msapr.config.run import PRESETS, resolve, run_config_from_dict
+from msapr.config.structured import load_file, merge, parse_overrides, to_dict
 
 
 def _overrides(set_: list[str], **options: Any) -> dict[str, Any]:
@@ -27,15 +28,17 @@ def command(
                                     "for several packs. Scenes from all packs train together."),
     out: Path = typer.Option(..., "--out", help="Run directory: last.pt, best.pt, step-*.pt, "
                              "config.json, metrics.jsonl."),
-    preset: str = typer.Option(None, help="Settings to start from: tiny (default), paper, "
-                               "reference-7scenes, reference-cambridge. Not with --resume."),
+    preset: str = typer.Option(None, help="The recipe to start from: " + ", ".join(PRESETS)
+                               + " (default: tiny; with --init-from: the source run's). Not "
+                               "with --resume."),
     config: list[Path] = typer.Option([], "--config", help="JSON or TOML settings file(s) "
                                       "applied over the preset (as `msapr config` prints)."),
     set_: list[str] = typer.Option([], "--set", help="Override one setting, KEY=VALUE, e.g. "
                                    "--set train.lr=3e-4. Repeatable."),
-    steps: int = typer.Option(None, help="Optimiser steps in total (train.steps)."),
+    steps: int = typer.Option(None, help="Optimiser steps (train.steps; of every stage)."),
     epochs: float = typer.Option(None, help="Passes over the training data instead of "
-                                 "--steps, at the global batch size (train.epochs)."),
+                                 "--steps, at the global batch size (train.epochs; of every "
+                                 "stage)."),
     batch_size: int = typer.Option(None, help="Images per step PER RANK (train.batch_size); "
                                    "the global batch is this times the number of processes."),
     seed: int = typer.Option(None, help="Seed of weights, data order and augmentation."),
@@ -54,6 +57,11 @@ def command(
                                    "checkpoint's weights; scenes it does not know get new "
                                    "queries (incremental scenes)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show progress."),
+    dry_run: bool = typer.Option(False, "--dry-run", help="Resolve the recipe against the "
+                                 "data, print the plan of every stage (steps, epochs, "
+                                 "decays, what trains, scene draws) and exit without training."),
+    json_out: bool = typer.Option(False, "--json", help="With --dry-run: the plan as JSON "
+                                  "(docs/train.md)."),
 ) -> None:
     """Train one MS-Transformer for every selected scene of the packs.
 
@@ -70,6 +78,8 @@ def command(
 
     if steps is not None and epochs is not None:
         raise MsaprError("--steps and --epochs both given: pass one")
+    if json_out and not dry_run:
+        raise MsaprError("--json goes with --dry-run (a training run writes RUN/metrics.jsonl)")
     for d in data:
         if not d.is_dir():
             raise MsaprError(f"--data {d}: no such directory; pass a pack made by msapr pack")
@@ -81,13 +91,41 @@ def command(
             "train.checkpoint_every": checkpoint_every, "train.device": device,
             "data.datasets": dataset, "data.scenes": scene, "data.mixing": mixing,
         })
+    length = {k: overrides["train"].pop(k) for k in ("steps", "epochs")
+              if k in overrides.get("train", {}) and (steps is not None or epochs is not None)}
     if resume:
         if preset is not None or config:
             raise MsaprError("--resume uses the run's saved settings; drop --preset/--config "
                              "(--set, --steps and --epochs may extend it)")
         saved = read_checkpoint(out / "last.pt")
         cfg = merge(run_config_from_dict(saved["config"]), overrides)
+    elif init_from is not None and preset is None and not config:
+        # A new run from another's weights keeps that run's recipe unless told otherwise.
+        source = read_checkpoint(init_from)
+        cfg = merge(run_config_from_dict(source["config"]), overrides)
     else:
         cfg = resolve(preset or "tiny", [load_file(p) for p in config], overrides)
+    cfg = with_length(cfg, length)
+    if dry_run:
+        from msapr.train.dryrun import dry_run_plan, render_plan
+
+        plan = dry_run_plan(cfg, data, resume=resume, out=out, init_from=init_from)
+        typer.echo(json.dumps(plan, indent=2) if json_out else render_plan(plan))
+        return
     last = train(cfg, data, out, resume=resume, init_from=init_from, progress=progress)
     typer.echo(f"wrote {last}")
+
+
+def with_length(cfg, length: dict[str, Any]):
+    """``--steps``/``--epochs`` are how long every stage trains: set them in the run's
+    settings and in each stage's overrides."""
+    if not length:
+        return cfg
+    cfg = merge(cfg, {"train": length})
+    if not cfg.stages:
+        return cfg
+    stages = []
+    for st in to_dict(cfg)["stages"]:
+        train = {**st["overrides"].get("train", {}), **length}
+        stages.append({**st, "overrides": {**st["overrides"], "train": train}})
+    return merge(cfg, {"stages": stages})

@@ -1,13 +1,14 @@
-"""Every setting of a run, as typed dataclasses with named presets.
+"""Every setting of a run, as typed dataclasses with named presets (whole recipes).
 
 A run's resolved :class:`RunConfig` is saved in every checkpoint (as a plain dict), so a
-checkpoint alone rebuilds the model. Presets:
+checkpoint alone rebuilds the model. Presets (docs/train.md "Recipes" traces each value):
 
-* ``paper``: every value the MS-Transformer paper states (EfficientNet-B0, 224 input,
-  C_d 256, 4 heads, 6+6 layers per branch, dropout 0.1, batch 8, Adam lr 1e-4 eps 1e-10);
-* ``reference-7scenes``: the public reference implementation as it really ran on 7Scenes
-  (8 heads, 4+4 orientation layers, weight decay 1e-4, StepLR, s_x 0, s_q -3);
-* ``reference-cambridge``: the reference's Cambridge first stage (s_x -3, s_q -6.5);
+* ``paper-7scenes`` (alias ``paper``), ``paper-cambridge`` (two stages), ``paper-multi``:
+  the paper's architecture (EfficientNet-B0, 224 input, C_d 256, 4 heads, 6+6 layers per
+  branch, dropout 0.1, batch 8, Adam lr 1e-4 eps 1e-10) with the reference's schedules;
+* ``reference-7scenes``, ``reference-cambridge`` (both stages): the public reference
+  implementation as it really ran (8 heads, 4+4 orientation layers on 7Scenes, shared
+  positional tables);
 * ``tiny``: a small input and model that trains on a laptop CPU in minutes, with the
   ImageNet Lite0 weights that ship with the package.
 """
@@ -15,6 +16,7 @@ checkpoint alone rebuilds the model. Presets:
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -110,34 +112,45 @@ class LossConfig:
 
 @dataclass
 class AugmentConfig:
-    """Batched, per-sample random augmentation on the training device (kornia).
+    """The augmentation recipe (msapr.pipeline.augment): a square crop cut in the loader's
+    workers, then colour jitter with torchvision's ColorJitter semantics and an optional
+    in-plane rotation on the training device.
 
     Crops are treated as pose-preserving, as the paper does. Flips and zoom have no correct
     absolute-pose label and are not offered; an in-plane rotation updates the label exactly.
     """
 
-    crop: int = 224  # square crop side, train (random) and test (centre)
+    crop: int = 224  # square crop side (paper: 224 of the 256 short side)
+    # Where the training crop lies: "random" (the paper, the reference's RandomCrop) or
+    # "centre" (the reference's test transform, which its Cambridge stage 1 trains with:
+    # `no_augment`). Test and validation always take the centre.
+    train_crop: Literal["random", "centre"] = "random"
     # Short side the training images had (`msapr pack --resize-short`, never upscaled; 0 =
     # originals kept): `msapr predict/attention` resize a user's image the same way before the
     # centre crop, since the checkpoint is all they have.
     resize_short: int = 256
+    # torchvision's ColorJitter(brightness, contrast, saturation, hue), as the reference's
+    # train transform: factors uniform in [1 - b, 1 + b] (brightness, contrast, saturation;
+    # multiplicative blends), a hue shift uniform in [-h, h], the four in a random order per
+    # image. 0 turns one off; all 0: no jitter.
     brightness: float = 0.5
     contrast: float = 0.5
     saturation: float = 0.5
     hue: float = 0.2
     color_p: float = 1.0  # probability of colour jitter per sample
+    # "torchvision": the formulas above (msapr.pipeline.color). "jiggle": kornia's
+    # ColorJiggle (additive brightness, contrast without the image mean), what `tiny` was
+    # tuned with; not the reference's semantics.
+    color_jitter: Literal["torchvision", "jiggle"] = "torchvision"
     rotate_deg: float = 0.0  # max in-plane rotation about the optical axis; labels follow
 
     def validate(self) -> None:
         _require(self.crop >= 1, "augment.crop", self.crop, "must be at least 1")
         _require(self.resize_short >= 0, "augment.resize_short", self.resize_short,
                  "must be >= 0 (0: as stored)")
-        _require(0 <= self.brightness <= 1, "augment.brightness", self.brightness,
-                 "must be in [0, 1] (ColorJiggle's brightness factor range [1 - b, 1 + b] "
-                 "within [0, 2])")
-        for name in ("contrast", "saturation"):
-            _require(getattr(self, name) >= 0, f"augment.{name}", getattr(self, name),
-                     "must be >= 0")
+        for name in ("brightness", "contrast", "saturation"):
+            _require(0 <= getattr(self, name) <= 1, f"augment.{name}", getattr(self, name),
+                     "must be in [0, 1] (the factor is drawn from [1 - v, 1 + v])")
         _require(0 <= self.hue <= 0.5, "augment.hue", self.hue, "must be in [0, 0.5]")
         _require(0 <= self.color_p <= 1, "augment.color_p", self.color_p, "must be in [0, 1]")
         _require(0 <= self.rotate_deg <= 180, "augment.rotate_deg", self.rotate_deg,
@@ -192,12 +205,16 @@ class TrainConfig:
     beta1: float = 0.9
     beta2: float = 0.999
     eps: float = 1e-10
-    weight_decay: float = 0.0  # reference: 1e-4
-    lr_step: int = 0  # StepLR step size in optimiser steps; 0 disables (reference: per epoch)
+    weight_decay: float = 0.0  # Adam's L2 term (the paper states none; the reference 1e-4)
+    # Learning-rate decays (x lr_gamma), StepLR-style: every lr_step optimiser steps, or every
+    # lr_step_epochs epochs (the reference: StepLR per epoch). 0: off. At most one of them.
+    lr_step: int = 0
+    lr_step_epochs: float = 0.0
     lr_gamma: float = 0.1
     steps: int = 1000
-    # When > 0, replaces steps: this many passes over the training part, at the global batch
-    # size (so a torchrun job with more ranks takes fewer steps per epoch).
+    # When > 0, replaces steps: this many passes over the training part as the mixing
+    # defines an epoch (data.epoch_samples), at the global batch size (so a torchrun job with
+    # more ranks takes fewer steps per epoch). Decays then fall on epoch boundaries.
     epochs: float = 0.0
     grad_clip: float = 0.0  # max gradient norm; 0 disables
     amp: Literal["none", "bf16"] = "none"
@@ -210,8 +227,10 @@ class TrainConfig:
     val_every: int = 200
     checkpoint_every: int = 200
     keep_checkpoints: int = 2  # periodic checkpoints kept besides last.pt and best.pt
-    # Train only these parameter groups (empty: all). Cambridge's second stage trains the
-    # position branch only: ["position"].
+    # Train only these parts of the model, by module name ("position.head", "position",
+    # "scene_classifier", ...; empty: all). Everything else is frozen for real: no gradient,
+    # no optimiser state, eval mode (BatchNorm statistics and dropout untouched), and the
+    # learned loss weights stay fixed. The reference's Cambridge stage 2: ["position.head"].
     train_only: list[str] = field(default_factory=list)
 
     def validate(self) -> None:
@@ -235,37 +254,172 @@ class TrainConfig:
         for name in ("lr_step", "val_every", "checkpoint_every", "keep_checkpoints"):
             _require(getattr(self, name) >= 0, f"train.{name}", getattr(self, name),
                      "must be >= 0 (0: off)")
+        _require(_finite(self.lr_step_epochs) and self.lr_step_epochs >= 0,
+                 "train.lr_step_epochs", self.lr_step_epochs, "must be >= 0 (0: off)")
+        _require(not (self.lr_step and self.lr_step_epochs), "train.lr_step", self.lr_step,
+                 f"and train.lr_step_epochs={self.lr_step_epochs} are both set; keep one")
+
+
+_STAGE_NAME = re.compile(r"[A-Za-z0-9_-]+")
+
+
+@dataclass
+class StageConfig:
+    """One stage of a recipe: a name and the settings it changes from the run's.
+
+    ``overrides`` holds nested tables of RunConfig sections, e.g. ``{"train": {"epochs":
+    60}, "loss": {"learn_weights": false}}``; every other setting is the run's. A stage may
+    not change the model's architecture (``model``): its weights carry over.
+    """
+
+    name: str = "main"
+    overrides: dict[str, Any] = field(default_factory=dict)
+
+    def validate(self) -> None:
+        _require(_STAGE_NAME.fullmatch(self.name) is not None, "stages[].name", self.name,
+                 "must be letters, digits, '_' or '-' (it names RUN/stage-<name>/)")
+        for key in ("model", "stages"):
+            _require(key not in self.overrides, f"stages[{self.name}].overrides", key,
+                     "cannot be changed by a stage (the weights carry over between stages)")
 
 
 @dataclass
 class RunConfig:
+    """A whole experiment. With ``stages``, the run trains them in order (each from the
+    weights the previous one ended with), each with the settings above changed by its
+    ``overrides``; without, it is one stage of these settings."""
+
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     data: DataConfig = field(default_factory=DataConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    stages: list[StageConfig] = field(default_factory=list)
+
+    def validate(self) -> None:
+        names = [s.name for s in self.stages]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        _require(not dup, "stages", names, f"name {', '.join(dup)} twice")
+        stage_configs(self)  # every stage's settings must build (strict keys, validate())
 
 
-def _preset_paper() -> dict[str, Any]:
-    return {}
+def stage_configs(cfg: RunConfig) -> list[tuple[str, RunConfig]]:
+    """``(name, settings)`` of each stage in order: the run's settings with the stage's
+    overrides applied (and no stages of their own). A run without stages is one, "main"."""
+    base = RunConfig(cfg.model, cfg.loss, cfg.augment, cfg.data, cfg.train)
+    if not cfg.stages:
+        return [("main", base)]
+    out = []
+    for st in cfg.stages:
+        try:
+            out.append((st.name, merge(base, st.overrides)))
+        except ConfigError as e:
+            raise ConfigError(f"stage {st.name!r}: {e}") from None
+    return out
+
+
+# ----------------------------------------------------------------------------- recipes
+#
+# Each recipe is a whole experiment. Sources: [P] the paper (sec. 4 and the supplementary's
+# training details as REFERENCE.md quotes them); [R7] the reference's 7Scenes_config.json,
+# [RC] its CambridgeLandmarks_config.json, [RF] its CambridgeLandmarks_finetune_config.json,
+# [RA] the "ems-transposenet-all" entry of its example_configs.json (11 scenes: its
+# multi-dataset run); [RI] the reference's code where it differs from its configs
+# (docs/train.md "Recipes" lists each value). Values not set here are RunConfig's defaults,
+# which are the paper's: B0 at endpoints 4/3, C_d 256, 4 heads, 6+6 layers, dropout 0.1,
+# Adam betas 0.9/0.999, eps 1e-10, lr 1e-4, batch 8, 224 crops of the 256 short side [P].
+
+# The reference's train transform: Resize(256), RandomCrop(224), ColorJitter(0.5, 0.5, 0.5,
+# 0.2) [RI]; its test transform (Resize(256), CenterCrop(224)) is what `no_augment` trains on.
+_REF_TRAIN_VIEW = {"train_crop": "random", "brightness": 0.5, "contrast": 0.5,
+                   "saturation": 0.5, "hue": 0.2}
+_REF_TEST_VIEW = {"train_crop": "centre", "brightness": 0.0, "contrast": 0.0,
+                  "saturation": 0.0, "hue": 0.0}
+# Every reference run: Adam weight decay 1e-4, StepLR gamma 0.1 [R7, RC, RF, RA]; it trains
+# on every training frame and keeps the final weights (no held-out validation) [RI].
+_REF_TRAIN = {"weight_decay": 1e-4, "lr_gamma": 0.1, "val_every": 0}
+_REF_DATA = {"val_fraction": 0.0}
+# The scenes of the paper's tables, by scene name (any dataset name matches): the seven of
+# 7Scenes and the four Cambridge scenes APRs are benchmarked on [P].
+SCENES_7SCENES = ["chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs"]
+SCENES_CAMBRIDGE = ["KingsCollege", "OldHospital", "ShopFacade", "StMarysChurch"]
+
+
+def _cambridge_stages(stage1_augment: dict[str, Any], finetune: list[str]
+                      ) -> list[dict[str, Any]]:
+    """The reference's two Cambridge stages [RC, RF]: 600 epochs from learned s_x -3, s_q
+    -6.5, then 60 epochs of the ``finetune`` modules alone with fixed weights (position loss
+    only), both on equalised scenes."""
+    return [
+        {"name": "stage1", "overrides": {
+            "augment": stage1_augment,
+            "train": {"epochs": 600.0, "lr_step_epochs": 200.0}}},
+        {"name": "finetune", "overrides": {
+            "augment": _REF_TRAIN_VIEW,
+            # s_x 1, s_q 0, learnable false: L = 1 * L_x + 0 * L_q [RF]
+            "loss": {"learn_weights": False, "beta_x": 1.0, "beta_q": 0.0},
+            "train": {"epochs": 60.0, "lr_step_epochs": 20.0, "train_only": finetune}}},
+    ]
+
+
+def _preset_paper_7scenes() -> dict[str, Any]:
+    """The paper's architecture on 7Scenes with the reference's 7Scenes schedule."""
+    return {
+        "loss": {"s_x": 0.0, "s_q": -3.0},  # [R7] (the paper: "initialised as in [51]")
+        "augment": _REF_TRAIN_VIEW,
+        # equalize_scenes false [R7]
+        "data": {"scenes": SCENES_7SCENES, "mixing": "natural", **_REF_DATA},
+        "train": {**_REF_TRAIN, "epochs": 30.0, "lr_step_epochs": 10.0},  # [R7]
+    }
+
+
+def _preset_paper_cambridge() -> dict[str, Any]:
+    """The paper's architecture on the four Cambridge scenes, the reference's two stages.
+    Its fine-tuning trains what the reference's config names (freeze_exclude_phrase
+    [regressor_head_t, transformer_t] [RF]: the position transformer and head); the
+    reference's code in fact updates the head alone (reference-cambridge does that)."""
+    return {
+        "loss": {"s_x": -3.0, "s_q": -6.5},  # [RC]
+        # equalize_scenes true [RC, RF]
+        "data": {"scenes": SCENES_CAMBRIDGE, "mixing": "uniform", **_REF_DATA},
+        "train": _REF_TRAIN,
+        # no_augment in stage 1 [RC]
+        "stages": _cambridge_stages(_REF_TEST_VIEW, ["position.transformer", "position.head"]),
+    }
+
+
+def _preset_paper_multi() -> dict[str, Any]:
+    """One model for 7Scenes and Cambridge together (the paper's table 5). The paper gives
+    no schedule or loss initialisation for it; the reference's 11-scene config [RA] does:
+    s_x -3, s_q -6.5, natural mixing, 30 epochs, StepLR every 10, one stage."""
+    return {
+        "loss": {"s_x": -3.0, "s_q": -6.5},
+        "augment": _REF_TRAIN_VIEW,
+        "data": {"scenes": SCENES_7SCENES + SCENES_CAMBRIDGE, "mixing": "natural",
+                 **_REF_DATA},
+        "train": {**_REF_TRAIN, "epochs": 30.0, "lr_step_epochs": 10.0},
+    }
 
 
 def _preset_reference_7scenes() -> dict[str, Any]:
+    """The public reference implementation as it really ran on 7Scenes."""
     return {
+        # 8 heads: its config says 4 but its code reads another key [RI]; 6+6 position and
+        # 4+4 orientation layers [R7]; one pair of positional tables for both maps [RI].
         "model": {"nhead": 8, "enc_layers_orientation": 4, "dec_layers_orientation": 4,
                   "share_pos_embed": True},
-        "loss": {"s_x": 0.0, "s_q": -3.0},
-        "train": {"weight_decay": 1e-4},
+        **_preset_paper_7scenes(),
     }
 
 
 def _preset_reference_cambridge() -> dict[str, Any]:
+    """The reference's Cambridge run: both stages of its two config files, as its code runs
+    them: the fine-tuning computes the transformers under no_grad in eval mode, so only the
+    position head learns [RI]."""
     return {
-        "model": {"nhead": 8, "share_pos_embed": True},
-        "loss": {"s_x": -3.0, "s_q": -6.5},
-        "data": {"mixing": "uniform"},
-        "augment": {"brightness": 0.0, "contrast": 0.0, "saturation": 0.0, "hue": 0.0},
-        "train": {"weight_decay": 1e-4},
+        "model": {"nhead": 8, "share_pos_embed": True},  # [RI]; 6+6 both branches [RC]
+        **_preset_paper_cambridge(),
+        "stages": _cambridge_stages(_REF_TEST_VIEW, ["position.head"]),
     }
 
 
@@ -292,7 +446,7 @@ def _preset_tiny() -> dict[str, Any]:
         # errors, and the random crop's shift stays within +-16 px (a few degrees of heading,
         # which a crop treated as pose-preserving turns into label noise).
         "augment": {"crop": 96, "resize_short": 96, "brightness": 0.2, "contrast": 0.2,
-                    "saturation": 0.2, "hue": 0.05},
+                    "saturation": 0.2, "hue": 0.05, "color_jitter": "jiggle"},
         # Learned loss weights barely move in 2000 steps (Adam: about lr per step), so s_x,
         # s_q keep the 7Scenes initial values. A decay at 70% of the steps lowers the final
         # errors more than a longer constant-rate run; the step counts tried are in
@@ -303,7 +457,10 @@ def _preset_tiny() -> dict[str, Any]:
 
 
 PRESETS = {
-    "paper": _preset_paper,
+    "paper-7scenes": _preset_paper_7scenes,
+    "paper-cambridge": _preset_paper_cambridge,
+    "paper-multi": _preset_paper_multi,
+    "paper": _preset_paper_7scenes,  # the short name of paper-7scenes
     "reference-7scenes": _preset_reference_7scenes,
     "reference-cambridge": _preset_reference_cambridge,
     "tiny": _preset_tiny,

@@ -129,9 +129,40 @@ class MSTransformer(nn.Module):
         for branch in (self.position, self.orientation):
             branch.input_proj.to(memory_format=torch.channels_last)
 
+        self.frozen: list[str] = []  # see freeze()
+
     @property
     def num_scenes(self) -> int:
         return self.position.queries.num_embeddings
+
+    def freeze(self, trainable: list[str]) -> list[nn.Parameter]:
+        """Freeze every parameter outside the submodules named in ``trainable`` (dotted
+        names such as ``position.head``; empty: nothing frozen) and return those that train.
+
+        Frozen for real: no gradient (``requires_grad`` off, so autograd records nothing
+        through them and an optimiser built from the returned list holds no state for them),
+        and always in eval mode, whatever ``train()`` is called with (BatchNorm statistics
+        and dropout untouched). Parameters shared with a trainable part (the reference's
+        shared positional tables) train only if they sit inside a named part.
+        """
+        names = dict(self.named_modules())
+        missing = [t for t in trainable if t not in names]
+        if missing:
+            parts = ", ".join(sorted(n for n in names if n and n.count(".") <= 1))
+            raise MsaprError(f"train.train_only: {', '.join(missing)} names no part of the "
+                             f"model; its parts are: {parts}")
+        keep = {id(p) for t in trainable for p in names[t].parameters()}
+        for p in self.parameters():
+            p.requires_grad_(not trainable or id(p) in keep)
+        self.frozen = _frozen_parts(self)
+        self.train(self.training)
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def train(self, mode: bool = True) -> MSTransformer:
+        super().train(mode)
+        for name in self.frozen:
+            self.get_submodule(name).eval()
+        return self
 
     def forward(self, images: torch.Tensor, scene: torch.Tensor | None = None,
                 return_attention: bool = False) -> dict[str, torch.Tensor]:
@@ -209,6 +240,23 @@ class MSTransformer(nn.Module):
         self.scene_generation = torch.cat([g, g.new_full((n,), int(g.max()) + 1)])
         self._update_query_mask()
         return self.num_scenes
+
+
+def _frozen_parts(model: nn.Module) -> list[str]:
+    """The largest submodules that have parameters and none of them trains."""
+    out: list[str] = []
+
+    def walk(module: nn.Module, prefix: str) -> None:
+        params = list(module.parameters())
+        if params and not any(p.requires_grad for p in params):
+            out.append(prefix)
+            return
+        for name, child in module.named_children():
+            walk(child, f"{prefix}.{name}" if prefix else name)
+
+    if any(not p.requires_grad for p in model.parameters()):
+        walk(model, "")
+    return out
 
 
 def _default_generation(module: MSTransformer, state_dict: dict, prefix: str, *args) -> None:

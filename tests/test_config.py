@@ -66,4 +66,11 @@ def test_unknown_preset():
 
 
 def test_default_is_paper():
-    assert resolve() == preset("paper") == RunConfig()
+    """The defaults are the paper's values; `paper` is its 7Scenes recipe built on them."""
+    paper = preset("paper")
+    assert resolve() == paper == preset("paper-7scenes")
+    defaults = RunConfig()
+    assert paper.model == defaults.model
+    for key in ("lr", "beta1", "beta2", "eps", "batch_size"):
+        assert getattr(paper.train, key) == getattr(defaults.train, key)
+    assert (paper.augment.crop, paper.augment.resize_short) == (224, 256)

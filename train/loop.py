@@ -1,14 +1,29 @@
-"""The training loop: one MS-Transformer for every selected scene, resumable step for step.
+"""The training loop: one MS-Transformer for every selected scene, stage after stage,
+resumable step for step.
 
-:func:`train` is the library entry point (``msapr train`` only wires options to it). Each step
-takes one batch per rank from the training stream, augments it on the device, runs the model
-with the ground-truth scene selected (paper sec. 3.4), and optimises
-``PoseLoss`` (learned ``s_x``, ``s_q`` plus the scene NLL) with Adam.
+:func:`train` is the library entry point (``msapr train`` only wires options to it). A run
+trains the stages of its recipe in order (``RunConfig.stages``; a recipe without stages is
+one), each from the weights the previous one ended with, each with its own stream,
+augmentation, loss, optimiser, schedule and frozen parts, all planned against the data by
+:mod:`msapr.train.plan` (what ``msapr train --dry-run`` prints). Each step takes one batch
+per rank, augments it on the device, runs the model with the ground-truth scene selected
+(paper sec. 3.4), and optimises ``PoseLoss`` (learned or fixed ``s_x``, ``s_q``, plus the
+scene NLL) with Adam.
 
 The model and the loss sit in one module (:class:`PoseTask`) so that under DDP the learned
 loss weights are all-reduced like every other parameter (REFERENCE sec. 4). A resumed run
-restores model, loss weights, optimiser, scheduler, step, every rank's RNG states and stream
-position, so it reproduces the losses of an uninterrupted run.
+restores model, loss weights, optimiser, scheduler, stage, step, every rank's RNG states and
+stream position, so it reproduces the losses of an uninterrupted run; a run stopped at the
+end of a stage resumes with the next.
+
+Run folder: one stage writes ``RUN/last.pt``, ``RUN/step-*.pt``, ``RUN/best.pt``; several
+write each stage's into ``RUN/stage-<name>/`` and keep ``RUN/last.pt`` the newest of all
+(``RUN/best.pt`` the final stage's best). ``RUN/metrics.jsonl`` and ``RUN/config.json``
+cover the whole run.
+
+Per-step statistics stay on the device and reach the host at log steps (``train.log_every``),
+so a GPU never waits on the host mid-window; on a CPU every step is checked, and a
+non-finite loss stops the run before its update.
 """
 
 from __future__ import annotations
@@ -23,7 +38,7 @@ from typing import Any
 import numpy as np
 import torch
 from msapr.config.errors import MsaprError
-from msapr.config.run import RunConfig, TrainConfig, run_config_from_dict
+from msapr.config.run import RunConfig, TrainConfig, run_config_from_dict, stage_configs
 from msapr.config.structured import to_dict
 from msapr.config.version import MSAPR_VERSION
 from msapr.geometry.pose_torch import orientation_error_deg, position_error
@@ -31,10 +46,11 @@ from msapr.manifests.baseline import baselines_from_packs
 from msapr.model import PoseLoss, build_model
 from msapr.model.checkpoint import checkpoint_scenes, read_checkpoint, save_checkpoint
 from msapr.model.device import resolve_device
-from msapr.pipeline.augment import Augmenter
+from msapr.pipeline.augment import Augmenter, stream_crop
 from msapr.pipeline.stream import SceneStream
 from msapr.storage import atomic
 from msapr.train import checkpoint, distributed, incremental
+from msapr.train.plan import StagePlan, plan_stage
 from msapr.train.progress import MetricsLog, Progress
 from msapr.train.validation import collect, summarize
 from torch import nn
@@ -50,7 +66,7 @@ RESUMABLE_CHANGES = {
 
 
 class NonFiniteLoss(MsaprError):
-    """The loss became NaN or infinite; training stopped before the bad update."""
+    """The loss became NaN or infinite; training stopped."""
 
 
 class PoseTask(nn.Module):
@@ -83,40 +99,13 @@ def build_optimizer(params: Sequence[nn.Parameter], cfg: TrainConfig) -> torch.o
                             weight_decay=cfg.weight_decay)
 
 
-def build_scheduler(optimizer: torch.optim.Optimizer, cfg: TrainConfig):
-    """StepLR every ``train.lr_step`` optimiser steps (``None`` when 0)."""
-    if cfg.lr_step <= 0:
+def build_scheduler(optimizer: torch.optim.Optimizer, plan: StagePlan):
+    """The stage's decays (``plan.milestones``, stage steps), stepped once per optimiser
+    step; ``None`` without decays."""
+    if not plan.milestones:
         return None
-    return torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.lr_step, gamma=cfg.lr_gamma)
-
-
-def trainable_parameters(task: PoseTask, train_only: Sequence[str]) -> list[nn.Parameter]:
-    """Parameters to optimise; with ``train.train_only`` only those of the named sub-modules.
-
-    A name matches a parameter when it is one of the dotted components of the parameter's
-    name inside the model (``position`` matches ``position_head.0.weight`` only if a
-    component is exactly ``position``, so use the model's module names); the rest is frozen.
-    """
-    if not train_only:
-        return [p for p in task.parameters() if p.requires_grad]
-    wanted = set(train_only)
-    chosen, seen = [], set()
-    for name, p in task.model.named_parameters():
-        parts = name.split(".")
-        prefixes = {".".join(parts[:i]) for i in range(1, len(parts))}
-        if prefixes & wanted:
-            chosen.append(p)
-            seen |= prefixes & wanted
-        else:
-            p.requires_grad_(False)
-    for p in task.criterion.parameters():
-        p.requires_grad_(False)
-    missing = sorted(wanted - seen)
-    if missing:
-        modules = ", ".join(n for n, _ in task.model.named_children())
-        raise MsaprError(f"train.train_only: {', '.join(missing)} names no part of the model; "
-                         f"its parts are: {modules}")
-    return chosen
+    return torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones=plan.milestones,
+                                                gamma=plan.cfg.train.lr_gamma)
 
 
 def amp_dtype(cfg: TrainConfig) -> torch.dtype | None:
@@ -136,13 +125,15 @@ def to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
 
 
 def train_one_step(task: nn.Module, optimizer: torch.optim.Optimizer, batch: dict[str, Any], *,
-                   step: int, amp: torch.dtype | None = None,
-                   grad_clip: float = 0.0) -> dict[str, float]:
+                   step: int, amp: torch.dtype | None = None, grad_clip: float = 0.0,
+                   check: bool = True) -> tuple[list[str], torch.Tensor]:
     """One optimiser step on a float batch (already augmented, on the device).
 
-    ``task`` is a :class:`PoseTask` or DDP around one. Returns the step's loss terms and the
-    batch's median position / orientation errors (ground-truth scene selected), averaged over
-    ranks. Raises :class:`NonFiniteLoss` (on every rank) before applying a non-finite update.
+    ``task`` is a :class:`PoseTask` or DDP around one. Returns the names and values (one
+    tensor on the device, averaged over ranks) of the step's loss terms, the batch's median
+    position / orientation errors (ground-truth scene selected) and, with clipping, the
+    gradient norm. ``check``: bring the loss to the host and raise :class:`NonFiniteLoss`
+    (on every rank) before a non-finite update; without it nothing waits on the device.
     """
     images = batch["image"]
     with torch.autocast(images.device.type, dtype=amp or torch.float32, enabled=amp is not None):
@@ -154,23 +145,32 @@ def train_one_step(task: nn.Module, optimizer: torch.optim.Optimizer, batch: dic
         names = [k for k, v in terms.items() if torch.is_tensor(v) and v.numel() == 1]
         values = torch.stack([terms[k].detach().float().reshape(()) for k in names]
                              + [pos_err, ori_err])
-        values = distributed.all_mean(values).cpu()
-    stats = dict(zip([*names, "position_error", "orientation_error"], values.tolist(),
-                     strict=True))
-    if not math.isfinite(stats["loss"]):
-        shown = ", ".join(f"{k} {v:.4g}" for k, v in stats.items())
-        raise NonFiniteLoss(
-            f"the loss is not finite at step {step} ({shown}); the last checkpoint holds the "
-            "weights before it. Lower train.lr, set train.grad_clip (e.g. 1.0), turn "
-            "train.amp off, or check the data (msapr verify)"
-        )
+        values = distributed.all_mean(values)
+    names += ["position_error", "orientation_error"]
+    if check:
+        raise_if_not_finite(names, values.cpu(), step)
     optimizer.zero_grad(set_to_none=True)
     terms["loss"].backward()
     if grad_clip > 0:
         params = [p for g in optimizer.param_groups for p in g["params"]]
-        stats["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(params, grad_clip))
+        norm = torch.nn.utils.clip_grad_norm_(params, grad_clip)
+        names.append("grad_norm")
+        values = torch.cat([values, norm.detach().float().reshape(1).to(values.device)])
     optimizer.step()
-    return stats
+    return names, values
+
+
+def raise_if_not_finite(names: list[str], values: torch.Tensor, step: int) -> None:
+    """Raise :class:`NonFiniteLoss` when a (host) value of the step or window is not finite."""
+    stats = dict(zip(names, values.tolist(), strict=False))
+    if all(math.isfinite(v) for v in stats.values()):
+        return
+    shown = ", ".join(f"{k} {v:.4g}" for k, v in stats.items())
+    raise NonFiniteLoss(
+        f"the loss is not finite at step {step} ({shown}); the last checkpoint holds the "
+        "weights before it. Lower train.lr, set train.grad_clip (e.g. 1.0), turn train.amp "
+        "off, or check the data (msapr verify)"
+    )
 
 
 # ----------------------------------------------------------------------------- the run
@@ -180,8 +180,12 @@ def _check_resume_config(saved: RunConfig, given: RunConfig | None) -> RunConfig
     if given is None:
         return saved
     a, b = _flatten(to_dict(saved)), _flatten(to_dict(given))
-    changed = sorted(k for k in a.keys() | b.keys()
-                     if a.get(k) != b.get(k) and k not in RESUMABLE_CHANGES)
+
+    def resumable(key: str) -> bool:  # "train.steps", or a stage's: "stages.<name>.train.steps"
+        return key in RESUMABLE_CHANGES or (
+            key.startswith("stages.") and key.split(".", 2)[-1] in RESUMABLE_CHANGES)
+
+    changed = sorted(k for k in a.keys() | b.keys() if a.get(k) != b.get(k) and not resumable(k))
     if changed:
         shown = "; ".join(f"{k}: saved {a.get(k)!r}, given {b.get(k)!r}" for k in changed[:5])
         raise MsaprError(
@@ -193,10 +197,16 @@ def _check_resume_config(saved: RunConfig, given: RunConfig | None) -> RunConfig
 
 
 def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Dotted keys of a config dict; stages as ``stages.<name>.<section>.<key>`` (their
+    order as ``stages.order``)."""
     out: dict[str, Any] = {}
     for k, v in d.items():
         key = f"{prefix}{k}"
-        if isinstance(v, dict) and v and all(isinstance(x, str) for x in v) and key != (
+        if key == "stages":
+            out["stages.order"] = [st["name"] for st in v]
+            for st in v:
+                out.update(_flatten(st["overrides"], f"stages.{st['name']}."))
+        elif isinstance(v, dict) and v and all(isinstance(x, str) for x in v) and key != (
                 "data.weights"):
             out.update(_flatten(v, key + "."))
         else:
@@ -204,15 +214,30 @@ def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def _total_steps(cfg: TrainConfig, stream) -> int:
-    """``train.steps``, or ``train.epochs`` passes over the training part (global batch)."""
-    if cfg.epochs <= 0:
-        return cfg.steps
-    return max(1, math.ceil(cfg.epochs * stream.batches_per_epoch))
-
-
 def _scene_dicts(scenes: Sequence[Scene]) -> list[dict[str, str]]:
     return [{"dataset": d, "scene": s} for d, s in scenes]
+
+
+def train_stream(cfg: RunConfig, packs: Sequence[Path], env: distributed.DistEnv
+                 ) -> SceneStream:
+    """A stage's training stream: the crop cut in the loader's workers (random or central,
+    as the recipe says), so packs whose images differ in size train together."""
+    tc, ac = cfg.train, cfg.augment
+    return SceneStream(packs, cfg.data, split="train", part="train", batch_size=tc.batch_size,
+                       seed=tc.seed, rank=env.rank, world_size=env.world_size,
+                       mode="infinite", image_size=ac.crop, crop=stream_crop(ac, train=True),
+                       resize_short=ac.resize_short)
+
+
+def plan_run(run_cfg: RunConfig, packs: Sequence[Path], env: distributed.DistEnv
+             ) -> tuple[list[StagePlan], list[SceneStream]]:
+    """Every stage's plan and its (not yet started) training stream."""
+    plans, streams = [], []
+    for i, (name, cfg) in enumerate(stage_configs(run_cfg)):
+        stream = train_stream(cfg, packs, env)
+        plans.append(plan_stage(i, name, cfg, stream, env.world_size))
+        streams.append(stream)
+    return plans, streams
 
 
 def train(run_cfg: RunConfig | None, packs: Sequence[Path], out: Path, *, resume: bool = False,
@@ -238,172 +263,245 @@ def train(run_cfg: RunConfig | None, packs: Sequence[Path], out: Path, *, resume
     owns_group = env.distributed and not torch.distributed.is_initialized()
     distributed.init(env, device)
     try:
-        return _train(run_cfg, [Path(p) for p in packs], Path(out), env, device,
-                      saved=saved, init_from=init_from, progress=progress,
-                      on_batch=on_batch, on_finish=on_finish)
+        run = _Run(run_cfg, [Path(p) for p in packs], Path(out), env, device, saved=saved,
+                   init_from=init_from, progress=progress, on_batch=on_batch)
+        task = run.run()
+        distributed.broadcast_buffers(task)
+        if on_finish is not None:
+            on_finish(task)
+        distributed.barrier()
+        return run.last
     finally:
         if owns_group:
             distributed.shutdown()
 
 
-def _train(run_cfg: RunConfig | None, packs: list[Path], out: Path, env: distributed.DistEnv,
-           device: torch.device, *, saved: dict[str, Any] | None, init_from: Path | None,
-           progress: bool,
-           on_batch: Callable[[int, dict[str, Any]], None] | None,
-           on_finish: Callable[[PoseTask], None] | None) -> Path:
-    resume = saved is not None
-    if resume and init_from is not None:
-        raise MsaprError("--resume continues a run, --init-from starts a new one: pass one")
-    last = out / "last.pt"
-    if resume:
-        run_cfg = _check_resume_config(run_config_from_dict(saved["config"]), run_cfg)
-    elif last.exists():
-        raise MsaprError(f"{out} already holds a run ({last}); pass --resume to continue it "
-                         "or choose another --out")
-    if run_cfg is None:
-        raise MsaprError("train() needs a RunConfig unless it resumes")
-    tc = run_cfg.train
-    tc.validate()
+class _Run:
+    """The state a run carries across its stages."""
 
-    # Same seed on every rank for the model's initial weights (DDP also broadcasts rank 0's).
-    seed_everything(tc.seed)
-    # The crop is cut in the loader's workers (random for training, central for validation),
-    # so packs whose images differ in size (indoor 4:3 and outdoor 16:9) train together.
-    geometry = {"image_size": run_cfg.augment.crop, "resize_short": run_cfg.augment.resize_short}
-    stream = SceneStream(packs, run_cfg.data, split="train", part="train",
-                         batch_size=tc.batch_size, seed=tc.seed, rank=env.rank,
-                         world_size=env.world_size, mode="infinite", **geometry)
-    data_scenes: list[Scene] = [tuple(s) for s in stream.scenes]
+    def __init__(self, run_cfg: RunConfig | None, packs: list[Path], out: Path,
+                 env: distributed.DistEnv, device: torch.device, *,
+                 saved: dict[str, Any] | None, init_from: Path | None, progress: bool,
+                 on_batch: Callable[[int, dict[str, Any]], None] | None):
+        resume = saved is not None
+        if resume and init_from is not None:
+            raise MsaprError("--resume continues a run, --init-from starts a new one: pass one")
+        self.out, self.packs, self.env, self.device = out, packs, env, device
+        self.last = out / "last.pt"
+        if resume:
+            run_cfg = _check_resume_config(run_config_from_dict(saved["config"]), run_cfg)
+        elif self.last.exists():
+            raise MsaprError(f"{out} already holds a run ({self.last}); pass --resume to "
+                             "continue it or choose another --out")
+        if run_cfg is None:
+            raise MsaprError("train() needs a RunConfig unless it resumes")
+        self.saved, self.on_batch, self.progress = saved, on_batch, progress
+        self.source = saved if saved is not None else (
+            read_checkpoint(init_from) if init_from is not None else None)
+        if init_from is not None:
+            src_cfg = run_config_from_dict(self.source["config"])
+            if src_cfg.model != run_cfg.model:  # the architecture comes with the weights
+                run_cfg = dataclasses.replace(run_cfg, model=src_cfg.model)
+        self.run_cfg, self.init_from = run_cfg, init_from
+        for _, cfg in stage_configs(run_cfg):
+            cfg.train.validate()
+        # The same seed on every rank for the model's initial weights (DDP also broadcasts).
+        seed_everything(run_cfg.train.seed)
+        self.plans, self.streams = plan_run(run_cfg, packs, env)
+        self.multi = len(self.plans) > 1
 
-    source = saved if saved is not None else (
-        read_checkpoint(init_from) if init_from is not None else None)
-    if source is not None:
-        src_cfg = run_config_from_dict(source["config"])
-        if init_from is not None and src_cfg.model != run_cfg.model:
-            # The architecture comes with the weights.
-            run_cfg = dataclasses.replace(run_cfg, model=src_cfg.model)
-        old_scenes = checkpoint_scenes(source)
-        model = build_model(run_cfg.model, num_scenes=len(old_scenes),
-                            load_backbone_weights=False)
-        model.load_state_dict(source["model"])
-        model_scenes = (old_scenes if resume
-                        else incremental.add_scenes(model, old_scenes, data_scenes))
-    else:
-        model = build_model(run_cfg.model, num_scenes=len(data_scenes))
-        model_scenes = data_scenes
-    lut = incremental.scene_lut(model_scenes, data_scenes).to(device)
+    # ------------------------------------------------------------------ setup
 
-    criterion = PoseLoss(run_cfg.loss)
-    if source is not None and source.get("criterion") is not None:
-        criterion.load_state_dict(source["criterion"])
-    task = PoseTask(model, criterion).to(device)
-    layout = torch.channels_last if tc.channels_last else torch.contiguous_format
-    task.to(memory_format=layout)
-    params = trainable_parameters(task, tc.train_only)
-    optimizer = build_optimizer(params, tc)
-    scheduler = build_scheduler(optimizer, tc)
+    def _model(self) -> tuple[nn.Module, list[Scene]]:
+        data_scenes: list[Scene] = [tuple(s) for s in self.streams[0].scenes]
+        cfg = self.run_cfg
+        if self.source is not None:
+            old = checkpoint_scenes(self.source)
+            model = build_model(cfg.model, num_scenes=len(old), load_backbone_weights=False)
+            model.load_state_dict(self.source["model"])
+            scenes = old if self.saved is not None else incremental.add_scenes(
+                model, old, data_scenes)
+        else:
+            model = build_model(cfg.model, num_scenes=len(data_scenes))
+            scenes = data_scenes
+        return model, scenes
 
-    step, best_score = 0, None
-    rank_state = None
-    if saved is not None:
-        step = int(saved["step"])
-        best_score = saved.get("best_score")
-        optimizer.load_state_dict(saved["optimizer"])
-        if scheduler is not None and saved.get("scheduler") is not None:
-            scheduler.load_state_dict(saved["scheduler"])
-        if saved.get("world_size", 1) == env.world_size and saved.get("stream"):
-            rank_state = {"stream": saved["stream"][env.rank], "rng": saved["rng"][env.rank]}
-            stream.load_state_dict(rank_state["stream"])
-        elif env.is_main:
-            print(f"note: {last} was written by {saved.get('world_size')} ranks, this run has "
-                  f"{env.world_size}: weights and optimiser resume, the data order restarts")
-    total = _total_steps(tc, stream)
+    def _stage_dir(self, plan: StagePlan) -> Path:
+        return self.out / f"stage-{plan.name}" if self.multi else self.out
 
-    net: nn.Module = task
-    if env.distributed:
-        net = nn.parallel.DistributedDataParallel(
-            task, device_ids=[device.index] if device.type == "cuda" else None)
-    # Per-rank randomness (dropout) from here on; a resumed run restores it instead.
-    seed_everything(tc.seed + 1_000_003 * env.rank + step)
-    batches = iter(stream.loader())
-    if rank_state is not None:
-        checkpoint.restore_rng(rank_state["rng"])  # after the loader drew its worker seeds
+    def run(self) -> PoseTask:
+        env, saved = self.env, self.saved
+        model, self.model_scenes = self._model()
+        start, step0 = 0, 0
+        if saved is not None:
+            where = saved.get("stage") or {"index": 0, "step": int(saved["step"])}
+            start, done = int(where["index"]), int(where["step"])
+            step0 = int(saved["step"]) - done
+            if done >= self.plans[start].steps and start + 1 < len(self.plans):
+                step0 += done
+                start, saved = start + 1, None  # that stage is finished: the next starts
+        totals = [p.steps for p in self.plans]
+        if env.is_main:
+            self.out.mkdir(parents=True, exist_ok=True)
+            atomic.write_json(self.out / "config.json", indent=2, obj={
+                "config": to_dict(self.run_cfg), "scenes": _scene_dicts(self.model_scenes),
+                "msapr_version": MSAPR_VERSION, "world_size": env.world_size,
+                "packs": [str(p) for p in self.packs],
+                "stages": [p.describe() for p in self.plans],
+                "total_steps": sum(totals),
+                "init_from": str(self.init_from) if self.init_from else None,
+            })
+        self.log = (MetricsLog(self.out / "metrics.jsonl",
+                               resume_step=int(self.saved["step"]) if self.saved else None)
+                    if env.is_main else None)
+        self.bar = Progress(step0 + sum(totals[start:]), int(self.saved["step"])
+                            if self.saved else 0, enabled=env.is_main and self.progress)
+        task = None
+        try:
+            for i in range(start, len(self.plans)):
+                resumed = saved if i == start else None
+                # Learned loss weights carry over on resume and from --init-from into the
+                # first stage; a later stage starts from its own loss settings.
+                loss_state = resumed if resumed is not None else (
+                    self.source if i == 0 and self.init_from is not None else None)
+                task = self._stage(self.plans[i], model, step0, resumed, loss_state)
+                step0 += self.plans[i].steps
+        finally:
+            self.bar.close()
+            if self.log is not None:
+                self.log.close()
+        return task
 
-    augment = Augmenter(run_cfg.augment, train=True)
-    test_view = Augmenter(run_cfg.augment, train=False)
-    val_stream = None
-    validating = tc.val_every > 0 and run_cfg.data.val_fraction > 0
-    if env.is_main and validating:
-        val_stream = SceneStream(packs, run_cfg.data, split="train", part="val",
-                                 batch_size=tc.batch_size, seed=tc.seed, rank=0, world_size=1,
-                                 mode="once", **geometry)
-    baselines = (baselines_from_packs(packs, data_scenes) if val_stream is not None else {})
-    amp = amp_dtype(tc)
+    # ------------------------------------------------------------------ one stage
 
-    log = None
-    if env.is_main:
-        out.mkdir(parents=True, exist_ok=True)
-        atomic.write_json(out / "config.json", indent=2, obj={
-            "config": to_dict(run_cfg), "scenes": _scene_dicts(model_scenes),
-            "msapr_version": MSAPR_VERSION, "world_size": env.world_size,
-            "packs": [str(p) for p in packs], "total_steps": total,
-            "init_from": str(init_from) if init_from else None,
-        })
-        log = MetricsLog(out / "metrics.jsonl", resume_step=step if resume else None)
-    bar = Progress(total, step, enabled=env.is_main and progress)
-    if env.is_main:
-        bar.message(f"training {len(model_scenes)} scenes on {device} x{env.world_size} "
-                    f"(batch {tc.batch_size} per rank), steps {step + 1}..{total}, run {out}")
+    def _stage(self, plan: StagePlan, model: nn.Module, step0: int,
+               saved: dict[str, Any] | None, loss_state: dict[str, Any] | None) -> PoseTask:
+        """Train one stage from ``model``'s weights; ``saved``: the checkpoint to resume the
+        stage from; ``loss_state``: where the loss weights come from (else the stage's
+        settings)."""
+        env, device, cfg = self.env, self.device, plan.cfg
+        tc = cfg.train
+        stream = self.streams[plan.index]
+        data_scenes: list[Scene] = [tuple(s) for s in stream.scenes]
+        lut = incremental.scene_lut(self.model_scenes, data_scenes).to(device)
+        criterion = PoseLoss(cfg.loss)
+        if loss_state is not None and loss_state.get("criterion") is not None:
+            criterion.load_state_dict(loss_state["criterion"])
+        task = PoseTask(model, criterion).to(device)
+        layout = torch.channels_last if tc.channels_last else torch.contiguous_format
+        task.to(memory_format=layout)
+        params = model.freeze(tc.train_only)
+        if tc.train_only:
+            for p in criterion.parameters():
+                p.requires_grad_(False)
+        params += [p for p in criterion.parameters() if p.requires_grad]
+        optimizer = build_optimizer(params, tc)
+        scheduler = build_scheduler(optimizer, plan)
 
-    def make_checkpoint(states: list[dict[str, Any]]) -> dict[str, Any]:
-        return {
-            "step": step, "model": task.model.state_dict(),
-            "criterion": task.criterion.state_dict(), "optimizer": optimizer.state_dict(),
-            "scheduler": scheduler.state_dict() if scheduler is not None else None,
-            "config": to_dict(run_cfg), "scenes": _scene_dicts(model_scenes),
-            "msapr_version": MSAPR_VERSION, "world_size": env.world_size,
-            "rng": [s["rng"] for s in states], "stream": [s["stream"] for s in states],
-            "best_score": best_score,
-        }
+        step, best_score, rank_state = 0, None, None
+        if saved is not None:
+            step = int((saved.get("stage") or {}).get("step", saved["step"]))
+            best_score = saved.get("best_score")
+            optimizer.load_state_dict(saved["optimizer"])
+            if scheduler is not None and saved.get("scheduler") is not None:
+                scheduler.load_state_dict(saved["scheduler"])
+            if saved.get("world_size", 1) == env.world_size and saved.get("stream"):
+                rank_state = {"stream": saved["stream"][env.rank], "rng": saved["rng"][env.rank]}
+                stream.load_state_dict(rank_state["stream"])
+            elif env.is_main:
+                print(f"note: {self.last} was written by {saved.get('world_size')} ranks, this "
+                      f"run has {env.world_size}: weights and optimiser resume, the data order "
+                      "restarts")
+        net: nn.Module = task
+        if env.distributed:
+            net = nn.parallel.DistributedDataParallel(
+                task, device_ids=[device.index] if device.type == "cuda" else None)
+        # Per-rank, per-stage randomness (dropout) from here on; a resume restores it instead.
+        seed_everything(tc.seed + 1_000_003 * env.rank + 7_919 * plan.index + step)
+        batches = iter(stream.loader())
+        if rank_state is not None:
+            checkpoint.restore_rng(rank_state["rng"])  # after the loader drew its worker seeds
 
-    window: dict[str, float] = {}
-    window_steps, window_t0 = 0, bar.elapsed()
-    task.train()
-    try:
-        while step < total:
+        augment = Augmenter(cfg.augment, train=True)
+        test_view = Augmenter(cfg.augment, train=False)
+        val_stream = None
+        validating = tc.val_every > 0 and cfg.data.val_fraction > 0
+        if env.is_main and validating:
+            val_stream = SceneStream(self.packs, cfg.data, split="train", part="val",
+                                     batch_size=tc.batch_size, seed=tc.seed, rank=0,
+                                     world_size=1, mode="once", image_size=cfg.augment.crop,
+                                     crop="centre", resize_short=cfg.augment.resize_short)
+        baselines = (baselines_from_packs(self.packs, data_scenes)
+                     if val_stream is not None else {})
+        amp = amp_dtype(tc)
+        stage_dir = self._stage_dir(plan)
+        if env.is_main:
+            stage_dir.mkdir(parents=True, exist_ok=True)
+            self.bar.message(
+                f"{'stage ' + plan.name + ': ' if self.multi else ''}training "
+                f"{len(self.model_scenes)} scenes on {device} x{env.world_size} (batch "
+                f"{tc.batch_size} per rank), steps {step0 + step + 1}..{step0 + plan.steps} "
+                f"({plan.epochs:.4g} epochs of {plan.steps_per_epoch}), run {self.out}")
+
+        def make_checkpoint(states: list[dict[str, Any]]) -> dict[str, Any]:
+            return {
+                "step": step0 + step, "model": task.model.state_dict(),
+                "criterion": task.criterion.state_dict(), "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict() if scheduler is not None else None,
+                "config": to_dict(self.run_cfg), "scenes": _scene_dicts(self.model_scenes),
+                "stage": {"index": plan.index, "name": plan.name, "step": step,
+                          "steps": plan.steps},
+                "msapr_version": MSAPR_VERSION, "world_size": env.world_size,
+                "rng": [s["rng"] for s in states], "stream": [s["stream"] for s in states],
+                "best_score": best_score,
+            }
+
+        # The statistics of the logging window stay on the device (no host sync per step
+        # on a GPU); a CPU checks every step, so a non-finite loss stops before its update.
+        per_step_check = device.type == "cpu"
+        window: torch.Tensor | None = None
+        names: list[str] = []
+        window_steps, window_t0 = 0, self.bar.elapsed()
+        task.train()
+        while step < plan.steps:
             step += 1
+            gstep = step0 + step
             raw = next(batches)
-            if on_batch is not None:
-                on_batch(step, raw)
+            if self.on_batch is not None:
+                self.on_batch(gstep, raw)
             raw = to_device(raw, device)
             raw["scene"] = lut[raw["scene"]]
-            batch = augment(raw, step=step, seed=tc.seed * 7919 + env.rank)
+            batch = augment(raw, step=gstep, seed=tc.seed * 7919 + env.rank)
             batch["image"] = batch["image"].contiguous(memory_format=layout)
-            stats = train_one_step(net, optimizer, batch, step=step, amp=amp,
-                                   grad_clip=tc.grad_clip)
+            do_log = gstep % tc.log_every == 0 or step == plan.steps
+            do_val = validating and (step % tc.val_every == 0 or step == plan.steps)
+            do_ckpt = (tc.checkpoint_every > 0 and step % tc.checkpoint_every == 0) \
+                or step == plan.steps
+            sync = per_step_check or do_log or do_val or do_ckpt
+            if sync and not per_step_check and window is not None:
+                raise_if_not_finite(names, window.cpu(), gstep - 1)  # the window so far
+            names, values = train_one_step(net, optimizer, batch, step=gstep, amp=amp,
+                                           grad_clip=tc.grad_clip, check=sync)
             if scheduler is not None:
                 scheduler.step()
-            for k, v in stats.items():
-                window[k] = window.get(k, 0.0) + v
+            window = values if window is None else window + values
             window_steps += 1
 
             summary = None
-            if step % tc.log_every == 0 or step == total:
-                now = bar.elapsed()
-                summary = {k: v / window_steps for k, v in window.items()}
+            if do_log:
+                now = self.bar.elapsed()
+                summary = dict(zip(names, (window.cpu() / window_steps).tolist(), strict=True))
                 summary["lr"] = optimizer.param_groups[0]["lr"]
                 summary["images_per_s"] = (window_steps * tc.batch_size * env.world_size
                                            / max(now - window_t0, 1e-9))
-                if log is not None:
-                    log.write({"kind": "train", "step": step, **summary, "time": now})
-                window, window_steps, window_t0 = {}, 0, now
-            bar.update(step, summary)
+                if self.log is not None:
+                    self.log.write({"kind": "train", "step": gstep, "stage": plan.name,
+                                    **summary, "time": now})
+                window, window_steps, window_t0 = None, 0, now
+            self.bar.update(gstep, summary)
 
-            # The same decision on every rank (the config is the same); validation itself runs
-            # on rank 0 only while the others wait in the next collective.
-            do_val = validating and (step % tc.val_every == 0 or step == total)
-            do_ckpt = tc.checkpoint_every > 0 and step % tc.checkpoint_every == 0
-            do_ckpt = do_ckpt or step == total
+            # The same decision on every rank (the config is the same); validation itself
+            # runs on rank 0 only while the others wait in the next collective.
             if not (do_val or do_ckpt):
                 continue
             distributed.broadcast_buffers(task)
@@ -418,31 +516,35 @@ def _train(run_cfg: RunConfig | None, packs: list[Path], out: Path, env: distrib
                         collect(task.model, val_stream.loader(),
                                 lambda b: test_view(to_device(b, device), step=0, seed=0),
                                 lut, amp),
-                        model_scenes, baselines)
-                log.write({"kind": "val", "step": step, **result})
+                        self.model_scenes, baselines)
+                self.log.write({"kind": "val", "step": gstep, "stage": plan.name, **result})
                 score = result["score"]
                 improved = score is not None and (best_score is None or score < best_score)
                 if improved:
                     best_score = score
-                bar.message(_val_line(step, result, improved))
+                self.bar.message(_val_line(gstep, result, improved))
             if do_ckpt or improved:
-                ckpt = make_checkpoint(states)
-                if do_ckpt:
-                    checkpoint.write(out, ckpt, periodic=True, keep=tc.keep_checkpoints)
-                if improved:
-                    if do_ckpt:
-                        atomic.link(last, out / "best.pt")
-                    else:
-                        save_checkpoint(ckpt, out / "best.pt")
-    finally:
-        bar.close()
-        if log is not None:
-            log.close()
-    distributed.broadcast_buffers(task)
-    if on_finish is not None:
-        on_finish(task)
-    distributed.barrier()
-    return last
+                self._save(make_checkpoint(states), plan, stage_dir, periodic=do_ckpt,
+                           best=improved)
+        return task
+
+    def _save(self, ckpt: dict[str, Any], plan: StagePlan, stage_dir: Path, *, periodic: bool,
+              best: bool) -> None:
+        """Write the stage's checkpoints; RUN/last.pt (and the final stage's best.pt) always
+        name the newest."""
+        keep = plan.cfg.train.keep_checkpoints
+        final = plan.index == len(self.plans) - 1
+        if periodic:
+            stage_last = checkpoint.write(stage_dir, ckpt, periodic=True, keep=keep)
+            if stage_last != self.last:
+                atomic.link(stage_last, self.last)
+        if best:
+            if periodic:
+                atomic.link(stage_dir / "last.pt", stage_dir / "best.pt")
+            else:
+                save_checkpoint(ckpt, stage_dir / "best.pt")
+            if self.multi and final:
+                atomic.link(stage_dir / "best.pt", self.out / "best.pt")
 
 
 def _val_line(step: int, r: dict[str, Any], improved: bool) -> str:

@@ -1,0 +1,66 @@
+"""``msapr train --dry-run``: the run's plan against the data, without training.
+
+The plan is :mod:`msapr.train.plan`'s, the very one the loop runs. JSON (docs/train.md)::
+
+    {"stages": [{"name", "epochs", "steps", "steps_per_epoch", "batch_size",
+                 "global_batch_size", "lr", "lr_milestones_steps", "lr_milestones_epochs",
+                 "lr_gamma", "weight_decay", "crop", "color_jitter", "loss": {"s_x", "s_q",
+                 "learned"}, "frozen", "trainable_parameters",
+                 "scenes": [{"dataset", "scene", "n_train", "p", "draws_per_epoch"}]}],
+     "total_steps", "world_size"}
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from msapr.config.run import RunConfig
+from msapr.model.checkpoint import checkpoint_scenes, read_checkpoint
+from msapr.train import distributed, incremental
+from msapr.train.loop import plan_run
+from msapr.train.plan import stage_model
+
+
+def dry_run_plan(cfg: RunConfig, packs: Sequence[Path], *, resume: bool = False,
+                 out: Path | None = None, init_from: Path | None = None) -> dict[str, Any]:
+    """The plan of every stage as plain data (see the module docstring)."""
+    env = distributed.detect()
+    plans, streams = plan_run(cfg, [Path(p) for p in packs], env)
+    scenes = [tuple(s) for s in streams[0].scenes]
+    source = read_checkpoint(Path(out) / "last.pt") if resume and out is not None else (
+        read_checkpoint(init_from) if init_from is not None else None)
+    if source is not None:
+        scenes = incremental.merged_scenes(checkpoint_scenes(source), scenes)
+    stages = [p.describe(stage_model(p.cfg, len(scenes))) for p in plans]
+    return {"stages": stages, "total_steps": sum(p.steps for p in plans),
+            "world_size": env.world_size}
+
+
+def render_plan(plan: dict[str, Any]) -> str:
+    """The plan as lines for a terminal or a log."""
+    lines = []
+    for st in plan["stages"]:
+        loss = st["loss"]
+        weights = (f"learned from s_x {loss['s_x']:g}, s_q {loss['s_q']:g}" if loss["learned"]
+                   else f"fixed: {loss['s_x']:g} L_x + {loss['s_q']:g} L_q")
+        jitter = st["color_jitter"]
+        lines += [
+            f"stage {st['name']}: {st['steps']} steps = {st['epochs']:g} epochs of "
+            f"{st['steps_per_epoch']} (batch {st['batch_size']} per rank, "
+            f"{st['global_batch_size']} in all)",
+            f"  lr {st['lr']:g}, x{st['lr_gamma']:g} after steps "
+            f"{st['lr_milestones_steps'] or 'none'} (epochs {st['lr_milestones_epochs'] or '-'})"
+            f", weight decay {st['weight_decay']:g}",
+            f"  crop {st['crop']}, colour jitter "
+            + (", ".join(f"{v:g}" for v in jitter) if any(jitter) else "off")
+            + f"; loss weights {weights}",
+            f"  trains {st['trainable_parameters']:,} parameters"
+            + (f"; frozen: {', '.join(st['frozen'])}" if st["frozen"] else ""),
+        ]
+        for s in st["scenes"]:
+            lines.append(f"    {s['dataset']}/{s['scene']}: {s['n_train']} frames, p "
+                         f"{s['p']:.4f}, {s['draws_per_epoch']:g} draws per epoch")
+    lines.append(f"{plan['total_steps']} steps in all on {plan['world_size']} rank(s)")
+    return "\n".join(lines)
