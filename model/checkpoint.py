@@ -7,17 +7,19 @@ run code. Keys:
 * ``step`` (int): optimiser steps done;
 * ``model``: state_dict of the MS-Transformer; ``criterion``: state_dict of ``PoseLoss``
   (its learned ``s_x``, ``s_q``);
-* ``optimizer``, ``scheduler``: their state_dicts (``scheduler`` is ``None`` without StepLR);
+* ``optimizer``, ``scheduler``: their state_dicts (``scheduler`` is ``None`` without decays);
 * ``config``: ``to_dict(RunConfig)``, the resolved settings;
 * ``scenes``: ``[{"dataset": str, "scene": str}, ...]``; list position = the model's scene index;
 * ``msapr_version`` (str); ``world_size`` (int): ranks of the run that wrote it;
 * ``rng``: one entry per rank, each ``{"torch": ByteTensor, "cuda": [ByteTensor] | None,
   "numpy": {...ints and an int64 tensor}, "python": {...}}``;
 * ``stream``: one entry per rank, the training stream's ``state_dict()``;
-* ``best_score`` (float | None): the best validation score so far (for ``RUN/best.pt``).
+* ``best_score`` (float | None): the best validation score so far (for ``RUN/best.pt``);
+* ``stage``: ``{"index", "name", "step", "steps"}``, where in its recipe's stages the run is
+  (``step``: optimiser steps done in that stage; the top-level ``step`` counts the run's).
 
-``RUN/last.pt`` is always the newest checkpoint; ``RUN/step-NNNNNNN.pt`` are the periodic ones
-(the newest ``train.keep_checkpoints`` kept); ``RUN/best.pt`` the best by validation score.
+Run folders (``RUN/last.pt``, the periodic and best checkpoints) are
+:mod:`msapr.train.checkpoint`'s.
 """
 
 from __future__ import annotations

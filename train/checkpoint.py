@@ -1,24 +1,11 @@
 """A run folder's checkpoints: the RNG states they carry, ``last.pt``, the periodic ones and
-their pruning. The file format itself, reading and rebuilding a model are
-:mod:`msapr.model.checkpoint` (below training and evaluation alike).
-
-A checkpoint loads with ``torch.load(path, weights_only=True)``, so a file from elsewhere cannot
-run code. Keys:
-
-* ``step`` (int): optimiser steps done;
-* ``model``: state_dict of the MS-Transformer; ``criterion``: state_dict of ``PoseLoss``
-  (its learned ``s_x``, ``s_q``);
-* ``optimizer``, ``scheduler``: their state_dicts (``scheduler`` is ``None`` without StepLR);
-* ``config``: ``to_dict(RunConfig)``, the resolved settings;
-* ``scenes``: ``[{"dataset": str, "scene": str}, ...]``; list position = the model's scene index;
-* ``msapr_version`` (str); ``world_size`` (int): ranks of the run that wrote it;
-* ``rng``: one entry per rank, each ``{"torch": ByteTensor, "cuda": [ByteTensor] | None,
-  "numpy": {...ints and an int64 tensor}, "python": {...}}``;
-* ``stream``: one entry per rank, the training stream's ``state_dict()``;
-* ``best_score`` (float | None): the best validation score so far (for ``RUN/best.pt``).
+their pruning. The file format (every key), reading and rebuilding a model are
+:mod:`msapr.model.checkpoint`, below training and evaluation alike.
 
 ``RUN/last.pt`` is always the newest checkpoint; ``RUN/step-NNNNNNN.pt`` are the periodic ones
-(the newest ``train.keep_checkpoints`` kept); ``RUN/best.pt`` the best by validation score.
+(the newest ``train.keep_checkpoints`` kept); ``RUN/best.pt`` the best by validation score. A
+recipe of several stages keeps these per stage in ``RUN/stage-<name>/``
+(:mod:`msapr.train.loop`).
 """
 
 from __future__ import annotations
