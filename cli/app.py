@@ -3,12 +3,18 @@
 Each command module imports the library it wires inside its command function: `msapr --help`
 imports every command module, and that keeps `--help` and the light commands (synth, pack,
 inspect, verify) from loading torch (seconds) or pyarrow before they need it. Nothing
-imports ``msapr.cli``.
+imports ``msapr.cli`` but the top package's ``python -m msapr``.
+
+:func:`main` is the ``msapr`` command: it sets the OpenMP environment before torch loads
+(:func:`cpu_environment`: waiting threads sleep, so a busy neighbour keeps its core) and
+turns ``train --resume auto`` into the option typer parses.
 """
 
 from __future__ import annotations
 
+import os
 import sys
+from collections.abc import MutableMapping
 
 import typer
 from msapr.cli import (
@@ -19,6 +25,7 @@ from msapr.cli import (
     import_reference,
     inspect_cmd,
     pack,
+    plot,
     predict,
     synth,
     train,
@@ -27,16 +34,49 @@ from msapr.cli import (
 from msapr.cli import config as config_cmd
 from msapr.config.errors import MsaprError
 
+# What the msapr command sets before torch loads, unless the environment already says: OpenMP
+# threads that wait sleep at once instead of spinning, so a busy neighbour (another job, the
+# loader's workers) gets the core (bench/RESULTS.md "Threads"). GNU OpenMP (PyTorch's wheels)
+# reads OMP_WAIT_POLICY; Intel's OpenMP reads KMP_BLOCKTIME.
+CPU_ENVIRONMENT = {"OMP_WAIT_POLICY": "PASSIVE", "KMP_BLOCKTIME": "0"}
+
+
+def cpu_environment(env: MutableMapping[str, str]) -> dict[str, str]:
+    """Set :data:`CPU_ENVIRONMENT`'s variables that ``env`` lacks; returns those set. Only
+    effective before torch is imported (OpenMP reads them once, when it loads)."""
+    added = {k: v for k, v in CPU_ENVIRONMENT.items() if k not in env}
+    env.update(added)
+    return added
+
 app = typer.Typer(
     name="msapr",
     help="Multi-scene absolute camera pose regression: pack datasets into shards, train one "
     "MS-Transformer for many scenes, evaluate it per scene.",
     no_args_is_help=True,
-    add_completion=False,
+    # --install-completion / --show-completion for bash, zsh, fish and PowerShell.
+    add_completion=True,
     pretty_exceptions_enable=False,
     # Markdown joins a docstring's wrapped lines into paragraphs (rich mode keeps the breaks).
     rich_markup_mode="markdown",
 )
+
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        from msapr.config.version import MSAPR_VERSION
+
+        typer.echo(f"msapr {MSAPR_VERSION}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(version: bool = typer.Option(False, "--version", callback=_print_version,
+                                       is_eager=True, help="Print msapr's version and exit.")
+          ) -> None:
+    """Multi-scene absolute camera pose regression: pack datasets into shards, train one
+    MS-Transformer for many scenes, evaluate it per scene."""
+
 
 app.command("synth")(synth.command)
 app.command("pack")(pack.command)
@@ -44,6 +84,7 @@ app.command("inspect")(inspect_cmd.command)
 app.command("verify")(verify.command)
 app.command("train")(train.command)
 app.command("eval")(eval_cmd.command)
+app.command("plot")(plot.command)
 app.command("predict")(predict.command)
 app.command("export")(export.command)
 app.command("attention")(attention.command)
@@ -53,8 +94,11 @@ app.command("demo")(demo.command)
 
 
 def main() -> None:
+    # Before anything imports torch: OpenMP reads these once, when it loads.
+    if "torch" not in sys.modules:
+        cpu_environment(os.environ)
     try:
-        app()
+        app(args=train.resume_argv(sys.argv[1:]))
     except MsaprError as e:
         typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)
         sys.exit(2)

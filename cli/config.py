@@ -6,15 +6,29 @@ import json
 from pathlib import Path
 
 import typer
+from msapr.config.errors import MsaprError
 from msapr.config.run import PRESETS, resolve
 from msapr.config.structured import load_file, parse_overrides, to_dict
 
 
 def command(
     preset: str = typer.Option("tiny", help=f"Preset to start from: {', '.join(PRESETS)}."),
-    config: list[Path] = typer.Option([], "--config", help="JSON or TOML settings file(s)."),
+    config: list[Path] = typer.Option([], "--config", help="JSON, TOML or YAML settings "
+                                      "file(s)."),
     set_: list[str] = typer.Option([], "--set", help="Override one setting: KEY=VALUE."),
+    fmt: str = typer.Option("json", "--format", help="json, or yaml (needs PyYAML: "
+                            "pip install \"msapr[yaml]\")."),
 ) -> None:
-    """Print the resolved settings of a preset (+ files, + --set) as JSON."""
-    cfg = resolve(preset, [load_file(p) for p in config], parse_overrides(set_))
-    typer.echo(json.dumps(to_dict(cfg), indent=2))
+    """Print the resolved settings of a preset (+ files, + --set) as JSON or YAML."""
+    if fmt not in ("json", "yaml"):
+        raise MsaprError(f"--format {fmt!r}: choose json or yaml")
+    cfg = resolve(preset, [load_file(p) for p in config], parse_overrides(set_),
+                  sources=[str(p) for p in config])
+    if fmt == "json":
+        typer.echo(json.dumps(to_dict(cfg), indent=2))
+        return
+    try:
+        import yaml
+    except ImportError:
+        raise MsaprError("--format yaml needs PyYAML: pip install \"msapr[yaml]\"") from None
+    typer.echo(yaml.safe_dump(to_dict(cfg), sort_keys=False, default_flow_style=False), nl=False)

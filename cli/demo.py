@@ -7,7 +7,6 @@ each scene's median errors next to the trivial baseline.
 
 from __future__ import annotations
 
-import os
 import shlex
 import subprocess
 import sys
@@ -42,10 +41,9 @@ def _run(args: list[str]) -> None:
     shown = "msapr " + " ".join(shlex.quote(a) for a in args)
     typer.secho(f"\n$ {shown}", fg=typer.colors.CYAN, bold=True)
     t0 = time.perf_counter()
-    # Tables stay readable when the demo's output goes to a file or a CI log (rich falls back
-    # to 80 columns there).
-    env = {**os.environ, "COLUMNS": os.environ.get("COLUMNS", "120")}
-    rc = subprocess.call([sys.executable, "-m", "msapr.cli", *args], env=env)
+    # Each step's output goes where the demo's does: on a terminal rich bars and tables, in a
+    # file or a CI log plain progress lines and markdown tables (msapr.console).
+    rc = subprocess.call([sys.executable, "-m", "msapr", *args])
     if rc != 0:
         raise MsaprError(f"demo step failed (exit {rc}): {shown}")
     typer.secho(f"  ({time.perf_counter() - t0:.0f} s)", dim=True)

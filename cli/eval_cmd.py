@@ -32,7 +32,13 @@ def command(
                                       "batch-1 inference time (0 skips it)."),
     workers: int = typer.Option(None, min=0, help="Stream worker processes (default: the "
                                 "checkpoint's data.workers)."),
-    plots: bool = typer.Option(True, "--plots/--no-plots", help="Draw the PNG plots."),
+    plots: bool = typer.Option(True, "--plots/--no-plots", help="Draw the PNG plots (and the "
+                               "run's training curves when its metrics.jsonl is beside the "
+                               "checkpoint)."),
+    threads: int = typer.Option(0, min=0, help="CPU compute threads (0: the usable CPUs less "
+                                "one per 4 loader workers, or OMP_NUM_THREADS)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress; only the tables "
+                               "and the files written."),
 ) -> None:
     """Evaluate a checkpoint per scene, the way the MS-Transformer paper reports it.
 
@@ -51,34 +57,31 @@ def command(
             raise MsaprError(f"--data {d}: no such directory; pass a pack made by msapr pack")
     report = evaluate(checkpoint, list(data), out, split=split, scenes=list(scene) or None,
                       batch_size=batch_size, device=device, precision=precision,
-                      timing_images=timing_images,
-                      workers=workers, make_plots=plots)
+                      timing_images=timing_images, workers=workers, make_plots=plots,
+                      threads=threads, progress=not quiet)
     _print(report, out)
 
 
 def _print(report: dict[str, Any], out: Path) -> None:
-    from msapr.evaluate.report import dataset_tables
-    from rich.console import Console
-    from rich.table import Table
+    from msapr.console import make_console
+    from msapr.evaluate.report import dataset_tables, summary_table
 
-    console = Console()
-    for t in dataset_tables(report):
-        table = Table(title=t.title, title_justify="left")
-        for i, (name, a) in enumerate(zip(t.header, t.align, strict=True)):
-            table.add_column("" if i == 0 else name, justify="left" if a == "l" else "right",
-                             style="bold" if i == len(t.header) - 1 else None)
-        for i, row in enumerate(t.rows):
-            table.add_row(*row, style="dim" if i in t.dim else None)
-        console.print(table)
+    console = make_console()
+    tables = dataset_tables(report)
+    summary = summary_table(report)
+    for t in [*tables, *([summary] if summary is not None else [])]:
+        t.print(console)
     rt = report.get("runtime") or {}
     if rt.get("ms_per_image_batch") is not None:
         b1 = rt.get("ms_per_image_batch1")
         console.print(
             f"inference on {rt.get('device_name')}: "
             + (f"{b1:.1f} ms/image at batch 1, " if b1 is not None else "")
-            + f"{rt['ms_per_image_batch']:.1f} ms/image at batch {rt.get('batch_size')}")
+            + f"{rt['ms_per_image_batch']:.1f} ms/image at batch {rt.get('batch_size')}",
+            markup=False, highlight=False)
     files = report.get("files") or {}
+    plots = [*files.get("plots", []), *files.get("curves", [])]
     console.print(f"wrote {out / 'report.json'}, {out / 'report.md'}, "
                   f"{out / 'predictions.parquet'}"
-                  + (f" and {len(files['plots'])} plots in {out / 'plots'}"
-                     if files.get("plots") else ""))
+                  + (f" and {len(plots)} plots in {out / 'plots'}" if plots else ""),
+                  markup=False, highlight=False)

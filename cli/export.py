@@ -16,6 +16,7 @@ def command(
     out: Path = typer.Option(..., "--out", "-o", help="File to write (.onnx or .pt2)."),
     check: bool = typer.Option(True, help="Run the written file once on random images and "
                                "compare it with the PyTorch model."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress; only the result."),
 ) -> None:
     """Export a trained model that takes a uint8 image batch and returns scene
     log-probabilities, position and quaternion.
@@ -29,6 +30,7 @@ def command(
     """
     import importlib.util
 
+    from msapr.console import Progress
     from msapr.evaluate.export import check_export, export_model
     from msapr.model.checkpoint import load_model
 
@@ -36,15 +38,24 @@ def command(
         raise MsaprError(f"--format {fmt!r}: choose onnx or pt2")
     if out.suffix != f".{fmt}":
         raise MsaprError(f"--out {out}: name the file with the .{fmt} suffix for --format {fmt}")
+    checking = check and (fmt == "pt2" or importlib.util.find_spec("onnxruntime") is not None)
+    bar = Progress(f"export {fmt}", 2 if checking else 1, unit="steps", enabled=not quiet)
+    bar.message(f"exporting {checkpoint} to {fmt} (tracing the model: up to a minute)")
     model, cfg, scenes = load_model(checkpoint, device="cpu")
     export_model(model, cfg, scenes, fmt, out)  # type: ignore[arg-type]
+    bar.update(1)
+    if not checking:
+        bar.close()
     size_mb = out.stat().st_size / 2**20
     typer.echo(f"wrote {out} ({size_mb:.1f} MiB, {len(scenes)} scenes, input uint8 "
                f"(B, 3, {cfg.augment.crop}, {cfg.augment.crop}))")
     if check and fmt == "onnx" and importlib.util.find_spec("onnxruntime") is None:
         typer.echo("not checked: onnxruntime is not installed (pip install \"msapr[export]\")")
     elif check:
+        bar.message(f"checking {out} against PyTorch on random images")
         diff = check_export(model, out)
+        bar.update(2)
+        bar.close()
         typer.echo(f"checked: max |difference| to PyTorch {diff:.2e}")
         if not diff <= 1e-3:  # float32 reorderings stay near 1e-5; more is a wrong program
             raise MsaprError(f"{out}: the exported model differs from PyTorch by {diff:.2e} "

@@ -23,44 +23,44 @@ def command(
     """Per dataset, scene and split: samples, shards (count x samples each, MB), stored
     image sizes and the camera centres' extent (x, y, z in metres). Reads only the
     manifests; `msapr verify` checks the shards' bytes."""
+    from msapr.console import print_table
     from msapr.manifests.inspect import inspect_pack
-    from rich import box
-    from rich.console import Console
-    from rich.table import Table
 
     summary = inspect_pack(pack_dir)
     if as_json:
         typer.echo(json.dumps(summary, indent=2))
         return
     t = summary["totals"]
-    table = Table(
-        title=f"{summary['root']}: {t['datasets']} datasets, {t['scenes']} scenes, "
-        f"{t['samples']} samples, {t['shards']} shards, {_mb(t['bytes'])} MB",
-        box=box.SIMPLE_HEAD,
-        pad_edge=False,
-        padding=(0, 1, 0, 0),
-    )
-    for col in ("scene", "id", "split", "samples", "shards", "MB", "size",
-                "x (m)", "y (m)", "z (m)"):
-        right = col in ("id", "samples", "MB")
-        table.add_column(col, justify="right" if right else "left", no_wrap=True)
+    header = ["scene", "id", "split", "samples", "shards", "MB", "size", "x (m)", "y (m)",
+              "z (m)"]
+    rows: list[list[str]] = []
+    styles: list[str | None] = []
+    sections: list[int] = []
     for d in summary["datasets"]:
         for sc in d["scenes"]:
             for split, s in sc["splits"].items():
                 lo, hi = s["shard_samples"]
-                table.add_row(
+                rows.append([
                     f"{d['dataset']}/{sc['scene']}", str(sc["scene_id"]), split,
                     str(s["samples"]), f"{s['shards']} x {lo if lo == hi else f'{lo}-{hi}'}",
                     _mb(s["bytes"]), ", ".join(s["image_sizes"]),
                     *_extent(s["position_min"], s["position_max"]),
-                )
+                ])
+                styles.append(None)
+        notes = []
         if d["rejects"]:
-            table.add_row(f"[yellow]{d['dataset']}: {d['rejects']} samples rejected[/] (see "
-                          f"rejects/{d['dataset']}.parquet)", *[""] * 9)
+            notes.append(f"{d['dataset']}: {d['rejects']} samples rejected (see "
+                         f"rejects/{d['dataset']}.parquet)")
         renorm = [f"{sc['scene']}/{split} {s['renormalised']}" for sc in d["scenes"]
                   for split, s in sc["splits"].items() if s.get("renormalised")]
         if renorm:
-            table.add_row(f"[yellow]{d['dataset']}: label quaternions renormalised[/] "
-                          f"({', '.join(renorm)})", *[""] * 9)
-        table.add_section()
-    Console().print(table)
+            notes.append(f"{d['dataset']}: label quaternions renormalised "
+                         f"({', '.join(renorm)})")
+        for note in notes:
+            rows.append([note, *[""] * 9])
+            styles.append("yellow")
+        sections.append(len(rows) - 1)
+    print_table(
+        f"{summary['root']}: {t['datasets']} datasets, {t['scenes']} scenes, "
+        f"{t['samples']} samples, {t['shards']} shards, {_mb(t['bytes'])} MB",
+        header, rows, "lrlrlrllll", styles=styles, sections=sections)

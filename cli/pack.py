@@ -141,6 +141,8 @@ def command(
         "committed; skip: leave bad samples out, listed in DIR/rejects/<dataset>.parquet."
     ),
     seed: int = typer.Option(0, help="Seed of the sample order within each scene."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or notes; only the "
+                               "summary table (and errors)."),
 ) -> None:
     """Pack datasets into webdataset shards (one set per scene and split) with Parquet
     manifests and a scene registry whose ids stay stable as datasets are added.
@@ -149,9 +151,8 @@ def command(
     unchanged inputs) keeps every finished shard; a second pack into the same DIR at once
     is refused. See docs/pack.md for the layout.
     """
+    from msapr.console import Progress, make_console
     from msapr.pipeline.pack import PackOptions, pack
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
     if name is not None and len(sources) > 1:
         raise MsaprError("--name names one dataset: pack one SOURCE per call when using it")
@@ -180,44 +181,46 @@ def command(
         on_error=on_error.value,
         seed=seed,
     )
-    err = Console(stderr=True)
-    progress = Progress(
-        "[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
-        TimeRemainingColumn(), console=err, transient=True, disable=not err.is_terminal,
-    )
-    tasks: dict[str, int] = {}
+    err = make_console(stderr=True, quiet=quiet)
+    bars: dict[str, Progress] = {}
 
     def on_progress(dataset: str, done: int, total: int) -> None:
-        if dataset not in tasks:
-            tasks[dataset] = progress.add_task(f"encoding {dataset}", total=total)
-        progress.update(tasks[dataset], completed=done)
+        if dataset not in bars:
+            for bar in bars.values():
+                bar.close()
+            bars[dataset] = Progress(f"encoding {dataset}", total, unit="images",
+                                     enabled=not quiet)
+        bars[dataset].update(done, total=total)
 
-    with progress:
-        report = pack(out, sources, options, source_options, log=err.print,
-                      progress=on_progress)
+    def log(text: str) -> None:
+        err.print(text, markup=False, highlight=False)
+
+    try:
+        report = pack(out, sources, options, source_options, log=log, progress=on_progress)
+    finally:
+        for bar in bars.values():
+            bar.close()
     _summary(report)
 
 
 def _summary(report) -> None:
-    from rich.console import Console
-    from rich.table import Table
+    from msapr.console import make_console, print_table
 
-    table = Table(title=f"packed into {report.root}")
-    for col in ("dataset", "format", "train", "test", "rejects", "shards", "encoded",
-                "scene ids", "time", "images/s"):
-        table.add_column(col, justify="left" if col in ("dataset", "format") else "right")
+    header = ["dataset", "format", "train", "test", "rejects", "shards", "encoded",
+              "scene ids", "time", "images/s"]
+    rows = []
     for d in report.datasets:
         span = id_ranges(sorted(d.scene_ids.values()))
         rate = f"{d.encoded / d.seconds:.0f}" if d.encoded and d.seconds > 0 else "-"
-        table.add_row(d.dataset, d.format, str(d.samples["train"]), str(d.samples["test"]),
-                      str(d.rejects), f"{d.shards} ({d.reused} kept)", str(d.encoded), span,
-                      f"{d.seconds:.1f} s", rate)
-    console = Console()
-    console.print(table)
+        rows.append([d.dataset, d.format, str(d.samples["train"]), str(d.samples["test"]),
+                     str(d.rejects), f"{d.shards} ({d.reused} kept)", str(d.encoded), span,
+                     f"{d.seconds:.1f} s", rate])
+    console = make_console()
+    print_table(f"packed into {report.root}", header, rows, "ll" + "r" * 8, console=console)
     for d in report.datasets:
         if d.renormalised:
             counts = ", ".join(f"{scene}/{split} {n}" for (scene, split), n
                                in sorted(d.renormalised.items()))
             console.print(f"{d.dataset}: {sum(d.renormalised.values())} label quaternions "
                           f"were not of unit norm (off by more than 1e-3) and were "
-                          f"normalised: {counts}")
+                          f"normalised: {counts}", markup=False, highlight=False)

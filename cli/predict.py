@@ -26,7 +26,10 @@ def command(
     precision: str = typer.Option("fp32", help="fp32, or bf16: bfloat16 weights for the "
                                   "backbone and transformers (faster on GPUs and on CPUs "
                                   "with bf16 units; pose heads stay fp32)."),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="Do not print one line per image."),
+    threads: int = typer.Option(0, min=0, help="CPU compute threads (0: the usable CPUs, or "
+                                "OMP_NUM_THREADS)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="Do not print one line per image "
+                               "nor the progress."),
 ) -> None:
     """Predict the scene and camera pose of each image with a trained model.
 
@@ -45,7 +48,7 @@ def command(
 
     rows = predict(checkpoint, list(inputs), scene=scene, out_csv=out_csv, out_json=out_json,
                    batch_size=batch_size, device=device, precision=precision,
-                   on_skip=on_skip)
+                   on_skip=on_skip, threads=threads, progress=not quiet)
     if not quiet:
         for r in rows:
             x, y, z = r["position"]

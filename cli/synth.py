@@ -40,6 +40,7 @@ def command(
     frames: int = typer.Option(50, help="Frames per sequence."),
     size: str = typer.Option("160x120", help="Image size WIDTHxHEIGHT in pixels."),
     seed: int = typer.Option(0, help="Same seed, same bytes; different seeds, different worlds."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress; only the result."),
 ) -> None:
     """Render N distinct textured scenes along smooth camera paths, in 7Scenes or Cambridge
     layout, with the exact pose of every frame. No download; same seed, same files."""
@@ -56,7 +57,7 @@ def command(
         frames=frames,
         size=(width, height),
         seed=seed,
-        progress=True,
+        progress=not quiet,
     )
     n = scenes * (train_seqs + test_seqs) * frames
     typer.echo(

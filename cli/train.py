@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -31,8 +32,9 @@ def command(
     preset: str = typer.Option(None, help="The recipe to start from: " + ", ".join(PRESETS)
                                + " (default: tiny; with --init-from: the source run's). Not "
                                "with --resume."),
-    config: list[Path] = typer.Option([], "--config", help="JSON or TOML settings file(s) "
-                                      "applied over the preset (as `msapr config` prints)."),
+    config: list[Path] = typer.Option([], "--config", help="JSON, TOML or YAML settings "
+                                      "file(s) applied over the preset (as `msapr config` "
+                                      "prints)."),
     set_: list[str] = typer.Option([], "--set", help="Override one setting, KEY=VALUE, e.g. "
                                    "--set train.lr=3e-4. Repeatable."),
     steps: int = typer.Option(None, help="Optimiser steps (train.steps; of every stage)."),
@@ -52,11 +54,25 @@ def command(
     mixing: str = typer.Option(None, help="How scenes share the batches: natural "
                                "(by size), uniform, temperature or weights (data.mixing)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its "
-                                "last.pt exactly (same losses as if never stopped)."),
+                                "last.pt exactly (same losses as if never stopped). "
+                                "`--resume auto`: continue when --out holds a last.pt, else "
+                                "start the run, so a requeued job reruns the same command "
+                                "line; settings that differ from the saved run's are refused "
+                                "(docs/train.md \"On a cluster\")."),
+    resume_auto: bool = typer.Option(False, "--resume-auto", hidden=True,
+                                     help="What `--resume auto` becomes (resume_argv)."),
     init_from: Path = typer.Option(None, "--init-from", help="Start a NEW run from this "
                                    "checkpoint's weights; scenes it does not know get new "
                                    "queries (incremental scenes)."),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show progress."),
+    threads: int = typer.Option(None, min=0, help="CPU compute threads (train.threads; "
+                                "default: the usable CPUs less one per 4 loader workers)."),
+    logger: list[str] = typer.Option([], "--logger", help="Also log to: tensorboard, mlflow, "
+                                     "wandb (repeatable; train.loggers, default auto: "
+                                     "TensorBoard when installed; metrics.jsonl always)."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show progress, "
+                                  "stage and validation lines (stderr)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="Print only the result and "
+                               "errors: the same as --no-progress."),
     dry_run: bool = typer.Option(False, "--dry-run", help="Resolve the recipe against the "
                                  "data, print the plan of every stage (steps, epochs, "
                                  "decays, what trains, scene draws) and exit without training."),
@@ -71,7 +87,9 @@ def command(
         torchrun --nproc-per-node N --no-python msapr train --data DIR --out RUN
 
     Each rank reads its own part of the stream with --batch-size images per step; only rank 0
-    writes. Interrupted runs continue with --resume.
+    writes. Interrupted runs continue with --resume. SIGTERM or SIGUSR1 (what SLURM and
+    Kubernetes send before a kill) finish the step, write last.pt and exit 0; rerun the same
+    command with `--resume auto` to continue.
     """
     from msapr.model.checkpoint import read_checkpoint
     from msapr.train.loop import train
@@ -89,14 +107,18 @@ def command(
                 0.0 if steps is not None else None),
             "train.batch_size": batch_size, "train.seed": seed,
             "train.checkpoint_every": checkpoint_every, "train.device": device,
+            "train.threads": threads, "train.loggers": logger,
             "data.datasets": dataset, "data.scenes": scene, "data.mixing": mixing,
         })
     length = {k: overrides["train"].pop(k) for k in ("steps", "epochs")
               if k in overrides.get("train", {}) and (steps is not None or epochs is not None)}
-    if resume:
-        if preset is not None or config:
-            raise MsaprError("--resume uses the run's saved settings; drop --preset/--config "
-                             "(--set, --steps and --epochs may extend it)")
+    if resume and resume_auto:
+        raise MsaprError("pass --resume or --resume auto, not both")
+    if resume_auto:
+        # A requeued job reruns its first command line: resume what it wrote, if anything.
+        resume = (out / "last.pt").exists()
+    if resume and not resume_auto and preset is None and not config:
+        # The saved settings, extended by --set/--steps where a resumed run may change them.
         saved = read_checkpoint(out / "last.pt")
         cfg = merge(run_config_from_dict(saved["config"]), overrides)
     elif init_from is not None and preset is None and not config:
@@ -104,7 +126,16 @@ def command(
         source = read_checkpoint(init_from)
         cfg = merge(run_config_from_dict(source["config"]), overrides)
     else:
-        cfg = resolve(preset or "tiny", [load_file(p) for p in config], overrides)
+        cfg = resolve(preset or "tiny", [load_file(p) for p in config], overrides,
+                      sources=[str(p) for p in config])
+    if resume and init_from is not None:
+        if not resume_auto:
+            raise MsaprError("--resume continues a run, --init-from starts a new one: pass one")
+        # The run this command started from --init-from goes on from its own last.pt, with
+        # the architecture it took from the source (as a new run does).
+        source_model = run_config_from_dict(read_checkpoint(init_from)["config"]).model
+        cfg = dataclasses.replace(cfg, model=source_model)
+        init_from = None
     cfg = with_length(cfg, length)
     if dry_run:
         from msapr.train.dryrun import dry_run_plan, render_plan
@@ -112,8 +143,31 @@ def command(
         plan = dry_run_plan(cfg, data, resume=resume, out=out, init_from=init_from)
         typer.echo(json.dumps(plan, indent=2) if json_out else render_plan(plan))
         return
-    last = train(cfg, data, out, resume=resume, init_from=init_from, progress=progress)
+    # With --resume (auto) the resolved settings are compared with the saved run's: only
+    # RESUMABLE_CHANGES may differ (train.loop names any other key).
+    last = train(cfg, data, out, resume=resume, init_from=init_from,
+                 progress=progress and not quiet)
     typer.echo(f"wrote {last}")
+
+
+def resume_argv(argv: list[str]) -> list[str]:
+    """``msapr train ... --resume auto`` (or ``--resume=auto``) as the hidden flag
+    ``--resume-auto``: typer has no option that is a flag and also takes an optional value.
+    Only the train command's arguments change; a bare ``--resume`` stays."""
+    if "train" not in argv:
+        return argv
+    i = argv.index("train") + 1
+    out = argv[:i]
+    while i < len(argv):
+        if argv[i] == "--resume=auto":
+            out.append("--resume-auto")
+        elif argv[i] == "--resume" and i + 1 < len(argv) and argv[i + 1] == "auto":
+            out.append("--resume-auto")
+            i += 1
+        else:
+            out.append(argv[i])
+        i += 1
+    return out
 
 
 def with_length(cfg, length: dict[str, Any]):

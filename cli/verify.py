@@ -14,34 +14,27 @@ def command(
     workers: int = typer.Option(
         None, min=0, help="Processes reading shards (default: every core; 0: none)."
     ),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress; only the result."),
 ) -> None:
     """Check every sample of every shard against its manifest row: present, image sha256,
     image decodes at the stored size, pose and labels equal, no extra samples or shards;
     and the registry against the manifests. Prints what is wrong; exits 1 if anything is."""
+    from msapr.console import Progress, make_console, print_table
     from msapr.manifests.verify import verify_pack
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress
-    from rich.table import Table
 
-    err = Console(stderr=True)
-    progress = Progress("verifying", BarColumn(), MofNCompleteColumn(), console=err,
-                        transient=True, disable=not err.is_terminal)
-    with progress:
-        task = progress.add_task("verify", total=None)
+    with Progress("verifying", unit="shards", enabled=not quiet) as bar:
         report = verify_pack(pack_dir, workers,
-                             lambda done, total: progress.update(task, completed=done,
-                                                                 total=total))
-    console = Console()
+                             lambda done, total: bar.update(done, total=total))
+    from rich.markup import escape
+
+    console = make_console()
     if report.ok:
         console.print(f"[green]OK[/]: {report.samples} samples in {report.shards} shards of "
-                      f"{pack_dir} match their manifests")
+                      f"{escape(str(pack_dir))} match their manifests")
         return
-    table = Table(title=f"{len(report.problems)} problems in {pack_dir}")
-    for col in ("file", "key", "problem"):
-        table.add_column(col, overflow="fold")
-    for p in report.problems[:_SHOWN]:
-        table.add_row(p.where, p.key, p.what)
-    console.print(table)
+    print_table(f"{len(report.problems)} problems in {pack_dir}", ["file", "key", "problem"],
+                [[p.where, p.key, p.what] for p in report.problems[:_SHOWN]], "lll",
+                console=console)
     if len(report.problems) > _SHOWN:
         console.print(f"... and {len(report.problems) - _SHOWN} more")
     console.print(f"[red]FAILED[/]: {len(report.problems)} problems ({report.samples} samples "

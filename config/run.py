@@ -232,6 +232,14 @@ class TrainConfig:
     # no optimiser state, eval mode (BatchNorm statistics and dropout untouched), and the
     # learned loss weights stay fixed. The reference's Cambridge stage 2: ["position.head"].
     train_only: list[str] = field(default_factory=list)
+    # CPU compute threads; 0: from the CPUs this process may use (affinity, cgroup quota),
+    # less one per 4 loader workers, or OMP_NUM_THREADS when set (msapr.model.threads).
+    threads: int = 0
+    # Where the logged values go besides RUN/metrics.jsonl (always written): "tensorboard"
+    # (RUN/tb/), "mlflow" (a local file: store in RUN/mlruns/), "wandb" (offline, RUN/wandb/);
+    # "auto": TensorBoard when it is installed. "jsonl" alone: nothing else.
+    loggers: list[Literal["auto", "jsonl", "tensorboard", "mlflow", "wandb"]] = field(
+        default_factory=lambda: ["auto"])
 
     def validate(self) -> None:
         for name in ("batch_size", "log_every"):
@@ -258,6 +266,10 @@ class TrainConfig:
                  "train.lr_step_epochs", self.lr_step_epochs, "must be >= 0 (0: off)")
         _require(not (self.lr_step and self.lr_step_epochs), "train.lr_step", self.lr_step,
                  f"and train.lr_step_epochs={self.lr_step_epochs} are both set; keep one")
+        _require(self.threads >= 0, "train.threads", self.threads,
+                 "must be >= 0 (0: from the usable CPUs)")
+        _require(len(set(self.loggers)) == len(self.loggers), "train.loggers", self.loggers,
+                 "names a logger twice")
 
 
 _STAGE_NAME = re.compile(r"[A-Za-z0-9_-]+")
@@ -475,11 +487,18 @@ def preset(name: str) -> RunConfig:
 
 
 def resolve(name: str = "paper", files: list[dict[str, Any]] | None = None,
-            overrides: dict[str, Any] | None = None) -> RunConfig:
-    """Preset, then each file's settings, then command-line overrides, in that order."""
+            overrides: dict[str, Any] | None = None, *,
+            sources: list[str] | None = None) -> RunConfig:
+    """Preset, then each file's settings, then command-line overrides, in that order.
+    ``sources`` names each file, for errors (``config file x.yaml: unknown setting ...``)."""
     cfg = preset(name)
-    for data in files or []:
-        cfg = merge(cfg, data)
+    for i, data in enumerate(files or []):
+        try:
+            cfg = merge(cfg, data)
+        except ConfigError as e:
+            if sources is None:
+                raise
+            raise ConfigError(f"config file {sources[i]}: {e}") from None
     if overrides:
         cfg = merge(cfg, overrides)
     return cfg

@@ -168,20 +168,103 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
 
 
 def load_file(path: str | Path) -> dict[str, Any]:
-    """Settings from a JSON or TOML file (a table per section, as ``msapr config show``)."""
+    """Settings from a JSON, TOML or YAML file (a table per section, as ``msapr config``
+    prints), by suffix: ``.toml``, ``.yaml``/``.yml``, anything else JSON. YAML is read as
+    strictly as the others: a key given twice is an error (naming its path and line), and
+    values resolve as in JSON (``1e-4`` is a number, ``yes``/``on`` are text, not booleans)."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"config file {path} does not exist")
     text = path.read_text()
+    suffix = path.suffix.lower()
     try:
-        if path.suffix == ".toml":
+        if suffix == ".toml":
             import tomllib
 
             data = tomllib.loads(text)
+        elif suffix in (".yaml", ".yml"):
+            data = _load_yaml(text, path)
         else:
             data = json.loads(text)
+    except ConfigError:
+        raise
     except Exception as e:  # the parsers' messages carry line and column
-        raise ConfigError(f"config file {path} does not parse: {e}") from None
+        hint = (" (YAML files need the .yaml or .yml suffix)"
+                if suffix not in (".yaml", ".yml", ".toml") and _looks_like_yaml(text) else "")
+        raise ConfigError(f"config file {path} does not parse: {e}{hint}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"config file {path}: expected a table of settings at the top")
     return data
+
+
+def _looks_like_yaml(text: str) -> bool:
+    first = next((line for line in text.splitlines() if line.strip()
+                  and not line.lstrip().startswith("#")), "")
+    return not first.lstrip().startswith(("{", "[")) and ":" in first
+
+
+def _load_yaml(text: str, path: Path) -> Any:
+    try:
+        import yaml
+    except ImportError:
+        raise ConfigError(f"config file {path}: reading YAML needs PyYAML: pip install "
+                          "\"msapr[yaml]\" (or write the settings as JSON or TOML)") from None
+    loader = _strict_yaml_loader(yaml)(text)
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        _no_repeated_keys(yaml, node, "", path)
+        return loader.construct_document(node)
+    except yaml.MarkedYAMLError as e:
+        mark = e.problem_mark or e.context_mark
+        where = f" line {mark.line + 1} column {mark.column + 1}" if mark is not None else ""
+        raise ConfigError(f"config file {path}{where}: {e.problem or e}") from None
+    finally:
+        loader.dispose()
+
+
+def _no_repeated_keys(yaml, node, where: str, path: Path) -> None:
+    """A key given twice in one table is an error, as in TOML (PyYAML keeps the last)."""
+    if isinstance(node, yaml.MappingNode):
+        seen: set[str] = set()
+        for key_node, value_node in node.value:
+            key = f"{where}.{key_node.value}" if where else str(key_node.value)
+            if key in seen:
+                raise ConfigError(f"config file {path} line {key_node.start_mark.line + 1}: "
+                                  f"setting {key} is given twice")
+            seen.add(key)
+            _no_repeated_keys(yaml, value_node, key, path)
+    elif isinstance(node, yaml.SequenceNode):
+        for i, item in enumerate(node.value):
+            _no_repeated_keys(yaml, item, f"{where}[{i}]", path)
+
+
+_YAML_LOADER = None
+
+
+def _strict_yaml_loader(yaml):
+    """A ``SafeLoader`` with JSON's value rules (YAML 1.2's core schema: ``true``/``false``,
+    ``null``, decimal numbers with or without a dot, ``.inf``/``.nan``; everything else,
+    ``yes``, ``on``, dates, is text)."""
+    global _YAML_LOADER
+    if _YAML_LOADER is not None:
+        return _YAML_LOADER
+    import re
+
+    class StrictLoader(yaml.SafeLoader):
+        pass
+
+    StrictLoader.yaml_implicit_resolvers = {}
+    rules = (
+        ("tag:yaml.org,2002:null", r"^(?:~|null|Null|NULL|)$", ["~", "n", "N", ""]),
+        ("tag:yaml.org,2002:bool", r"^(?:true|True|TRUE|false|False|FALSE)$", list("tTfF")),
+        ("tag:yaml.org,2002:int", r"^[-+]?[0-9]+$", list("-+0123456789")),
+        ("tag:yaml.org,2002:float",
+         r"^(?:[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)(?:[eE][-+]?[0-9]+)?"
+         r"|[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN))$", list("-+.0123456789")),
+    )
+    for tag, pattern, first in rules:
+        StrictLoader.add_implicit_resolver(tag, re.compile(pattern), first)
+    _YAML_LOADER = StrictLoader
+    return StrictLoader

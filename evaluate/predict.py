@@ -19,12 +19,14 @@ from typing import Any
 
 import torch
 from msapr.config.errors import MsaprError
+from msapr.console import Progress
 from msapr.evaluate.preprocess import ImageReadError, expand_inputs, preprocess_file
 from msapr.geometry.pose import POSE_CONVENTION
 from msapr.geometry.pose_torch import canonical_quat
 from msapr.model.checkpoint import load_model
 from msapr.model.device import resolve_device
 from msapr.model.inference import inference_model
+from msapr.model.threads import set_threads
 from msapr.storage import atomic
 
 CSV_COLUMNS = ("file", "dataset", "scene", "scene_prob", "x", "y", "z", "qw", "qx", "qy", "qz")
@@ -107,8 +109,10 @@ def _default_on_skip(path: Path, reason: str) -> None:
 
 def predict_files(model: torch.nn.Module, scenes: Scenes, files: list[Path], *,
                   crop: int, resize_short: int, scene: int | None = None, batch_size: int = 16,
-                  on_skip: Callable[[Path, str], None] = _default_on_skip) -> list[dict]:
-    """Predictions for ``files`` with a loaded model (see :func:`predict` for the rows)."""
+                  on_skip: Callable[[Path, str], None] = _default_on_skip,
+                  on_batch: Callable[[int], None] | None = None) -> list[dict]:
+    """Predictions for ``files`` with a loaded model (see :func:`predict` for the rows).
+    ``on_batch(n)``: called after each batch with its number of images."""
     pairs = scene_pairs(scenes)
     rows: list[dict] = []
     for paths, images in _batches(files, batch_size, crop, resize_short, on_skip):
@@ -128,6 +132,8 @@ def predict_files(model: torch.nn.Module, scenes: Scenes, files: list[Path], *,
                 "position": [_sig(float(v)) for v in out["position"][i]],
                 "orientation": [_sig(float(v)) for v in quats[i]],
             })
+        if on_batch is not None:
+            on_batch(len(paths))
     return rows
 
 
@@ -145,7 +151,8 @@ def rows_to_csv(rows: list[dict]) -> str:
 def predict(checkpoint: str | Path, inputs: list[str | Path], scene: str | None = None,
             out_csv: str | Path | None = None, out_json: str | Path | None = None, *,
             batch_size: int = 16, device: str = "auto", precision: str = "fp32",
-            on_skip: Callable[[Path, str], None] = _default_on_skip) -> list[dict]:
+            on_skip: Callable[[Path, str], None] = _default_on_skip, threads: int = 0,
+            progress: bool = False) -> list[dict]:
     """Predict scene and pose for image files and directories of images.
 
     ``inputs``: files and directories (a directory stands for its image files, sorted by
@@ -160,23 +167,31 @@ def predict(checkpoint: str | Path, inputs: list[str | Path], scene: str | None 
     Unreadable files are passed to ``on_skip(path, reason)`` and left out. ``out_csv`` gets
     the columns ``CSV_COLUMNS``; ``out_json`` gets the rows together with the scenes, the
     preprocessing used and the skipped files. Both are written atomically. ``precision``:
-    ``fp32`` or ``bf16`` (:func:`msapr.model.inference.for_inference`).
+    ``fp32`` or ``bf16`` (:func:`msapr.model.inference.for_inference`). ``threads``: CPU
+    compute threads (0: :func:`msapr.model.threads.choose_threads`); ``progress``: show the
+    images done and the time left (stderr).
     """
     files = expand_inputs(inputs)
     if not files:
         raise MsaprError("no input images: name image files or directories that hold some")
+    set_threads(threads, workers=0)  # images are read in this process
     model, cfg, scenes = load_model(checkpoint, device=str(resolve_device(device)))
     model = inference_model(model, precision)
     forced = None if scene is None else scene_index(scenes, scene)
     skipped: list[dict[str, str]] = []
 
+    bar = Progress("predicting", len(files), unit="images", enabled=progress)
+
     def skip(path: Path, reason: str) -> None:
         skipped.append({"file": str(path), "error": reason})
         on_skip(path, reason)
+        bar.advance()
 
     crop, resize_short = cfg.augment.crop, cfg.augment.resize_short
-    rows = predict_files(model, scenes, files, crop=crop, resize_short=resize_short,
-                         scene=forced, batch_size=batch_size, on_skip=skip)
+    with bar:
+        rows = predict_files(model, scenes, files, crop=crop, resize_short=resize_short,
+                             scene=forced, batch_size=batch_size, on_skip=skip,
+                             on_batch=bar.advance)
     if out_csv is not None:
         atomic.write_text(Path(out_csv), rows_to_csv(rows))
     if out_json is not None:

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+from msapr.console import markdown_lines, print_table
 from msapr.evaluate.metrics import (
     RECALL_THRESHOLDS,
     average_of_medians,
@@ -171,10 +172,13 @@ class ReportTable:
     dim: tuple[int, ...] = ()
 
     def markdown(self) -> list[str]:
-        out = ["| " + " | ".join(self.header) + " |",
-               "|" + "|".join(":--" if a == "l" else "--:" for a in self.align) + "|"]
-        out += ["| " + " | ".join(r) + " |" for r in self.rows]
-        return [*out, ""]
+        return [*markdown_lines(self.header, self.rows, self.align), ""]
+
+    def print(self, console=None) -> None:
+        """On the terminal (rich) or, in a log, as markdown (:mod:`msapr.console`)."""
+        print_table(self.title, self.header, self.rows, self.align,
+                    styles=[("dim" if i in self.dim else None) for i in range(len(self.rows))],
+                    bold_last=True, console=console)
 
 
 def dataset_tables(report: dict[str, Any]) -> list[ReportTable]:
@@ -294,4 +298,9 @@ def render_markdown(report: dict[str, Any]) -> str:
     if files.get("plots"):
         lines += ["## Plots", ""]
         lines += [f"![{Path(p).stem}]({p})" for p in files["plots"]] + [""]
+    if files.get("curves"):
+        lines += ["## Training", "",
+                  "The curves of the run the checkpoint comes from (its `metrics.jsonl`; the "
+                  "dashed line is the checkpoint's step).", ""]
+        lines += [f"![{Path(p).stem}]({p})" for p in files["curves"]] + [""]
     return "\n".join(lines)

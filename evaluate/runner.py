@@ -23,7 +23,8 @@ import numpy as np
 import torch
 from msapr.config.errors import MsaprError
 from msapr.config.version import MSAPR_VERSION
-from msapr.evaluate import plots
+from msapr.console import Progress
+from msapr.evaluate import curves, plots
 from msapr.evaluate.metrics import confusion_matrix
 from msapr.evaluate.predictions import Predictions, to_table, write_parquet
 from msapr.evaluate.report import build_report, render_markdown
@@ -33,6 +34,7 @@ from msapr.model.checkpoint import load_model
 from msapr.model.device import resolve_device
 from msapr.model.inference import inference_model
 from msapr.model.predict import run_model, sync
+from msapr.model.threads import set_threads
 from msapr.pipeline.augment import Augmenter
 from msapr.pipeline.selection import select
 from msapr.pipeline.stream import SceneStream
@@ -149,10 +151,12 @@ def write_outputs(
     runtime: dict[str, Any],
     train_positions: dict[tuple[str, str], np.ndarray] | None = None,
     make_plots: bool = True,
+    run_dir: Path | None = None,
 ) -> dict[str, Any]:
     """Write the report directory ``out`` (replacing an earlier report there) and return the
     report. ``train_positions`` (per scene, (M, 3)) draws the training cameras behind the
-    trajectories."""
+    trajectories; ``run_dir``: the checkpoint's run folder, whose training curves join the
+    plots (``plots/training_*.png``, the checkpoint's step marked)."""
     out = Path(out)
     if out.exists() and any(out.iterdir()) and not (out / "report.json").exists():
         raise MsaprError(
@@ -166,8 +170,14 @@ def write_outputs(
         report = build_report(table, pred.model_scenes, baselines, meta=meta, runtime=runtime)
         plot_files = (_write_plots(tmp, table, report, pred.model_scenes, train_positions or {})
                       if make_plots else [])
+        curve_files = []
+        if make_plots and run_dir is not None:
+            step = (meta.get("checkpoint") or {}).get("step")
+            curve_files = [f"plots/{p.name}" for p in curves.plot_runs(
+                [run_dir], tmp / "plots", prefix="training_",
+                mark_step=step if isinstance(step, int) and step >= 0 else None)]
         report["files"] = {"predictions": "predictions.parquet", "markdown": "report.md",
-                           "plots": plot_files}
+                           "plots": plot_files, "curves": curve_files}
         atomic.write_text(tmp / "report.md", render_markdown(report))
         # Strict JSON (no NaN), two-space indented.
         atomic.write_json(tmp / "report.json", report, indent=2)
@@ -212,6 +222,8 @@ def evaluate(
     timing_images: int = 32,
     workers: int | None = None,
     make_plots: bool = True,
+    threads: int = 0,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """Evaluate ``checkpoint`` on ``packs`` and write the report folder ``out``; returns the
     report (the content of ``report.json``).
@@ -220,6 +232,9 @@ def evaluate(
     packs, each of which the model must know). ``timing_images``: how many images to time at
     batch 1 (0 skips it). ``workers``: stream workers (default: the checkpoint's setting).
     ``precision``: ``fp32`` or ``bf16`` (:func:`msapr.model.inference.for_inference`).
+    ``threads``: CPU compute threads (0: :func:`msapr.model.threads.choose_threads`).
+    ``progress``: show the images done and the time left (stderr). The training curves of
+    the checkpoint's run join the plots when its ``metrics.jsonl`` lies beside it.
     """
     checkpoint = Path(checkpoint)
     packs = [Path(p) for p in packs]
@@ -233,24 +248,28 @@ def evaluate(
     # naming its shard, never a silently smaller test set.
     data_cfg = replace(cfg.data, datasets=[], scenes=list(scenes or []), on_error="fail",
                        workers=cfg.data.workers if workers is None else workers)
+    set_threads(threads, workers=data_cfg.workers)
     # Scenes first: a model of other scenes is the real problem, whatever else may not fit.
     data_scenes = [tuple(s) for s in select(packs, data_cfg, split, "all").identities]
     to_model = match_scenes(data_scenes, model_scenes, checkpoint)
     # The centre crop is cut in the loader's workers, as for validation during training, so
     # packs whose images differ in size (indoor 4:3, outdoor 16:9) evaluate together.
+    # One process reads every image (rank 0 of 1, also inside a torchrun job).
     stream = SceneStream(packs, data_cfg, split=split, part="all", batch_size=batch_size,
-                         mode="once", image_size=cfg.augment.crop,
+                         rank=0, world_size=1, mode="once", image_size=cfg.augment.crop,
                          resize_short=cfg.augment.resize_short)
     assert [tuple(s) for s in stream.scenes] == data_scenes
     augment = Augmenter(cfg.augment, train=False)
 
-    t0 = time.perf_counter()
-    pred, timing, kept = predict_batches(
-        model, stream.loader(), model_scenes=model_scenes, data_scenes=data_scenes,
-        to_model_index=to_model, prepare=lambda b: _centre_crop(augment, b, dev),
-        keep_for_timing=timing_images)
-    wall = time.perf_counter() - t0
     expected = _manifest_rows(packs, split, data_scenes)
+    bar = Progress(f"evaluating {split}", len(expected), unit="images", enabled=progress)
+    t0 = time.perf_counter()
+    with bar:
+        pred, timing, kept = predict_batches(
+            model, _counted(stream.loader(), bar), model_scenes=model_scenes,
+            data_scenes=data_scenes, to_model_index=to_model,
+            prepare=lambda b: _centre_crop(augment, b, dev), keep_for_timing=timing_images)
+    wall = time.perf_counter() - t0
     _check_complete(pred, expected, split)
 
     runtime = {"device": str(dev), "device_name": device_description(dev),
@@ -261,6 +280,7 @@ def evaluate(
                "n_timed_batch1": 0, "eval_seconds": wall,
                "images_per_second": len(pred.key) / wall if wall > 0 else None}
     if kept is not None and timing_images > 0:
+        bar.message(f"timing {min(len(kept), timing_images)} images one by one")
         runtime |= time_batch1(model, kept, dev)
 
     baselines = baselines_from_packs(packs, data_scenes)
@@ -275,8 +295,17 @@ def evaluate(
         "scenes_requested": list(scenes or []),
         "crop": cfg.augment.crop,
     }
+    if make_plots:
+        bar.message("drawing the plots")
     return write_outputs(out, pred, baselines, meta=meta, runtime=runtime,
-                         train_positions=train_pos, make_plots=make_plots)
+                         train_positions=train_pos, make_plots=make_plots,
+                         run_dir=curves.run_of_checkpoint(checkpoint))
+
+
+def _counted(batches: Iterable[dict[str, Any]], bar: Progress) -> Iterable[dict[str, Any]]:
+    for batch in batches:
+        yield batch
+        bar.advance(len(batch["key"]))
 
 
 def _centre_crop(augment, batch: dict[str, Any], device: torch.device) -> dict[str, Any]:

@@ -6,15 +6,65 @@ import multiprocessing
 import os
 import sys
 from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
 from typing import Any
 
 
-def default_workers() -> int:
-    """The CPU cores this process may use (respects affinity masks)."""
+def _cgroup_quota() -> float | None:
+    """The CPU quota of this process's cgroup in CPUs (a container's or a job's limit:
+    Kubernetes, Docker --cpus, some SLURM set-ups), or None when there is none. cgroup v2
+    (``cpu.max``) and v1 (``cpu.cfs_quota_us`` / ``cpu.cfs_period_us``)."""
     try:
-        return len(os.sched_getaffinity(0))
+        lines = Path("/proc/self/cgroup").read_text().splitlines()
+    except OSError:
+        return None
+    own = {}
+    for line in lines:
+        _, controllers, path = line.split(":", 2)
+        for c in controllers.split(",") if controllers else [""]:
+            own[c] = path.lstrip("/")
+    root = Path("/sys/fs/cgroup")
+    candidates = []
+    if "" in own:  # v2: one hierarchy
+        candidates += [(root / own[""] / "cpu.max", None), (root / "cpu.max", None)]
+    for name in ("cpu", "cpu,cpuacct"):
+        base = root / name
+        path = own.get("cpu", "")
+        candidates += [(base / path / "cpu.cfs_quota_us", base / path / "cpu.cfs_period_us"),
+                       (base / "cpu.cfs_quota_us", base / "cpu.cfs_period_us")]
+    for quota_file, period_file in candidates:
+        try:
+            if period_file is None:
+                quota, period = quota_file.read_text().split()[:2]
+            else:
+                quota, period = quota_file.read_text().strip(), period_file.read_text().strip()
+        except (OSError, ValueError):
+            continue
+        if quota in ("max", "-1"):
+            return None
+        try:
+            q, p = int(quota), int(period)
+        except ValueError:
+            continue
+        return q / p if q > 0 and p > 0 else None
+    return None
+
+
+def usable_cpus() -> float:
+    """The CPUs this process may use: its affinity mask (taskset, a SLURM job's cpuset),
+    capped by a cgroup CPU quota (a container's limit), not the machine's count. May be
+    fractional (a quota of 1.5 CPUs)."""
+    try:
+        n = float(len(os.sched_getaffinity(0)))
     except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
+        n = float(os.cpu_count() or 1)
+    quota = _cgroup_quota()
+    return max(min(n, quota), 0.01) if quota else n
+
+
+def default_workers() -> int:
+    """The whole CPUs this process may use (:func:`usable_cpus`, at least 1)."""
+    return max(1, int(usable_cpus()))
 
 
 class WorkerPool:

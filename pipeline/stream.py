@@ -23,6 +23,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import signal
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -44,6 +45,15 @@ _STATE_CHECKED = ("mode", "seed", "batch_size", "world_size", "workers", "shuffl
                   "image_size", "crop", "resize_short", "split", "part", "selection")
 
 
+def distributed_place() -> tuple[int, int]:
+    """``(rank, world_size)`` of an initialised ``torch.distributed`` process group, else
+    ``(0, 1)``."""
+    dist = torch.distributed
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
 class StreamError(MsaprError):
     """A stream that cannot be built or resumed as asked; the message says which option."""
 
@@ -59,7 +69,9 @@ class SceneStream:
             default ``"train"`` for the train split, ``"all"`` for test.
         batch_size: samples per batch on this rank.
         seed: the data order's seed (shard passes, mixing, shuffle, crops).
-        rank, world_size: this process's place among the data-parallel ranks.
+        rank, world_size: this process's place among the data-parallel ranks; by default
+            from ``torch.distributed`` when its process group is initialised (a plain
+            PyTorch DDP script needs nothing more), else 0 and 1.
         mode: ``"infinite"`` (endless, step-based training), ``"epoch"`` (``loader()`` yields
             the rest of the current epoch, ``batches_per_epoch`` batches on every rank) or
             ``"once"`` (every selected sample exactly once over all ranks, in a fixed order,
@@ -92,9 +104,14 @@ class SceneStream:
     """
 
     def __init__(self, packs: Sequence[Path | str], cfg: DataConfig, *, split: str = "train",
-                 part: str | None = None, batch_size: int = 8, seed: int = 0, rank: int = 0,
-                 world_size: int = 1, mode: str = "infinite", image_size: int | None = None,
+                 part: str | None = None, batch_size: int = 8, seed: int = 0,
+                 rank: int | None = None, world_size: int | None = None,
+                 mode: str = "infinite", image_size: int | None = None,
                  crop: str = "auto", resize_short: int = 0, pin_memory: bool | None = None):
+        if rank is None or world_size is None:
+            dist_rank, dist_world = distributed_place()
+            rank = dist_rank if rank is None else rank
+            world_size = dist_world if world_size is None else world_size
         if mode not in MODES:
             raise StreamError(f"mode={mode!r} is not one of {', '.join(MODES)}")
         if batch_size < 1:
@@ -258,6 +275,7 @@ class _Loader:
             s._dataset(self._start, self._end), batch_size=None, collate_fn=_as_made,
             num_workers=workers,
             pin_memory=s.pin_memory, prefetch_factor=2 if workers else None,
+            worker_init_fn=_worker_init if workers else None,
             # Its own generator: iterating never draws from (and shifts) the global RNG.
             generator=torch.Generator().manual_seed(s.seed))
         for wire in loader:
@@ -266,6 +284,18 @@ class _Loader:
             s.skipped.extend(wire.skipped)
             s._batches += 1
             yield wire.tensors()
+
+
+def _worker_init(worker_id: int) -> None:
+    """A loader worker computes on one thread (the cores belong to the process that trains or
+    evaluates: msapr.model.threads) and ignores SIGTERM/SIGUSR1: a scheduler signals every
+    process of a job, the trainer then finishes its step and ends its workers itself
+    (msapr.train.signals); a worker killed first would fail the step instead."""
+    torch.set_num_threads(1)
+    for name in ("SIGTERM", "SIGUSR1"):
+        sig = getattr(signal, name, None)
+        if sig is not None:
+            signal.signal(sig, signal.SIG_IGN)
 
 
 def _as_made(batch: _Wire) -> _Wire:

@@ -24,12 +24,12 @@ import io
 from pathlib import Path
 
 import numpy as np
+from msapr.console import Progress
 from msapr.geometry.pose import matrix_to_quat, quat_to_matrix
 from msapr.storage import atomic
 from msapr.synth.plan import DatasetPlan, Layout, ScenePlan, SynthError, plan_dataset
 from msapr.synth.render import Camera, Renderer
 from PIL import Image
-from tqdm import tqdm
 
 CAMBRIDGE_HEADER = ("Visual Landmark Dataset V1", "ImageFile, Camera Position [X Y Z W P Q R]", "")
 MAX_SIDE = 4096
@@ -132,15 +132,9 @@ def write_dataset(
     camera = Camera.for_size(int(size[0]), int(size[1]))
     write = _write_7scenes if layout == "7scenes" else _write_cambridge
     with atomic.staged_dir(out) as tmp:
-        with tqdm(
-            total=plan.num_frames,
-            disable=not progress,
-            unit="img",
-            desc=f"rendering {layout}",
-            dynamic_ncols=True,
-            mininterval=0.5,  # a few lines, not hundreds, when stderr is a log file
-        ) as bar:
+        with Progress(f"rendering {layout}", plan.num_frames, unit="images",
+                      enabled=progress) as bar:
             for sc in plan.scenes:
-                bar.set_postfix_str(sc.name)
-                write(tmp, plan, sc, Renderer(sc.scene, camera), lambda: bar.update(1))
+                bar.info = sc.name
+                write(tmp, plan, sc, Renderer(sc.scene, camera), bar.advance)
     return out

@@ -16,16 +16,20 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-# Lowest first: a module may import from its own layer and the layers before it.
-LAYERS = ("config", "storage", "geometry", "manifests", "pipeline", "synth", "model", "train",
-          "evaluate", "cli")
+# Lowest first: a module may import from its own layer and the layers before it. `api` is
+# the folder of the top package `msapr` itself (the public API, above everything).
+LAYERS = ("config", "console", "storage", "geometry", "manifests", "pipeline", "synth", "model",
+          "train", "evaluate", "cli", "api")
+TOP = "api"  # installed as `msapr`, not `msapr.api`
 
 
 def _module_name(root: Path, path: Path) -> str:
     parts = list(path.relative_to(root).with_suffix("").parts)
     if parts[-1] == "__init__":
         parts.pop()
-    return "msapr." + ".".join(parts)
+    if parts[0] == TOP:
+        parts.pop(0)
+    return ".".join(["msapr", *parts])
 
 
 def import_graph(root: Path) -> dict[str, list[tuple[str, int, bool]]]:
@@ -51,13 +55,15 @@ def import_graph(root: Path) -> dict[str, list[tuple[str, int, bool]]]:
             else:
                 continue
             edges += [(t, node.lineno, id(node) in top) for t in targets
-                      if t.startswith("msapr.")]
+                      if t == "msapr" or t.startswith("msapr.")]
         graph[name] = edges
     return graph
 
 
 def layer_of(module: str) -> str:
-    return module.split(".")[1]
+    parts = module.split(".")
+    # `msapr` itself and its own modules (msapr.__main__) are the top package's layer.
+    return parts[1] if len(parts) > 1 and parts[1] in LAYERS[:-1] else TOP
 
 
 def violations(root: Path) -> list[str]:

@@ -46,12 +46,14 @@ from msapr.manifests.baseline import baselines_from_packs
 from msapr.model import PoseLoss, build_model
 from msapr.model.checkpoint import checkpoint_scenes, read_checkpoint, save_checkpoint
 from msapr.model.device import resolve_device
+from msapr.model.threads import set_threads
 from msapr.pipeline.augment import Augmenter, stream_crop
 from msapr.pipeline.stream import SceneStream
 from msapr.storage import atomic
-from msapr.train import checkpoint, distributed, incremental
+from msapr.train import checkpoint, distributed, incremental, tracking
 from msapr.train.plan import StagePlan, plan_stage
-from msapr.train.progress import MetricsLog, Progress
+from msapr.train.progress import Progress
+from msapr.train.signals import StopSignals
 from msapr.train.validation import collect, summarize
 from torch import nn
 
@@ -61,7 +63,7 @@ Scene = tuple[str, str]
 # not what a step computes. Anything else would make the resumed run a different run.
 RESUMABLE_CHANGES = {
     "train.steps", "train.epochs", "train.log_every", "train.val_every",
-    "train.checkpoint_every", "train.keep_checkpoints",
+    "train.checkpoint_every", "train.keep_checkpoints", "train.threads", "train.loggers",
 }
 
 
@@ -260,12 +262,19 @@ def train(run_cfg: RunConfig | None, packs: Sequence[Path], out: Path, *, resume
     else:
         cfg_device = run_cfg.train.device if run_cfg is not None else "auto"
     device = resolve_device(cfg_device, local_rank=env.local_rank, option="train.device")
+    # Compute threads from the CPUs this process may use, before anything runs.
+    sized = run_cfg if run_cfg is not None or saved is None else run_config_from_dict(
+        saved["config"])
+    if sized is not None:
+        set_threads(sized.train.threads, workers=sized.data.workers)
     owns_group = env.distributed and not torch.distributed.is_initialized()
     distributed.init(env, device)
     try:
-        run = _Run(run_cfg, [Path(p) for p in packs], Path(out), env, device, saved=saved,
-                   init_from=init_from, progress=progress, on_batch=on_batch)
-        task = run.run()
+        with StopSignals() as stop:
+            run = _Run(run_cfg, [Path(p) for p in packs], Path(out), env, device, saved=saved,
+                       init_from=init_from, progress=progress, on_batch=on_batch)
+            run.stop = stop
+            task = run.run()
         distributed.broadcast_buffers(task)
         if on_finish is not None:
             on_finish(task)
@@ -305,6 +314,9 @@ class _Run:
         self.run_cfg, self.init_from = run_cfg, init_from
         for _, cfg in stage_configs(run_cfg):
             cfg.train.validate()
+        tracking.trackers(run_cfg.train.loggers)  # a named tracker must be installed
+        self.stop: StopSignals | None = None  # set by train(): SIGTERM/SIGUSR1 received
+        self.stopped_at: int | None = None  # the step a stop signal ended the run after
         # The same seed on every rank for the model's initial weights (DDP also broadcasts).
         seed_everything(run_cfg.train.seed)
         self.plans, self.streams = plan_run(run_cfg, packs, env)
@@ -351,8 +363,8 @@ class _Run:
                 "total_steps": sum(totals),
                 "init_from": str(self.init_from) if self.init_from else None,
             })
-        self.log = (MetricsLog(self.out / "metrics.jsonl",
-                               resume_step=int(self.saved["step"]) if self.saved else None)
+        self.log = (tracking.open_loggers(
+            self.out, self.run_cfg, resume_step=int(self.saved["step"]) if self.saved else None)
                     if env.is_main else None)
         self.bar = Progress(step0 + sum(totals[start:]), int(self.saved["step"])
                             if self.saved else 0, enabled=env.is_main and self.progress)
@@ -366,6 +378,11 @@ class _Run:
                     self.source if i == 0 and self.init_from is not None else None)
                 task = self._stage(self.plans[i], model, step0, resumed, loss_state)
                 step0 += self.plans[i].steps
+                if self.stopped_at is not None:
+                    self.bar.message(
+                        f"stopped by {self.stop.received} after step {self.stopped_at}: wrote "
+                        f"{self.last}; run the same command with --resume auto to continue")
+                    break
         finally:
             self.bar.close()
             if self.log is not None:
@@ -439,7 +456,9 @@ class _Run:
             stage_dir.mkdir(parents=True, exist_ok=True)
             self.bar.message(
                 f"{'stage ' + plan.name + ': ' if self.multi else ''}training "
-                f"{len(self.model_scenes)} scenes on {device} x{env.world_size} (batch "
+                f"{len(self.model_scenes)} scenes on {device}"
+                f"{f' ({torch.get_num_threads()} threads)' if device.type == 'cpu' else ''} "
+                f"x{env.world_size} (batch "
                 f"{tc.batch_size} per rank), steps {step0 + step + 1}..{step0 + plan.steps} "
                 f"({plan.epochs:.4g} epochs of {plan.steps_per_epoch}), run {self.out}")
 
@@ -462,6 +481,7 @@ class _Run:
         window: torch.Tensor | None = None
         names: list[str] = []
         window_steps, window_t0 = 0, self.bar.elapsed()
+        stopping = False
         task.train()
         while step < plan.steps:
             step += 1
@@ -499,6 +519,11 @@ class _Run:
                                     **summary, "time": now})
                 window, window_steps, window_t0 = None, 0, now
             self.bar.update(gstep, summary)
+            # A stop signal: this step's checkpoint becomes the one a requeued run resumes.
+            stopping = self._stop_requested(sync)
+            if stopping:
+                do_ckpt = True
+                self.stopped_at = gstep
 
             # The same decision on every rank (the config is the same); validation itself
             # runs on rank 0 only while the others wait in the next collective.
@@ -508,6 +533,8 @@ class _Run:
             states = distributed.gather_objects(
                 {"rng": checkpoint.capture_rng(), "stream": stream.state_dict()})
             if not env.is_main:
+                if stopping:
+                    break
                 continue
             improved = False
             if do_val and val_stream is not None:
@@ -526,7 +553,18 @@ class _Run:
             if do_ckpt or improved:
                 self._save(make_checkpoint(states), plan, stage_dir, periodic=do_ckpt,
                            best=improved)
+            if stopping:
+                break
         return task
+
+    def _stop_requested(self, sync: bool) -> bool:
+        """Whether a stop signal arrived. Under DDP the ranks decide together (any rank's
+        signal stops all), at the steps they synchronise anyway (``sync``: every step on a
+        CPU, log, validation and checkpoint steps on a GPU)."""
+        received = self.stop is not None and self.stop.received is not None
+        if not self.env.distributed:
+            return received
+        return sync and distributed.any_rank(received, self.device)
 
     def _save(self, ckpt: dict[str, Any], plan: StagePlan, stage_dir: Path, *, periodic: bool,
               best: bool) -> None:

@@ -7,19 +7,20 @@
 is flushed when written, so a killed run leaves a readable log; a resumed run first drops the
 lines after the checkpoint's step so the file reads as one uninterrupted run.
 
-The display is a tqdm bar on a terminal and one plain line per log step otherwise (log files,
-CI), both with step, loss, position/orientation error, images/s and the time left.
+The display is :class:`msapr.console.Progress`: a rich bar on a terminal, plain lines at log
+steps otherwise (log files, CI), both with step, loss, position/orientation error, images/s
+and the time left.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import sys
-import time
 from pathlib import Path
 from typing import Any, TextIO
 
+from msapr.console.progress import INTERVAL
+from msapr.console.progress import Progress as ConsoleProgress
 from msapr.storage import atomic
 
 
@@ -68,61 +69,31 @@ def read_metrics(path: Path, kind: str | None = None) -> list[dict[str, Any]]:
     return out
 
 
-def _clock(seconds: float) -> str:
-    if not math.isfinite(seconds):
-        return "?"
-    seconds = int(seconds)
-    h, rem = divmod(seconds, 3600)
-    m, s = divmod(rem, 60)
-    return f"{h}:{m:02d}:{s:02d}" if h else f"{m}:{s:02d}"
-
-
 class Progress:
-    """Step counter with a rate and an ETA; silent when ``enabled`` is false (ranks > 0)."""
+    """The run's display (:class:`msapr.console.Progress`, counting steps); silent when
+    ``enabled`` is false (ranks > 0, ``--quiet``). On a terminal a rich bar with the newest
+    logging window's values; in a log a line at a log step at most every ``interval``
+    seconds (and at the end), each with the step, the window's values and the time left."""
 
     def __init__(self, total: int, start: int = 0, *, enabled: bool = True,
-                 stream: TextIO | None = None):
+                 stream: TextIO | None = None, interval: float = INTERVAL):
+        self._p = ConsoleProgress("training", total, unit="steps", start=start,
+                                  enabled=enabled, stream=stream, interval=interval)
         self.total, self.start, self.enabled = total, start, enabled
-        self.stream = stream or sys.stderr
-        self.t0 = time.perf_counter()
-        self._bar = None
-        if enabled and self.stream.isatty():
-            from tqdm import tqdm
-
-            self._bar = tqdm(total=total, initial=start, file=self.stream, unit="step",
-                             dynamic_ncols=True, smoothing=0.1)
 
     def elapsed(self) -> float:
-        return time.perf_counter() - self.t0
+        return self._p.elapsed()
 
     def update(self, step: int, summary: dict[str, Any] | None = None) -> None:
         """Advance to ``step``; with ``summary`` (a log step) show its values."""
-        if not self.enabled:
-            return
-        if self._bar is not None:
-            self._bar.update(step - self._bar.n)
-            if summary:
-                self._bar.set_postfix_str(self._format(summary), refresh=False)
-            return
-        if summary:
-            done = step - self.start
-            eta = self.elapsed() / done * (self.total - step) if done else math.inf
-            self.stream.write(f"step {step}/{self.total} {self._format(summary)} "
-                              f"eta {_clock(eta)}\n")
-            self.stream.flush()
+        self._p.update(step, info=self._format(summary) if summary else None,
+                       due=summary is not None)
 
     def message(self, text: str) -> None:
-        if not self.enabled:
-            return
-        if self._bar is not None:
-            self._bar.write(text, file=self.stream)
-        else:
-            self.stream.write(text + "\n")
-            self.stream.flush()
+        self._p.message(text)
 
     def close(self) -> None:
-        if self._bar is not None:
-            self._bar.close()
+        self._p.close()
 
     @staticmethod
     def _format(s: dict[str, Any]) -> str:
@@ -132,5 +103,5 @@ class Progress:
         if "orientation_error" in s:
             parts.append(f"ori {s['orientation_error']:.3g} deg")
         if "images_per_s" in s:
-            parts.append(f"{s['images_per_s']:.0f} img/s")
+            parts.append(f"{s['images_per_s']:.3g} img/s")
         return " ".join(parts)
