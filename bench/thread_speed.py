@@ -10,8 +10,8 @@ after it. Variants:
 * ``before``: the code of ``--before REV`` (default ``ebf325b``, main before issue 16),
   unpacked with ``git archive`` and imported through ``PYTHONPATH`` (its own command line,
   its own thread choice: torch's default, one thread per core, libgomp's spinning waits);
-* ``after``: this tree's ``msapr train``, as a user runs it (threads from the usable CPUs,
-  sleeping waits);
+* ``after``: ``msapr train`` of this tree (or of ``--after REV``), as a user runs it
+  (threads from the usable CPUs, sleeping waits);
 * extra variants for the record: ``before-passive`` (the old code with
   ``OMP_WAIT_POLICY=PASSIVE``), ``after-threads1`` (``--threads 1``).
 
@@ -52,6 +52,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--work", type=Path, required=True, help="folder for data, code, runs")
     p.add_argument("--before", default="ebf325b", help="git revision of the 'before' code")
+    p.add_argument("--after", default=None, help="git revision of the 'after' code "
+                   "(default: this working tree as installed)")
     p.add_argument("--variants", default="before,after",
                    help=f"comma-separated, of: {', '.join(VARIANTS)}")
     p.add_argument("--steps", type=int, default=30, help="training steps per measurement")
@@ -78,9 +80,11 @@ def run(cmd: list[str], **kw) -> None:
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, **kw)
 
 
-def before_code(work: Path, rev: str) -> Path:
-    """``PYTHONPATH`` entry under which ``import msapr`` is the code of ``rev``."""
-    src, path = work / f"before-{rev}" / "src", work / f"before-{rev}" / "path"
+def code_at(work: Path, rev: str) -> Path:
+    """A ``PYTHONPATH`` entry under which ``import msapr`` is the code of git revision
+    ``rev`` (unpacked with ``git archive``; nothing in the repository changes)."""
+    root = work / f"code-{rev}"
+    src, path = root / "src", root / "path"
     if not src.exists():
         src.mkdir(parents=True)
         archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev], check=True,
@@ -90,16 +94,19 @@ def before_code(work: Path, rev: str) -> Path:
     if not pkg.exists():
         pkg.mkdir(parents=True)
         for d in sorted(src.iterdir()):
-            if (d / "__init__.py").exists() and d.name not in ("tests", "bench"):
+            if d.name == "api":  # the top package itself (after issue 16)
+                for f in d.glob("*.py"):
+                    shutil.copy(f, pkg / f.name)
+            elif (d / "__init__.py").exists() and d.name not in ("tests", "bench"):
                 (pkg / d.name).symlink_to(d.resolve(), target_is_directory=True)
     return path
 
 
-def environment(code: str, extra: dict[str, str], before_path: Path | None) -> dict[str, str]:
+def environment(path: Path | None, extra: dict[str, str]) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items()
            if k not in ("OMP_WAIT_POLICY", "KMP_BLOCKTIME", "OMP_NUM_THREADS", "PYTHONPATH")}
-    if code == "before":
-        env["PYTHONPATH"] = str(before_path)
+    if path is not None:
+        env["PYTHONPATH"] = str(path)
     env.update(extra)
     return env
 
@@ -149,9 +156,9 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         sys.exit(f"unknown variant(s) {unknown}; choose from {', '.join(VARIANTS)}")
     pack = make_pack(a.work)
-    before_path = before_code(a.work, a.before) if any(
-        VARIANTS[v][0] == "before" for v in names) else None
-    envs = {v: environment(VARIANTS[v][0], VARIANTS[v][1], before_path) for v in names}
+    paths = {"before": code_at(a.work, a.before),
+             "after": code_at(a.work, a.after) if a.after else None}
+    envs = {v: environment(paths[VARIANTS[v][0]], VARIANTS[v][1]) for v in names}
     for v in names:
         print(f"{v}: {check_code(envs[v], a.work)}", flush=True)
     results: dict[str, dict[str, list[dict[str, float]]]] = {

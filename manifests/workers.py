@@ -10,12 +10,13 @@ from pathlib import Path
 from typing import Any
 
 
-def _cgroup_quota() -> float | None:
+def _cgroup_quota(proc: Path = Path("/proc/self/cgroup"),
+                  root: Path = Path("/sys/fs/cgroup")) -> float | None:
     """The CPU quota of this process's cgroup in CPUs (a container's or a job's limit:
     Kubernetes, Docker --cpus, some SLURM set-ups), or None when there is none. cgroup v2
     (``cpu.max``) and v1 (``cpu.cfs_quota_us`` / ``cpu.cfs_period_us``)."""
     try:
-        lines = Path("/proc/self/cgroup").read_text().splitlines()
+        lines = proc.read_text().splitlines()
     except OSError:
         return None
     own = {}
@@ -23,7 +24,6 @@ def _cgroup_quota() -> float | None:
         _, controllers, path = line.split(":", 2)
         for c in controllers.split(",") if controllers else [""]:
             own[c] = path.lstrip("/")
-    root = Path("/sys/fs/cgroup")
     candidates = []
     if "" in own:  # v2: one hierarchy
         candidates += [(root / own[""] / "cpu.max", None), (root / "cpu.max", None)]

@@ -379,14 +379,15 @@ class _Run:
                 task = self._stage(self.plans[i], model, step0, resumed, loss_state)
                 step0 += self.plans[i].steps
                 if self.stopped_at is not None:
-                    self.bar.message(
-                        f"stopped by {self.stop.received} after step {self.stopped_at}: wrote "
-                        f"{self.last}; run the same command with --resume auto to continue")
                     break
         finally:
             self.bar.close()
             if self.log is not None:
                 self.log.close()
+        if self.stopped_at is not None:
+            self.bar.message(f"stopped by {self.stop.received} after step {self.stopped_at}: "
+                             f"wrote {self.last}; run the same command with --resume auto to "
+                             "continue")
         return task
 
     # ------------------------------------------------------------------ one stage
@@ -457,7 +458,7 @@ class _Run:
             self.bar.message(
                 f"{'stage ' + plan.name + ': ' if self.multi else ''}training "
                 f"{len(self.model_scenes)} scenes on {device}"
-                f"{f' ({torch.get_num_threads()} threads)' if device.type == 'cpu' else ''} "
+                f"{_threads_text() if device.type == 'cpu' else ''} "
                 f"x{env.world_size} (batch "
                 f"{tc.batch_size} per rank), steps {step0 + step + 1}..{step0 + plan.steps} "
                 f"({plan.epochs:.4g} epochs of {plan.steps_per_epoch}), run {self.out}")
@@ -583,6 +584,11 @@ class _Run:
                 save_checkpoint(ckpt, stage_dir / "best.pt")
             if self.multi and final:
                 atomic.link(stage_dir / "best.pt", self.out / "best.pt")
+
+
+def _threads_text() -> str:
+    n = torch.get_num_threads()
+    return f" ({n} thread{'s' if n > 1 else ''})"
 
 
 def _val_line(step: int, r: dict[str, Any], improved: bool) -> str:
