@@ -83,6 +83,8 @@ def run(cmd: list[str], **kw) -> None:
 def code_at(work: Path, rev: str) -> Path:
     """A ``PYTHONPATH`` entry under which ``import msapr`` is the code of git revision
     ``rev`` (unpacked with ``git archive``; nothing in the repository changes)."""
+    rev = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", rev], check=True,
+                         capture_output=True, text=True).stdout.strip()
     root = work / f"code-{rev}"
     src, path = root / "src", root / "path"
     if not src.exists():
