@@ -120,24 +120,28 @@ def from_dict(cls: type[T], data: dict[str, Any], path: str = "") -> T:
 
 
 def merge(obj: T, data: dict[str, Any], path: str = "") -> T:
-    """A copy of dataclass ``obj`` with the (nested) values of ``data`` replacing its own."""
+    """A copy of dataclass ``obj`` with the (nested) values of ``data`` replacing its own.
+    Sections (nested dataclasses) merge key by key; a table-valued setting such as
+    ``data.weights`` is replaced as a whole (its keys are data, not settings)."""
     current = to_dict(obj)
 
-    def deep(base: dict, over: dict, where: str) -> dict:
+    def deep(base: dict, over: dict, where: str, cls: type) -> dict:
         out = dict(base)
+        hints = get_type_hints(cls)
         for k, v in over.items():
             key = f"{where}.{k}" if where else k
             if k not in base:
                 raise ConfigError(
                     f"unknown setting {key}; known settings here: {', '.join(sorted(base))}"
                 )
-            if isinstance(v, dict) and isinstance(base[k], dict):
-                out[k] = deep(base[k], v, key)
+            if (isinstance(v, dict) and isinstance(base[k], dict)
+                    and dataclasses.is_dataclass(hints.get(k))):
+                out[k] = deep(base[k], v, key, hints[k])
             else:
                 out[k] = v
         return out
 
-    return from_dict(type(obj), deep(current, data, path), path)
+    return from_dict(type(obj), deep(current, data, path, type(obj)), path)
 
 
 def parse_value(text: str) -> Any:

@@ -191,7 +191,10 @@ def _panel_figure(curves, kind, panels, what, path: Path, mark_step) -> Path | N
                 ax.plot(xs, ys, color=colour, lw=1.3, marker="." if len(xs) < 30 else None,
                         ms=4)
                 every += ys
-        _scale(ax, every)
+        if key == "lr" and every and min(every) > 0:
+            ax.set_yscale("log")  # decays are factors
+        else:
+            _scale(ax, every)
         ax.set_title(name, fontsize=9)
         _decorate(ax, curves, colours, mark_step)
     for ax in axes[len(present):]:
