@@ -1,0 +1,124 @@
+"""Cluster stops: SIGTERM/SIGUSR1 finish the step and write last.pt, and a requeued job
+reruns its very command line with `--resume auto` and continues with the same losses."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from msapr.cli.train import resume_argv
+from msapr.model.checkpoint import read_checkpoint
+from msapr.train.progress import read_metrics
+from msapr.train.signals import StopSignals
+from test_tracking import assert_same, metrics_scalars, tensorboard_scalars
+
+# One thread: the same float sums in every process, so the losses match to the last bit.
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+STEPS = 16
+# log_every 1: a stop between log steps would otherwise restart the logging window (its mean
+# over fewer steps), which the checkpoint does not carry yet.
+FAST = ["augment.crop=32", "augment.resize_short=48", "train.batch_size=4", "data.workers=1",
+        "data.shuffle_buffer=16", "train.log_every=1", "data.val_fraction=0.1",
+        "train.val_every=8", "train.checkpoint_every=0"]
+
+
+def test_resume_auto_becomes_the_hidden_flag_of_the_train_command():
+    assert resume_argv(["train", "--out", "r", "--resume", "auto", "--steps", "3"]) == [
+        "train", "--out", "r", "--resume-auto", "--steps", "3"]
+    assert resume_argv(["train", "--resume=auto"]) == ["train", "--resume-auto"]
+    assert resume_argv(["train", "--resume", "--steps", "3"]) == [
+        "train", "--resume", "--steps", "3"]
+    assert resume_argv(["eval", "--resume", "auto"]) == ["eval", "--resume", "auto"]
+
+
+def test_stop_signals_are_recorded_and_the_old_handlers_restored():
+    before = signal.getsignal(signal.SIGUSR1)
+    with StopSignals() as stop:
+        os.kill(os.getpid(), signal.SIGUSR1)
+        time.sleep(0.05)
+        os.kill(os.getpid(), signal.SIGTERM)  # a second signal changes nothing
+        time.sleep(0.05)
+        assert stop.received == "SIGUSR1"
+    assert signal.getsignal(signal.SIGUSR1) == before
+
+
+def test_scene_stream_takes_rank_and_world_size_from_torch_distributed(packed, monkeypatch):
+    import torch.distributed as dist
+    from msapr.config.run import DataConfig
+    from msapr.pipeline.stream import SceneStream
+
+    monkeypatch.setattr(dist, "is_initialized", lambda: True)
+    monkeypatch.setattr(dist, "get_rank", lambda: 1)
+    monkeypatch.setattr(dist, "get_world_size", lambda: 2)
+    s = SceneStream([packed], DataConfig(workers=0), batch_size=4, image_size=32)
+    assert (s.rank, s.world_size) == (1, 2)
+    s = SceneStream([packed], DataConfig(workers=0), batch_size=4, image_size=32, rank=0,
+                    world_size=1)
+    assert (s.rank, s.world_size) == (0, 1)
+
+
+def _command(pack: Path, out: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "msapr", "train", "--data", str(pack), "--out", str(out),
+            "--preset", "tiny", "--steps", str(STEPS), "--resume", "auto",
+            *[f"--set={s}" for s in FAST], *extra]
+
+
+def _losses(run: Path) -> list[tuple[int, float]]:
+    return [(r["step"], r["loss"]) for r in read_metrics(run / "metrics.jsonl", "train")]
+
+
+@pytest.mark.slow
+def test_sigterm_then_the_same_command_with_resume_auto_gives_the_losses_of_one_run(
+        packed, tmp_path):
+    whole = subprocess.run(_command(packed, tmp_path / "whole"), capture_output=True,
+                           text=True, env=ENV)  # no last.pt yet: --resume auto starts it
+    assert whole.returncode == 0, whole.stderr
+
+    cut = tmp_path / "cut"
+    log = (tmp_path / "cut.log").open("w")
+    proc = subprocess.Popen(_command(packed, cut), stdout=log, stderr=subprocess.STDOUT,
+                            env=ENV)
+    deadline = time.monotonic() + 300
+    while not (cut / "metrics.jsonl").exists() or not any(
+            r["step"] >= 4 for r in read_metrics(cut / "metrics.jsonl", "train")):
+        assert proc.poll() is None, "the run ended before it was signalled"
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=120) == 0  # a clean exit, which SLURM and Kubernetes requeue
+    log.close()
+    stopped = read_checkpoint(cut / "last.pt")["step"]
+    assert 4 <= stopped < STEPS
+    text = (tmp_path / "cut.log").read_text()
+    assert f"stopped by SIGTERM after step {stopped}" in text and "--resume auto" in text
+
+    changed = subprocess.run(_command(packed, cut, "--set", "train.lr=0.1"),
+                             capture_output=True, text=True, env=ENV)
+    assert changed.returncode == 2
+    assert "--resume cannot change train.lr (train.lr: saved 0.0005, given 0.1)" in (
+        changed.stderr)
+    assert read_checkpoint(cut / "last.pt")["step"] == stopped  # nothing was touched
+
+    again = subprocess.run(_command(packed, cut), capture_output=True, text=True, env=ENV)
+    assert again.returncode == 0, again.stderr
+    a, b = _losses(tmp_path / "whole"), _losses(cut)
+    assert [s for s, _ in a] == [s for s, _ in b] == list(range(1, STEPS + 1))
+    assert np.allclose([v for _, v in a], [v for _, v in b], rtol=0, atol=1e-6)
+    val = [r["score"] for r in read_metrics(cut / "metrics.jsonl", "val")]
+    assert val == pytest.approx([r["score"] for r in read_metrics(
+        tmp_path / "whole" / "metrics.jsonl", "val")], abs=1e-6)
+    # TensorBoard dropped the steps logged after the checkpoint, as metrics.jsonl did.
+    assert_same(tensorboard_scalars(cut / "tb"), metrics_scalars(cut / "metrics.jsonl"))
+
+    # A job requeued after the run finished finds nothing left to do.
+    done = subprocess.run(_command(packed, cut), capture_output=True, text=True, env=ENV)
+    assert done.returncode == 0, done.stderr
+    assert _losses(cut) == b
+    assert json.loads((cut / "config.json").read_text())["total_steps"] == STEPS
