@@ -10,7 +10,14 @@ from collections import Counter, defaultdict
 from pathlib import Path
 
 import numpy as np
-from msapr.manifests.io import manifest_rel, read_optional, read_pack, read_rejects, shard_index
+from msapr.manifests.io import (
+    manifest_rel,
+    read_optional,
+    read_pack,
+    read_rejects,
+    read_renormalised,
+    shard_index,
+)
 from msapr.manifests.schema import MANIFEST_SCHEMA, SPLITS
 from msapr.storage.remote import RemotePath, location
 
@@ -22,7 +29,11 @@ def inspect_pack(root: Path | RemotePath | str, storage_options: dict | None = N
          "datasets": [{"dataset", "rejects", "scenes": [{"scene", "scene_id",
              "splits": {"train"|"test": {"samples", "shards", "bytes",
                  "shard_samples": [min, max], "shard_bytes": [min, max],
-                 "image_sizes": {"341x256": n}, "position_min": [3], "position_max": [3]}}}]}]}
+                 "image_sizes": {"341x256": n}, "position_min": [3], "position_max": [3],
+                 "renormalised": n}}}]}]}
+
+    ``renormalised``: samples whose label quaternion's norm was off 1 by more than print
+    rounding (the reader normalised it).
 
     ``bytes`` are the shard files' sizes on disk (None for a missing file); for a pack at a
     URL (read with ``storage_options``), the sizes its manifests' shard index records (no
@@ -59,6 +70,10 @@ def inspect_pack(root: Path | RemotePath | str, storage_options: dict | None = N
     for name, d in datasets.items():
         rejects = read_rejects(root, name)
         d["rejects"] = 0 if rejects is None else rejects.num_rows
+        renorm = read_renormalised(root, name)
+        for sc in d["scenes"]:
+            for split, summary in sc["splits"].items():
+                summary["renormalised"] = renorm.get((sc["scene"], split), 0)
     totals["datasets"] = len(datasets)
     return {"root": str(root), "totals": totals, "datasets": list(datasets.values())}
 

@@ -49,6 +49,9 @@ REJECTS_DIR = "rejects"
 SHARD_INDEX_KEY = b"msapr.shards"
 # ... and says what the dataset was packed from: {"format", "root"} (absolute path).
 SOURCE_KEY = b"msapr.source"
+# ... and how many of the split's samples per scene had a label quaternion whose norm was
+# off 1 by more than print rounding, normalised by the reader: {scene: count}.
+RENORMALISED_KEY = b"msapr.renormalised"
 
 
 class NotAPackError(MsaprError):
@@ -130,14 +133,34 @@ def shard_index(table: pa.Table) -> dict[str, dict]:
     return json.loads(meta[SHARD_INDEX_KEY]) if SHARD_INDEX_KEY in meta else {}
 
 
+def _file_metadata(path: Location) -> dict | None:
+    """A Parquet file's schema metadata (``{}`` without any), None for a missing file."""
+    if isinstance(path, RemotePath):
+        try:
+            data = path.read_bytes()
+        except StorageError as e:
+            if e.missing:
+                return None
+            raise
+        return pq.read_schema(pa.BufferReader(data)).metadata or {}
+    return (pq.read_schema(path).metadata or {}) if path.is_file() else None
+
+
 def read_shard_index(path: Location | str) -> dict[str, dict]:
     """The shard index stored in a manifest file's metadata (see :func:`shard_index`)."""
-    path = location(path)
-    if isinstance(path, RemotePath):
-        meta = pq.read_schema(pa.BufferReader(path.read_bytes())).metadata or {}
-    else:
-        meta = pq.read_schema(path).metadata or {}
+    meta = _file_metadata(location(path)) or {}
     return json.loads(meta[SHARD_INDEX_KEY]) if SHARD_INDEX_KEY in meta else {}
+
+
+def read_renormalised(root: Location | str, dataset: str) -> dict[tuple[str, str], int]:
+    """``(scene, split) -> count`` of samples whose label quaternion the reader renormalised
+    (see :data:`RENORMALISED_KEY`; empty for a dataset packed without the count)."""
+    out: dict[tuple[str, str], int] = {}
+    for split in SPLITS:
+        meta = _file_metadata(location(root) / manifest_rel(dataset, split)) or {}
+        for scene, n in json.loads(meta.get(RENORMALISED_KEY, b"{}")).items():
+            out[(scene, split)] = int(n)
+    return out
 
 
 def read_optional(path: Location, schema: pa.Schema) -> pa.Table | None:
