@@ -178,8 +178,14 @@ class DataConfig:
     # at least as often as it has samples (max_s n_s / p_s; natural: the sample count).
     epoch_samples: int = 0
     # Malformed samples in a shard: "fail" stops with an error naming shard and key; "skip"
-    # drops them from their batch and counts them (the stream's `skipped`).
+    # drops them from their batch and counts them per shard (the stream's
+    # `skipped_per_shard`, the training log, metrics.jsonl and the checkpoint).
     on_error: Literal["fail", "skip"] = "fail"
+    # Check each sample against its manifest row as it is read (image sha256, pose), so
+    # damaged or tampered data cannot train silently: "first-epoch" (the stream's first
+    # epoch of batches; every pass of an evaluation), "always" or "never". A mismatch is a
+    # malformed sample (data.on_error). `msapr eval` verifies always. Cost: bench/RESULTS.md.
+    verify: Literal["first-epoch", "always", "never"] = "first-epoch"
 
     def validate(self) -> None:
         _require(self.workers >= 0, "data.workers", self.workers, "must be >= 0")

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import BinaryIO
 
 import numpy as np
+from msapr.config.errors import MsaprError
 from PIL import Image, UnidentifiedImageError
 
 try:  # kornia's libjpeg-turbo decoder, about 1.5x PIL's decode + copy on these images
@@ -29,14 +30,57 @@ _rs_decoder: dict[int, object] = {}  # one per process (a worker does not share 
 IMAGE_FORMATS = {"jpg": "JPEG", "png": "PNG", "webp": "WEBP"}
 _MAGIC = {"jpg": (b"\xff\xd8\xff",), "png": (b"\x89PNG\r\n\x1a\n",), "webp": (b"RIFF",)}
 
-# Images with more pixels than this are refused everywhere (pack, stream, verify, predict):
-# Pillow's own decompression-bomb bound (about 89 megapixels; a 12-megapixel photo is far
-# below it). A tiny file may claim a huge size and take gigabytes to decode.
-MAX_PIXELS = Image.MAX_IMAGE_PIXELS or 89_478_485
+# Images with more pixels than the limit are refused everywhere (pack, stream, verify,
+# predict, attention): a tiny file may claim a huge size and take gigabytes to decode. The
+# default is Pillow's own decompression-bomb bound (about 89 megapixels; a 12-megapixel
+# photo is far below it). One setting moves it for every command and every worker process:
+# the environment variable MSAPR_MAX_PIXELS, which `msapr --max-pixels N` sets.
+MAX_PIXELS = 89_478_485
+MAX_PIXELS_ENV = "MSAPR_MAX_PIXELS"
 
 
 class ImageFault(ValueError):
     """An image that cannot be used; the message says why (no file name: callers add it)."""
+
+
+def max_pixels() -> int:
+    """The pixel limit in force: ``MSAPR_MAX_PIXELS`` when set, else :data:`MAX_PIXELS`."""
+    text = os.environ.get(MAX_PIXELS_ENV, "").strip()
+    if not text:
+        return MAX_PIXELS
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise MsaprError(f"{MAX_PIXELS_ENV}={text!r}: give the largest image to accept as a "
+                         f"pixel count >= 1, e.g. {MAX_PIXELS} (the default)")
+    return value
+
+
+def _too_large(w: int, h: int, limit: int) -> ImageFault:
+    return ImageFault(f"image is {w}x{h} = {w * h} pixels, more than the limit of {limit} (a "
+                      "decompression bomb, or a photo to shrink first; `msapr --max-pixels N` "
+                      f"or {MAX_PIXELS_ENV}=N raises the limit)")
+
+
+def _open_bounded(fp, formats: list[str] | None, limit: int) -> Image.Image:
+    """``Image.open`` refusing images over ``limit`` pixels before any pixel is decoded
+    (Pillow's own bound follows the limit, so it never refuses first with other words)."""
+    Image.MAX_IMAGE_PIXELS = limit
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+        try:
+            img = Image.open(fp, formats=formats)
+        except Image.DecompressionBombError:
+            img = None
+        if img is None:  # more than twice the limit: Pillow gave no size, read it ourselves
+            raise ImageFault(f"image has more than twice the limit of {limit} pixels (a "
+                             "decompression bomb; `msapr --max-pixels N` raises the limit)")
+    w, h = img.size
+    if w * h > limit:
+        raise _too_large(w, h, limit)
+    return img
 
 
 def resized_size(width: int, height: int, short: int, min_short: int = 0) -> tuple[int, int]:
@@ -58,14 +102,22 @@ def resized_size(width: int, height: int, short: int, min_short: int = 0) -> tup
 def to_rgb(img: Image.Image) -> Image.Image:
     """8-bit RGB in the stored pixel order, the one rule for every image mode.
 
-    16-bit greyscale keeps its top 8 bits (Pillow's ``convert`` would clip it to white);
-    transparent pixels become black (not whatever colour the file left under them); every
-    other mode goes through Pillow's ``convert("RGB")``. The EXIF orientation tag is
-    ignored on purpose: a pose's camera axes (x right, y down) refer to the stored pixels.
+    16-bit greyscale (``I;16*``) keeps its top 8 bits (Pillow's ``convert`` would clip it to
+    white); 32-bit integer greyscale (``I``, whose depth the file does not say) is read as
+    16-bit when a value exceeds 255 (clipped to 0..65535, top 8 bits) and as 8-bit
+    otherwise; transparent pixels (``RGBA``, ``LA``, ``PA``, ``P`` with a transparent
+    colour) become black, not whatever colour the file left under them; every other mode
+    (``1``, ``L``, ``P``, ``CMYK``, ``YCbCr``, ``F`` clipped to 0..255, ...) goes through
+    Pillow's ``convert("RGB")``. The EXIF orientation tag is ignored on purpose: a pose's
+    camera axes (x right, y down) refer to the stored pixels. `pack`, `predict` and
+    `attention` all convert here (the stream reads what `pack` stored: RGB).
     """
-    if img.mode in ("I;16", "I;16B", "I;16L", "I"):
-        a = np.asarray(img, dtype=np.uint32)
-        a = (a >> 8) if a.max() > 255 else a
+    if img.mode.startswith("I;16"):
+        a = np.asarray(img, dtype=np.uint32) >> 8
+        img = Image.fromarray(a.astype(np.uint8), mode="L")
+    elif img.mode == "I":
+        a = np.asarray(img, dtype=np.int64)
+        a = (np.clip(a, 0, 65535) >> 8) if a.max(initial=0) > 255 else np.clip(a, 0, 255)
         img = Image.fromarray(a.astype(np.uint8), mode="L")
     if img.mode == "RGB":
         return img
@@ -79,7 +131,7 @@ def to_rgb(img: Image.Image) -> Image.Image:
 
 def open_image(src: bytes | str | Path | BinaryIO, formats: list[str] | None = None,
                draft_short: int = 0) -> Image.Image:
-    """Open and fully decode an image (so truncation is caught), within :data:`MAX_PIXELS`.
+    """Open and fully decode an image (so truncation is caught), within :func:`max_pixels`.
 
     ``formats``: the Pillow formats to accept (default: any). ``draft_short > 0`` lets a JPEG
     decode at a reduced DCT scale (1/2, 1/4, 1/8) while its short side stays at least that.
@@ -88,14 +140,12 @@ def open_image(src: bytes | str | Path | BinaryIO, formats: list[str] | None = N
     before a reduced-scale decode.
     """
     fp = io.BytesIO(src) if isinstance(src, bytes) else src
+    limit = max_pixels()
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-            img = Image.open(fp, formats=formats)
+            img = _open_bounded(fp, formats, limit)
             w, h = img.size
-            if w * h > MAX_PIXELS:
-                raise ImageFault(f"image is {w}x{h}, more than {MAX_PIXELS} pixels (a "
-                                 "decompression bomb, or a photo to shrink before use)")
             if draft_short > 0 and img.format == "JPEG":
                 img.draft("RGB", (draft_short, draft_short))
             img.load()
@@ -129,21 +179,24 @@ def decode_image(data: bytes, ext: str, *, resize_short: int = 0,
     fmt = IMAGE_FORMATS[ext]
     if not has_signature(data, ext):
         raise ImageFault(f"the bytes are not a {fmt} file (wrong signature)")
+    limit = max_pixels()
     if ext == "jpg" and resize_short <= 0 and _RsDecoder is not None:
         dec = _rs_decoder.get(os.getpid())
         if dec is None:
             dec = _rs_decoder[os.getpid()] = _RsDecoder()
         try:
+            size = dec.read_header(data)  # the fast decoder has no bound: check it first
+            if size.width * size.height > limit:
+                raise _too_large(size.width, size.height, limit)
             return dec.decode(data)
+        except ImageFault:
+            raise
         except Exception as e:  # kornia_rs raises plain Exception (libjpeg-turbo's message)
             raise ImageFault(f"cannot decode the {fmt} image ({e})") from None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", Image.DecompressionBombWarning)
         try:
-            im = Image.open(io.BytesIO(data), formats=[fmt])
-            if im.size[0] * im.size[1] > MAX_PIXELS:
-                raise ImageFault(f"the {fmt} image is {im.size[0]}x{im.size[1]}, more than "
-                                 f"{MAX_PIXELS} pixels")
+            im = _open_bounded(io.BytesIO(data), [fmt], limit)
             target = resized_size(*im.size, resize_short)
             if ext == "jpg" and draft and target != im.size:
                 im.draft("RGB", (min(target), min(target)))

@@ -1,8 +1,9 @@
 """Crash safety for `pack`: the pack lock, the per-dataset staging area and the commit journal.
 
-* ``DIR/.lock``: held (``flock``) by the one `pack` writing into DIR; it holds that process's
-  PID for the refusal message. The kernel drops the lock when its holder dies, so a lock file
-  left by a killed process is simply taken over.
+* ``DIR/.lock``: held by the one `pack` writing into DIR (:mod:`msapr.storage.lock`, the
+  lock `train` takes on its run folder too); it holds that process's PID for the refusal
+  message. The kernel drops the lock when its holder dies, so a lock file left by a killed
+  process is simply taken over.
 * ``DIR/.staging/<dataset>/``: everything a pack of ``<dataset>`` writes before it is
   complete: shards (``shards/<scene>/<split>-NNNNNN.tar``, each with a ``.done.json``
   sidecar written after the shard is durable), then the new manifests, rejects and registry.
@@ -15,85 +16,37 @@
 
 from __future__ import annotations
 
-import contextlib
-import fcntl
 import json
 import os
 import shutil
-import socket
 from collections.abc import Callable
 from pathlib import Path
 
 from msapr.config.errors import MsaprError
 from msapr.storage import atomic
+from msapr.storage.lock import FolderLock, FolderLockedError
 
-LOCK_NAME = ".lock"
 STAGING_NAME = ".staging"
 JOURNAL_NAME = "commit.json"
 
 
-class PackLockedError(MsaprError):
+class PackLockedError(FolderLockedError):
     """Another `pack` is writing into the same directory."""
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # exists, owned by someone else
-        return True
-    return True
-
-
-class PackLock:
-    """Exclusive right to write into a pack directory, for the life of a ``with`` block."""
+class PackLock(FolderLock):
+    """Exclusive right to write into a pack directory, for the life of a ``with`` block
+    (:mod:`msapr.storage.lock`)."""
 
     def __init__(self, root: Path, log: Callable[[str], None] | None = None) -> None:
-        self.path = Path(root) / LOCK_NAME
-        self._log = log or (lambda _msg: None)
-        self._fd: int | None = None
+        root = Path(root)
 
-    def __enter__(self) -> PackLock:
-        while True:
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "unknown"
-                os.close(fd)
-                raise PackLockedError(
-                    f"{self.path.parent}: another `msapr pack` is writing into this directory "
-                    f"({holder}); wait for it to finish (two packs into one directory would "
-                    "corrupt its registry), or pack into another --out"
-                ) from None
-            # The holder we waited on may have unlinked the file after we opened it: only a
-            # lock on the inode that the path still names counts.
-            try:
-                same = os.stat(self.path).st_ino == os.fstat(fd).st_ino
-            except FileNotFoundError:
-                same = False
-            if same:
-                break
-            os.close(fd)
-        previous = os.pread(fd, 200, 0).decode(errors="replace").strip()
-        if previous:
-            pid = previous.split()[1] if previous.startswith("pid ") else ""
-            if pid.isdigit() and not _pid_alive(int(pid)):
-                self._log(f"taking over a stale lock left by a process that died ({previous})")
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode(), 0)
-        self._fd = fd
-        return self
+        def busy(holder: str) -> str:
+            return (f"{root}: another `msapr pack` is writing into this directory ({holder}); "
+                    "wait for it to finish (two packs into one directory would corrupt its "
+                    "registry), or pack into another --out")
 
-    def __exit__(self, *exc: object) -> None:
-        if self._fd is not None:
-            # Unlink while still holding the lock; a waiter that opened the old inode
-            # notices (inode check above) and retries on a fresh file.
-            with contextlib.suppress(FileNotFoundError):
-                self.path.unlink()
-            os.close(self._fd)
-            self._fd = None
+        super().__init__(root, busy, error=PackLockedError, log=log)
 
 
 class Staging:

@@ -1,12 +1,55 @@
-"""A reusable process pool for the CPU-bound per-item work of `pack` and `verify`."""
+"""A reusable process pool for the CPU-bound per-item work of `pack` and `verify`, and
+:func:`die_with_parent`, which every worker process msapr starts runs first (this pool's and
+the stream's DataLoader workers)."""
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import multiprocessing
 import os
+import signal
 import sys
+import threading
+import time
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
+
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+_WATCH_SECONDS = 0.5  # the portable fallback's polling interval
+
+
+def _parent_death_signal(sig: int) -> bool:
+    """Ask Linux to send ``sig`` to this process when its parent dies; False elsewhere."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        return libc.prctl(_PR_SET_PDEATHSIG, sig, 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def die_with_parent(parent: int, *_: Any) -> None:
+    """Make this worker process end when its parent ``parent`` (a PID) does, however the
+    parent dies (``kill -9`` included): a worker left behind holds memory and the files its
+    parent had open, and with its siblings it can block for good on a full pipe.
+
+    On Linux the kernel sends SIGKILL at the parent's death (``prctl(PR_SET_PDEATHSIG)``;
+    the signal comes when the thread that forked the worker ends, and the pool and the
+    DataLoader fork from the thread that uses them). Elsewhere a daemon thread polls the
+    parent's PID. A parent already gone by the time this runs ends the worker at once.
+    Extra arguments are ignored (a DataLoader passes the worker's id).
+    """
+    if not _parent_death_signal(signal.SIGKILL):
+        def watch() -> None:
+            while os.getppid() == parent:
+                time.sleep(_WATCH_SECONDS)
+            os._exit(1)
+
+        threading.Thread(target=watch, name="msapr-parent-watch", daemon=True).start()
+    if os.getppid() != parent:  # the parent died before the signal was armed
+        os._exit(1)
 
 
 def default_workers() -> int:
@@ -35,7 +78,8 @@ class WorkerPool:
         if workers > 0:
             method = "fork" if sys.platform.startswith("linux") else "spawn"
             ctx = multiprocessing.get_context(method)
-            self._pool = ctx.Pool(workers)
+            self._pool = ctx.Pool(workers, initializer=die_with_parent,
+                                  initargs=(os.getpid(),))
 
     def imap(self, fn: Callable[[Any], Any], items: Iterable[Any], n: int) -> Iterator[Any]:
         """``fn(item)`` for each of the ``n`` items, in order, computed ahead in parallel."""

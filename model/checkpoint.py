@@ -36,16 +36,45 @@ class CheckpointError(MsaprError):
     """A checkpoint file that is missing, unreadable, or not an msapr checkpoint."""
 
 
+class _Recording:
+    """A file object for ``torch.save`` that keeps the first write error: torch turns it
+    into ``RuntimeError: ... unexpected pos``, which no longer says that the disk is full."""
+
+    def __init__(self, f):
+        self._f, self.error = f, None
+
+    def write(self, data) -> int:
+        try:
+            return self._f.write(data)
+        except OSError as e:
+            self.error = self.error or e
+            raise
+
+    def flush(self) -> None:
+        self._f.flush()
+
+
 def save_checkpoint(obj: dict[str, Any], path: Path) -> Path:
-    """``torch.save`` atomically (temporary name, fsync, rename)."""
+    """``torch.save`` atomically (temporary name, fsync, rename); a full disk raises
+    :class:`~msapr.storage.atomic.DiskFullError` naming ``path`` (its previous version, if
+    any, stays as it was)."""
     path = Path(path)
-    with atomic.replacing(path) as tmp:
-        torch.save(obj, tmp)
+    with atomic.atomic_open(path) as f:
+        out = _Recording(f)
+        try:
+            torch.save(obj, out)
+        except RuntimeError:
+            if out.error is None:
+                raise
+            raise out.error from None  # atomic_open names the file and the free space
     return path
 
 
 def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """A checkpoint dict, loaded with ``weights_only=True`` (no code can run)."""
+    """A checkpoint dict, loaded with ``weights_only=True`` (no code can run), whose
+    ``step``, ``scenes``, ``config`` and ``model`` fields have the types the format says
+    (a :class:`CheckpointError` names the first that does not). What a use needs besides
+    is checked by :func:`check_weights` and :func:`check_resumable`."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
@@ -61,7 +90,137 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     missing = [k for k in ("step", "model", "config", "scenes") if k not in ckpt]
     if missing:
         raise CheckpointError(f"{path} is not an msapr checkpoint (missing {', '.join(missing)})")
+    _check_fields(ckpt, path)
     return ckpt
+
+
+def _bad(path: Path, field: str, what: str) -> CheckpointError:
+    return CheckpointError(
+        f"checkpoint {path}: field {field!r} {what}; the file is damaged or was not written "
+        "by msapr train. Use another checkpoint of the run (RUN/step-*.pt, RUN/best.pt) or "
+        "start a new run")
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _check_fields(ckpt: dict[str, Any], path: Path) -> None:
+    """The fields every use of a checkpoint reads."""
+    if not _is_int(ckpt["step"]) or ckpt["step"] < 0:
+        raise _bad(path, "step", f"is {ckpt['step']!r}, not a step count (an integer >= 0)")
+    scenes = ckpt["scenes"]
+    if not isinstance(scenes, list) or not scenes or not all(
+            isinstance(s, dict) and isinstance(s.get("dataset"), str)
+            and isinstance(s.get("scene"), str) for s in scenes):
+        shown = repr(scenes)[:80]
+        raise _bad(path, "scenes", f"is {shown}, not a list of {{'dataset': str, 'scene': "
+                   "str}}, one per scene of the model")
+    if not isinstance(ckpt["config"], dict):
+        raise _bad(path, "config", f"is a {type(ckpt['config']).__name__}, not the run's "
+                   "settings (a dict)")
+    try:
+        run_config_from_dict(ckpt["config"])
+    except MsaprError as e:
+        raise CheckpointError(f"checkpoint {path}: its saved config does not load: {e}") from None
+    for field in ("model", "criterion"):
+        state = ckpt.get(field)
+        if field == "criterion" and state is None:
+            continue
+        if not isinstance(state, dict) or not all(
+                isinstance(k, str) and torch.is_tensor(v) for k, v in state.items()):
+            raise _bad(path, field, "is not a state_dict (names -> tensors)")
+
+
+def check_weights(ckpt: dict[str, Any], path: str | Path) -> None:
+    """Refuse weights (``model``, ``criterion``) holding NaN or infinities: such a model
+    gives the same pose for every image, which must not pass as a result."""
+    for field in ("model", "criterion"):
+        for name, t in (ckpt.get(field) or {}).items():
+            if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+                n = int((~torch.isfinite(t)).sum())
+                raise CheckpointError(
+                    f"checkpoint {path}: {field} weight {name!r} holds {n} non-finite values "
+                    "(NaN or inf): the training diverged or the file is damaged; use an "
+                    "earlier checkpoint of the run (RUN/step-*.pt, RUN/best.pt)")
+
+
+def check_resumable(ckpt: dict[str, Any], path: str | Path) -> None:
+    """The fields ``--resume`` reads besides the weights: optimiser, scheduler, stage,
+    ranks, RNG states and stream positions, each of the type the format says."""
+    path = Path(path)
+    if not isinstance(ckpt.get("optimizer"), dict) or not {"state", "param_groups"} <= set(
+            ckpt["optimizer"]):
+        raise _bad(path, "optimizer", "is missing or not an optimizer state_dict")
+    if ckpt.get("criterion") is None:
+        raise _bad(path, "criterion", "is missing (the loss weights s_x, s_q)")
+    if ckpt.get("scheduler") is not None and not isinstance(ckpt["scheduler"], dict):
+        raise _bad(path, "scheduler", "is neither None nor a scheduler state_dict")
+    world = ckpt.get("world_size", 1)
+    if not _is_int(world) or world < 1:
+        raise _bad(path, "world_size", f"is {world!r}, not a number of ranks")
+    stage = ckpt.get("stage")
+    if stage is not None and not (
+            isinstance(stage, dict) and all(_is_int(stage.get(k)) and stage[k] >= 0
+                                            for k in ("index", "step", "steps"))
+            and isinstance(stage.get("name"), str)):
+        raise _bad(path, "stage", f"is {stage!r}, not {{'index', 'name', 'step', 'steps'}}")
+    best = ckpt.get("best_score")
+    if best is not None and not (isinstance(best, (int, float)) and not isinstance(best, bool)):
+        raise _bad(path, "best_score", f"is {best!r}, not a number or None")
+    for field in ("rng", "stream"):
+        value = ckpt.get(field)
+        if value is None and field == "stream":
+            continue
+        if not isinstance(value, list) or len(value) != world:
+            raise _bad(path, field, f"is not a list with one entry per rank ({world})")
+    for rank, state in enumerate(ckpt["rng"]):
+        why = _rng_fault(state)
+        if why:
+            raise _bad(path, f"rng[{rank}]", why)
+    for rank, state in enumerate(ckpt.get("stream") or []):
+        if not isinstance(state, dict):
+            raise _bad(path, f"stream[{rank}]", "is not a stream state (a dict)")
+
+
+def _rng_fault(state: Any) -> str | None:
+    """Why ``state`` is not what :func:`msapr.train.checkpoint.capture_rng` writes."""
+    if not isinstance(state, dict):
+        return "is not a dict of RNG states"
+    t = state.get("torch")
+    if not (torch.is_tensor(t) and t.dtype == torch.uint8
+            and t.numel() == torch.get_rng_state().numel()):
+        return "has no torch generator state (a uint8 tensor of the size torch uses)"
+    cuda = state.get("cuda")
+    if cuda is not None and not (isinstance(cuda, list) and all(
+            torch.is_tensor(c) and c.dtype == torch.uint8 for c in cuda)):
+        return "'cuda' is neither None nor a list of uint8 tensors"
+    n = state.get("numpy")
+    if not (isinstance(n, dict) and isinstance(n.get("kind"), str)
+            and torch.is_tensor(n.get("keys")) and n["keys"].numel() == 624
+            and _is_int(n.get("pos")) and 0 <= n["pos"] <= 624 and _is_int(n.get("has_gauss"))
+            and isinstance(n.get("cached_gaussian"), float)):
+        return "'numpy' is not a Mersenne Twister state (kind, 624 keys, pos, gauss)"
+    p = state.get("python")
+    if not (isinstance(p, dict) and _is_int(p.get("version")) and torch.is_tensor(p.get("state"))
+            and p["state"].numel() == 625
+            and (p.get("gauss_next") is None or isinstance(p["gauss_next"], float))):
+        return "'python' is not a random module state (version, 625 words, gauss_next)"
+    return None
+
+
+def load_weights(model: torch.nn.Module, ckpt: dict[str, Any], path: str | Path) -> None:
+    """``model.load_state_dict(ckpt["model"])``, or a :class:`CheckpointError` saying that
+    the weights do not fit the architecture and scene count."""
+    try:
+        model.load_state_dict(ckpt["model"])
+    except RuntimeError as e:
+        first = str(e).strip().splitlines()
+        detail = "; ".join(line.strip() for line in first[1:4]) or first[0]
+        raise CheckpointError(
+            f"checkpoint {path}: field 'model': the weights do not fit its config and its "
+            f"{len(ckpt['scenes'])} scenes ({detail}); the file is damaged or its fields "
+            "were edited: use another checkpoint of the run") from None
 
 
 def checkpoint_scenes(ckpt: dict[str, Any]) -> list[tuple[str, str]]:
@@ -73,17 +232,14 @@ def load_model(path: str | Path, device: str | torch.device = "cpu"):
     """``(model, run_config, scenes)`` from a checkpoint alone, the model in eval mode.
 
     ``scenes`` is a list of ``(dataset, scene)``; its position is the model's scene index. No
-    backbone weights are read from anywhere else: the checkpoint holds them all.
+    backbone weights are read from anywhere else: the checkpoint holds them all. Every
+    command that uses a model (eval, predict, export, attention) loads it here, so a
+    damaged file, weights that do not fit, or non-finite weights are refused alike.
     """
     ckpt = read_checkpoint(path)
-    try:
-        cfg = run_config_from_dict(ckpt["config"])
-    except MsaprError as e:
-        raise CheckpointError(f"checkpoint {path}: its saved config does not load: {e}") from None
+    check_weights(ckpt, path)
+    cfg = run_config_from_dict(ckpt["config"])
     scenes = checkpoint_scenes(ckpt)
     model = build_model(cfg.model, num_scenes=len(scenes), load_backbone_weights=False)
-    try:
-        model.load_state_dict(ckpt["model"])
-    except RuntimeError as e:
-        raise CheckpointError(f"checkpoint {path}: weights do not fit its config: {e}") from None
+    load_weights(model, ckpt, path)
     return model.to(device).eval(), cfg, scenes

@@ -12,10 +12,16 @@ is dropped from its batch and counted, and the stream goes on.
 
 Images decode with :func:`msapr.manifests.images.decode_image` (libjpeg-turbo for JPEGs,
 reduced-size DCT decoding where the stream's resize allows).
+
+With ``data.verify`` (:func:`decode_sample`'s ``expected``) each sample is also checked
+against its manifest row as it is read: the image bytes' sha256 and the label's pose must be
+the manifest's, so flipped bytes, swapped images or an edited manifest pose cannot train or
+evaluate silently (``msapr verify`` checks a whole pack the same way, ahead of time).
 """
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
@@ -25,8 +31,20 @@ from msapr.manifests import sample
 from msapr.manifests.images import ImageFault, decode_image, resized_size
 from msapr.manifests.shards import ShardReadError, iter_samples
 
-_HINT = ('re-pack the data with `msapr pack` (or check it with `msapr verify`), or set '
-         'data.on_error="skip" to skip such samples')
+SKIP_HINT = ('re-pack the data with `msapr pack` (or check it with `msapr verify`), or set '
+             'data.on_error="skip" to skip such samples')
+# For streams that must not skip (evaluation: a report covers every test image).
+NO_SKIP_HINT = ("re-pack the data with `msapr pack` (or check it with `msapr verify`); "
+                "evaluation reads every sample, so it cannot skip this one")
+
+
+@dataclass(frozen=True)
+class Expected:
+    """A sample as its manifest row describes it (for ``data.verify``)."""
+
+    sha256: str  # of the stored image bytes
+    position: tuple[float, ...]
+    orientation: tuple[float, ...]
 
 
 class ShardError(MsaprError):
@@ -51,7 +69,8 @@ def _malformed(shard: str, key: str, why: str) -> str:
 
 
 def read_selected(path: str, scene: int, keep: Callable[[str], bool], expected: int, *,
-                  skip: int = 0, on_error: str = "fail") -> Iterator[RawSample]:
+                  skip: int = 0, on_error: str = "fail", hint: str = SKIP_HINT
+                  ) -> Iterator[RawSample]:
     """The samples of shard ``path`` for which ``keep(key)`` holds, in tar order, undecoded.
 
     Members are checked (see the module docstring), the first ``skip`` kept samples are
@@ -67,7 +86,7 @@ def read_selected(path: str, scene: int, keep: Callable[[str], bool], expected: 
     def emit(raw: RawSample) -> Iterator[RawSample]:
         nonlocal kept
         if on_error == "fail" and raw.error:
-            raise ShardError(f"{raw.error}; {_HINT}")
+            raise ShardError(f"{raw.error}; {hint}")
         kept += 1
         if kept > skip and kept <= expected:
             yield raw
@@ -89,7 +108,7 @@ def read_selected(path: str, scene: int, keep: Callable[[str], bool], expected: 
     except ShardReadError as e:
         why = f"cannot be read past sample {last!r} ({e})"
         if on_error == "fail":
-            raise ShardError(f"shard {path} {why}; {_HINT}") from None
+            raise ShardError(f"shard {path} {why}; {hint}") from None
         while kept < expected:
             yield from emit(RawSample(f"{last}+{kept}", path, scene, {}, f"shard {path} {why}"))
     if kept != expected:
@@ -110,9 +129,10 @@ class Decoded:
 
 
 def decode_sample(raw: RawSample, identity: tuple[str, str], *, resize_short: int = 0,
-                  draft: bool = True) -> Decoded:
+                  draft: bool = True, expected: Expected | None = None) -> Decoded:
     """Decode one checked sample of scene ``identity``; raises :class:`ShardError` naming
-    the shard and key when its content is malformed."""
+    the shard and key when its content is malformed, or (with ``expected``, its manifest
+    row) when its image bytes or pose are not the manifest's."""
     try:
         label = sample.parse_label(raw.fields[sample.LABEL_EXT])
         if (label["dataset"], label["scene"]) != identity:
@@ -126,6 +146,21 @@ def decode_sample(raw: RawSample, identity: tuple[str, str], *, resize_short: in
                              f"{label['width']}x{label['height']} RGB"
                              + (f" resized to {w}x{h}" if (w, h) != (label["width"],
                                                                  label["height"]) else ""))
+        if expected is not None:  # after decoding: a broken image says how it is broken
+            _check_expected(raw.fields[ext], label, expected)
     except (ValueError, ImageFault) as e:
         raise ShardError(_malformed(raw.shard, raw.key, str(e))) from None
     return Decoded(image=image, position=label["position"], orientation=label["orientation"])
+
+
+def _check_expected(image: bytes, label: dict, expected: Expected) -> None:
+    """``data.verify``: the bytes and pose are the manifest's, or a ``ValueError`` saying
+    which differs."""
+    if hashlib.sha256(image).hexdigest() != expected.sha256:
+        raise ValueError("the image bytes' sha256 is not the manifest's (damaged or swapped "
+                         "images; data.verify)")
+    for name in ("position", "orientation"):
+        if tuple(float(v) for v in label[name]) != getattr(expected, name):
+            raise ValueError(f"the label's {name} {label[name]} is not the manifest's "
+                             f"{list(getattr(expected, name))} (an edited label or manifest; "
+                             "data.verify)")

@@ -52,13 +52,7 @@ from msapr.manifests.io import (
 from msapr.manifests.registry import assign_scene_ids, registry_rows, replace_dataset
 from msapr.manifests.schema import MANIFEST_SCHEMA, REJECTS_SCHEMA, SCENES_SCHEMA, SPLITS
 from msapr.manifests.shards import ShardWriter, file_sha256
-from msapr.manifests.staging import (
-    LOCK_NAME,
-    STAGING_NAME,
-    PackLock,
-    Staging,
-    recover,
-)
+from msapr.manifests.staging import STAGING_NAME, PackLock, Staging, recover
 from msapr.manifests.workers import WorkerPool, default_workers
 from msapr.pipeline.encode import Encoded, EncodeSpec, encode_task
 from msapr.pipeline.sources import load_source
@@ -67,6 +61,7 @@ from msapr.pipeline.sources.base import OnError, Record, SourceResult
 from msapr.pipeline.sources.detect import parse_spec
 from msapr.pipeline.sources.faults import Faults
 from msapr.storage import atomic
+from msapr.storage.lock import LOCK_NAME
 
 # Bumped when the bytes that the same inputs produce change, so old shards are not reused.
 PACK_FORMAT = 1

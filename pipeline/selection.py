@@ -34,6 +34,7 @@ from msapr.config.run import DataConfig
 from msapr.geometry.pose import POSE_CONVENTION
 from msapr.manifests.io import SCENES_FILE, read_manifests, read_scenes
 from msapr.manifests.schema import SPLITS
+from msapr.pipeline.decode import Expected
 
 PARTS = ("train", "val", "all")
 HASH_END = 1 << 64  # one past the largest key hash
@@ -82,6 +83,8 @@ class Selection:
     part: str
     scenes: tuple[SceneInfo, ...]
     shards: tuple[Shard, ...]
+    # key -> its manifest row's image sha256 and pose, for data.verify (None: not read).
+    expected: dict[str, Expected] | None = None
 
     @property
     def identities(self) -> list[Scene]:
@@ -130,7 +133,7 @@ def _matches(wanted: Sequence[str], dataset: str, scene: str) -> set[str]:
 
 
 def select(packs: Sequence[Path], cfg: DataConfig, split: str = "train",
-           part: str | None = None) -> Selection:
+           part: str | None = None, *, digests: bool = False) -> Selection:
     """Read the packs' registries and manifests and select what ``cfg`` asks for.
 
     The scene index comes from the packs' registries (``scenes.parquet``) filtered by
@@ -139,7 +142,8 @@ def select(packs: Sequence[Path], cfg: DataConfig, split: str = "train",
     the selected split and part keeps its index and is never drawn. ``part`` defaults to
     ``"train"`` for the train split and ``"all"`` for test. Raises :class:`SelectionError`
     for a missing or unreadable pack file, an unknown dataset or scene in ``cfg``, a scene
-    present in two packs, a missing shard or an empty selection.
+    present in two packs, a missing shard or an empty selection. ``digests``: also keep
+    every selected row's sha256 and pose (:attr:`Selection.expected`, for ``data.verify``).
     """
     if split not in SPLITS:
         raise SelectionError(f"split {split!r} is not one of {', '.join(SPLITS)}")
@@ -185,9 +189,10 @@ def select(packs: Sequence[Path], cfg: DataConfig, split: str = "train",
         raise SelectionError(f"no scenes selected from {', '.join(map(str, packs))}")
 
     found: dict[Scene, dict] = {ident: {"keys": {}, "sizes": set()} for ident in identities}
+    expected: dict[str, Expected] | None = {} if digests else None
     for pack in dict.fromkeys(owner.values()):
         for dataset in sorted({d for (d, _), p in owner.items() if p == pack}):
-            _collect(pack, dataset, split, owner, found)
+            _collect(pack, dataset, split, owner, found, expected)
 
     scenes: list[SceneInfo] = []
     shards: list[Shard] = []
@@ -218,7 +223,8 @@ def select(packs: Sequence[Path], cfg: DataConfig, split: str = "train",
         scenes.append(SceneInfo(dataset=ident[0], scene=ident[1], pack=str(pack),
                                 n=sum(shards[i].n for i in members), shards=tuple(members),
                                 val_below=below, sizes=tuple(sorted(found[ident]["sizes"]))))
-    selection = Selection(split=split, part=part, scenes=tuple(scenes), shards=tuple(shards))
+    selection = Selection(split=split, part=part, scenes=tuple(scenes), shards=tuple(shards),
+                          expected=expected)
     if selection.num_samples == 0:
         raise SelectionError(
             f"nothing to stream: the {part} part of the {split} split of "
@@ -230,15 +236,22 @@ def select(packs: Sequence[Path], cfg: DataConfig, split: str = "train",
 
 
 def _collect(pack: Path, dataset: str, split: str, owner: dict[Scene, Path],
-             found: dict[Scene, dict]) -> None:
-    """Add the keys (grouped by shard) and image sizes of one manifest's selected scenes."""
+             found: dict[Scene, dict], expected: dict[str, Expected] | None = None) -> None:
+    """Add the keys (grouped by shard) and image sizes of one manifest's selected scenes
+    (and, into ``expected``, each row's sha256 and pose)."""
     table = read_manifests(pack, [dataset], [split])
-    cols = {c: table.column(c).to_pylist()
-            for c in ("key", "shard", "dataset", "scene", "width", "height")}
-    for key, rel, d, s, w, h in zip(cols["key"], cols["shard"], cols["dataset"], cols["scene"],
-                                   cols["width"], cols["height"], strict=True):
+    names = ["key", "shard", "dataset", "scene", "width", "height"]
+    if expected is not None:
+        names += ["sha256", "position", "orientation"]
+    cols = {c: table.column(c).to_pylist() for c in names}
+    for i, (key, rel, d, s, w, h) in enumerate(zip(
+            cols["key"], cols["shard"], cols["dataset"], cols["scene"], cols["width"],
+            cols["height"], strict=True)):
         if owner.get((d, s)) != pack:
             continue  # a scene that was not selected
         info = found[(d, s)]
         info["keys"].setdefault(rel, []).append(key)
         info["sizes"].add((w, h))
+        if expected is not None:
+            expected[key] = Expected(cols["sha256"][i], tuple(cols["position"][i]),
+                                     tuple(cols["orientation"][i]))

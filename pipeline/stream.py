@@ -23,6 +23,8 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import os
+from collections import Counter
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -32,8 +34,15 @@ import torch
 from msapr.config.errors import MsaprError
 from msapr.config.run import DataConfig
 from msapr.manifests.images import resized_size
+from msapr.manifests.workers import die_with_parent
 from msapr.pipeline.augment import centre_offset, random_offset
-from msapr.pipeline.decode import RawSample, ShardError, decode_sample, read_selected
+from msapr.pipeline.decode import (
+    SKIP_HINT,
+    RawSample,
+    ShardError,
+    decode_sample,
+    read_selected,
+)
 from msapr.pipeline.mixing import SceneDraws, epoch_samples, scene_probabilities
 from msapr.pipeline.schedule import MODES, OnceIndex, Schedule, make_schedule
 from msapr.pipeline.selection import Selection, select
@@ -78,12 +87,17 @@ class SceneStream:
             than training should see; JPEGs then decode at a reduced DCT scale where the
             ratio allows (``data.decode_scale``).
         pin_memory: pin batches for fast copies to the GPU (default: when CUDA is available).
+        hint: what an error about a malformed sample tells the user to do (default: re-pack,
+            or set ``data.on_error="skip"``; evaluation, which cannot skip, passes its own).
 
     Batches are dicts: ``image`` uint8 ``(B, 3, H, W)`` RGB, ``position`` float32 ``(B, 3)``
     (camera centre, world), ``orientation`` float32 ``(B, 4)`` (w, x, y, z, camera-to-world),
     ``scene`` int64 ``(B,)`` (the index into :attr:`scenes`), ``key`` list[str]. Under
     ``data.on_error="skip"`` a batch loses its malformed samples (it may be smaller, even
-    empty); :attr:`skipped` lists them.
+    empty); :attr:`skipped` lists them and :attr:`skipped_per_shard` counts them. When
+    every sample of an epoch's worth of consecutive batches (of a whole ``once`` pass) is
+    skipped the loader raises :class:`StreamError`: the data are unusable, not a little
+    damaged. ``data.verify`` checks samples against their manifest rows as they are read.
 
     Resuming: :meth:`state_dict` after ``k`` batches, then :meth:`load_state_dict` on a new
     stream built with the same arguments, and its loader yields exactly the batches the first
@@ -94,7 +108,8 @@ class SceneStream:
     def __init__(self, packs: Sequence[Path | str], cfg: DataConfig, *, split: str = "train",
                  part: str | None = None, batch_size: int = 8, seed: int = 0, rank: int = 0,
                  world_size: int = 1, mode: str = "infinite", image_size: int | None = None,
-                 crop: str = "auto", resize_short: int = 0, pin_memory: bool | None = None):
+                 crop: str = "auto", resize_short: int = 0, pin_memory: bool | None = None,
+                 hint: str = SKIP_HINT):
         if mode not in MODES:
             raise StreamError(f"mode={mode!r} is not one of {', '.join(MODES)}")
         if batch_size < 1:
@@ -113,7 +128,9 @@ class SceneStream:
         self.crop = ("centre" if mode == "once" else "random") if crop == "auto" else crop
         self.resize_short = int(resize_short)
         self.pin_memory = torch.cuda.is_available() if pin_memory is None else pin_memory
-        self.selection: Selection = select([Path(p) for p in packs], cfg, split, part)
+        self.hint = hint
+        self.selection: Selection = select([Path(p) for p in packs], cfg, split, part,
+                                           digests=cfg.verify != "never")
         sizes = [s.n for s in self.selection.scenes]
         if mode == "once":
             self.probs = [n / sum(sizes) for n in sizes]
@@ -130,6 +147,7 @@ class SceneStream:
         self.image_hw = self._check_geometry()
         self._batches = 0  # batches handed out since the stream's start
         self.skipped: list[str] = []
+        self.skipped_per_shard: Counter[str] = Counter()
 
     # ------------------------------------------------------------------ public API
 
@@ -189,6 +207,14 @@ class SceneStream:
 
     # ------------------------------------------------------------------ internals
 
+    def _all_skipped(self, batches: int) -> None:
+        shown = ", ".join(f"{sh} ({n})" for sh, n in self.skipped_per_shard.most_common(3))
+        raise StreamError(
+            f"every sample of the last {batches} batch(es) was malformed and skipped "
+            f"(data.on_error=\"skip\"; {sum(self.skipped_per_shard.values())} skipped in all, "
+            f"most in {shown}); the first: {self.skipped[0]}. These data cannot train or "
+            "evaluate: check the packs with `msapr verify` and re-pack them with `msapr pack`")
+
     def _identity(self) -> dict[str, Any]:
         sel = self.selection
         digest = hashlib.blake2b(digest_size=16)
@@ -237,7 +263,7 @@ class SceneStream:
     def _dataset(self, start: int, end: int | None) -> _StreamDataset:
         return _StreamDataset(self.selection, self.schedule, start, end, self.image_size,
                               self.crop, self.resize_short, self.cfg.decode_scale,
-                              self.cfg.on_error)
+                              self.cfg.on_error, self.hint, self.cfg.verify)
 
 
 class _Loader:
@@ -259,13 +285,28 @@ class _Loader:
             num_workers=workers,
             pin_memory=s.pin_memory, prefetch_factor=2 if workers else None,
             # Its own generator: iterating never draws from (and shifts) the global RNG.
-            generator=torch.Generator().manual_seed(s.seed))
+            generator=torch.Generator().manual_seed(s.seed),
+            # Workers end with this process, however it ends (kill -9 included).
+            worker_init_fn=functools.partial(die_with_parent, os.getpid()) if workers else None)
+        # Consecutive batches whose every sample was skipped; an epoch's worth of them (a
+        # whole `once` pass) means the data are unusable (see SceneStream).
+        empty, delivered = 0, 0
+        limit = max(1, s.schedule.epoch_batches)
         for wire in loader:
             if wire.error is not None:
                 raise ShardError(wire.error)
-            s.skipped.extend(wire.skipped)
+            for shard, message in wire.skipped:
+                s.skipped.append(message)
+                s.skipped_per_shard[shard] += 1
             s._batches += 1
+            n = len(wire.keys)
+            delivered += n
+            empty = 0 if n or not wire.skipped else empty + 1
+            if empty >= limit:
+                s._all_skipped(empty)
             yield wire.tensors()
+        if s.mode == "once" and not delivered and s.skipped:
+            s._all_skipped(self._end - self._start)
 
 
 def _as_made(batch: _Wire) -> _Wire:
@@ -281,7 +322,7 @@ class _Wire:
     :meth:`tensors` makes the tensors in the main process."""
 
     def __init__(self, arrays: dict[str, Any] | None = None, keys: list[str] | None = None,
-                 skipped: list[str] | None = None, error: str | None = None):
+                 skipped: list[tuple[str, str]] | None = None, error: str | None = None):
         self.arrays, self.keys = arrays or {}, keys or []
         self.skipped, self.error = skipped or [], error
         self._tensors: dict[str, Any] | None = None
@@ -308,12 +349,13 @@ class _StreamDataset(IterableDataset):
 
     def __init__(self, selection: Selection, schedule: Schedule, start: int, end: int | None,
                  image_size: int | None, crop: str, resize_short: int, draft: bool,
-                 on_error: str):
+                 on_error: str, hint: str = SKIP_HINT, verify: str = "never"):
         super().__init__()
         self.sel, self.sched = selection, schedule
         self.start, self.end = start, end
         self.image_size, self.crop = image_size, crop
         self.resize_short, self.draft, self.on_error = resize_short, draft, on_error
+        self.hint, self.verify = hint, verify
 
     def __iter__(self) -> Iterator[_Wire]:
         info = get_worker_info()
@@ -330,7 +372,7 @@ class _StreamDataset(IterableDataset):
     def _reader(self, shard: int, skip: int) -> Iterator[RawSample]:
         sh = self.sel.shards[shard]
         return read_selected(sh.path, sh.scene, functools.partial(self.sel.keeps, sh.scene),
-                          sh.n, skip=skip, on_error=self.on_error)
+                             sh.n, skip=skip, on_error=self.on_error, hint=self.hint)
 
     def _shuffled(self, worker: int) -> Iterator[_Wire]:
         sched = self.sched
@@ -341,7 +383,8 @@ class _StreamDataset(IterableDataset):
         emitter = _Emitter(self, consumer, (batches.start // sched.workers) * sched.batch_size)
         for g in batches:
             j = g // sched.workers
-            yield self._batch(emitter.take(sched.batch_size), sched.crop_rng(consumer, j))
+            yield self._batch(emitter.take(sched.batch_size), sched.crop_rng(consumer, j),
+                              verify=self._verifies(g))
 
     def _once(self, worker: int) -> Iterator[_Wire]:
         sched = self.sched
@@ -349,9 +392,18 @@ class _StreamDataset(IterableDataset):
         cursor = _OnceCursor(self)
         for g in sched.worker_batches(self.start, self.end, worker):
             lo, hi = a + g * sched.batch_size, min(a + (g + 1) * sched.batch_size, b)
-            yield self._batch(cursor.read(lo, hi), sched.crop_rng(sched.rank, g))
+            yield self._batch(cursor.read(lo, hi), sched.crop_rng(sched.rank, g),
+                              verify=self._verifies(g))
 
-    def _batch(self, samples: list[RawSample], rng: np.random.Generator) -> _Wire:
+    def _verifies(self, g: int) -> bool:
+        """Whether batch ``g`` is checked against the manifests (``data.verify``): always,
+        never, or in the stream's first epoch of batches (every ``once`` pass is one)."""
+        if self.sel.expected is None or self.verify == "never":
+            return False
+        return self.verify == "always" or g < max(1, self.sched.epoch_batches)
+
+    def _batch(self, samples: list[RawSample], rng: np.random.Generator, *,
+               verify: bool = False) -> _Wire:
         """Decode, crop and collate; the crop draws depend on the slots, not on skips."""
         u = rng.random((len(samples), 2))
         images, positions, orientations, scenes, keys, skipped = [], [], [], [], [], []
@@ -359,13 +411,14 @@ class _StreamDataset(IterableDataset):
             if raw.error is None:
                 try:
                     d = decode_sample(raw, self.sel.identities[raw.scene],
-                                      resize_short=self.resize_short, draft=self.draft)
+                                      resize_short=self.resize_short, draft=self.draft,
+                                      expected=self._expected(raw) if verify else None)
                 except ShardError as e:
                     if self.on_error == "fail":
-                        raise
+                        raise ShardError(f"{e}; {self.hint}") from None
                     raw.error = str(e)
             if raw.error is not None:
-                skipped.append(raw.error)
+                skipped.append((raw.shard, raw.error))
                 continue
             img = d.image
             if self.image_size is not None:
@@ -385,6 +438,12 @@ class _StreamDataset(IterableDataset):
                       "position": np.asarray(positions, np.float32).reshape(-1, 3),
                       "orientation": np.asarray(orientations, np.float32).reshape(-1, 4),
                       "scene": np.asarray(scenes, np.int64)}, keys, skipped)
+
+
+    def _expected(self, raw: RawSample):
+        """The manifest row of ``raw`` for ``data.verify``; a key the manifest lacks is
+        caught by the shard's sample count."""
+        return self.sel.expected.get(raw.key)
 
 
 def _collate_images(images: list[np.ndarray]) -> np.ndarray:

@@ -12,19 +12,72 @@ name): :func:`temp_files` finds them.
 * :func:`write_bytes`, :func:`write_text`, :func:`write_json` -- whole contents at once;
 * :func:`link` -- make ``dst`` the same file as ``src`` (hard link, else copy);
 * :func:`staged_dir` -- a whole folder, built aside and swapped in.
+
+A write that fails for want of room (a full disk, a quota, a file-size limit) raises
+:class:`DiskFullError` naming the file and the free space, after the temporary file is
+removed; the final name still holds its previous content. :func:`json_safe` makes any value
+strict JSON (non-finite floats become ``null``).
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
+import math
 import os
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
 
+from msapr.config.errors import MsaprError
+
 TMP_TAG = ".tmp-"
+# Errors that mean "no room to write": a full device, a quota, a file-size limit.
+NO_ROOM = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})
+
+
+class DiskFullError(MsaprError):
+    """A write that failed for want of room; the message names the file and what is intact."""
+
+
+def _free(folder: Path) -> str:
+    try:
+        free = shutil.disk_usage(folder).free
+    except OSError:
+        return "unknown space"
+    for unit in ("bytes", "KiB", "MiB", "GiB", "TiB"):
+        if free < 1024 or unit == "TiB":
+            return f"{free:.0f} {unit}" if unit == "bytes" else f"{free:.1f} {unit}"
+        free /= 1024
+    return "?"  # pragma: no cover
+
+
+def disk_full(e: BaseException, path: Path, intact: str | None = None) -> DiskFullError | None:
+    """The :class:`DiskFullError` for ``e`` if it is an out-of-room error writing ``path``,
+    else None. ``intact`` says what is unharmed (default: the file's previous version)."""
+    if not isinstance(e, OSError) or e.errno not in NO_ROOM:
+        return None
+    path = Path(path)
+    intact = intact or (f"{path.name} keeps its previous content" if path.exists()
+                        else f"nothing named {path.name} was written")
+    return DiskFullError(
+        f"cannot write {path}: {e.strerror} (errno {e.errno}; {_free(path.parent)} free in "
+        f"{path.parent}); {intact}, nothing already written was lost. Free some space there "
+        "(or raise the quota) and run the command again")
+
+
+def json_safe(obj: Any) -> Any:
+    """``obj`` with every non-finite float (NaN, infinities) replaced by ``None``, so that it
+    is strict JSON (Python's ``json`` would write ``NaN``, which other readers refuse)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    return obj
 
 
 def temp_path(path: Path, keep_suffix: bool = False) -> Path:
@@ -88,6 +141,11 @@ def replacing(path: Path, *, keep_suffix: bool = False) -> Iterator[Path]:
         yield tmp
         _fsync_file(tmp)
         commit(tmp, path)
+    except OSError as e:
+        full = disk_full(e, path)
+        if full is None:
+            raise
+        raise full from None
     finally:
         tmp.unlink(missing_ok=True)
 

@@ -15,10 +15,18 @@ run code. Keys:
 * ``rng``: one entry per rank, each ``{"torch": ByteTensor, "cuda": [ByteTensor] | None,
   "numpy": {...ints and an int64 tensor}, "python": {...}}``;
 * ``stream``: one entry per rank, the training stream's ``state_dict()``;
-* ``best_score`` (float | None): the best validation score so far (for ``RUN/best.pt``).
+* ``best_score`` (float | None): the best validation score so far (for ``RUN/best.pt``);
+* ``window`` (dict | None): the logging window in progress (``names``, ``sum``: a float
+  tensor, ``steps``, ``seconds``), so a resumed run logs the same first average;
+* ``skipped``: one entry per rank, ``{shard: samples skipped}`` under
+  ``data.on_error="skip"`` since the run began.
 
 ``RUN/last.pt`` is always the newest checkpoint; ``RUN/step-NNNNNNN.pt`` are the periodic ones
 (the newest ``train.keep_checkpoints`` kept); ``RUN/best.pt`` the best by validation score.
+
+``RUN/.lock`` (:func:`run_lock`) is held by the one `train` writing the run; at its start it
+removes the temporary files (``.<name>.tmp-<pid>``) that killed writes of an earlier
+process left in the run's folders (:func:`remove_stale_temps`).
 """
 
 from __future__ import annotations
@@ -32,6 +40,7 @@ import numpy as np
 import torch
 from msapr.model.checkpoint import save_checkpoint
 from msapr.storage import atomic
+from msapr.storage.lock import FolderLock, FolderLockedError
 
 PERIODIC = re.compile(r"^step-(\d{7})\.pt$")
 
@@ -75,6 +84,38 @@ def restore_rng(state: dict[str, Any]) -> None:
 
 
 # ----------------------------------------------------------------------------- files
+
+
+class RunLockedError(FolderLockedError):
+    """Another `msapr train` is writing the same run folder."""
+
+
+def run_lock(run_dir: Path) -> FolderLock:
+    """The exclusive right to write ``run_dir`` (made if needed, removed again if a refused
+    or failed start leaves it empty)."""
+    run_dir = Path(run_dir)
+
+    def busy(holder: str) -> str:
+        return (f"--out {run_dir}: another `msapr train` is writing this run ({holder}); two "
+                "runs in one folder would interleave metrics.jsonl and race for best.pt. Wait "
+                "for it to finish (then --resume), or choose another --out")
+
+    return FolderLock(run_dir, busy, error=RunLockedError, create=True)
+
+
+def remove_stale_temps(run_dir: Path) -> list[Path]:
+    """Delete the temporary files that interrupted writes left in the run folder and its
+    stage folders (only the run's lock holder may call this: no write of the run is in
+    progress then). Returns what was deleted."""
+    run_dir = Path(run_dir)
+    folders = [run_dir] + (sorted(p for p in run_dir.glob("stage-*") if p.is_dir())
+                           if run_dir.is_dir() else [])
+    removed = []
+    for folder in folders:
+        for p in atomic.temp_files(folder):
+            p.unlink(missing_ok=True)
+            removed.append(p)
+    return removed
 
 
 def periodic_name(step: int) -> str:

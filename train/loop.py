@@ -28,6 +28,7 @@ non-finite loss stops the run before its update.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import random
@@ -44,7 +45,15 @@ from msapr.config.version import MSAPR_VERSION
 from msapr.geometry.pose_torch import orientation_error_deg, position_error
 from msapr.manifests.baseline import baselines_from_packs
 from msapr.model import PoseLoss, build_model
-from msapr.model.checkpoint import checkpoint_scenes, read_checkpoint, save_checkpoint
+from msapr.model.checkpoint import (
+    CheckpointError,
+    check_resumable,
+    check_weights,
+    checkpoint_scenes,
+    load_weights,
+    read_checkpoint,
+    save_checkpoint,
+)
 from msapr.model.device import resolve_device
 from msapr.pipeline.augment import Augmenter, stream_crop
 from msapr.pipeline.stream import SceneStream
@@ -61,7 +70,7 @@ Scene = tuple[str, str]
 # not what a step computes. Anything else would make the resumed run a different run.
 RESUMABLE_CHANGES = {
     "train.steps", "train.epochs", "train.log_every", "train.val_every",
-    "train.checkpoint_every", "train.keep_checkpoints",
+    "train.checkpoint_every", "train.keep_checkpoints", "data.verify",
 }
 
 
@@ -254,26 +263,45 @@ def train(run_cfg: RunConfig | None, packs: Sequence[Path], out: Path, *, resume
     :class:`PoseTask` (model and loss) on every rank: hooks for tests and tools.
     """
     env = distributed.detect()
-    saved = read_checkpoint(Path(out) / "last.pt") if resume else None
-    if saved is not None:
-        cfg_device = run_config_from_dict(saved["config"]).train.device
-    else:
-        cfg_device = run_cfg.train.device if run_cfg is not None else "auto"
-    device = resolve_device(cfg_device, local_rank=env.local_rank, option="train.device")
-    owns_group = env.distributed and not torch.distributed.is_initialized()
-    distributed.init(env, device)
-    try:
-        run = _Run(run_cfg, [Path(p) for p in packs], Path(out), env, device, saved=saved,
-                   init_from=init_from, progress=progress, on_batch=on_batch)
-        task = run.run()
-        distributed.broadcast_buffers(task)
-        if on_finish is not None:
-            on_finish(task)
-        distributed.barrier()
-        return run.last
-    finally:
-        if owns_group:
-            distributed.shutdown()
+    # Rank 0 alone writes the run, so it alone holds the run's lock: a second `msapr train`
+    # into the same folder is refused before it reads or writes anything there.
+    with checkpoint.run_lock(Path(out)) if env.is_main else contextlib.nullcontext():
+        saved = resume_checkpoint(Path(out) / "last.pt") if resume else None
+        if saved is not None:
+            cfg_device = run_config_from_dict(saved["config"]).train.device
+        else:
+            cfg_device = run_cfg.train.device if run_cfg is not None else "auto"
+        device = resolve_device(cfg_device, local_rank=env.local_rank, option="train.device")
+        owns_group = env.distributed and not torch.distributed.is_initialized()
+        distributed.init(env, device)
+        try:
+            run = _Run(run_cfg, [Path(p) for p in packs], Path(out), env, device, saved=saved,
+                       init_from=init_from, progress=progress, on_batch=on_batch)
+            task = run.run()
+            distributed.broadcast_buffers(task)
+            if on_finish is not None:
+                on_finish(task)
+            distributed.barrier()
+            return run.last
+        finally:
+            if owns_group:
+                distributed.shutdown()
+
+
+def resume_checkpoint(path: Path) -> dict[str, Any]:
+    """``RUN/last.pt`` checked for ``--resume``: every field it reads has its type, and the
+    weights are finite (:mod:`msapr.model.checkpoint`'s one validator)."""
+    saved = read_checkpoint(path)
+    check_resumable(saved, path)
+    check_weights(saved, path)
+    window = saved.get("window")
+    if window is not None and not (
+            isinstance(window, dict) and isinstance(window.get("names"), list)
+            and torch.is_tensor(window.get("sum"))
+            and window["sum"].numel() == len(window["names"])):
+        raise CheckpointError(f"checkpoint {path}: field 'window' is not a logging window "
+                              "(names, sum, steps); use another checkpoint of the run")
+    return saved
 
 
 class _Run:
@@ -298,6 +326,9 @@ class _Run:
         self.saved, self.on_batch, self.progress = saved, on_batch, progress
         self.source = saved if saved is not None else (
             read_checkpoint(init_from) if init_from is not None else None)
+        self.source_path = self.last if resume else init_from
+        if init_from is not None:
+            check_weights(self.source, init_from)
         if init_from is not None:
             src_cfg = run_config_from_dict(self.source["config"])
             if src_cfg.model != run_cfg.model:  # the architecture comes with the weights
@@ -318,7 +349,7 @@ class _Run:
         if self.source is not None:
             old = checkpoint_scenes(self.source)
             model = build_model(cfg.model, num_scenes=len(old), load_backbone_weights=False)
-            model.load_state_dict(self.source["model"])
+            load_weights(model, self.source, self.source_path)
             scenes = old if self.saved is not None else incremental.add_scenes(
                 model, old, data_scenes)
         else:
@@ -331,6 +362,9 @@ class _Run:
 
     def run(self) -> PoseTask:
         env, saved = self.env, self.saved
+        # Under the run's lock no write of this run is in progress: a temporary file here
+        # was left by a killed process and would otherwise stay for good.
+        stale = checkpoint.remove_stale_temps(self.out) if env.is_main else []
         model, self.model_scenes = self._model()
         start, step0 = 0, 0
         if saved is not None:
@@ -356,6 +390,9 @@ class _Run:
                     if env.is_main else None)
         self.bar = Progress(step0 + sum(totals[start:]), int(self.saved["step"])
                             if self.saved else 0, enabled=env.is_main and self.progress)
+        if stale:
+            self.bar.message(f"removed {len(stale)} temporary file(s) that interrupted writes "
+                             f"left in {self.out}: {', '.join(p.name for p in stale[:3])}")
         task = None
         try:
             for i in range(start, len(self.plans)):
@@ -402,12 +439,20 @@ class _Run:
         if saved is not None:
             step = int((saved.get("stage") or {}).get("step", saved["step"]))
             best_score = saved.get("best_score")
-            optimizer.load_state_dict(saved["optimizer"])
-            if scheduler is not None and saved.get("scheduler") is not None:
-                scheduler.load_state_dict(saved["scheduler"])
+            try:
+                optimizer.load_state_dict(saved["optimizer"])
+                if scheduler is not None and saved.get("scheduler") is not None:
+                    scheduler.load_state_dict(saved["scheduler"])
+            except (ValueError, KeyError, TypeError, RuntimeError, IndexError) as e:
+                raise CheckpointError(
+                    f"checkpoint {self.last}: field 'optimizer' (or 'scheduler') does not fit "
+                    f"this stage's parameters ({type(e).__name__}: {e}); the file is damaged: "
+                    "use another checkpoint of the run") from None
             if saved.get("world_size", 1) == env.world_size and saved.get("stream"):
                 rank_state = {"stream": saved["stream"][env.rank], "rng": saved["rng"][env.rank]}
                 stream.load_state_dict(rank_state["stream"])
+                stream.skipped_per_shard.update((saved.get("skipped") or [{}] * env.world_size)
+                                                [env.rank])
             elif env.is_main:
                 print(f"note: {self.last} was written by {saved.get('world_size')} ranks, this "
                       f"run has {env.world_size}: weights and optimiser resume, the data order "
@@ -454,6 +499,11 @@ class _Run:
                 "msapr_version": MSAPR_VERSION, "world_size": env.world_size,
                 "rng": [s["rng"] for s in states], "stream": [s["stream"] for s in states],
                 "best_score": best_score,
+                # The open logging window: a resumed run then logs the same first average.
+                "window": None if window is None else {
+                    "names": list(names), "sum": window.detach().cpu(), "steps": window_steps,
+                    "seconds": self.bar.elapsed() - window_t0},
+                "skipped": [s["skipped"] for s in states],
             }
 
         # The statistics of the logging window stay on the device (no host sync per step
@@ -462,11 +512,39 @@ class _Run:
         window: torch.Tensor | None = None
         names: list[str] = []
         window_steps, window_t0 = 0, self.bar.elapsed()
+        if saved is not None and saved.get("window") is not None:
+            w = saved["window"]
+            window, names = w["sum"].to(device), list(w["names"])
+            window_steps, window_t0 = int(w["steps"]), window_t0 - float(w.get("seconds", 0.0))
+        seen_skips: dict[str, int] = dict(stream.skipped_per_shard)
+
+        def report_skips(gstep: int) -> None:
+            """Each shard's samples newly skipped under data.on_error="skip", in the log
+            and metrics.jsonl (rank 0's stream)."""
+            counts = stream.skipped_per_shard
+            new = {sh: n - seen_skips.get(sh, 0) for sh, n in counts.items()
+                   if n > seen_skips.get(sh, 0)}
+            seen_skips.update(counts)
+            if not new or not env.is_main:
+                return
+            total = sum(counts.values())
+            for sh, n in sorted(new.items()):
+                self.bar.message(f"step {gstep}: skipped {n} malformed sample(s) of {sh} "
+                                 f"({counts[sh]} there, {total} in all so far; "
+                                 f"data.on_error=skip): {stream.skipped[-1]}")
+            self.log.write({"kind": "skipped", "step": gstep, "stage": plan.name,
+                            "shards": dict(sorted(new.items())), "total": total,
+                            "last": stream.skipped[-1]})
+
         task.train()
         while step < plan.steps:
             step += 1
             gstep = step0 + step
             raw = next(batches)
+            while not raw["key"]:  # every sample of the batch was skipped: take the next
+                report_skips(gstep)
+                raw = next(batches)
+            report_skips(gstep)
             if self.on_batch is not None:
                 self.on_batch(gstep, raw)
             raw = to_device(raw, device)
@@ -494,6 +572,8 @@ class _Run:
                 summary["lr"] = optimizer.param_groups[0]["lr"]
                 summary["images_per_s"] = (window_steps * tc.batch_size * env.world_size
                                            / max(now - window_t0, 1e-9))
+                if cfg.data.on_error == "skip":
+                    summary["skipped"] = sum(stream.skipped_per_shard.values())
                 if self.log is not None:
                     self.log.write({"kind": "train", "step": gstep, "stage": plan.name,
                                     **summary, "time": now})
@@ -506,7 +586,8 @@ class _Run:
                 continue
             distributed.broadcast_buffers(task)
             states = distributed.gather_objects(
-                {"rng": checkpoint.capture_rng(), "stream": stream.state_dict()})
+                {"rng": checkpoint.capture_rng(), "stream": stream.state_dict(),
+                 "skipped": dict(stream.skipped_per_shard)})
             if not env.is_main:
                 continue
             improved = False
@@ -524,8 +605,15 @@ class _Run:
                     best_score = score
                 self.bar.message(_val_line(gstep, result, improved))
             if do_ckpt or improved:
-                self._save(make_checkpoint(states), plan, stage_dir, periodic=do_ckpt,
-                           best=improved)
+                try:
+                    self._save(make_checkpoint(states), plan, stage_dir, periodic=do_ckpt,
+                               best=improved)
+                except atomic.DiskFullError as e:
+                    kept = (f"{self.last} (step {read_checkpoint(self.last)['step']}) is the "
+                            "run's newest complete checkpoint: continue with --resume once "
+                            "there is room" if self.last.exists() else
+                            "no checkpoint of this run was written yet")
+                    raise atomic.DiskFullError(f"{e}. {kept}") from None
         return task
 
     def _save(self, ckpt: dict[str, Any], plan: StagePlan, stage_dir: Path, *, periodic: bool,

@@ -5,7 +5,11 @@
 "orientation_error", "images_per_s", "time"}`` and validation records ``{"kind": "val",
 "step", "score", "scene_accuracy", "scenes": {"dataset/scene": {...medians...}}}``. Each line
 is flushed when written, so a killed run leaves a readable log; a resumed run first drops the
-lines after the checkpoint's step so the file reads as one uninterrupted run.
+lines after the checkpoint's step so the file reads as one uninterrupted run. Every line is
+strict JSON: a value that is not finite is written as ``null``. Under
+``data.on_error="skip"`` training records also hold ``skipped`` (samples skipped so far) and
+each step that skipped samples adds ``{"kind": "skipped", "step", "shards": {shard: n},
+"total", "last"}`` (rank 0's stream).
 
 The display is a tqdm bar on a terminal and one plain line per log step otherwise (log files,
 CI), both with step, loss, position/orientation error, images/s and the time left.
@@ -50,8 +54,17 @@ class MetricsLog:
         atomic.write_text(self.path, "".join(f"{line}\n" for line in kept))
 
     def write(self, record: dict[str, Any]) -> None:
-        self._file.write(json.dumps(record, allow_nan=True) + "\n")
-        self._file.flush()
+        """Append ``record`` as one line of strict JSON (a non-finite value, which Python
+        would write as ``NaN``, becomes ``null``)."""
+        try:
+            self._file.write(json.dumps(atomic.json_safe(record), allow_nan=False) + "\n")
+            self._file.flush()
+        except OSError as e:
+            full = atomic.disk_full(e, self.path, intact=f"the records before this one in "
+                                    f"{self.path.name} are intact")
+            if full is None:
+                raise
+            raise full from None
 
     def close(self) -> None:
         self._file.close()
