@@ -8,6 +8,7 @@ imports ``msapr.cli``.
 
 from __future__ import annotations
 
+import os
 import sys
 
 import typer
@@ -37,6 +38,26 @@ app = typer.Typer(
     # Markdown joins a docstring's wrapped lines into paragraphs (rich mode keeps the breaks).
     rich_markup_mode="markdown",
 )
+
+@app.callback()
+def options(
+    max_pixels: int = typer.Option(
+        None, "--max-pixels", metavar="N", help="Refuse images of more than N pixels in every "
+        "command and worker (pack, the training and evaluation stream, verify, predict, "
+        "attention): a small file can claim a huge size (a decompression bomb). Default "
+        "89478485 (Pillow's bound), or the environment variable MSAPR_MAX_PIXELS."),
+) -> None:
+    """Options before the command apply to all of msapr."""
+    if max_pixels is not None:
+        if max_pixels < 1:
+            raise MsaprError(f"--max-pixels {max_pixels}: give a pixel count >= 1")
+        # The environment reaches every worker process (forked or spawned) and every path.
+        os.environ["MSAPR_MAX_PIXELS"] = str(max_pixels)
+    elif os.environ.get("MSAPR_MAX_PIXELS"):
+        from msapr.manifests.images import max_pixels as limit
+
+        limit()  # a bad value is an error now, not in the middle of a pack
+
 
 app.command("synth")(synth.command)
 app.command("pack")(pack.command)

@@ -33,6 +33,9 @@ def command(
     workers: int = typer.Option(None, min=0, help="Stream worker processes (default: the "
                                 "checkpoint's data.workers)."),
     plots: bool = typer.Option(True, "--plots/--no-plots", help="Draw the PNG plots."),
+    verify: str = typer.Option("always", help="Check each image's sha256 and pose against "
+                               "its manifest row as it is read (data.verify): always (a "
+                               "report must not rest on tampered ground truth), or never."),
 ) -> None:
     """Evaluate a checkpoint per scene, the way the MS-Transformer paper reports it.
 
@@ -52,7 +55,7 @@ def command(
     report = evaluate(checkpoint, list(data), out, split=split, scenes=list(scene) or None,
                       batch_size=batch_size, device=device, precision=precision,
                       timing_images=timing_images,
-                      workers=workers, make_plots=plots)
+                      workers=workers, make_plots=plots, verify=verify)
     _print(report, out)
 
 

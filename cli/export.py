@@ -29,23 +29,27 @@ def command(
     """
     import importlib.util
 
-    from msapr.evaluate.export import check_export, export_model
+    from msapr.evaluate.export import export_checked, export_model
     from msapr.model.checkpoint import load_model
+    from msapr.storage import atomic
 
     if fmt not in ("onnx", "pt2"):
         raise MsaprError(f"--format {fmt!r}: choose onnx or pt2")
     if out.suffix != f".{fmt}":
         raise MsaprError(f"--out {out}: name the file with the .{fmt} suffix for --format {fmt}")
-    model, cfg, scenes = load_model(checkpoint, device="cpu")
-    export_model(model, cfg, scenes, fmt, out)  # type: ignore[arg-type]
+    atomic.check_output_file(out, "--out", f"model.{fmt}")
+    model, cfg, scenes = load_model(checkpoint, device="cpu")  # refuses non-finite weights
+    runnable = fmt != "onnx" or importlib.util.find_spec("onnxruntime") is not None
+    diff = None
+    if check and runnable:
+        # Checked before it is published: a file that differs never takes --out's name.
+        diff = export_checked(model, cfg, scenes, fmt, out)  # type: ignore[arg-type]
+    else:
+        export_model(model, cfg, scenes, fmt, out)  # type: ignore[arg-type]
     size_mb = out.stat().st_size / 2**20
     typer.echo(f"wrote {out} ({size_mb:.1f} MiB, {len(scenes)} scenes, input uint8 "
                f"(B, 3, {cfg.augment.crop}, {cfg.augment.crop}))")
-    if check and fmt == "onnx" and importlib.util.find_spec("onnxruntime") is None:
-        typer.echo("not checked: onnxruntime is not installed (pip install \"msapr[export]\")")
-    elif check:
-        diff = check_export(model, out)
+    if diff is not None:
         typer.echo(f"checked: max |difference| to PyTorch {diff:.2e}")
-        if not diff <= 1e-3:  # float32 reorderings stay near 1e-5; more is a wrong program
-            raise MsaprError(f"{out}: the exported model differs from PyTorch by {diff:.2e} "
-                             "(> 1e-3); please report this with the checkpoint's config")
+    elif check:
+        typer.echo("not checked: onnxruntime is not installed (pip install \"msapr[export]\")")

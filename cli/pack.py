@@ -141,6 +141,11 @@ def command(
         "committed; skip: leave bad samples out, listed in DIR/rejects/<dataset>.parquet."
     ),
     seed: int = typer.Option(0, help="Seed of the sample order within each scene."),
+    allow_outside: bool = typer.Option(
+        False, "--allow-outside-root", help="Let label files name images outside the "
+        "dataset's folder (../, absolute paths, symbolic links that lead out). By default "
+        "such an image is a bad sample, so that a label file cannot pull any file of the "
+        "machine into a pack."),
 ) -> None:
     """Pack datasets into webdataset shards (one set per scene and split) with Parquet
     manifests and a scene registry whose ids stay stable as datasets are added.
@@ -169,6 +174,7 @@ def command(
         images=images,
         scenes=[s.strip() for item in scenes for s in item.split(",") if s.strip()],
         on_error=on_error.value,
+        allow_outside=allow_outside,
     )
     options = PackOptions(
         resize_short=resize_short,

@@ -9,7 +9,7 @@ from typing import Any
 import typer
 from msapr.config.errors import MsaprError
 from msapr.config.run import PRESETS, resolve, run_config_from_dict
-from msapr.config.structured import load_file, merge, parse_overrides, to_dict
+from msapr.config.structured import ConfigError, load_file, merge, parse_overrides, to_dict
 
 
 def _overrides(set_: list[str], **options: Any) -> dict[str, Any]:
@@ -19,7 +19,11 @@ def _overrides(set_: list[str], **options: Any) -> dict[str, Any]:
         if value is None or value == []:
             continue
         section, key = dotted.split(".")
-        out.setdefault(section, {})[key] = value
+        if not isinstance(out.setdefault(section, {}), dict):
+            raise ConfigError(f"--set {section}={out[section]!r}: {section} is a table of "
+                              f"settings, not one value; set a key of it, e.g. --set "
+                              f"{dotted}=... (`msapr config --preset tiny` lists them)")
+        out[section][key] = value
     return out
 
 
@@ -74,6 +78,7 @@ def command(
     writes. Interrupted runs continue with --resume.
     """
     from msapr.model.checkpoint import read_checkpoint
+    from msapr.storage import atomic
     from msapr.train.loop import train
 
     if steps is not None and epochs is not None:
@@ -83,6 +88,7 @@ def command(
     for d in data:
         if not d.is_dir():
             raise MsaprError(f"--data {d}: no such directory; pass a pack made by msapr pack")
+    atomic.check_output_dir(out, "--out")
     overrides = _overrides(
         set_, **{
             "train.steps": steps, "train.epochs": epochs if epochs is not None else (
@@ -91,8 +97,10 @@ def command(
             "train.checkpoint_every": checkpoint_every, "train.device": device,
             "data.datasets": dataset, "data.scenes": scene, "data.mixing": mixing,
         })
-    length = {k: overrides["train"].pop(k) for k in ("steps", "epochs")
-              if k in overrides.get("train", {}) and (steps is not None or epochs is not None)}
+    train_set = overrides.get("train")
+    length = {k: train_set.pop(k) for k in ("steps", "epochs")
+              if isinstance(train_set, dict) and k in train_set
+              and (steps is not None or epochs is not None)}
     if resume:
         if preset is not None or config:
             raise MsaprError("--resume uses the run's saved settings; drop --preset/--config "
@@ -113,6 +121,9 @@ def command(
         typer.echo(json.dumps(plan, indent=2) if json_out else render_plan(plan))
         return
     last = train(cfg, data, out, resume=resume, init_from=init_from, progress=progress)
+    if not last.is_file():  # a run must never claim a file it did not write
+        raise MsaprError(f"the run ended without writing {last}; please report this with "
+                         f"{out / 'config.json'}")
     typer.echo(f"wrote {last}")
 
 

@@ -237,6 +237,7 @@ def write_attention(checkpoint: str | Path, image: str | Path, out_dir: str | Pa
                     device: str = "auto") -> dict[str, Path]:
     """``msapr attention``: load the checkpoint, preprocess ``image`` as for prediction, and
     write the figures (see :func:`render`) into ``out_dir``."""
+    atomic.check_output_dir(Path(out_dir), "--out")
     model, cfg, scenes = load_model(checkpoint, device=str(resolve_device(device)))
     img = load_rgb(image)
     pre = preprocess_pil(img, cfg.augment.crop, cfg.augment.resize_short)

@@ -23,6 +23,7 @@ import contextlib
 import importlib.util
 import json
 import logging
+import os
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -161,6 +162,32 @@ def export_model(model: nn.Module, cfg: Any, scenes: Scenes,
         program = export_program(model, cfg.augment.crop)
     (save_onnx if fmt == "onnx" else save_pt2)(program, meta, out)
     return out
+
+
+# Float32 reorderings stay near 1e-5; more than this is a wrong program.
+CHECK_TOLERANCE = 1e-3
+
+
+def export_checked(model: nn.Module, cfg: Any, scenes: Scenes, fmt: Literal["onnx", "pt2"],
+                   out: str | Path) -> float:
+    """Export like :func:`export_model`, run the file once against ``model``
+    (:func:`check_export`) and only then put it at ``out``; returns the largest difference.
+    A file that differs by more than :data:`CHECK_TOLERANCE` is removed, never published
+    (``out`` keeps what it held before)."""
+    out = Path(out)
+    staged = out.with_name(f".{out.stem}{atomic.TMP_TAG}{os.getpid()}-check{out.suffix}")
+    try:
+        export_model(model, cfg, scenes, fmt, staged)
+        diff = check_export(model, staged)
+        if not diff <= CHECK_TOLERANCE:
+            raise MsaprError(
+                f"{out}: the exported model differs from PyTorch by {diff:.2e} (> "
+                f"{CHECK_TOLERANCE:g}), so it was not written; please report this with the "
+                "checkpoint's config")
+        atomic.commit(staged, out)
+    finally:
+        staged.unlink(missing_ok=True)
+    return diff
 
 
 def export(checkpoint: str | Path, fmt: Literal["onnx", "pt2"], out: str | Path) -> Path:

@@ -162,6 +162,11 @@ def predict(checkpoint: str | Path, inputs: list[str | Path], scene: str | None 
     preprocessing used and the skipped files. Both are written atomically. ``precision``:
     ``fp32`` or ``bf16`` (:func:`msapr.model.inference.for_inference`).
     """
+    # Output paths first: a run must not end in a traceback after all its work.
+    for path, option, example in ((out_csv, "--csv", "predictions.csv"),
+                                  (out_json, "--json", "predictions.json")):
+        if path is not None:
+            atomic.check_output_file(Path(path), option, example)
     files = expand_inputs(inputs)
     if not files:
         raise MsaprError("no input images: name image files or directories that hold some")

@@ -34,6 +34,7 @@ from msapr.model.device import resolve_device
 from msapr.model.inference import inference_model
 from msapr.model.predict import run_model, sync
 from msapr.pipeline.augment import Augmenter
+from msapr.pipeline.decode import NO_SKIP_HINT
 from msapr.pipeline.selection import select
 from msapr.pipeline.stream import SceneStream
 from msapr.storage import atomic
@@ -154,11 +155,7 @@ def write_outputs(
     report. ``train_positions`` (per scene, (M, 3)) draws the training cameras behind the
     trajectories."""
     out = Path(out)
-    if out.exists() and any(out.iterdir()) and not (out / "report.json").exists():
-        raise MsaprError(
-            f"--out {out} is a non-empty folder without an earlier report.json; give a new or "
-            "empty folder (msapr replaces a report folder as a whole)"
-        )
+    check_report_dir(out)
     with atomic.staged_dir(out, replace=True) as tmp:
         (tmp / "plots").mkdir()
         table = to_table(pred, baselines)
@@ -172,6 +169,16 @@ def write_outputs(
         # Strict JSON (no NaN), two-space indented.
         atomic.write_json(tmp / "report.json", report, indent=2)
     return report
+
+
+def check_report_dir(out: Path) -> None:
+    """``out`` can take a report: absent, empty, or an earlier report (replaced whole)."""
+    atomic.check_output_dir(out, "--out")
+    if out.exists() and any(out.iterdir()) and not (out / "report.json").exists():
+        raise MsaprError(
+            f"--out {out} is a non-empty folder without an earlier report.json; give a new or "
+            "empty folder (msapr replaces a report folder as a whole)"
+        )
 
 
 def _write_plots(root: Path, table, report, model_scenes, train_positions) -> list[str]:
@@ -212,6 +219,7 @@ def evaluate(
     timing_images: int = 32,
     workers: int | None = None,
     make_plots: bool = True,
+    verify: str = "always",
 ) -> dict[str, Any]:
     """Evaluate ``checkpoint`` on ``packs`` and write the report folder ``out``; returns the
     report (the content of ``report.json``).
@@ -220,11 +228,17 @@ def evaluate(
     packs, each of which the model must know). ``timing_images``: how many images to time at
     batch 1 (0 skips it). ``workers``: stream workers (default: the checkpoint's setting).
     ``precision``: ``fp32`` or ``bf16`` (:func:`msapr.model.inference.for_inference`).
+    ``verify``: check every image's sha256 and pose against its manifest row as it is read
+    (``data.verify``; ``always`` by default: a report must not rest on tampered ground
+    truth).
     """
     checkpoint = Path(checkpoint)
     packs = [Path(p) for p in packs]
     if batch_size < 1:
         raise MsaprError(f"--batch-size must be at least 1, got {batch_size}")
+    if verify not in ("always", "first-epoch", "never"):
+        raise MsaprError(f"--verify {verify!r}: choose always, first-epoch or never")
+    check_report_dir(Path(out))  # before the work, not after it
     dev = resolve_device(device)
     model, cfg, model_scenes = load_model(checkpoint, dev)
     model = inference_model(model, precision)
@@ -232,7 +246,8 @@ def evaluate(
     # on_error="fail": a report must cover every test image; a malformed one is an error
     # naming its shard, never a silently smaller test set.
     data_cfg = replace(cfg.data, datasets=[], scenes=list(scenes or []), on_error="fail",
-                       workers=cfg.data.workers if workers is None else workers)
+                       workers=cfg.data.workers if workers is None else workers,
+                       verify=verify)
     # Scenes first: a model of other scenes is the real problem, whatever else may not fit.
     data_scenes = [tuple(s) for s in select(packs, data_cfg, split, "all").identities]
     to_model = match_scenes(data_scenes, model_scenes, checkpoint)
@@ -240,7 +255,7 @@ def evaluate(
     # packs whose images differ in size (indoor 4:3, outdoor 16:9) evaluate together.
     stream = SceneStream(packs, data_cfg, split=split, part="all", batch_size=batch_size,
                          mode="once", image_size=cfg.augment.crop,
-                         resize_short=cfg.augment.resize_short)
+                         resize_short=cfg.augment.resize_short, hint=NO_SKIP_HINT)
     assert [tuple(s) for s in stream.scenes] == data_scenes
     augment = Augmenter(cfg.augment, train=False)
 

@@ -92,6 +92,11 @@ def check_c2w_matrices(m: np.ndarray) -> list[str | None]:
 # canonical form msapr writes: unit quaternion to float rounding, w >= 0. Readers normalise
 # what they read, so a norm this far from 1 is a reader bug or a hand-made label.
 STORED_NORM_TOL = 1e-3
+# The largest camera coordinate msapr stores (metres, each axis): beyond any Earth-bound
+# frame (UTM northings stay below 1e7 m). Positions train in float32, whose spacing at 1e7
+# is already a metre; a 1e300 from a broken file would overflow to inf in the loss. Re-centre
+# or rescale such coordinates before packing.
+MAX_COORDINATE_M = 1e7
 
 
 def stored_pose_fault(position, orientation) -> str | None:
@@ -105,6 +110,10 @@ def stored_pose_fault(position, orientation) -> str | None:
         return f"pose values are not all numbers ({p} {q})"
     if not all(math.isfinite(v) for v in (*p, *q)):
         return f"non-finite pose {p} {q}"
+    if any(abs(v) > MAX_COORDINATE_M for v in p):
+        return (f"position {p} lies beyond {MAX_COORDINATE_M:g} m of the origin on an axis, "
+                "msapr's bound for camera coordinates (metres); re-centre or rescale them "
+                "(a value this large is usually a unit or parsing error)")
     norm = math.sqrt(sum(v * v for v in q))
     if abs(norm - 1.0) > STORED_NORM_TOL or q[0] < 0:
         return f"orientation {q} is not a unit quaternion with w >= 0 (norm {norm:.6f})"

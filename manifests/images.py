@@ -65,18 +65,15 @@ def _too_large(w: int, h: int, limit: int) -> ImageFault:
 
 
 def _open_bounded(fp, formats: list[str] | None, limit: int) -> Image.Image:
-    """``Image.open`` refusing images over ``limit`` pixels before any pixel is decoded
-    (Pillow's own bound follows the limit, so it never refuses first with other words)."""
-    Image.MAX_IMAGE_PIXELS = limit
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-        try:
-            img = Image.open(fp, formats=formats)
-        except Image.DecompressionBombError:
-            img = None
-        if img is None:  # more than twice the limit: Pillow gave no size, read it ourselves
-            raise ImageFault(f"image has more than twice the limit of {limit} pixels (a "
-                             "decompression bomb; `msapr --max-pixels N` raises the limit)")
+    """``Image.open`` (which reads the header only), refusing an image over ``limit`` pixels
+    before any pixel is decoded. Pillow's own bound is lifted meanwhile, so that the one
+    limit decides and the message can give the image's size."""
+    bound = Image.MAX_IMAGE_PIXELS
+    Image.MAX_IMAGE_PIXELS = None
+    try:
+        img = Image.open(fp, formats=formats)
+    finally:
+        Image.MAX_IMAGE_PIXELS = bound
     w, h = img.size
     if w * h > limit:
         raise _too_large(w, h, limit)

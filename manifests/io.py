@@ -86,7 +86,8 @@ def read_table(path: Path, schema: pa.Schema) -> pa.Table:
     except FileNotFoundError:
         raise NotAPackError(f"{path}: missing") from None
     except (OSError, pa.ArrowException) as e:
-        raise MsaprError(f"{path}: not a readable Parquet file ({e}); repack it") from None
+        raise MsaprError(f"{path}: not a readable Parquet file ({e}); repack: `msapr pack` "
+                         "of the dataset's source into the same --out rebuilds it") from None
     meta = table.schema.metadata or {}
     found = meta.get(b"msapr.schema_version", b"?").decode()
     if found != SCHEMA_VERSION:

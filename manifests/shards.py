@@ -9,6 +9,7 @@ base name, so keys never contain one.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import tarfile
@@ -51,9 +52,20 @@ class ShardWriter:
         self.samples = 0
 
     def _write(self, data: bytes) -> None:
-        self._file.write(data)
+        try:
+            self._file.write(data)
+        except OSError as e:
+            self._fail(e)
         self._hash.update(data)
         self.size += len(data)
+
+    def _fail(self, e: OSError) -> None:
+        """Remove the partial file and raise ``e`` (a full disk as DiskFullError)."""
+        self.abort()
+        full = atomic.disk_full(e, self.path, intact="no shard was published half-written")
+        if full is None:
+            raise e
+        raise full from None
 
     def add(self, key: str, members: Sequence[tuple[str, bytes]]) -> None:
         """Append one sample: ``members`` are ``(extension, bytes)`` pairs, written in order."""
@@ -73,14 +85,20 @@ class ShardWriter:
         pad = -self.size % _RECORD
         if pad:
             self._write(b"\0" * pad)
-        self._file.flush()
-        os.fsync(self._file.fileno())
-        self._file.close()
+        try:
+            self._file.flush()
+            os.fsync(self._file.fileno())
+            self._file.close()
+        except OSError as e:
+            self._fail(e)
         atomic.commit(self._partial, self.path)
         return self._hash.hexdigest(), self.size
 
     def abort(self) -> None:
-        self._file.close()
+        # Closing flushes the buffer, which fails again on a full disk: that second error
+        # must not hide the first (the caller's), and the partial file must go either way.
+        with contextlib.suppress(OSError):
+            self._file.close()
         self._partial.unlink(missing_ok=True)
 
     def __enter__(self) -> ShardWriter:

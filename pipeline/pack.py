@@ -18,6 +18,7 @@ The output contract (layout, sample fields, manifest columns, guarantees) is in
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
@@ -29,6 +30,7 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import pyarrow as pa
 import pyarrow.parquet as pq
 from msapr.config.errors import MsaprError
 from msapr.geometry.checks import stored_pose_fault
@@ -40,8 +42,8 @@ from msapr.manifests.io import (
     SHARDS_DIR,
     SOURCE_KEY,
     is_pack,
+    manifest_paths,
     manifest_rel,
-    read_manifests,
     read_scenes,
     read_shard_index,
     read_table,
@@ -148,7 +150,28 @@ def pack(
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise MsaprError(f"--out {out}: exists and is not a directory")
+    made = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
+    try:
+        return _pack(out, sources, options, source_options, log, progress)
+    except atomic.DiskFullError as e:
+        raise atomic.DiskFullError(
+            f"{e}. The pack {out} is as it was before this dataset: what was finished stays "
+            f"staged in {out / STAGING_NAME} and the next `msapr pack` of the same sources "
+            "continues from it") from None
+    except OSError as e:
+        full = atomic.disk_full(e, Path(e.filename or out))
+        if full is None:
+            raise
+        raise full from None
+    finally:
+        if made:
+            with contextlib.suppress(OSError):  # a refused or failed first pack: no folder
+                out.rmdir()
+
+
+def _pack(out: Path, sources, options: PackOptions, source_options, log: Log,
+          progress: Progress | None) -> PackReport:
     report = PackReport(out)
     workers = default_workers() if options.workers is None else options.workers
     # The pool before the lock: forked workers must not inherit the lock's file descriptor
@@ -254,7 +277,7 @@ def _pack_dataset(
         )
     rejects = [[r.source, r.reason] for r in result.rejects]
 
-    registry = read_scenes(root) if is_pack(root) else None
+    registry = _read_registry(root, dataset, log)
     samples, more = _keyed_samples(dataset, result.records, registry, faults)
     rejects += more
     if not samples:
@@ -272,7 +295,7 @@ def _pack_dataset(
     staging = Staging(root, dataset)
     if staging.discard_partials():
         log("discarded shards that an interrupted run left unfinished")
-    committed = _committed_shards(root, dataset)
+    committed = _committed_shards(root, dataset, log)
     before = _previous_source(root, dataset)
     here = str(Path(result.root).resolve())
     if before is not None and before.get("root") != here:
@@ -367,22 +390,58 @@ def _keyed_samples(
     return [_Sample(r, k, ids[r.scene]) for k, r in keyed], rejects
 
 
+def _manifest_dataset(path: Path) -> str:
+    """The dataset of ``manifests/<dataset>-<split>.parquet`` (dataset names may hold '-')."""
+    return path.name.removesuffix(".parquet").rsplit("-", 1)[0]
+
+
+def _readable_manifests(root: Path, log: Log, skip: str | None = None) -> Iterator[pa.Table]:
+    """Every manifest of the pack that reads (those of dataset ``skip`` left out); a damaged
+    one of another dataset is logged and passed over (repacking that dataset rebuilds it)."""
+    for path in manifest_paths(root):
+        if _manifest_dataset(path) == skip:
+            continue
+        try:
+            yield read_table(path, MANIFEST_SCHEMA)
+        except MsaprError as e:
+            log(f"warning: {e}; dataset {_manifest_dataset(path)!r} needs repacking")
+
+
+def _read_registry(root: Path, dataset: str, log: Log) -> pa.Table | None:
+    """The pack's scene registry; a damaged ``scenes.parquet`` is rebuilt from the
+    manifests (the scene ids are in their rows), since `pack` owns both and must be able to
+    repair what it wrote. A dataset whose manifests are damaged too is left out of the
+    rebuilt registry (it gets its ids back, new ones, when it is repacked)."""
+    if not is_pack(root):
+        return None
+    try:
+        return read_scenes(root)
+    except MsaprError as e:
+        log(f"{root / SCENES_FILE} cannot be used ({e}); rebuilding it from the manifests")
+    by_dataset: dict[str, list[dict]] = defaultdict(list)
+    for table in _readable_manifests(root, log):
+        for row in table.to_pylist():
+            by_dataset[row["dataset"]].append(row)
+    rows: list[dict] = []
+    for ds, ds_rows in sorted(by_dataset.items()):
+        ids = {r["scene"]: r["scene_id"] for r in ds_rows}
+        rows += registry_rows(ds, ids, ds_rows)
+    return pa.Table.from_pylist(rows, schema=SCENES_SCHEMA).sort_by("scene_id")
+
+
 def _check_keys_unique_in_pack(root: Path, dataset: str, samples: list[_Sample]) -> None:
     if not is_pack(root):
         return
-    others = read_manifests(root)
-    if others.num_rows == 0:
-        return
     mine = {s.key for s in samples}
-    for key, other in zip(
-        others.column("key").to_pylist(), others.column("dataset").to_pylist(), strict=True
-    ):
-        if other != dataset and key in mine:
-            raise MsaprError(
-                f"sample key {key!r} of dataset {dataset!r} is already used by dataset "
-                f"{other!r} in {root} (their names sanitise alike); pack one under another "
-                "--name"
-            )
+    for table in _readable_manifests(root, lambda _msg: None, skip=dataset):
+        for key, other in zip(table.column("key").to_pylist(),
+                              table.column("dataset").to_pylist(), strict=True):
+            if other != dataset and key in mine:
+                raise MsaprError(
+                    f"sample key {key!r} of dataset {dataset!r} is already used by dataset "
+                    f"{other!r} in {root} (their names sanitise alike); pack one under another "
+                    "--name"
+                )
 
 
 def _order_key(seed: int, key: str) -> bytes:
@@ -488,16 +547,22 @@ def _fingerprint(shard: _Shard, opts: PackOptions, stat: _StatCache) -> str:
     return h.hexdigest()
 
 
-def _committed_shards(root: Path, dataset: str) -> dict[str, tuple[dict, list[dict]]]:
-    """``{shard: (index entry, manifest rows)}`` for the dataset as it is in the pack now."""
+def _committed_shards(root: Path, dataset: str, log: Log) -> dict[str, tuple[dict, list[dict]]]:
+    """``{shard: (index entry, manifest rows)}`` for the dataset as it is in the pack now (a
+    damaged manifest keeps nothing: its split's shards are encoded again)."""
     out: dict[str, tuple[dict, list[dict]]] = {}
     for split in SPLITS:
         path = root / manifest_rel(dataset, split)
         if not path.is_file():
             continue
-        index = read_shard_index(path)
+        try:
+            index = read_shard_index(path)
+            table = read_table(path, MANIFEST_SCHEMA)
+        except (MsaprError, OSError, pa.ArrowException) as e:
+            log(f"{path} cannot be used ({e}); rebuilding it (its shards are encoded again)")
+            continue
         rows: dict[str, list[dict]] = defaultdict(list)
-        for row in read_table(path, MANIFEST_SCHEMA).to_pylist():
+        for row in table.to_pylist():
             rows[row["shard"]].append(row)
         for rel, entry in index.items():
             out[rel] = (entry, rows.get(rel, []))
@@ -509,8 +574,11 @@ def _previous_source(root: Path, dataset: str) -> dict | None:
     path = root / manifest_rel(dataset, "train")
     if not path.is_file():
         return None
-    meta = pq.read_schema(path).metadata or {}
-    return json.loads(meta[SOURCE_KEY]) if SOURCE_KEY in meta else None
+    try:
+        meta = pq.read_schema(path).metadata or {}
+        return json.loads(meta[SOURCE_KEY]) if SOURCE_KEY in meta else None
+    except (OSError, ValueError, pa.ArrowException):  # damaged: it is being rebuilt
+        return None
 
 
 def _intact(path: Path, sha256: str | None, size: int) -> bool:

@@ -68,6 +68,44 @@ def disk_full(e: BaseException, path: Path, intact: str | None = None) -> DiskFu
         "(or raise the quota) and run the command again")
 
 
+def _existing_ancestor(path: Path) -> Path:
+    p = path.parent
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
+def _check_parent(path: Path, option: str) -> None:
+    folder = _existing_ancestor(path)
+    if not folder.is_dir():
+        raise MsaprError(f"{option} {path}: {folder} is a file, not a folder; choose another "
+                         "place")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise MsaprError(f"{option} {path}: cannot write into {folder} (permission denied); "
+                         "choose another place")
+
+
+def check_output_file(path: Path, option: str, example: str = "") -> None:
+    """Refuse, before any work starts, an output file that cannot be written: an existing
+    folder, a path below a file, a folder without write permission. ``option`` names the
+    command-line option in the message, ``example`` a file name to suggest."""
+    path = Path(path)
+    if path.is_dir():
+        hint = f" (e.g. {path / example})" if example else ""
+        raise MsaprError(f"{option} {path}: is a folder; give a file name inside it{hint}")
+    _check_parent(path, option)
+
+
+def check_output_dir(path: Path, option: str) -> None:
+    """Like :func:`check_output_file` for an output folder: ``path`` must be a folder or
+    absent (then made later), with a writable place above it."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise MsaprError(f"{option} {path}: is a file, not a folder; give a folder (new or "
+                         "empty, or one this command wrote before)")
+    _check_parent(path, option)
+
+
 def json_safe(obj: Any) -> Any:
     """``obj`` with every non-finite float (NaN, infinities) replaced by ``None``, so that it
     is strict JSON (Python's ``json`` would write ``NaN``, which other readers refuse)."""

@@ -56,7 +56,7 @@ def _as_cambridge(root: Path, plan, tmp: Path) -> tuple[str, SourceOptions]:
 
 def _as_7scenes(root: Path, plan, tmp: Path) -> tuple[str, SourceOptions]:
     """The renders as 7Scenes: split lists, c2w matrices, the images linked under 7Scenes
-    names."""
+    names (symbolic links out of the dataset's folder, hence allow_outside)."""
     out = tmp / "seven"
     for sc in plan.scenes:
         d = out / sc.name
@@ -73,7 +73,7 @@ def _as_7scenes(root: Path, plan, tmp: Path) -> tuple[str, SourceOptions]:
                     "".join(" ".join(f"{v:.17g}" for v in row) + "\n" for row in m))
                 (sd / f"frame-{i:06d}.color.png").symlink_to(
                     root / sc.name / seq.folder / plan.image_name(stem))
-    return str(out), SourceOptions()
+    return str(out), SourceOptions(allow_outside=True)
 
 
 def _as_colmap(root: Path, plan, tmp: Path) -> tuple[str, SourceOptions]:

@@ -28,7 +28,7 @@ from msapr.pipeline.sources.faults import Faults, at
 from msapr.pipeline.sources.options import SourceOptions
 from msapr.pipeline.sources.records import Row, keep_good, to_records
 from msapr.pipeline.sources.scenefolders import detect_scene, load_scenes, resolve_scene_format
-from msapr.pipeline.sources.tree import Tree
+from msapr.pipeline.sources.tree import Tree, outside_reason
 
 FORMAT = "cambridge"
 OPTIONS = ("scenes",)  # SourceOptions fields this reader uses (besides name, on_error)
@@ -109,6 +109,10 @@ def read_scene(tree: Tree, dataset: str, faults: Faults) -> list[Record]:
                 )
                 continue
             seen[image] = f"{fname}:{n}"
+            real = tree.outside(image)
+            if real is not None:
+                faults.sample(where, outside_reason(tree, image, real), source, scene)
+                continue
             if not tree.is_file(image):
                 faults.sample(where, f"image {tree.where(image)} is missing", source, scene)
                 continue

@@ -35,7 +35,7 @@ from msapr.pipeline.sources.records import (
     select_scenes,
     to_records,
 )
-from msapr.pipeline.sources.tree import DirTree
+from msapr.pipeline.sources.tree import DirTree, outside_reason
 
 _IMAGE_HEAD = struct.Struct("<i4d3di")  # image_id, qvec, tvec, camera_id
 _POINT2D_BYTES = 24  # x, y (double), point3D_id (int64)
@@ -272,7 +272,7 @@ def load(layout: Layout, options: SourceOptions) -> SourceResult:
 
 
 def _scene_records(dataset, scene, root, images: Path, entries, options, lists, prefix, faults):
-    tree = DirTree(images)
+    tree = DirTree(images, allow_outside=options.allow_outside)
     try:
         base = images.relative_to(root).as_posix() + "/"
     except ValueError:
@@ -296,6 +296,10 @@ def _scene_records(dataset, scene, root, images: Path, entries, options, lists, 
     frames = frame_names([n for n, _, _ in kept], [(scene, s) for s in seqs])
     for (name, values, where), seq, frame in zip(kept, seqs, frames, strict=True):
         source = base + name
+        real = tree.outside(name)
+        if real is not None:
+            faults.sample(where, outside_reason(tree, name, real), source, scene)
+            continue
         if not tree.is_file(name):
             faults.sample(where, f"image {images / name} is missing", source, scene)
             continue

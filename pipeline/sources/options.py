@@ -30,6 +30,11 @@ class SourceOptions:
     images: Path | None = None  # colmap: the image folder (default: found beside the model)
     scenes: list[str] = field(default_factory=list)  # read only these scenes (empty: all)
     on_error: Literal["fail", "skip"] = "fail"
+    # Every reader keeps the images it packs inside its dataset's folder (resolved, symlinks
+    # included): a label line naming ../x.png, /etc/x.png or a symlink that leads out is a
+    # bad sample, so a label file cannot pull any image of the host into a pack. True: the
+    # user knows the images live elsewhere (`msapr pack --allow-outside-root`).
+    allow_outside: bool = False
 
     def __post_init__(self) -> None:
         for name, value, choices in (

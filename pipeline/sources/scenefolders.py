@@ -97,5 +97,6 @@ def load_scenes(layout: Layout, options: SourceOptions, fmt: str, markers: Seque
     chosen = select_scenes(list(scenes), options.scenes, str(path))
     records: list[Record] = []
     for scene in chosen:
+        scenes[scene].allow_outside = options.allow_outside
         records += read_scene(scenes[scene], name, faults)
     return finish(name, fmt, root, records, faults, {s: scenes[s].where() for s in chosen})

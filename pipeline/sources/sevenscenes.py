@@ -27,7 +27,7 @@ from msapr.pipeline.sources.faults import Faults, at
 from msapr.pipeline.sources.options import SourceOptions
 from msapr.pipeline.sources.records import Row, keep_good, to_records
 from msapr.pipeline.sources.scenefolders import detect_scene, load_scenes, resolve_scene_format
-from msapr.pipeline.sources.tree import Tree
+from msapr.pipeline.sources.tree import Tree, outside_reason
 
 FORMAT = "7scenes"
 OPTIONS = ("scenes",)  # SourceOptions fields this reader uses (besides name, on_error)
@@ -165,6 +165,11 @@ def read_scene(tree: Tree, dataset: str, faults: Faults) -> list[Record]:
                 continue
             if "color.png" not in kinds[frame]:
                 faults.sample(seq_tree.where(image), "image is missing", source, scene)
+                continue
+            real = seq_tree.outside(image) or seq_tree.outside(pose)
+            if real is not None:  # a symbolic link leading out of the scene's folder
+                faults.sample(seq_tree.where(image), outside_reason(seq_tree, image, real),
+                              source, scene)
                 continue
             text = seq_tree.read(pose).decode("ascii", "replace")
             parsed = _parse_pose(text)

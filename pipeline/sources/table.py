@@ -44,7 +44,7 @@ from msapr.pipeline.sources.records import (
     select_scenes,
     to_records,
 )
-from msapr.pipeline.sources.tree import DirTree
+from msapr.pipeline.sources.tree import DirTree, outside_reason
 
 FORMAT = "table"
 # SourceOptions fields this reader uses (besides name, on_error).
@@ -193,7 +193,8 @@ def convert_poses(
 
 
 def _source(image: str, root: Path) -> str:
-    """The image path relative to the dataset root (an absolute path outside it stays so)."""
+    """The image path relative to the dataset root (an absolute path outside it, allowed by
+    --allow-outside-root, stays so)."""
     p = Path(image)
     if not p.is_absolute():
         return PurePosixPath(image).as_posix()
@@ -259,6 +260,10 @@ def _row_candidate(
         faults.sample(location, reason, source, scene)
         return None
     path = Path(image) if Path(image).is_absolute() else root / image
+    real = images.outside(image)
+    if real is not None:
+        faults.sample(location, outside_reason(images, image, real), source, scene)
+        return None
     exists = path.is_file() if Path(image).is_absolute() else images.is_file(image)
     if not exists:
         faults.sample(location, f"image {path} is missing", source, scene)
@@ -282,7 +287,7 @@ def load_tables(
 ) -> SourceResult:
     """Records from one or more tables read with the same column mapping and conventions."""
     faults = Faults(dataset, options.on_error)
-    images = DirTree(root)
+    images = DirTree(root, allow_outside=options.allow_outside)
     scenes: dict[str, str] = {}  # scene -> the first file naming it
     seen: dict[str, str] = {}  # source -> location of its first row
     found: list[_Candidate] = []

@@ -3,10 +3,17 @@
 Readers walk a dataset through this one interface, so a scene unpacked on disk and the same
 scene still inside its official zip (or zip of zips) give the same records, with the same
 ``source`` paths, differing only in where the bytes are read from.
+
+A tree on disk also keeps its readers inside it: :meth:`Tree.outside` says when a path a
+label file names leads out of the tree's top folder (``..``, an absolute path, or a symbolic
+link, all resolved), and each reader reports such an image as a bad sample
+(:func:`outside_reason`) unless the user allowed it (``--allow-outside-root``). A symbolic
+link loop reads as a missing entry, never as an ``OSError``.
 """
 
 from __future__ import annotations
 
+import errno
 import os
 from pathlib import Path
 
@@ -18,6 +25,12 @@ class Tree:
     """Files under one folder. ``rel`` paths are relative to it, ``/``-separated."""
 
     name: str  # the folder's own name (a scene's name, for a scene folder)
+    allow_outside: bool = False  # --allow-outside-root: outside() never objects
+
+    def outside(self, rel: str) -> str | None:
+        """Where ``rel`` really leads (resolved) when that is outside the tree's top folder
+        and the user did not allow it, else None. A zip's entries never leave the zip."""
+        return None
 
     def entries(self, rel: str = "") -> dict[str, bool]:
         """Names in the folder ``rel`` -> whether each is a folder; ``{}`` if there is none."""
@@ -52,29 +65,50 @@ class Tree:
 
 class DirTree(Tree):
     # Paths are joined as strings: pathlib's parsing costs more than reading a pose file.
-    def __init__(self, root: Path):
+    def __init__(self, root: Path, *, top: str | None = None, allow_outside: bool = False):
         self.root = Path(root)
         self.name = self.root.name
         self._root = str(self.root)
         self._listings: dict[str, dict[str, bool]] = {}
+        # The folder nothing may leave: the tree a reader was given (sub-trees share it).
+        self.top = top if top is not None else os.path.realpath(self._root)
+        self.allow_outside = allow_outside
 
     def _join(self, rel: str) -> str:
         return os.path.join(self._root, rel) if rel else self._root
 
+    def outside(self, rel: str) -> str | None:
+        if self.allow_outside:
+            return None
+        real = os.path.realpath(self._join(rel))
+        return None if real == self.top or real.startswith(self.top + os.sep) else real
+
     def entries(self, rel: str = "") -> dict[str, bool]:
         got = self._listings.get(rel)
         if got is None:
+            got = {}
             try:
                 with os.scandir(self._join(rel)) as it:
-                    got = {e.name: e.is_dir() for e in it}
+                    for e in it:
+                        try:
+                            got[e.name] = e.is_dir()
+                        except OSError:  # a symbolic link loop: not a usable entry
+                            continue
             except (FileNotFoundError, NotADirectoryError):
-                got = {}
+                pass
+            except OSError as e:
+                if e.errno != errno.ELOOP:
+                    raise SourceError(f"{self._join(rel)}: cannot list the folder "
+                                      f"({e.strerror})") from None
             self._listings[rel] = got
         return got
 
     def read(self, rel: str) -> bytes:
-        with open(self._join(rel), "rb") as f:
-            return f.read()
+        try:
+            with open(self._join(rel), "rb") as f:
+                return f.read()
+        except OSError as e:
+            raise SourceError(f"{self._join(rel)}: cannot read ({e.strerror})") from None
 
     def where(self, rel: str = "") -> str:
         return self._join(rel)
@@ -83,7 +117,7 @@ class DirTree(Tree):
         return Path(self._join(rel)), None
 
     def sub(self, rel: str) -> Tree:
-        return DirTree(self.root / rel)
+        return DirTree(self.root / rel, top=self.top, allow_outside=self.allow_outside)
 
     def zip(self, rel: str) -> Tree:
         return ZipTree(self.root / rel)
@@ -143,3 +177,11 @@ class ZipTree(Tree):
                 "outer archive first"
             )
         return ZipTree(self.path, self._member(rel))
+
+
+def outside_reason(tree: Tree, rel: str, real: str) -> str:
+    """The fault message for an image ``rel`` of ``tree`` that leads to ``real``, outside."""
+    top = getattr(tree, "top", None) or tree.where()
+    return (f"image {tree.where(rel)} leads outside {top} (to {real}); a label file may "
+            "name only images inside its dataset's folder. Move the image in, or pass "
+            "--allow-outside-root if the images live elsewhere on purpose")
