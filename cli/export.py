@@ -16,6 +16,7 @@ def command(
     out: Path = typer.Option(..., "--out", "-o", help="File to write (.onnx or .pt2)."),
     check: bool = typer.Option(True, help="Run the written file once on random images and "
                                "compare it with the PyTorch model."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress; only the result."),
 ) -> None:
     """Export a trained model that takes a uint8 image batch and returns scene
     log-probabilities, position and quaternion.
@@ -29,6 +30,7 @@ def command(
     """
     import importlib.util
 
+    from msapr.console import Progress
     from msapr.evaluate.export import export_checked, export_model
     from msapr.model.checkpoint import load_model
     from msapr.storage import atomic
@@ -38,14 +40,19 @@ def command(
     if out.suffix != f".{fmt}":
         raise MsaprError(f"--out {out}: name the file with the .{fmt} suffix for --format {fmt}")
     atomic.check_output_file(out, "--out", f"model.{fmt}")
+    checking = check and (fmt == "pt2" or importlib.util.find_spec("onnxruntime") is not None)
+    bar = Progress(f"export {fmt}", 1, unit="steps", enabled=not quiet)
+    bar.message(f"exporting {checkpoint} to {fmt} (tracing the model: up to a minute)"
+                + (", then checking it against PyTorch on random images" if checking else ""))
     model, cfg, scenes = load_model(checkpoint, device="cpu")  # refuses non-finite weights
-    runnable = fmt != "onnx" or importlib.util.find_spec("onnxruntime") is not None
     diff = None
-    if check and runnable:
+    if checking:
         # Checked before it is published: a file that differs never takes --out's name.
         diff = export_checked(model, cfg, scenes, fmt, out)  # type: ignore[arg-type]
     else:
         export_model(model, cfg, scenes, fmt, out)  # type: ignore[arg-type]
+    bar.update(1)
+    bar.close()
     size_mb = out.stat().st_size / 2**20
     typer.echo(f"wrote {out} ({size_mb:.1f} MiB, {len(scenes)} scenes, input uint8 "
                f"(B, 3, {cfg.augment.crop}, {cfg.augment.crop}))")

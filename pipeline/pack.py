@@ -165,9 +165,15 @@ def pack(
             raise
         raise full from None
     finally:
-        if made:
-            with contextlib.suppress(OSError):  # a refused or failed first pack: no folder
-                out.rmdir()
+        if made:  # a refused or failed first pack leaves no folder, unless shards to keep
+            _remove_empty_folders(out)
+
+
+def _remove_empty_folders(top: Path) -> None:
+    """Remove ``top`` and the folders below it that hold no file (deepest first)."""
+    for folder, _dirs, _files in sorted(os.walk(top), key=lambda w: -w[0].count(os.sep)):
+        with contextlib.suppress(OSError):  # not empty: it keeps what is in it
+            os.rmdir(folder)
 
 
 def _pack(out: Path, sources, options: PackOptions, source_options, log: Log,
