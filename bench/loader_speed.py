@@ -167,13 +167,15 @@ def per_file_sample(path: Path, rng: np.random.Generator) -> np.ndarray:
     return ((arr - MEAN) / STD).transpose(2, 0, 1)
 
 
-def stream_rate(pack: Path, workers: int, batches: int) -> dict[str, float]:
+def stream_rate(pack: Path, workers: int, batches: int, verify: str = "never"
+                ) -> dict[str, float]:
     """SceneStream's images per wall second after the first batch, per CPU second of its
-    workers (of the main process when ``workers=0``), and the seconds to the first batch."""
+    workers (of the main process when ``workers=0``), and the seconds to the first batch.
+    ``verify``: ``data.verify`` (``always`` digests every sample against its manifest row)."""
     from msapr.config.run import DataConfig
     from msapr.pipeline.stream import SceneStream
 
-    cfg = DataConfig(workers=workers, val_fraction=0.0, shuffle_buffer=256)
+    cfg = DataConfig(workers=workers, val_fraction=0.0, shuffle_buffer=256, verify=verify)
     stream = SceneStream([pack], cfg, batch_size=8, mode="infinite", image_size=224)
     t0 = time.perf_counter()
     it = iter(stream.loader())
@@ -214,6 +216,8 @@ def main() -> None:
     ap.add_argument("--batches", type=int, default=120, help="stream batches per worker count")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds (default 3)")
     ap.add_argument("--json", action="store_true", help="print a JSON object as the last line")
+    ap.add_argument("--verify-cost", action="store_true", help="only the stream (0 and 1 "
+                    "worker) with data.verify=never against always, interleaved rounds")
     args = ap.parse_args()
 
     import torch
@@ -231,9 +235,22 @@ def main() -> None:
         out["png_kib"] = round(sum(p.stat().st_size for p in pngs) / len(pngs) / 1024, 1)
         out["jpg_kib"] = round(sum(map(len, jpgs)) / len(jpgs) / 1024, 1)
         rng = np.random.default_rng(0)
+        if args.verify_cost:
+            for _ in range(args.rounds):
+                r = {}
+                for w in (0, 1):
+                    for verify in ("never", "always"):
+                        m = stream_rate(pack, w, args.batches, verify)
+                        r[f"stream_w{w}_{verify}_images_per_s"] = m["wall"]
+                        r[f"stream_w{w}_{verify}_images_per_worker_cpu_s"] = m["worker_cpu"]
+                    r[f"verify_w{w}_cpu_cost"] = 1 - (
+                        r[f"stream_w{w}_always_images_per_worker_cpu_s"]
+                        / r[f"stream_w{w}_never_images_per_worker_cpu_s"])
+                rounds.append(r)
+            args.seconds = 0.0
         # Rounds interleave the loaders so that a change in the machine's load hits them all;
         # the medians over rounds are reported.
-        for _ in range(args.rounds):
+        for _ in range(0 if args.verify_cost else args.rounds):
             r: dict[str, float] = {}
             r["decode_only_images_per_s"], r["decode_only_images_per_cpu_s"] = rate(
                 lambda b: decode_image(b, "jpg"), jpgs, args.seconds)
@@ -256,10 +273,12 @@ def main() -> None:
             r["cpu_ratio_w2_vs_decode_only"] = (r["stream_w2_images_per_worker_cpu_s"]
                                                 / r["decode_only_images_per_cpu_s"])
             rounds.append(r)
-        out["augment_cpu_images_per_s"] = augment_rate(args.seconds)
+        if not args.verify_cost:
+            out["augment_cpu_images_per_s"] = augment_rate(args.seconds)
     for k in rounds[0]:
         out[k] = float(np.median([r[k] for r in rounds]))
-    out["images_per_s"] = out["stream_w1_images_per_s"]
+    if not args.verify_cost:
+        out["images_per_s"] = out["stream_w1_images_per_s"]
     out["rounds"] = args.rounds
     out = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in out.items()}
     width = max(map(len, out))

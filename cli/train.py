@@ -159,6 +159,15 @@ def command(
         raise MsaprError(f"the run ended without writing {last}; please report this with "
                          f"{out / 'config.json'}")
     typer.echo(f"wrote {last}")
+    skipped: dict[str, int] = {}
+    for rank in read_checkpoint(last).get("skipped") or []:
+        for shard, n in (rank or {}).items():
+            skipped[shard] = skipped.get(shard, 0) + int(n)
+    if skipped:  # seen whatever the progress setting: the run trained on less than its data
+        typer.echo(f"skipped {sum(skipped.values())} malformed sample(s) in "
+                   f"{len(skipped)} shard(s) (data.on_error=skip; per shard in "
+                   f"{out / 'metrics.jsonl'}, kind \"skipped\"): " + ", ".join(
+                       f"{sh} {n}" for sh, n in sorted(skipped.items())), err=True)
 
 
 def resume_argv(argv: list[str]) -> list[str]:
