@@ -454,6 +454,28 @@ def test_a_full_disk_during_a_checkpoint_write_keeps_the_previous_one(monkeypatc
     assert not _temps(tmp_path)
 
 
+def test_a_full_disk_during_training_names_the_newest_complete_checkpoint(
+        cli, monkeypatch, fault_pack, tmp_path):
+    from msapr.model import checkpoint as ckpt
+
+    run = tmp_path / "run"
+    real = ckpt._Recording.write
+
+    def full_after_the_first(self, data):
+        if (run / "last.pt").exists():
+            self.error = self.error or OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+            raise self.error
+        return real(self, data)
+
+    monkeypatch.setattr(ckpt._Recording, "write", full_after_the_first)
+    r = cli("train", "--data", fault_pack, "--out", run, "--preset", "tiny", "--steps", "4",
+            "--checkpoint-every", "2", "--no-progress", *[f"--set={s}" for s in FAST])
+    r.refused("cannot write", "No space left", "(step 2)", "--resume")
+    monkeypatch.undo()
+    assert ckpt.read_checkpoint(run / "last.pt")["step"] == 2
+    assert not _temps(run)
+
+
 # ----------------------------------------------------------------------------- 10, 13 ckpts
 
 
@@ -619,11 +641,26 @@ def _tampered(pack: Path, dest: Path, how: str) -> Path:
     if how == "flip":
         at = data.index(b"\xff\xda") + 40  # inside the first JPEG's scan data
         data[at] ^= 0x01
-    shard.write_bytes(bytes(data))
+        shard.write_bytes(bytes(data))
+        return dest
+    import io
+    import tarfile
+
+    with tarfile.open(fileobj=io.BytesIO(bytes(data))) as tar:  # swap two samples' images
+        members = [(m, tar.extractfile(m).read()) for m in tar.getmembers()]
+    images = [i for i, (m, _) in enumerate(members) if not m.name.endswith(".json")]
+    a, b = images[0], images[1]
+    members[a], members[b] = (members[a][0], members[b][1]), (members[b][0], members[a][1])
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w", format=tarfile.USTAR_FORMAT) as tar:
+        for m, payload in members:
+            m.size = len(payload)
+            tar.addfile(m, io.BytesIO(payload))
+    shard.write_bytes(buf.getvalue())
     return dest
 
 
-@pytest.mark.parametrize("how", ["flip", "pose"])
+@pytest.mark.parametrize("how", ["flip", "swap", "pose"])
 def test_data_verify_catches_tampered_samples(fault_pack, tmp_path, how):
     from msapr.config.errors import MsaprError
     from msapr.config.run import DataConfig
