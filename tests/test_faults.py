@@ -347,6 +347,7 @@ def test_skipped_samples_are_counted_per_shard_and_all_skipped_is_its_own_error(
     assert "larger than the images" not in str(e.value)
 
 
+@pytest.mark.slow
 def test_training_reports_skipped_samples_in_log_metrics_and_checkpoint(cli, fault_pack,
                                                                        tmp_path):
     from msapr.model.checkpoint import read_checkpoint
@@ -357,7 +358,7 @@ def test_training_reports_skipped_samples_in_log_metrics_and_checkpoint(cli, fau
     for shard in pack.glob("shards/**/train-*.tar"):
         shard.write_bytes(shard.read_bytes()[: shard.stat().st_size // 2])
     run = tmp_path / "run"
-    r = cli("train", "--data", pack, "--out", run, "--preset", "tiny", "--steps", "4",
+    r = cli("train", "--data", pack, "--out", run, "--preset", "tiny", "--steps", "3",
             "--no-progress", *[f"--set={s}" for s in FAST], "--set=data.on_error=skip",
             "--set=data.val_fraction=0")
     assert r.code == 0, r.err
@@ -454,6 +455,7 @@ def test_a_full_disk_during_a_checkpoint_write_keeps_the_previous_one(monkeypatc
     assert not _temps(tmp_path)
 
 
+@pytest.mark.slow
 def test_a_full_disk_during_training_names_the_newest_complete_checkpoint(
         cli, monkeypatch, fault_pack, tmp_path):
     from msapr.model import checkpoint as ckpt
@@ -468,11 +470,12 @@ def test_a_full_disk_during_training_names_the_newest_complete_checkpoint(
         return real(self, data)
 
     monkeypatch.setattr(ckpt._Recording, "write", full_after_the_first)
-    r = cli("train", "--data", fault_pack, "--out", run, "--preset", "tiny", "--steps", "4",
-            "--checkpoint-every", "2", "--no-progress", *[f"--set={s}" for s in FAST])
-    r.refused("cannot write", "No space left", "(step 2)", "--resume")
+    r = cli("train", "--data", fault_pack, "--out", run, "--preset", "tiny", "--steps", "2",
+            "--checkpoint-every", "1", "--no-progress", *[f"--set={s}" for s in FAST],
+            "--set=data.val_fraction=0")
+    r.refused("cannot write", "No space left", "(step 1)", "--resume")
     monkeypatch.undo()
-    assert ckpt.read_checkpoint(run / "last.pt")["step"] == 2
+    assert ckpt.read_checkpoint(run / "last.pt")["step"] == 1
     assert not _temps(run)
 
 

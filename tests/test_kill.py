@@ -27,7 +27,7 @@ from msapr.train.progress import read_metrics
 pytestmark = pytest.mark.slow
 
 KILLS = 10
-STEPS = 36
+STEPS = 48
 # A 32 px crop of 48 px images, 4 a step, one loader worker; checkpoints every 2 steps and
 # logs every 3, so that logging windows straddle the checkpoints a run resumes from.
 SETTINGS = ["augment.crop=32", "augment.resize_short=48", "train.batch_size=4",
@@ -96,23 +96,38 @@ def _last_step(run: Path) -> int:
         return -1
 
 
+def _version(path: Path) -> tuple[int, int] | None:
+    """Which file ``path`` is now (replaced atomically, each write is a new inode)."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_ino, st.st_mtime_ns
+
+
 def _kill_once(cmd: list[str], run: Path, moment: tuple[str, float], log: Path) -> str:
     """Start ``cmd``, kill -9 it at ``moment``; returns what happened."""
     kind, delay = moment
-    start_step = _last_step(run)
+    last = run / "last.pt"
+    start = _version(last)
+    stale = set(_temps(run))  # left by the previous kill, for this start to remove
     with open(log, "ab") as out:
         proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=ENV)
     deadline = time.monotonic() + 120
     armed_at = None
     kids: set[int] = set()
+    polls = 0
     while proc.poll() is None:
         assert time.monotonic() < deadline, f"{moment}: the run made no progress in 120 s"
-        kids |= _children(proc.pid)
-        if kind == "temp" and _temps(run) and _last_step(run) >= 0:
+        polls += 1
+        if polls % 20 == 1:
+            kids |= _children(proc.pid)
+        if kind == "temp" and last.exists() and any(
+                ".pt.tmp-" in p.name for p in set(_temps(run)) - stale):
             break  # inside a checkpoint write
         if kind == "startup" and armed_at is None:
             armed_at = time.monotonic()
-        if kind == "step" and armed_at is None and _last_step(run) > start_step:
+        if kind == "step" and armed_at is None and _version(last) not in (None, start):
             armed_at = time.monotonic()
         if armed_at is not None and time.monotonic() - armed_at >= delay:
             break
@@ -147,15 +162,16 @@ def test_kill_9_at_random_moments_then_resume_is_exact(kill_pack, tmp_path):
     kinds = ["temp"] * 4 + ["startup"] * 2 + ["step"] * 4
     rng.shuffle(kinds)
     moments = [(k, round(rng.uniform(0.5, 4.0) if k == "startup" else
-                         rng.uniform(0.0, 0.4), 3)) for k in kinds]
+                         rng.uniform(0.0, 0.15), 3)) for k in kinds]
     history = []
     for moment in moments:
         history.append(_kill_once(cmd, run, moment, log))
         if "ended by itself" in history[-1]:
             break
-    killed = sum("killed" in h for h in history)
+    killed = [h for h in history if "killed" in h]
     schedule = f"seed {seed}:\n" + "\n".join(history)
-    assert killed >= KILLS - 2, schedule  # a run may finish before its last kills
+    assert len(killed) == KILLS, schedule
+    assert any("(0 child" not in h for h in killed), schedule  # workers were there to kill
 
     done = subprocess.run(cmd, capture_output=True, text=True, env=ENV)
     assert done.returncode == 0, schedule + "\n" + done.stdout + done.stderr
