@@ -71,11 +71,26 @@ def _print_version(value: bool) -> None:
 
 
 @app.callback()
-def _root(version: bool = typer.Option(False, "--version", callback=_print_version,
-                                       is_eager=True, help="Print msapr's version and exit.")
-          ) -> None:
+def _root(
+    version: bool = typer.Option(False, "--version", callback=_print_version, is_eager=True,
+                                 help="Print msapr's version and exit."),
+    max_pixels: int = typer.Option(
+        None, "--max-pixels", metavar="N", help="Refuse images of more than N pixels in every "
+        "command and worker (pack, the training and evaluation stream, verify, predict, "
+        "attention): a small file can claim a huge size (a decompression bomb). Default "
+        "89478485 (Pillow's bound), or the environment variable MSAPR_MAX_PIXELS."),
+) -> None:
     """Multi-scene absolute camera pose regression: pack datasets into shards, train one
     MS-Transformer for many scenes, evaluate it per scene."""
+    if max_pixels is not None:
+        if max_pixels < 1:
+            raise MsaprError(f"--max-pixels {max_pixels}: give a pixel count >= 1")
+        # The environment reaches every worker process (forked or spawned) and every path.
+        os.environ["MSAPR_MAX_PIXELS"] = str(max_pixels)
+    elif os.environ.get("MSAPR_MAX_PIXELS"):
+        from msapr.manifests.images import max_pixels as limit
+
+        limit()  # a bad value is an error now, not in the middle of a pack
 
 
 app.command("synth")(synth.command)

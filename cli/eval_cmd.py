@@ -39,6 +39,9 @@ def command(
                                 "one per 4 loader workers, or OMP_NUM_THREADS)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress; only the tables "
                                "and the files written."),
+    verify: str = typer.Option("always", help="Check each image's sha256 and pose against "
+                               "its manifest row as it is read (data.verify): always (a "
+                               "report must not rest on tampered ground truth), or never."),
 ) -> None:
     """Evaluate a checkpoint per scene, the way the MS-Transformer paper reports it.
 
@@ -58,7 +61,7 @@ def command(
     report = evaluate(checkpoint, list(data), out, split=split, scenes=list(scene) or None,
                       batch_size=batch_size, device=device, precision=precision,
                       timing_images=timing_images, workers=workers, make_plots=plots,
-                      threads=threads, progress=not quiet)
+                      threads=threads, progress=not quiet, verify=verify)
     _print(report, out)
 
 
