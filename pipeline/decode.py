@@ -22,6 +22,12 @@ place in the schedule.
 
 Images decode with :func:`msapr.manifests.images.decode_image` (libjpeg-turbo for JPEGs,
 reduced-size DCT decoding where the stream's resize allows).
+
+With ``data.verify`` (:func:`decode_sample`'s ``verify``) each image is also checked
+against its manifest row as it is read: its bytes' sha256 must be the manifest's, so flipped
+bytes or swapped images cannot train or evaluate silently (the pose is the manifest's and
+always checked against the label member; ``msapr verify`` checks a whole pack the same way,
+ahead of time).
 """
 
 from __future__ import annotations
@@ -39,8 +45,11 @@ from msapr.pipeline.selection import Shard
 from msapr.storage.reader import ByteSource, open_source
 from msapr.storage.remote import DEFAULT_RETRY, Retry
 
-_HINT = ('re-pack the data with `msapr pack` (or check it with `msapr verify`), or set '
-         'data.on_error="skip" to skip such samples')
+SKIP_HINT = ('re-pack the data with `msapr pack` (or check it with `msapr verify`), or set '
+             'data.on_error="skip" to skip such samples')
+# For streams that must not skip (evaluation: a report covers every test image).
+NO_SKIP_HINT = ("re-pack the data with `msapr pack` (or check it with `msapr verify`); "
+                "evaluation reads every sample, so it cannot skip this one")
 
 
 class ShardError(MsaprError):
@@ -62,6 +71,7 @@ class RawSample:
     error: str | None = None
     index: object = None  # the shard's SampleIndex
     row: int = -1
+    hashed: bool = False  # the image's sha256 was checked when it was read
 
 
 def _malformed(shard: str, key: str, why: str) -> str:
@@ -75,12 +85,13 @@ def _about(shard: str, e: Exception) -> str:
 
 
 def read_selected(shard: Shard, *, skip: int = 0, on_error: str = "fail",
-                  cache: object | None = None, retry: Retry = DEFAULT_RETRY
-                  ) -> Iterator[RawSample]:
+                  cache: object | None = None, retry: Retry = DEFAULT_RETRY,
+                  hint: str = SKIP_HINT) -> Iterator[RawSample]:
     """The selected samples of ``shard`` (its ``samples`` index) from the ``skip``-th on,
     in tar order, undecoded, each fetched at its recorded offset (see the module docstring).
 
-    ``cache``: a :class:`~msapr.storage.cache.ShardCache` for remote shards. Under
+    ``cache``: a :class:`~msapr.storage.cache.ShardCache` for remote shards; ``hint``: what
+    an error tells the user to do. Under
     ``on_error="skip"`` a malformed or unreadable sample is returned with ``error`` set, so
     the count (and every later sample's place in the schedule) stays as the manifest says.
     """
@@ -117,16 +128,18 @@ def read_selected(shard: Shard, *, skip: int = 0, on_error: str = "fail",
             else:
                 why = sample.check_members(key, found.fields)
                 if found.repeated:
-                    why = "a member is repeated"
+                    why = ("a member is repeated, or the sample's members are not adjacent in "
+                           "the tar")
                 if why is None and check_digest:
                     image = found.fields[sample.image_ext(found.fields)]
                     if hashlib.sha256(image).hexdigest() != index.sha256[i]:
                         why = ("the image bytes differ from the manifest's sha256 (the object "
                                "was changed or corrupted after packing)")
                 raw = RawSample(key, path, shard.scene, found.fields,
-                                _malformed(path, key, why) if why else None, index, i)
+                                _malformed(path, key, why) if why else None, index, i,
+                                hashed=check_digest)
             if raw.error and on_error == "fail":
-                raise ShardError(f"{raw.error}; {_HINT}")
+                raise ShardError(f"{raw.error}; {hint}")
             yield raw
     except ShardError as e:
         if on_error == "fail":
@@ -146,10 +159,11 @@ class Decoded:
 
 
 def decode_sample(raw: RawSample, identity: tuple[str, str], *, resize_short: int = 0,
-                  draft: bool = True) -> Decoded:
+                  draft: bool = True, verify: bool = False) -> Decoded:
     """Decode one checked sample of scene ``identity``, its label from the manifest row
     (checked against the shard's label member); raises :class:`ShardError` naming the
-    shard and key when its content is malformed."""
+    shard and key when its content is malformed, or (``verify``: ``data.verify``) when its
+    image bytes are not the manifest's."""
     index, i = raw.index, raw.row
     width, height = int(index.width[i]), int(index.height[i])
     position, orientation = index.position[i], index.orientation[i]
@@ -165,6 +179,12 @@ def decode_sample(raw: RawSample, identity: tuple[str, str], *, resize_short: in
             raise ValueError(f"the image decodes to shape {image.shape}, the manifest's "
                              f"{width}x{height} RGB"
                              + (f" resized to {w}x{h}" if (w, h) != (width, height) else ""))
+        # After decoding: a broken image says how it is broken. A remote image read without
+        # a cache was hashed already (read_selected).
+        if verify and not raw.hashed and (
+                hashlib.sha256(raw.fields[ext]).hexdigest() != index.sha256[i]):
+            raise ValueError("the image bytes' sha256 is not the manifest's (damaged or "
+                             "swapped images; data.verify)")
     except (ValueError, ImageFault) as e:
         raise ShardError(_malformed(raw.shard, raw.key, str(e))) from None
     return Decoded(image=image, position=position, orientation=orientation)
