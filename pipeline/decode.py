@@ -8,8 +8,7 @@ Shards are untrusted input. The tar header before the image must name the sample
 member with the row's size, and the members that follow it under the same key must be what
 the sample format says (:mod:`msapr.manifests.sample`): one image and one label, nothing
 else (webdataset's decoders are not used: their defaults unpickle ``.pyd``/``.pth``
-members; nothing is ever unpickled here, other members are not even read). The label
-member must be the JSON object msapr writes and agree with the row; an image whose
+members; nothing is ever unpickled here, other members are not even read). An image whose
 signature is not its extension's format, that does not decode, or whose size differs from
 the row's makes the sample malformed too; read from a remote store without a cache, its
 bytes must also have the row's sha256. Under ``on_error="fail"`` (the default) the first
@@ -23,11 +22,13 @@ place in the schedule.
 Images decode with :func:`msapr.manifests.images.decode_image` (libjpeg-turbo for JPEGs,
 reduced-size DCT decoding where the stream's resize allows).
 
-With ``data.verify`` (:func:`decode_sample`'s ``verify``) each image is also checked
-against its manifest row as it is read: its bytes' sha256 must be the manifest's, so flipped
-bytes or swapped images cannot train or evaluate silently (the pose is the manifest's and
-always checked against the label member; ``msapr verify`` checks a whole pack the same way,
-ahead of time).
+With ``data.verify`` (:func:`decode_sample`'s ``verify``) each sample is also checked
+against its manifest row as it is read: its label member must say the row's scene, pose and
+size, and its image bytes' sha256 must be the row's, so flipped bytes, swapped images or an
+edited pose cannot train or evaluate silently (``msapr verify`` checks a whole pack the same
+way, ahead of time). Without it (``data.verify=never``, or after the first epoch) the label
+is the manifest row's, unchecked; the tar header at the recorded offset is always checked,
+since the sample could not be read otherwise.
 """
 
 from __future__ import annotations
@@ -160,18 +161,19 @@ class Decoded:
 
 def decode_sample(raw: RawSample, identity: tuple[str, str], *, resize_short: int = 0,
                   draft: bool = True, verify: bool = False) -> Decoded:
-    """Decode one checked sample of scene ``identity``, its label from the manifest row
-    (checked against the shard's label member); raises :class:`ShardError` naming the
-    shard and key when its content is malformed, or (``verify``: ``data.verify``) when its
-    image bytes are not the manifest's."""
+    """Decode one checked sample of scene ``identity``, its label from the manifest row;
+    raises :class:`ShardError` naming the shard and key when its content is malformed, or
+    (``verify``: ``data.verify``) when its label member or image bytes are not the
+    manifest's."""
     index, i = raw.index, raw.row
     width, height = int(index.width[i]), int(index.height[i])
     position, orientation = index.position[i], index.orientation[i]
     try:
-        why = sample.label_disagrees(raw.fields[sample.LABEL_EXT], identity, position,
-                                     orientation, width, height)
-        if why:
-            raise ValueError(why)
+        if verify:  # the label is the manifest row's; the shard's copy must say the same
+            why = sample.label_disagrees(raw.fields[sample.LABEL_EXT], identity, position,
+                                         orientation, width, height)
+            if why:
+                raise ValueError(why)
         ext = sample.image_ext(raw.fields)
         image = decode_image(raw.fields[ext], ext, resize_short=resize_short, draft=draft)
         w, h = resized_size(width, height, resize_short)

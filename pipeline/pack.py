@@ -254,7 +254,10 @@ def _publish_lock(stage: Path, log: Log) -> PackLock:
 
 def _check_out_dir(out: Path) -> None:
     if is_pack(out):
-        meta = pq.read_schema(out / SCENES_FILE).metadata or {}
+        try:
+            meta = pq.read_schema(out / SCENES_FILE).metadata or {}
+        except (OSError, ValueError, pa.ArrowException):
+            return  # a damaged registry: this pack rebuilds it from the manifests
         found = meta.get(b"msapr.schema_version", b"?").decode()
         if found != SCHEMA_VERSION:
             raise MsaprError(

@@ -677,6 +677,12 @@ def test_data_verify_catches_tampered_samples(fault_pack, tmp_path, how):
             list(s.loader())
     s = SceneStream([pack], DataConfig(val_fraction=0, verify="never"), batch_size=4,
                     mode="once")
+    if how == "swap":
+        # Samples are read at the offsets the manifest records: a rewritten tar whose
+        # members moved is found out without data.verify too (the header there differs).
+        with pytest.raises(MsaprError, match=r"the shard and its manifest disagree"):
+            list(s.loader())
+        return
     assert len([k for b in s.loader() for k in b["key"]]) > 0
 
 
