@@ -14,6 +14,12 @@ implementation reads) and in a pack as 341x256 JPEGs (quality 95, ``msapr pack``
   in the worker, augmentation off since it runs on the GPU) with 0 / 1 / 2 DataLoader
   workers, timed from the first batch on (worker start-up reported separately);
   ``images_per_s`` is the one-worker figure;
+* ``s3_warm_images_per_s``, ``s3_cold_images_per_s``, ``s3_stream_images_per_s``: the same
+  one-worker stream reading the pack from a loopback S3 server (moto's standalone server, in
+  its own process, on 127.0.0.1): warm, with every shard already in ``data.cache_dir``;
+  cold, with a cache capped below one shard, so that every shard visit downloads the shard
+  (and checks its sha256) as a first epoch does; and without a cache (range requests,
+  each image checked against its sha256). ``s3_*_vs_local``: each over ``images_per_s``;
 * ``augment_cpu_images_per_s``: the train augmentation (ColorJiggle on the 224 crops) on the
   CPU, for machines without a GPU.
 
@@ -28,11 +34,14 @@ run, not numbers across runs.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import io
 import json
 import os
 import platform
-import tarfile
+import socket
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -62,12 +71,14 @@ def synthetic_photo(rng: np.random.Generator, w: int = 640, h: int = 480) -> np.
 
 def make_data(root: Path, n: int, n_png: int) -> tuple[list[Path], list[bytes], Path]:
     """PNG files of the first ``n_png`` images (PNG encoding is what makes set-up slow), the
-    stored JPEG bytes of all ``n``, and a one-scene pack holding those JPEGs."""
+    stored JPEG bytes of all ``n``, and a one-scene pack holding those JPEGs (written with
+    the packer's shard writer and schemas, shard index included)."""
     import hashlib
 
-    import pyarrow as pa
-    import pyarrow.parquet as pq
+    from msapr.manifests.io import SHARD_INDEX_KEY, write_table
+    from msapr.manifests.sample import label, label_bytes
     from msapr.manifests.schema import MANIFEST_SCHEMA, SCENES_SCHEMA
+    from msapr.manifests.shards import ShardWriter
 
     rng = np.random.default_rng(0)
     pngs, jpgs, rows = [], [], []
@@ -83,33 +94,28 @@ def make_data(root: Path, n: int, n_png: int) -> tuple[list[Path], list[bytes], 
         buf = io.BytesIO()
         img.resize((341, 256), Image.Resampling.BILINEAR).save(buf, "JPEG", quality=95)
         jpgs.append(buf.getvalue())
+    index = {}
     for s in range(0, n, shard_size):
         rel = f"shards/bench/room/train-{s // shard_size:06d}.tar"
-        (pack / rel).parent.mkdir(parents=True, exist_ok=True)
-        with tarfile.open(pack / rel, "w") as tar:
+        with ShardWriter(pack / rel) as writer:
             for i in range(s, min(s + shard_size, n)):
                 key = f"bench_room_seq-01_{i:06d}"
-                label = {"dataset": "bench", "scene": "room", "scene_id": 0, "split": "train",
-                         "seq": "seq-01", "position": [0.01 * i, 0.0, 0.0],
-                         "orientation": [1.0, 0.0, 0.0, 0.0], "width": 341, "height": 256,
-                         "source": f"frame-{i:06d}.color.png"}
-                for ext, data in (("jpg", jpgs[i]), ("json", json.dumps(label).encode())):
-                    info = tarfile.TarInfo(f"{key}.{ext}")
-                    info.size = len(data)
-                    tar.addfile(info, io.BytesIO(data))
-                rows.append({"key": key, "shard": rel, "dataset": "bench", "scene": "room",
-                             "scene_id": 0, "split": "train", "seq": "seq-01",
-                             "position": label["position"], "orientation": label["orientation"],
-                             "width": 341, "height": 256,
-                             "sha256": hashlib.sha256(jpgs[i]).hexdigest(),
-                             "source": f"frame-{i:06d}.color.png"})
-    (pack / "manifests").mkdir(parents=True, exist_ok=True)
-    pq.write_table(pa.Table.from_pylist(rows, schema=MANIFEST_SCHEMA),
-                   pack / "manifests" / "bench-train.parquet")
-    pq.write_table(pa.Table.from_pylist([{
+                lab = label(dataset="bench", scene="room", scene_id=0, split="train",
+                            seq="seq-01", position=[0.01 * i, 0.0, 0.0],
+                            orientation=[1.0, 0.0, 0.0, 0.0], width=341, height=256,
+                            source=f"frame-{i:06d}.color.png")
+                writer.add(key, [("jpg", jpgs[i]), ("json", label_bytes(lab))])
+                offset, size = writer.last["jpg"]
+                rows.append({"key": key, "shard": rel, "offset": offset, "size": size, **lab,
+                             "sha256": hashlib.sha256(jpgs[i]).hexdigest()})
+            sha, size = writer.commit()
+        index[rel] = {"sha256": sha, "bytes": size, "fingerprint": "", "rejects": []}
+    write_table(pack / "manifests" / "bench-train.parquet", rows, MANIFEST_SCHEMA,
+                {SHARD_INDEX_KEY: json.dumps(index, sort_keys=True).encode()})
+    write_table(pack / "scenes.parquet", [{
         "scene_id": 0, "dataset": "bench", "scene": "room", "n_train": n, "n_test": 0,
         "position_min": [0.0] * 3, "position_max": [0.01 * n, 0, 0], "position_mean": [0.0] * 3,
-    }], schema=SCENES_SCHEMA), pack / "scenes.parquet")
+    }], SCENES_SCHEMA)
     return pngs, jpgs, pack
 
 
@@ -167,15 +173,17 @@ def per_file_sample(path: Path, rng: np.random.Generator) -> np.ndarray:
     return ((arr - MEAN) / STD).transpose(2, 0, 1)
 
 
-def stream_rate(pack: Path, workers: int, batches: int, verify: str = "never"
-                ) -> dict[str, float]:
+def stream_rate(pack: Path | str, workers: int, batches: int, verify: str = "never",
+                **data: object) -> dict[str, float]:
     """SceneStream's images per wall second after the first batch, per CPU second of its
     workers (of the main process when ``workers=0``), and the seconds to the first batch.
-    ``verify``: ``data.verify`` (``always`` digests every sample against its manifest row)."""
+    ``verify``: ``data.verify`` (``always`` digests every sample against its manifest row);
+    ``data``: more ``DataConfig`` settings (storage options, cache)."""
     from msapr.config.run import DataConfig
     from msapr.pipeline.stream import SceneStream
 
-    cfg = DataConfig(workers=workers, val_fraction=0.0, shuffle_buffer=256, verify=verify)
+    cfg = DataConfig(workers=workers, val_fraction=0.0, shuffle_buffer=256, verify=verify,
+                     **data)
     stream = SceneStream([pack], cfg, batch_size=8, mode="infinite", image_size=224)
     t0 = time.perf_counter()
     it = iter(stream.loader())
@@ -190,6 +198,35 @@ def stream_rate(pack: Path, workers: int, batches: int, verify: str = "never"
     return {"wall": n / (t2 - t1), "startup": t1 - t0,
             "worker_cpu": n / ((k2 - k1) if workers else (c2 - c1)),
             "main_cpu_s_per_image": (c2 - c1) / n}
+
+
+@contextlib.contextmanager
+def loopback_s3(pack: Path):
+    """``(url of the pack, storage options)`` on a moto S3 server started in its own process
+    on 127.0.0.1 (its CPU is not this process's), stopped afterwards."""
+    import s3fs
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    creds = {"AWS_ACCESS_KEY_ID": "bench", "AWS_SECRET_ACCESS_KEY": "bench",
+             "AWS_DEFAULT_REGION": "us-east-1"}
+    os.environ.update(creds)
+    proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p",
+                             str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    endpoint = f"http://127.0.0.1:{port}"
+    try:
+        for _ in range(300):
+            with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port)):
+                break
+            time.sleep(0.1)
+        fs = s3fs.S3FileSystem(endpoint_url=endpoint)
+        fs.mkdir("bench")
+        fs.put(f"{pack}/", "bench/pack/", recursive=True)
+        yield "s3://bench/pack", {"endpoint_url": endpoint}
+    finally:
+        proc.terminate()
+        proc.wait()
 
 
 def augment_rate(seconds: float) -> float:
@@ -216,6 +253,7 @@ def main() -> None:
     ap.add_argument("--batches", type=int, default=120, help="stream batches per worker count")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds (default 3)")
     ap.add_argument("--json", action="store_true", help="print a JSON object as the last line")
+    ap.add_argument("--no-s3", action="store_true", help="leave out the loopback S3 rows")
     ap.add_argument("--verify-cost", action="store_true", help="only the stream (0 and 1 "
                     "worker) with data.verify=never against always, interleaved rounds")
     args = ap.parse_args()
@@ -228,9 +266,14 @@ def main() -> None:
                  "cpu_count": os.cpu_count(), "python": platform.python_version(),
                  "torch": torch.__version__}
     rounds: list[dict[str, float]] = []
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp, contextlib.ExitStack() as stack:
         t = time.perf_counter()
         pngs, jpgs, pack = make_data(Path(tmp), args.images, max(20, args.images // 6))
+        remote = None if args.no_s3 else stack.enter_context(loopback_s3(pack))
+        if remote is not None:
+            url, options = remote
+            warm = {"storage_options": options, "cache_dir": f"{tmp}/cache-warm"}
+            stream_rate(url, 0, args.images // 8 * 3, **warm)  # fills the cache
         out["setup_s"] = round(time.perf_counter() - t, 1)
         out["png_kib"] = round(sum(p.stat().st_size for p in pngs) / len(pngs) / 1024, 1)
         out["jpg_kib"] = round(sum(map(len, jpgs)) / len(jpgs) / 1024, 1)
@@ -265,6 +308,16 @@ def main() -> None:
                 r[f"stream_w{w}_images_per_worker_cpu_s"] = m["worker_cpu"]
                 r[f"stream_w{w}_startup_s"] = m["startup"]
                 r[f"stream_w{w}_main_cpu_ms_per_image"] = 1e3 * m["main_cpu_s_per_image"]
+            if remote is not None:
+                kinds = {"warm": warm,
+                         "cold": {"storage_options": options, "cache_max_gb": 1e-9,
+                                  "cache_dir": f"{tmp}/cache-cold-{len(rounds)}"},
+                         "stream": {"storage_options": options}}
+                for name, data in kinds.items():
+                    m = stream_rate(url, 1, args.batches, **data)
+                    r[f"s3_{name}_images_per_s"] = m["wall"]
+                    r[f"s3_{name}_images_per_worker_cpu_s"] = m["worker_cpu"]
+                    r[f"s3_{name}_vs_local"] = m["wall"] / r["stream_w1_images_per_s"]
             r["ratio_w1_vs_decode_only"] = (r["stream_w1_images_per_s"]
                                             / r["decode_only_images_per_s"])
             r["ratio_w1_vs_per_file"] = r["stream_w1_images_per_s"] / r["per_file_images_per_s"]

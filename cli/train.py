@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 import typer
+from msapr.cli.storage import check_data, parse_storage_options, storage_option
 from msapr.config.errors import MsaprError
 from msapr.config.run import PRESETS, resolve, run_config_from_dict
 from msapr.config.structured import ConfigError, load_file, merge, parse_overrides, to_dict
@@ -29,8 +30,9 @@ def _overrides(set_: list[str], **options: Any) -> dict[str, Any]:
 
 
 def command(
-    data: list[Path] = typer.Option(..., "--data", help="Pack directory (msapr pack); repeat "
-                                    "for several packs. Scenes from all packs train together."),
+    data: list[str] = typer.Option(..., "--data", help="Pack (msapr pack): a folder or a URL "
+                                   "(s3://bucket/pack, gs://, az://, https://, pipe:); repeat "
+                                   "for several packs. Scenes from all packs train together."),
     out: Path = typer.Option(..., "--out", help="Run directory: last.pt, best.pt, step-*.pt, "
                              "config.json, metrics.jsonl."),
     preset: str = typer.Option(None, help="The recipe to start from: " + ", ".join(PRESETS)
@@ -82,6 +84,7 @@ def command(
                                  "decays, what trains, scene draws) and exit without training."),
     json_out: bool = typer.Option(False, "--json", help="With --dry-run: the plan as JSON "
                                   "(docs/train.md)."),
+    storage_option: list[str] = storage_option(),
 ) -> None:
     """Train one MS-Transformer for every selected scene of the packs.
 
@@ -103,9 +106,7 @@ def command(
         raise MsaprError("--steps and --epochs both given: pass one")
     if json_out and not dry_run:
         raise MsaprError("--json goes with --dry-run (a training run writes RUN/metrics.jsonl)")
-    for d in data:
-        if not d.is_dir():
-            raise MsaprError(f"--data {d}: no such directory; pass a pack made by msapr pack")
+    check_data(data)
     atomic.check_output_dir(out, "--out")
     overrides = _overrides(
         set_, **{
@@ -145,6 +146,9 @@ def command(
         cfg = dataclasses.replace(cfg, model=source_model)
         init_from = None
     cfg = with_length(cfg, length)
+    given = parse_storage_options(storage_option)
+    if given:  # over the settings' own storage options, key by key
+        cfg = merge(cfg, {"data": {"storage_options": {**cfg.data.storage_options, **given}}})
     if dry_run:
         from msapr.train.dryrun import dry_run_plan, render_plan
 

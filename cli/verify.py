@@ -2,18 +2,19 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import typer
+from msapr.cli.storage import parse_storage_options, storage_option
 
 _SHOWN = 50  # problems listed in full; the rest are counted
 
 
 def command(
-    pack_dir: Path = typer.Argument(..., metavar="DIR", help="A pack made by `msapr pack`."),
+    pack_dir: str = typer.Argument(..., metavar="DIR", help="A pack made by `msapr pack`: a "
+                                   "folder or a URL (s3://bucket/pack, https://host/pack, ...)."),
     workers: int = typer.Option(
         None, min=0, help="Processes reading shards (default: every core; 0: none)."
     ),
+    storage_option: list[str] = storage_option(),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress; only the result."),
 ) -> None:
     """Check every sample of every shard against its manifest row: present, image sha256,
@@ -24,7 +25,8 @@ def command(
 
     with Progress("verifying", unit="shards", enabled=not quiet) as bar:
         report = verify_pack(pack_dir, workers,
-                             lambda done, total: bar.update(done, total=total))
+                             lambda done, total: bar.update(done, total=total),
+                             parse_storage_options(storage_option))
     from rich.markup import escape
 
     console = make_console()

@@ -130,7 +130,7 @@ def merge(obj: T, data: dict[str, Any], path: str = "") -> T:
         hints = get_type_hints(cls)
         for k, v in over.items():
             key = f"{where}.{k}" if where else k
-            if k not in base:
+            if hints and k not in base:
                 raise ConfigError(
                     f"unknown setting {key}; known settings here: {', '.join(sorted(base))}"
                 )

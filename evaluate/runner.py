@@ -40,6 +40,7 @@ from msapr.pipeline.decode import NO_SKIP_HINT
 from msapr.pipeline.selection import select
 from msapr.pipeline.stream import SceneStream
 from msapr.storage import atomic
+from msapr.storage.remote import location
 
 REPORT_FILES = ("report.json", "report.md", "predictions.parquet")
 
@@ -218,7 +219,7 @@ def _write_plots(root: Path, table, report, model_scenes, train_positions) -> li
 
 def evaluate(
     checkpoint: Path,
-    packs: list[Path],
+    packs: list[Path | str],
     out: Path,
     *,
     split: str = "test",
@@ -229,6 +230,7 @@ def evaluate(
     timing_images: int = 32,
     workers: int | None = None,
     make_plots: bool = True,
+    storage_options: dict | None = None,
     threads: int = 0,
     progress: bool = False,
     verify: str = "always",
@@ -240,6 +242,9 @@ def evaluate(
     packs, each of which the model must know). ``timing_images``: how many images to time at
     batch 1 (0 skips it). ``workers``: stream workers (default: the checkpoint's setting).
     ``precision``: ``fp32`` or ``bf16`` (:func:`msapr.model.inference.for_inference`).
+    ``packs`` are folders or URLs; ``storage_options`` (over the checkpoint's
+    ``data.storage_options``) configure the file systems of URLs. Remote shards are streamed
+    (each test shard is read once), never cached.
     ``threads``: CPU compute threads (0: :func:`msapr.model.threads.choose_threads`).
     ``progress``: show the images done and the time left (stderr). The training curves of
     the checkpoint's run join the plots when its ``metrics.jsonl`` lies beside it.
@@ -248,7 +253,6 @@ def evaluate(
     truth).
     """
     checkpoint = Path(checkpoint)
-    packs = [Path(p) for p in packs]
     if batch_size < 1:
         raise MsaprError(f"--batch-size must be at least 1, got {batch_size}")
     if verify not in ("always", "first-epoch", "never"):
@@ -262,7 +266,9 @@ def evaluate(
     # naming its shard, never a silently smaller test set.
     data_cfg = replace(cfg.data, datasets=[], scenes=list(scenes or []), on_error="fail",
                        workers=cfg.data.workers if workers is None else workers,
-                       verify=verify)
+                       storage_options={**cfg.data.storage_options, **(storage_options or {})},
+                       cache_dir="", verify=verify)
+    packs = [location(p, data_cfg.storage_options) for p in packs]
     set_threads(threads, workers=data_cfg.workers)
     # Scenes first: a model of other scenes is the real problem, whatever else may not fit.
     data_scenes = [tuple(s) for s in select(packs, data_cfg, split, "all").identities]

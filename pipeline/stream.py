@@ -22,9 +22,12 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import itertools
 import json
+import mmap
 import os
 import signal
+import sys
 from collections import Counter
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -47,6 +50,8 @@ from msapr.pipeline.decode import (
 from msapr.pipeline.mixing import SceneDraws, epoch_samples, scene_probabilities
 from msapr.pipeline.schedule import MODES, OnceIndex, Schedule, make_schedule
 from msapr.pipeline.selection import Selection, select
+from msapr.storage.cache import ShardCache
+from msapr.storage.remote import RemotePath, Retry
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 STATE_FORMAT = 1
@@ -71,7 +76,10 @@ class SceneStream:
     """Batches of the selected scenes, deterministic, resumable, the same count on every rank.
 
     Args:
-        packs: pack folders made by ``msapr pack`` (``--data DIR``, repeatable).
+        packs: packs made by ``msapr pack`` (``--data``, repeatable): local folders or URLs
+            (``s3://bucket/pack``, ``gs://``, ``az://``, ``https://``, ``pipe:...``; read
+            with ``cfg.storage_options``, remote shards through ``cfg.cache_dir``), mixed
+            freely. Where a pack lies changes nothing in the data or the state.
         cfg: what to select and how to mix (``DataConfig``; ``cfg.workers`` DataLoader workers).
         split: ``"train"`` or ``"test"``.
         part: ``"train"`` / ``"val"`` (the held-out part of the train split) / ``"all"``;
@@ -117,8 +125,8 @@ class SceneStream:
     all) and needs the same packs, seed, world size, workers, batch size and shuffle buffer.
     """
 
-    def __init__(self, packs: Sequence[Path | str], cfg: DataConfig, *, split: str = "train",
-                 part: str | None = None, batch_size: int = 8, seed: int = 0,
+    def __init__(self, packs: Sequence[Path | RemotePath | str], cfg: DataConfig, *,
+                 split: str = "train", part: str | None = None, batch_size: int = 8, seed: int = 0,
                  rank: int | None = None, world_size: int | None = None,
                  mode: str = "infinite", image_size: int | None = None,
                  crop: str = "auto", resize_short: int = 0, pin_memory: bool | None = None,
@@ -146,8 +154,7 @@ class SceneStream:
         self.resize_short = int(resize_short)
         self.pin_memory = torch.cuda.is_available() if pin_memory is None else pin_memory
         self.hint = hint
-        self.selection: Selection = select([Path(p) for p in packs], cfg, split, part,
-                                           digests=cfg.verify != "never")
+        self.selection: Selection = select(list(packs), cfg, split, part)
         sizes = [s.n for s in self.selection.scenes]
         if mode == "once":
             self.probs = [n / sum(sizes) for n in sizes]
@@ -239,8 +246,7 @@ class SceneStream:
             digest.update(f"{info.dataset}/{info.scene}\n".encode())
             for i in info.shards:
                 sh = sel.shards[i]
-                rel = Path(sh.path).relative_to(info.pack).as_posix()
-                digest.update(f"{rel} {sh.n}\n".encode())
+                digest.update(f"{sh.rel} {sh.n}\n".encode())
         digest.update(json.dumps([round(p, 12) for p in self.probs]).encode())
         digest.update(str(self.epoch_samples).encode())
         return {"mode": self.mode, "seed": self.seed, "batch_size": self.batch_size,
@@ -277,10 +283,15 @@ class SceneStream:
         (w, h), = delivered
         return h, w
 
-    def _dataset(self, start: int, end: int | None) -> _StreamDataset:
+    def _dataset(self, start: int, end: int | None, ring: _Ring | None = None
+                 ) -> _StreamDataset:
+        cfg = self.cfg
+        cache = (ShardCache(cfg.cache_dir, int(cfg.cache_max_gb * 1e9)) if cfg.cache_dir
+                 else None)
         return _StreamDataset(self.selection, self.schedule, start, end, self.image_size,
-                              self.crop, self.resize_short, self.cfg.decode_scale,
-                              self.cfg.on_error, self.hint, self.cfg.verify)
+                              self.crop, self.resize_short, cfg.decode_scale, cfg.on_error,
+                              cache, Retry(attempts=cfg.io_retries + 1), ring, self.image_hw,
+                              self.hint, cfg.verify)
 
 
 class _Loader:
@@ -297,10 +308,11 @@ class _Loader:
         if s._batches != self._start:
             raise StreamError("this loader was already used; call stream.loader() again")
         workers = s.cfg.workers
+        ring = _Ring.make(workers, _PREFETCH, s.batch_size, s.image_hw)
         loader = DataLoader(
-            s._dataset(self._start, self._end), batch_size=None, collate_fn=_as_made,
+            s._dataset(self._start, self._end, ring), batch_size=None, collate_fn=_as_made,
             num_workers=workers,
-            pin_memory=s.pin_memory, prefetch_factor=2 if workers else None,
+            pin_memory=s.pin_memory, prefetch_factor=_PREFETCH if workers else None,
             worker_init_fn=functools.partial(_worker_init, os.getpid()) if workers else None,
             # Its own generator: iterating never draws from (and shifts) the global RNG.
             generator=torch.Generator().manual_seed(s.seed))
@@ -308,21 +320,76 @@ class _Loader:
         # whole `once` pass) means the data are unusable (see SceneStream).
         empty, delivered = 0, 0
         limit = max(1, s.schedule.epoch_batches)
-        for wire in loader:
-            if wire.error is not None:
-                raise ShardError(wire.error)
-            for shard, message in wire.skipped:
-                s.skipped.append(message)
-                s.skipped_per_shard[shard] += 1
-            s._batches += 1
-            n = len(wire.keys)
-            delivered += n
-            empty = 0 if n or not wire.skipped else empty + 1
-            if empty >= limit:
-                s._all_skipped(empty)
-            yield wire.tensors()
-        if s.mode == "once" and not delivered and s.skipped:
-            s._all_skipped(self._end - self._start)
+        try:
+            for wire in loader:
+                if wire.error is not None:
+                    raise ShardError(wire.error)
+                for shard, message in wire.skipped:
+                    s.skipped.append(message)
+                    s.skipped_per_shard[shard] += 1
+                s._batches += 1
+                n = len(wire.keys)
+                delivered += n
+                empty = 0 if n or not wire.skipped else empty + 1
+                if empty >= limit:
+                    s._all_skipped(empty)
+                yield wire.tensors()
+            if s.mode == "once" and not delivered and s.skipped:
+                s._all_skipped(self._end - self._start)
+        finally:
+            if ring is not None:
+                _RINGS.pop(ring.id, None)
+
+
+_PREFETCH = 2  # batches each DataLoader worker makes ahead
+_RINGS: dict[int, _Ring] = {}  # the rings of this process's running loaders, by id
+_RING_IDS = itertools.count()
+
+
+class _Ring:
+    """Shared memory for the images of the batches in flight from the DataLoader workers:
+    an anonymous shared mapping made before the workers fork, ``slots`` batch images per
+    worker. A worker collates its ``c``-th batch straight into its slot ``c % slots`` and
+    sends the rest of the batch (small) through its pipe; the main process (or the pin
+    thread) copies the image out when the batch arrives. A worker is never more than
+    ``prefetch`` batches ahead of the batch the main process is taking, so with ``slots =
+    prefetch + 3`` a slot is never rewritten before it is read; each slot's header holds the
+    batch number written into it, checked before and after the copy. Measured here this
+    saves the worker the pickling and the pipe transfer of the images (a tenth of its time).
+    Only with forked workers (Linux' default), where the mapping is inherited."""
+
+    def __init__(self, workers: int, slots: int, shape: tuple[int, ...]):
+        self.id = next(_RING_IDS)
+        self.workers, self.slots, self.shape = workers, slots, shape
+        self.slot_bytes = int(np.prod(shape))
+        self.head = 64 * (-(-8 * workers * slots // 64))
+        self.buf = mmap.mmap(-1, self.head + workers * slots * self.slot_bytes)
+        self._headers: np.ndarray | None = None
+        _RINGS[self.id] = self
+
+    @classmethod
+    def make(cls, workers: int, prefetch: int, batch: int, hw: tuple[int, int]
+             ) -> _Ring | None:
+        method = torch.multiprocessing.get_start_method(allow_none=True)
+        if workers < 1 or not sys.platform.startswith("linux") or method not in (None,
+                                                                                  "fork"):
+            return None
+        return cls(workers, prefetch + 3, (batch, *hw, 3))
+
+    def __getstate__(self):
+        raise TypeError("the loader's shared ring reaches workers by fork only")
+
+    def headers(self) -> np.ndarray:
+        if self._headers is None:
+            self._headers = np.frombuffer(self.buf, np.int64, self.workers * self.slots)
+        return self._headers
+
+    def slot(self, worker: int, index: int) -> tuple[int, np.ndarray]:
+        """``(header index, the slot's (B, H, W, 3) array)``."""
+        k = worker * self.slots + index % self.slots
+        data = np.frombuffer(self.buf, np.uint8, self.slot_bytes,
+                             self.head + k * self.slot_bytes).reshape(self.shape)
+        return k, data
 
 
 def _worker_init(parent: int, worker_id: int) -> None:
@@ -353,14 +420,32 @@ class _Wire:
     :meth:`tensors` makes the tensors in the main process."""
 
     def __init__(self, arrays: dict[str, Any] | None = None, keys: list[str] | None = None,
-                 skipped: list[tuple[str, str]] | None = None, error: str | None = None):
+                 skipped: list[tuple[str, str]] | None = None, error: str | None = None,
+                 ring: tuple[int, int, int, int] | None = None):
         self.arrays, self.keys = arrays or {}, keys or []
         self.skipped, self.error = skipped or [], error
+        self.ring = ring  # (ring id, slot, batch number, images): the image is in a _Ring
         self._tensors: dict[str, Any] | None = None
+
+    def _image_from_ring(self) -> None:
+        ring_id, k, number, n = self.ring
+        ring = _RINGS.get(ring_id)
+        if ring is None:
+            raise StreamError("a batch arrived after its loader was closed")
+        headers = ring.headers()
+        _, data = ring.slot(k // ring.slots, k % ring.slots)
+        image = np.array(data[:n]) if headers[k] == number else None
+        if image is None or headers[k] != number:
+            raise StreamError(f"batch {number}'s image was overwritten before it was read "
+                              "(a loader bug); set data.workers=0 and report it")
+        self.arrays["image"] = image
+        self.ring = None
 
     def tensors(self) -> dict[str, Any]:
         """The batch in the documented format; the image is channels-last in memory."""
         if self._tensors is None:
+            if self.ring is not None:
+                self._image_from_ring()
             t = {k: torch.from_numpy(v) for k, v in self.arrays.items()}
             t["image"] = t["image"].permute(0, 3, 1, 2)  # (B, H, W, 3) -> (B, 3, H, W)
             t["key"] = self.keys
@@ -380,17 +465,27 @@ class _StreamDataset(IterableDataset):
 
     def __init__(self, selection: Selection, schedule: Schedule, start: int, end: int | None,
                  image_size: int | None, crop: str, resize_short: int, draft: bool,
-                 on_error: str, hint: str = SKIP_HINT, verify: str = "never"):
+                 on_error: str, cache: ShardCache | None = None, retry: Retry | None = None,
+                 ring: _Ring | None = None, hw: tuple[int, int] = (0, 0),
+                 hint: str = SKIP_HINT, verify: str = "never"):
         super().__init__()
+        self.ring, self.hw = ring, hw  # hw: the delivered (H, W) of every image
+        self.identities = selection.identities
+        self._made = 0  # batches this worker has made (its ring slot is _made % slots)
+        self._worker = 0
         self.sel, self.sched = selection, schedule
         self.start, self.end = start, end
         self.image_size, self.crop = image_size, crop
         self.resize_short, self.draft, self.on_error = resize_short, draft, on_error
+        self.cache, self.retry = cache, retry or Retry()
         self.hint, self.verify = hint, verify
 
     def __iter__(self) -> Iterator[_Wire]:
         info = get_worker_info()
         worker = info.id if info is not None else 0
+        self._worker = worker
+        if info is None:
+            self.ring = None  # in the main process: no copy to save
         try:
             if self.sched.mode == "once":
                 yield from self._once(worker)
@@ -401,9 +496,8 @@ class _StreamDataset(IterableDataset):
             yield _Wire(error=str(e))
 
     def _reader(self, shard: int, skip: int) -> Iterator[RawSample]:
-        sh = self.sel.shards[shard]
-        return read_selected(sh.path, sh.scene, functools.partial(self.sel.keeps, sh.scene),
-                             sh.n, skip=skip, on_error=self.on_error, hint=self.hint)
+        return read_selected(self.sel.shards[shard], skip=skip, on_error=self.on_error,
+                             cache=self.cache, retry=self.retry, hint=self.hint)
 
     def _shuffled(self, worker: int) -> Iterator[_Wire]:
         sched = self.sched
@@ -414,7 +508,7 @@ class _StreamDataset(IterableDataset):
         emitter = _Emitter(self, consumer, (batches.start // sched.workers) * sched.batch_size)
         for g in batches:
             j = g // sched.workers
-            yield self._batch(emitter.take(sched.batch_size), sched.crop_rng(consumer, j),
+            yield self._batch(emitter.take(sched.batch_size), sched.crop_rng(consumer, j), g,
                               verify=self._verifies(g))
 
     def _once(self, worker: int) -> Iterator[_Wire]:
@@ -423,27 +517,35 @@ class _StreamDataset(IterableDataset):
         cursor = _OnceCursor(self)
         for g in sched.worker_batches(self.start, self.end, worker):
             lo, hi = a + g * sched.batch_size, min(a + (g + 1) * sched.batch_size, b)
-            yield self._batch(cursor.read(lo, hi), sched.crop_rng(sched.rank, g),
+            yield self._batch(cursor.read(lo, hi), sched.crop_rng(sched.rank, g), g,
                               verify=self._verifies(g))
 
     def _verifies(self, g: int) -> bool:
         """Whether batch ``g`` is checked against the manifests (``data.verify``): always,
         never, or in the stream's first epoch of batches (every ``once`` pass is one)."""
-        if self.sel.expected is None or self.verify == "never":
+        if self.verify == "never":
             return False
         return self.verify == "always" or g < max(1, self.sched.epoch_batches)
 
-    def _batch(self, samples: list[RawSample], rng: np.random.Generator, *,
+    def _batch(self, samples: list[RawSample], rng: np.random.Generator, g: int, *,
                verify: bool = False) -> _Wire:
-        """Decode, crop and collate; the crop draws depend on the slots, not on skips."""
+        """Decode, crop and collate; the crop draws depend on the slots, not on skips. Each
+        image is copied into the batch (a ring slot with workers) right after it is decoded,
+        while it is still in the CPU's cache."""
         u = rng.random((len(samples), 2))
-        images, positions, orientations, scenes, keys, skipped = [], [], [], [], [], []
+        positions, orientations, scenes, keys, skipped = [], [], [], [], []
+        if self.ring is not None:
+            k, out = self.ring.slot(self._worker, self._made)
+        else:
+            out = np.empty((len(samples), *self.hw, 3), np.uint8)
+        n = 0
+        identities = self.identities
         for (ux, uy), raw in zip(u, samples, strict=True):
             if raw.error is None:
                 try:
-                    d = decode_sample(raw, self.sel.identities[raw.scene],
+                    d = decode_sample(raw, identities[raw.scene],
                                       resize_short=self.resize_short, draft=self.draft,
-                                      expected=self._expected(raw) if verify else None)
+                                      verify=verify)
                 except ShardError as e:
                     if self.on_error == "fail":
                         raise ShardError(f"{e}; {self.hint}") from None
@@ -460,32 +562,24 @@ class _StreamDataset(IterableDataset):
                 else:
                     y, x = int(random_offset(h, s, uy)), int(random_offset(w, s, ux))
                 img = img[y:y + s, x:x + s]
-            images.append(img)
+            out[n] = img
+            n += 1
             positions.append(d.position)
             orientations.append(d.orientation)
             scenes.append(raw.scene)
             keys.append(raw.key)
-        return _Wire({"image": _collate_images(images),
-                      "position": np.asarray(positions, np.float32).reshape(-1, 3),
-                      "orientation": np.asarray(orientations, np.float32).reshape(-1, 4),
-                      "scene": np.asarray(scenes, np.int64)}, keys, skipped)
-
-
-    def _expected(self, raw: RawSample):
-        """The manifest row of ``raw`` for ``data.verify``; a key the manifest lacks is
-        caught by the shard's sample count."""
-        return self.sel.expected.get(raw.key)
-
-
-def _collate_images(images: list[np.ndarray]) -> np.ndarray:
-    """``(B, H, W, 3)`` uint8: one plain copy of each decoded image's rows (the ``(B, 3, H,
-    W)`` view is taken in the main process; no transposition on the CPU)."""
-    if not images:
-        return np.zeros((0, 0, 0, 3), np.uint8)
-    out = np.empty((len(images), *images[0].shape), np.uint8)
-    for i, img in enumerate(images):
-        out[i] = img
-    return out
+            del d, img  # the decoder's next output reuses this memory, still in cache
+        arrays = {"position": np.asarray(positions, np.float32).reshape(-1, 3),
+                  "orientation": np.asarray(orientations, np.float32).reshape(-1, 4),
+                  "scene": np.asarray(scenes, np.int64)}
+        ring = None
+        if self.ring is not None and n:
+            self._made += 1
+            self.ring.headers()[k] = g
+            ring = (self.ring.id, k, g, n)
+        else:
+            arrays["image"] = out[:n] if self.ring is None else out[:0].copy()
+        return _Wire(arrays, keys, skipped, ring=ring)
 
 
 class _Emitter:
@@ -557,10 +651,6 @@ class _OnceCursor:
 
     def read(self, lo: int, hi: int) -> list[RawSample]:
         k, offset = self.index.find(lo)
-        if self.reader is not None and k == self.k + 1 and lo == self.pos:
-            for _ in self.reader:  # read to its end: the shard's sample count is checked there
-                pass
-            self.reader = None
         if self.reader is None or k != self.k or lo < self.pos:
             self.k, self.pos = k, lo
             self.reader = self.ds._reader(self.index.order[k], offset)

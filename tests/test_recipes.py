@@ -44,7 +44,8 @@ def manifest_pack(root: Path, datasets: dict[str, dict[str, int]],
                       "dataset": dataset, "scene": scene, "scene_id": scene_id,
                       "split": "train", "seq": "seq-01", "position": [0.0, 0.0, float(i)],
                       "orientation": [1.0, 0.0, 0.0, 0.0], "width": size[0],
-                      "height": size[1], "sha256": "0" * 64, "source": f"{scene}/{i}.png"}
+                      "height": size[1], "sha256": "0" * 64, "source": f"{scene}/{i}.png",
+                      "offset": 0, "size": 0}
                      for i in range(n)]
             registry.append({"scene_id": scene_id, "dataset": dataset, "scene": scene,
                              "n_train": n, "n_test": 0, "position_min": [0.0] * 3,

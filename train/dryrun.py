@@ -18,16 +18,17 @@ from typing import Any
 
 from msapr.config.run import RunConfig
 from msapr.model.checkpoint import checkpoint_scenes, read_checkpoint
+from msapr.storage.remote import location
 from msapr.train import distributed, incremental
 from msapr.train.loop import plan_run
 from msapr.train.plan import stage_model
 
 
-def dry_run_plan(cfg: RunConfig, packs: Sequence[Path], *, resume: bool = False,
+def dry_run_plan(cfg: RunConfig, packs: Sequence[Path | str], *, resume: bool = False,
                  out: Path | None = None, init_from: Path | None = None) -> dict[str, Any]:
     """The plan of every stage as plain data (see the module docstring)."""
     env = distributed.detect()
-    plans, streams = plan_run(cfg, [Path(p) for p in packs], env)
+    plans, streams = plan_run(cfg, [location(p, cfg.data.storage_options) for p in packs], env)
     scenes = [tuple(s) for s in streams[0].scenes]
     source = read_checkpoint(Path(out) / "last.pt") if resume and out is not None else (
         read_checkpoint(init_from) if init_from is not None else None)

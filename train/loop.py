@@ -59,6 +59,7 @@ from msapr.model.threads import set_threads
 from msapr.pipeline.augment import Augmenter, stream_crop
 from msapr.pipeline.stream import SceneStream
 from msapr.storage import atomic
+from msapr.storage.remote import location
 from msapr.train import checkpoint, distributed, incremental, tracking
 from msapr.train.plan import StagePlan, plan_stage
 from msapr.train.progress import Progress
@@ -73,6 +74,7 @@ Scene = tuple[str, str]
 RESUMABLE_CHANGES = {
     "train.steps", "train.epochs", "train.log_every", "train.val_every",
     "train.checkpoint_every", "train.keep_checkpoints", "train.threads", "train.loggers",
+    "data.cache_dir", "data.cache_max_gb", "data.io_retries", "data.storage_options",
     "data.verify",
 }
 
@@ -193,9 +195,11 @@ def _check_resume_config(saved: RunConfig, given: RunConfig | None) -> RunConfig
         return saved
     a, b = _flatten(to_dict(saved)), _flatten(to_dict(given))
 
+    def known(key: str) -> bool:  # a table's keys ("data.storage_options.X") go with it
+        return key in RESUMABLE_CHANGES or key.startswith("data.storage_options.")
+
     def resumable(key: str) -> bool:  # "train.steps", or a stage's: "stages.<name>.train.steps"
-        return key in RESUMABLE_CHANGES or (
-            key.startswith("stages.") and key.split(".", 2)[-1] in RESUMABLE_CHANGES)
+        return known(key) or (key.startswith("stages.") and known(key.split(".", 2)[-1]))
 
     changed = sorted(k for k in a.keys() | b.keys() if a.get(k) != b.get(k) and not resumable(k))
     if changed:
@@ -284,7 +288,7 @@ def train(run_cfg: RunConfig | None, packs: Sequence[Path], out: Path, *, resume
         distributed.init(env, device)
         try:
             with StopSignals() as stop:
-                run = _Run(run_cfg, [Path(p) for p in packs], Path(out), env, device,
+                run = _Run(run_cfg, list(packs), Path(out), env, device,
                            saved=saved, init_from=init_from, progress=progress,
                            on_batch=on_batch)
                 run.stop = stop
@@ -345,6 +349,8 @@ class _Run:
             if src_cfg.model != run_cfg.model:  # the architecture comes with the weights
                 run_cfg = dataclasses.replace(run_cfg, model=src_cfg.model)
         self.run_cfg, self.init_from = run_cfg, init_from
+        # Folders or URLs (s3://bucket/pack, ...), from here on one kind of location.
+        self.packs = [location(p, run_cfg.data.storage_options) for p in packs]
         for _, cfg in stage_configs(run_cfg):
             cfg.train.validate()
         tracking.trackers(run_cfg.train.loggers)  # a named tracker must be installed
@@ -352,7 +358,7 @@ class _Run:
         self.stopped_at: int | None = None  # the step a stop signal ended the run after
         # The same seed on every rank for the model's initial weights (DDP also broadcasts).
         seed_everything(run_cfg.train.seed)
-        self.plans, self.streams = plan_run(run_cfg, packs, env)
+        self.plans, self.streams = plan_run(run_cfg, self.packs, env)
         self.multi = len(self.plans) > 1
 
     # ------------------------------------------------------------------ setup
