@@ -57,12 +57,13 @@ def command(
 
 
 def _print(report: dict[str, Any], out: Path) -> None:
-    from msapr.evaluate.report import dataset_tables
+    from msapr.evaluate.report import confusion_table, dataset_tables
     from rich.console import Console
     from rich.table import Table
 
     console = Console()
-    for t in dataset_tables(report):
+    confusion = confusion_table(report)
+    for t in [*dataset_tables(report), *([confusion] if confusion is not None else [])]:
         table = Table(title=t.title, title_justify="left")
         for i, (name, a) in enumerate(zip(t.header, t.align, strict=True)):
             table.add_column("" if i == 0 else name, justify="left" if a == "l" else "right",

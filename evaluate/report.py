@@ -36,7 +36,7 @@ SCENE_KEYS = (
     "median_position_m", "median_orientation_deg",
     "mean_position_m", "mean_orientation_deg",
     "p90_position_m", "p90_orientation_deg",
-    "scene_accuracy", "recall", "scene_right", "scene_wrong",
+    "scene_accuracy", "recall", "scene_right", "scene_wrong", "misclassified_as",
     "baseline_median_position_m", "baseline_median_orientation_deg",
     "baseline_position", "baseline_orientation", "baseline_n_train",
 )
@@ -62,6 +62,8 @@ def build_report(
     pos = column_array(table, "position_error_m")
     ori = column_array(table, "orientation_error_deg")
     correct = column_array(table, "scene_correct").astype(bool)
+    pred_dataset = np.asarray(column_array(table, "pred_dataset"), dtype=object)
+    pred_scene = np.asarray(column_array(table, "pred_scene"), dtype=object)
     b_pos = column_array(table, "baseline_position_error_m")
     b_ori = column_array(table, "baseline_orientation_error_deg")
 
@@ -78,7 +80,9 @@ def build_report(
                  "baseline_median_orientation_deg": base["median_orientation_deg"],
                  "baseline_position": [float(v) for v in bl.position],
                  "baseline_orientation": [float(v) for v in bl.orientation],
-                 "baseline_n_train": bl.n_train}
+                 "baseline_n_train": bl.n_train,
+                 "misclassified_as": _misclassified(pred_dataset[mask & ~correct],
+                                                    pred_scene[mask & ~correct])}
         scenes.append({k: entry[k] for k in SCENE_KEYS})
 
     evaluated = {(e["dataset"], e["scene"]) for e in scenes}
@@ -107,6 +111,16 @@ def build_report(
         "overall": overall,
         "runtime": runtime or {},
     }
+
+
+def _misclassified(datasets: np.ndarray, scenes: np.ndarray) -> list[dict[str, Any]]:
+    """The scenes a scene's misclassified images were given to: ``{dataset, scene, n}``,
+    most images first (ties by name)."""
+    counts: dict[tuple[str, str], int] = {}
+    for key in zip(datasets.tolist(), scenes.tolist(), strict=True):
+        counts[key] = counts.get(key, 0) + 1
+    order = sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))
+    return [{"dataset": d, "scene": s, "n": n} for (d, s), n in order]
 
 
 def _group(name, entries, mask, pos, ori, correct) -> dict[str, Any]:
@@ -243,6 +257,25 @@ def detail_table(report: dict[str, Any]) -> ReportTable:
     return ReportTable("Per-scene details", header, rows, "l" + "r" * (len(header) - 1))
 
 
+def confusion_table(report: dict[str, Any]) -> ReportTable | None:
+    """Per scene with misclassified images: how many, and which scenes they went to (most
+    first); ``None`` when every image's scene was right."""
+    rows = []
+    for e in report["scenes"]:
+        wrong = e.get("misclassified_as") or []
+        if not wrong:
+            continue
+        same = all(w["dataset"] == e["dataset"] for w in wrong)
+        went = ", ".join(f"{w['scene'] if same else w['dataset'] + '/' + w['scene']} ({w['n']})"
+                         for w in wrong)
+        rows.append([f"{e['dataset']}/{e['scene']}", str(e["n"]),
+                     str(sum(w["n"] for w in wrong)), fmt_pct(e["scene_accuracy"]), went])
+    if not rows:
+        return None
+    return ReportTable("Misclassified images", ["Scene", "n", "Wrong", "Scene accuracy",
+                                                "Classified as"], rows, "lrrrl")
+
+
 def runtime_table(report: dict[str, Any]) -> ReportTable | None:
     rt = report.get("runtime") or {}
     rows = []
@@ -283,6 +316,12 @@ def render_markdown(report: dict[str, Any]) -> str:
               "Errors as position/orientation. *Right*/*wrong*: median over the images whose "
               "scene the model classified right/wrong (count in brackets). Recall: share of "
               "images within both thresholds.", "", *detail_table(report).markdown()]
+    confusion = confusion_table(report)
+    if confusion is not None:
+        lines += ["## Misclassified images", "",
+                  "Images whose scene the model got wrong, and the scenes it chose instead "
+                  "(image counts in brackets; a scene of the same dataset is named alone).", "",
+                  *confusion.markdown()]
     runtime = runtime_table(report)
     if runtime is not None:
         rt = report["runtime"]

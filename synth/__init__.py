@@ -1,8 +1,10 @@
 """Rendered multi-scene datasets with exact poses, in 7Scenes' and Cambridge's own layouts.
 
 ``write_dataset`` renders and writes a dataset; ``plan_dataset`` (same arguments, no
-rendering) returns the scene names, sequences, file names and exact poses it uses. Worlds
-live in :mod:`.scenes`, camera paths in :mod:`.trajectories`, ray casting in :mod:`.render`.
+rendering) returns the scene names, sequences, file names and exact poses it uses;
+``plan_trajectory`` plans one along given camera poses and ``write_plan`` renders any plan.
+Worlds live in :mod:`.scenes`, generated camera paths in :mod:`.trajectories`, given ones in
+:mod:`.trajectory`, ray casting in :mod:`.render`.
 """
 
 from msapr.synth.plan import (
@@ -15,13 +17,15 @@ from msapr.synth.plan import (
     scene_names,
 )
 from msapr.synth.render import Camera, Renderer
-from msapr.synth.scenes import Scene, build_scene
-from msapr.synth.write import CAMBRIDGE_HEADER, write_dataset
+from msapr.synth.scenes import Fit, Scene, build_scene
+from msapr.synth.trajectory import plan_trajectory
+from msapr.synth.write import CAMBRIDGE_HEADER, write_dataset, write_plan
 
 __all__ = [
     "CAMBRIDGE_HEADER",
     "Camera",
     "DatasetPlan",
+    "Fit",
     "PlannedFrame",
     "Renderer",
     "Scene",
@@ -30,6 +34,8 @@ __all__ = [
     "SynthError",
     "build_scene",
     "plan_dataset",
+    "plan_trajectory",
     "scene_names",
     "write_dataset",
+    "write_plan",
 ]

@@ -50,9 +50,14 @@ class SequencePlan:
 
 @dataclass(frozen=True, eq=False)
 class ScenePlan:
+    """One scene's world and sequences. ``to_render`` (4, 4), when set, is the rigid transform
+    from the poses' world frame to the world's own axes (a scene built around a given
+    trajectory): images are rendered from ``to_render @ c2w``, the files keep ``c2w``."""
+
     name: str
     scene: Scene
     sequences: tuple[SequencePlan, ...]
+    to_render: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -125,13 +130,15 @@ def plan_dataset(
     test_seqs: int = 1,
     frames: int = 50,
     seed: int = 0,
+    look_alike: bool = False,
 ) -> DatasetPlan:
     """The plan of the dataset ``write_dataset`` makes with the same arguments.
 
     Each scene has ``train_seqs`` training sequences numbered 1.. and then ``test_seqs`` test
     sequences, each of ``frames`` frames. Scene ``i`` and sequence ``k`` depend only on
     ``(seed, layout, i, k)``: adding scenes, sequences or frames leaves the others' worlds and
-    paths unchanged (more frames sample the same path more densely).
+    paths unchanged (more frames sample the same path more densely). ``look_alike``: all
+    scenes take their colours from one hue (:func:`msapr.synth.scenes.build_scene`).
     """
     _require(layout in WORLD, "--layout", layout, "choose 7scenes or cambridge")
     _require(
@@ -168,7 +175,7 @@ def plan_dataset(
     kind = WORLD[layout]
     plans = []
     for i, name in enumerate(scene_names(layout, scenes)):
-        scene = build_scene(kind, seed, i)
+        scene = build_scene(kind, seed, i, look_alike=look_alike)
         seqs = []
         for k in range(1, train_seqs + test_seqs + 1):
             position, orientation = sequence_poses(scene, seed, k, frames)

@@ -15,6 +15,10 @@ A world is plain data (:class:`Scene`): rectangles (:class:`Quad`) each with a
 :class:`Material` that says how to paint its texture (see :mod:`.textures`; painting is done
 lazily by the renderer), the floor area cameras may walk (:class:`Walkable`) and an optional
 sky. Geometry depends only on ``(seed, kind, index)``, never on image size or frame count.
+
+A world can also be built around given cameras (:class:`Fit`, what ``msapr synth
+--trajectory`` does): the room or plaza is then at least large enough to hold them with the
+usual clearances, and nothing is placed within reach of any of them.
 """
 
 from __future__ import annotations
@@ -112,6 +116,30 @@ class Scene:
     sky: Material | None
 
 
+@dataclass(frozen=True, eq=False)
+class Fit:
+    """Camera centres ``cameras`` (N, 3) a world is built around, in that world's own axes:
+    the floor is the plane through the origin (indoor ``y = 0``, y down; outdoor ``z = 0``,
+    z up) and the cameras' floor footprint is centred on the origin."""
+
+    cameras: np.ndarray
+
+
+# With a Fit: how far the walkable area reaches beyond the outermost cameras, and how close
+# any box may come to a camera centre (indoor, outdoor; metres).
+FIT_PAD = {"indoor": 0.25, "outdoor": 2.0}
+FIT_CLEARANCE = {"indoor": 0.4, "outdoor": 2.0}
+FIT_HEADROOM = 0.8  # indoor: the ceiling at least this far above the highest camera
+
+
+def _near(lo, hi, cameras: np.ndarray | None, clearance: float) -> bool:
+    """Whether any camera centre lies within ``clearance`` of the box [lo, hi]."""
+    if cameras is None or not len(cameras):
+        return False
+    gap = np.maximum(np.maximum(np.asarray(lo) - cameras, cameras - np.asarray(hi)), 0.0)
+    return bool((np.linalg.norm(gap, axis=1) < clearance).any())
+
+
 def scene_rng(seed: int, kind: WorldKind, index: int, stream: int) -> np.random.Generator:
     """The generator for one purpose (``stream``) of one scene: independent of everything else."""
     return np.random.default_rng(np.random.SeedSequence([seed, WORLD_CODE[kind], index, stream]))
@@ -120,15 +148,23 @@ def scene_rng(seed: int, kind: WorldKind, index: int, stream: int) -> np.random.
 GEOMETRY, TEXTURES = 0, 1
 
 
-def build_scene(kind: WorldKind, seed: int, index: int) -> Scene:
-    """The ``index``-th world of ``kind`` for ``seed`` (cheap: textures are painted later)."""
+def build_scene(kind: WorldKind, seed: int, index: int, *, fit: Fit | None = None,
+                look_alike: bool = False) -> Scene:
+    """The ``index``-th world of ``kind`` for ``seed`` (cheap: textures are painted later).
+
+    ``fit``: build it around these cameras (see :class:`Fit`). ``look_alike``: every scene of
+    the seed takes its colours from one hue (scenes that differ in layout and texture detail
+    only, like the courtyards of one campus) instead of hues kept apart.
+    """
     geo = scene_rng(seed, kind, index, GEOMETRY)
     tex = scene_rng(seed, kind, index, TEXTURES)
     # Golden-ratio hue steps keep scenes of one dataset apart in colour; the seed shifts all.
-    hue = (index * 0.618034 + np.random.default_rng([seed, WORLD_CODE[kind]]).random()) % 1.0
+    step = 0 if look_alike else index
+    hue = (step * 0.618034 + np.random.default_rng([seed, WORLD_CODE[kind]]).random()) % 1.0
+    cameras = None if fit is None else np.asarray(fit.cameras, np.float64).reshape(-1, 3)
     if kind == "indoor":
-        return _indoor(geo, tex, index, hue)
-    return _outdoor(geo, tex, index, hue)
+        return _indoor(geo, tex, index, hue, cameras)
+    return _outdoor(geo, tex, index, hue, cameras)
 
 
 # ----------------------------------------------------------------------------- building blocks
@@ -235,10 +271,23 @@ def _overlaps(a_lo, a_hi, boxes, gap: float) -> bool:
 INDOOR_DENSITY = 64.0  # texels per metre: a texel is about one pixel at 2 m for 160x120 images
 
 
-def _indoor(geo: np.random.Generator, tex: np.random.Generator, index: int, hue: float) -> Scene:
+def _indoor(geo: np.random.Generator, tex: np.random.Generator, index: int, hue: float,
+            cameras: np.ndarray | None = None) -> Scene:
     w, d, h = geo.uniform(5.0, 8.0), geo.uniform(4.5, 7.0), geo.uniform(2.6, 3.2)
-    room_lo, room_hi = np.array([-w / 2, -h, -d / 2]), np.array([w / 2, 0.0, d / 2])
     margin = 1.1  # keep cameras this far from walls; furniture stands in this band
+    eye = (1.45, 1.75)
+    if cameras is None:
+        walk_lo = np.array([-w / 2 + margin, -d / 2 + margin])
+        walk_hi = np.array([w / 2 - margin, d / 2 - margin])
+    else:  # the cameras' footprint (centred on the origin), the room around it
+        half = np.abs(cameras[:, [0, 2]]).max(axis=0) + FIT_PAD["indoor"]
+        walk_lo, walk_hi = -half, half
+        w, d = max(w, 2 * (half[0] + margin)), max(d, 2 * (half[1] + margin))
+        height = -cameras[:, 1]
+        h = max(h, float(height.max()) + FIT_HEADROOM)
+        eye = (float(height.min()), float(height.max()))
+    clearance = FIT_CLEARANCE["indoor"]
+    room_lo, room_hi = np.array([-w / 2, -h, -d / 2]), np.array([w / 2, 0.0, d / 2])
     b = _Builder(tex, down_axis=1, down_sign=1)
     # The light comes from the ceiling: the indoor up is -y.
     shades = _shades(geo, up_axis=1, up_sign=-1)
@@ -286,10 +335,10 @@ def _indoor(geo: np.random.Generator, tex: np.random.Generator, index: int, hue:
         )
         hi = lo + np.array([size[0], height, size[2]])
         # Stay clear of the walkable area by 0.3 m, so no camera is inside or against it.
-        clear_lo = np.array([-w / 2 + margin, -d / 2 + margin]) - 0.3
-        clear_hi = -clear_lo
+        clear_lo = walk_lo - 0.3
+        clear_hi = walk_hi + 0.3
         in_band = not (np.all(hi[[0, 2]] > clear_lo) and np.all(lo[[0, 2]] < clear_hi))
-        if not in_band or _overlaps(lo, hi, placed, 0.15):
+        if not in_band or _overlaps(lo, hi, placed, 0.15) or _near(lo, hi, cameras, clearance):
             continue
         # Snap to a wall when close: nothing can see the gap, and it saves a face.
         for axis, half in ((0, w / 2), (2, d / 2)):
@@ -313,10 +362,10 @@ def _indoor(geo: np.random.Generator, tex: np.random.Generator, index: int, hue:
     for _ in range(int(geo.integers(1, 4))):
         drop = geo.uniform(0.15, min(0.45, h - 2.3))
         size = geo.uniform(0.3, 0.9, 2)
-        cx = geo.uniform(-w / 2 + margin, w / 2 - margin - size[0])
-        cz = geo.uniform(-d / 2 + margin, d / 2 - margin - size[1])
+        cx = geo.uniform(walk_lo[0], walk_hi[0] - size[0])
+        cz = geo.uniform(walk_lo[1], walk_hi[1] - size[1])
         lo, hi = np.array([cx, -h, cz]), np.array([cx + size[0], -h + drop, cz + size[1]])
-        if _overlaps(lo, hi, placed, 0.1):
+        if _overlaps(lo, hi, placed, 0.1) or _near(lo, hi, cameras, clearance):
             continue
         placed.append((lo, hi))
         m = surf("object", spread=0.5, sat=(0.4, 0.9), val=(0.5, 0.95))
@@ -327,17 +376,17 @@ def _indoor(geo: np.random.Generator, tex: np.random.Generator, index: int, hue:
     for _ in range(int(geo.integers(2, 5))):
         size = geo.uniform(0.4, 1.2, 2)
         height = geo.uniform(0.25, 0.85)
-        cx = geo.uniform(-w / 2 + margin, w / 2 - margin - size[0])
-        cz = geo.uniform(-d / 2 + margin, d / 2 - margin - size[1])
+        cx = geo.uniform(walk_lo[0], walk_hi[0] - size[0])
+        cz = geo.uniform(walk_lo[1], walk_hi[1] - size[1])
         lo, hi = np.array([cx, -height, cz]), np.array([cx + size[0], 0.0, cz + size[1]])
-        if _overlaps(lo, hi, placed, 0.3):
+        if _overlaps(lo, hi, placed, 0.3) or _near(lo, hi, cameras, clearance):
             continue
         placed.append((lo, hi))
         m = surf("object", spread=0.5, sat=(0.4, 0.9), val=(0.3, 0.9))
         b.box(lo, hi, lambda a, s, m=m: m, shades, {(1, 1)})
 
     walk = Walkable(
-        (0, 2), (-w / 2 + margin, -d / 2 + margin), (w / 2 - margin, d / 2 - margin), (1.45, 1.75)
+        (0, 2), (float(walk_lo[0]), float(walk_lo[1])), (float(walk_hi[0]), float(walk_hi[1])), eye
     )
     return Scene("indoor", index, np.array([0.0, -1.0, 0.0]), _seen(b.quads, walk, 1), walk, None)
 
@@ -353,9 +402,16 @@ TOWER_DENSITY = 3.0  # far towers, 80 m away or more
 FAR_DENSITY = 1.5  # ground outside the plaza
 
 
-def _outdoor(geo: np.random.Generator, tex: np.random.Generator, index: int, hue: float) -> Scene:
+def _outdoor(geo: np.random.Generator, tex: np.random.Generator, index: int, hue: float,
+             cameras: np.ndarray | None = None) -> Scene:
     lx, ly = geo.uniform(24.0, 40.0), geo.uniform(20.0, 32.0)
     gap = geo.uniform(5.0, 9.0)  # from the walkable edge to the building line
+    eye = (1.5, 1.8)
+    if cameras is not None:  # a plaza at least as large as the cameras' footprint
+        reach = np.abs(cameras[:, :2]).max(axis=0) + FIT_PAD["outdoor"]
+        lx, ly = max(lx, 2 * float(reach[0])), max(ly, 2 * float(reach[1]))
+        eye = (float(cameras[:, 2].min()), float(cameras[:, 2].max()))
+    clearance = FIT_CLEARANCE["outdoor"]
     b = _Builder(tex, down_axis=2, down_sign=-1)
     shades = _shades(geo, up_axis=2, up_sign=1)
     placed: list[tuple[np.ndarray, np.ndarray]] = []
@@ -369,6 +425,9 @@ def _outdoor(geo: np.random.Generator, tex: np.random.Generator, index: int, hue
         }
         b.box(lo, hi, lambda a, s: mats[a, s], shades, {(2, -1), (2, 1)})
         placed.append((lo, hi))
+
+    def free(lo, hi, gap: float) -> bool:
+        return not _overlaps(lo, hi, placed, gap) and not _near(lo, hi, cameras, clearance)
 
     # A ring of blocks along the four sides, separated by streets.
     ex, ey = lx / 2 + gap, ly / 2 + gap
@@ -386,7 +445,7 @@ def _outdoor(geo: np.random.Generator, tex: np.random.Generator, index: int, hue
                 near = front + geo.uniform(-1.0, 2.0)
                 lo[other], hi[other] = (near, near + depth) if side > 0 else (-near - depth, -near)
                 hi[2] = height
-                if not _overlaps(lo, hi, placed, 0.5):
+                if free(lo, hi, 0.5):
                     building(lo, hi)
                 pos += width + geo.uniform(0.0, 7.0)
 
@@ -411,7 +470,7 @@ def _outdoor(geo: np.random.Generator, tex: np.random.Generator, index: int, hue
         )
         lo = np.array([*(centre - size[:2] / 2), 0.0])
         hi = lo + size
-        if _overlaps(lo, hi, placed, 0.5):
+        if not free(lo, hi, 0.5):
             continue
         placed.append((lo, hi))
         m = b.material(
@@ -419,19 +478,21 @@ def _outdoor(geo: np.random.Generator, tex: np.random.Generator, index: int, hue
         )
         b.box(lo, hi, lambda a, s, m=m: m, shades, {(2, -1)})
 
-    # Far towers: skyline landmarks seen through the streets and over roofs.
+    # Far towers: skyline landmarks seen through the streets and over roofs (beyond the ring
+    # of blocks also around a large fitted plaza).
+    beyond = 0.0 if cameras is None else max(0.0, max(ex, ey) + 40.0 - 80.0)
     for _ in range(int(geo.integers(3, 6))):
-        ang, dist = geo.uniform(0, 2 * np.pi), geo.uniform(80.0, 130.0)
+        ang, dist = geo.uniform(0, 2 * np.pi), geo.uniform(80.0, 130.0) + beyond
         c = dist * np.array([np.cos(ang), np.sin(ang)])
         size = np.array([*geo.uniform(8.0, 20.0, 2), geo.uniform(35.0, 70.0)])
         lo, hi = np.array([*(c - size[:2] / 2), 0.0]), np.array([*(c + size[:2] / 2), size[2]])
-        if not _overlaps(lo, hi, placed, 1.0):
+        if free(lo, hi, 1.0):
             building(lo, hi, TOWER_DENSITY)
 
     # Ground: a detailed plaza surrounded by four coarse strips out to 120 m (beyond, less
     # than a degree below the horizon, the sky's hills take over).
     inner = ex + 20.0, ey + 20.0
-    far = 120.0
+    far = 120.0 + beyond
     plaza = b.material(
         "ground",
         _palette(tex, hue + 0.5, 0.35, 5, (0.15, 0.6), (0.25, 0.75)),
@@ -459,5 +520,9 @@ def _outdoor(geo: np.random.Generator, tex: np.random.Generator, index: int, hue
         _accents(tex, 5, (0.2, 0.5), (0.3, 0.6)),
         0.0,
     )
-    walk = Walkable((0, 1), (-lx / 2, -ly / 2), (lx / 2, ly / 2), (1.5, 1.8))
+    if cameras is None:
+        walk = Walkable((0, 1), (-lx / 2, -ly / 2), (lx / 2, ly / 2), eye)
+    else:
+        walk = Walkable((0, 1), (-float(reach[0]), -float(reach[1])),
+                        (float(reach[0]), float(reach[1])), eye)
     return Scene("outdoor", index, np.array([0.0, 0.0, 1.0]), _seen(b.quads, walk, 2), walk, sky)

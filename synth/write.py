@@ -49,6 +49,11 @@ def png_bytes(img: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+def render(renderer: Renderer, sc: ScenePlan, c2w: np.ndarray) -> np.ndarray:
+    """The image of pose ``c2w`` (the poses' frame), rendered in the world's own axes."""
+    return renderer.render(c2w if sc.to_render is None else sc.to_render @ c2w)
+
+
 def _write_7scenes(root: Path, plan: DatasetPlan, sc: ScenePlan, renderer: Renderer, tick) -> None:
     scene_dir = root / sc.name
     for split, fname in (("train", "TrainSplit.txt"), ("test", "TestSplit.txt")):
@@ -59,7 +64,7 @@ def _write_7scenes(root: Path, plan: DatasetPlan, sc: ScenePlan, renderer: Rende
         seq_dir = scene_dir / seq.folder
         seq_dir.mkdir()
         for stem, m in zip(seq.frames, seq.c2w(), strict=True):
-            (seq_dir / plan.image_name(stem)).write_bytes(png_bytes(renderer.render(m)))
+            (seq_dir / plan.image_name(stem)).write_bytes(png_bytes(render(renderer, sc, m)))
             text = "".join("\t".join(_num(v) for v in row) + "\n" for row in m)
             (seq_dir / f"{stem}.pose.txt").write_text(text)
             tick()
@@ -77,7 +82,7 @@ def _write_cambridge(
         q_w2c = matrix_to_quat(np.swapaxes(quat_to_matrix(seq.orientation), -1, -2))
         for i, (stem, m) in enumerate(zip(seq.frames, seq.c2w(), strict=True)):
             name = plan.image_name(stem)
-            (seq_dir / name).write_bytes(png_bytes(renderer.render(m)))
+            (seq_dir / name).write_bytes(png_bytes(render(renderer, sc, m)))
             values = " ".join(_num(v) for v in (*seq.position[i], *q_w2c[i]))
             lists[seq.split].append(f"{seq.folder}/{name} {values}\n")
             tick()
@@ -96,6 +101,7 @@ def write_dataset(
     frames: int = 50,
     size: tuple[int, int] = (160, 120),
     seed: int = 0,
+    look_alike: bool = False,
     progress: bool = False,
 ) -> Path:
     """Render a dataset of ``scenes`` worlds into ``out`` in ``layout``; returns ``out``.
@@ -105,6 +111,21 @@ def write_dataset(
     renamed into place, so ``out`` never holds half a dataset. ``size`` is (width, height).
     The poses used are ``plan_dataset(...)`` with the same arguments.
     """
+    check_size(size)
+    plan = plan_dataset(
+        layout=layout,
+        scenes=scenes,
+        train_seqs=train_seqs,
+        test_seqs=test_seqs,
+        frames=frames,
+        seed=seed,
+        look_alike=look_alike,
+    )
+    return write_plan(out, plan, size=size, progress=progress)
+
+
+def check_size(size) -> None:
+    """``size`` is (width, height) with each side in 8..MAX_SIDE, else a SynthError."""
     if (
         not isinstance(size, tuple | list)
         or len(size) != 2
@@ -115,14 +136,14 @@ def write_dataset(
             f"--size {shown}: give WIDTHxHEIGHT with each side between 8 and "
             f"{MAX_SIDE} pixels, e.g. 160x120"
         )
-    plan = plan_dataset(
-        layout=layout,
-        scenes=scenes,
-        train_seqs=train_seqs,
-        test_seqs=test_seqs,
-        frames=frames,
-        seed=seed,
-    )
+
+
+def write_plan(
+    out: Path, plan: DatasetPlan, *, size: tuple[int, int] = (160, 120), progress: bool = False
+) -> Path:
+    """Render ``plan`` (``plan_dataset`` or ``plan_trajectory``) into ``out``, as
+    :func:`write_dataset` does; returns ``out``."""
+    check_size(size)
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise SynthError(
@@ -130,13 +151,13 @@ def write_dataset(
             "choose a new output folder or remove this one"
         )
     camera = Camera.for_size(int(size[0]), int(size[1]))
-    write = _write_7scenes if layout == "7scenes" else _write_cambridge
+    write = _write_7scenes if plan.layout == "7scenes" else _write_cambridge
     with atomic.staged_dir(out) as tmp:
         with tqdm(
             total=plan.num_frames,
             disable=not progress,
             unit="img",
-            desc=f"rendering {layout}",
+            desc=f"rendering {plan.layout}",
             dynamic_ncols=True,
             mininterval=0.5,  # a few lines, not hundreds, when stderr is a log file
         ) as bar:

@@ -256,6 +256,29 @@ def test_report_medians_recomputed_from_predictions_parquet(fake_report):
             np.mean([e["median_position_m"] for e in entries]))
 
 
+def test_report_names_where_each_scenes_misclassified_images_went(fake_report):
+    out, report, _ = fake_report
+    t = pq.read_table(out / "predictions.parquet")
+    true = list(zip(column_array(t, "dataset"), column_array(t, "scene"), strict=True))
+    chosen = list(zip(column_array(t, "pred_dataset"), column_array(t, "pred_scene"),
+                      strict=True))
+    assert any(a != b for a, b in zip(true, chosen, strict=True)), "the fake needs some wrong"
+    md = (out / "report.md").read_text()
+    for e in report["scenes"]:
+        wrong = [c for a, c in zip(true, chosen, strict=True)
+                 if a == (e["dataset"], e["scene"]) and c != a]
+        got = [(w["dataset"], w["scene"], w["n"]) for w in e["misclassified_as"]]
+        assert sorted(got) == sorted((d, s, wrong.count((d, s))) for d, s in set(wrong))
+        assert [n for *_, n in got] == sorted((n for *_, n in got), reverse=True)
+        assert sum(n for *_, n in got) == e["scene_wrong"]["n"]
+        if got:
+            row = next(line for line in md.splitlines()
+                       if line.startswith(f"| {e['dataset']}/{e['scene']} | {e['n']} | "
+                                          f"{len(wrong)} |"))
+            assert all(f"{s} ({n})" in row for _, s, n in got)
+    assert "## Misclassified images" in md
+
+
 def test_markdown_and_plots_written(fake_report):
     out, report, _ = fake_report
     md = (out / "report.md").read_text()

@@ -31,7 +31,7 @@ from msapr.pipeline.sources.scenefolders import detect_scene, load_scenes, resol
 from msapr.pipeline.sources.tree import Tree
 
 FORMAT = "cambridge"
-OPTIONS = ("scenes",)  # SourceOptions fields this reader uses (besides name, on_error)
+OPTIONS = ("scenes", "poses_only")  # SourceOptions fields this reader uses (besides name, on_error)
 DESCRIPTION = ("a Cambridge Landmarks scene folder or zip (dataset_train.txt, dataset_test.txt), "
                "or a root of them")
 SPLIT_FILES = {"train": "dataset_train.txt", "test": "dataset_test.txt"}
@@ -76,8 +76,9 @@ def _diagnose_line(tokens: list[str]) -> str:
     return "malformed line"
 
 
-def read_scene(tree: Tree, dataset: str, faults: Faults) -> list[Record]:
-    """All usable images of one scene; each split file's poses converted in one batch."""
+def read_scene(tree: Tree, dataset: str, faults: Faults, poses_only: bool = False) -> list[Record]:
+    """All usable images of one scene; each split file's poses converted in one batch
+    (``poses_only``: listed images that are absent too)."""
     scene = tree.name
     seen: dict[str, str] = {}
     records: list[Record] = []
@@ -109,7 +110,7 @@ def read_scene(tree: Tree, dataset: str, faults: Faults) -> list[Record]:
                 )
                 continue
             seen[image] = f"{fname}:{n}"
-            if not tree.is_file(image):
+            if not poses_only and not tree.is_file(image):
                 faults.sample(where, f"image {tree.where(image)} is missing", source, scene)
                 continue
             p = PurePosixPath(image)

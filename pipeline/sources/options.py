@@ -29,6 +29,9 @@ class SourceOptions:
     test_list: Path | None = None
     images: Path | None = None  # colmap: the image folder (default: found beside the model)
     scenes: list[str] = field(default_factory=list)  # read only these scenes (empty: all)
+    # 7scenes, cambridge, csv, table: read the poses alone; the images need not exist (what
+    # `msapr synth --trajectory` renders along). Records then point at absent files.
+    poses_only: bool = False
     on_error: Literal["fail", "skip"] = "fail"
 
     def __post_init__(self) -> None:

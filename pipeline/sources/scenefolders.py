@@ -14,7 +14,8 @@ from msapr.pipeline.sources.options import SourceOptions
 from msapr.pipeline.sources.records import dataset_name, finish, select_scenes
 from msapr.pipeline.sources.tree import DirTree, Tree, ZipTree
 
-SceneReader = Callable[[Tree, str, Faults], list[Record]]
+# (scene tree, dataset name, faults, poses_only) -> records
+SceneReader = Callable[[Tree, str, Faults, bool], list[Record]]
 
 
 def has_markers(tree: Tree, markers: Sequence[str]) -> bool:
@@ -97,5 +98,5 @@ def load_scenes(layout: Layout, options: SourceOptions, fmt: str, markers: Seque
     chosen = select_scenes(list(scenes), options.scenes, str(path))
     records: list[Record] = []
     for scene in chosen:
-        records += read_scene(scenes[scene], name, faults)
+        records += read_scene(scenes[scene], name, faults, options.poses_only)
     return finish(name, fmt, root, records, faults, {s: scenes[s].where() for s in chosen})

@@ -30,7 +30,7 @@ from msapr.pipeline.sources.scenefolders import detect_scene, load_scenes, resol
 from msapr.pipeline.sources.tree import Tree
 
 FORMAT = "7scenes"
-OPTIONS = ("scenes",)  # SourceOptions fields this reader uses (besides name, on_error)
+OPTIONS = ("scenes", "poses_only")  # SourceOptions fields this reader uses (besides name, on_error)
 DESCRIPTION = "a 7Scenes scene folder or zip (TrainSplit.txt, TestSplit.txt), or a root of them"
 SPLIT_FILES = {"train": "TrainSplit.txt", "test": "TestSplit.txt"}
 MARKERS = tuple(SPLIT_FILES.values())
@@ -149,8 +149,9 @@ def _diagnose_pose(text: str) -> tuple[int | None, str]:
     return n, f"expected 4 rows of 4 numbers, found {len(rows)} rows"
 
 
-def read_scene(tree: Tree, dataset: str, faults: Faults) -> list[Record]:
-    """All usable frames of one scene, poses converted in one batch."""
+def read_scene(tree: Tree, dataset: str, faults: Faults, poses_only: bool = False) -> list[Record]:
+    """All usable frames of one scene, poses converted in one batch (``poses_only``: frames
+    without their image too)."""
     scene = tree.name
     rows: list[Row] = []
     values: list[list[float]] = []
@@ -163,7 +164,7 @@ def read_scene(tree: Tree, dataset: str, faults: Faults) -> list[Record]:
             if "pose.txt" not in kinds[frame]:
                 faults.sample(seq_tree.where(pose), "pose file is missing", source, scene)
                 continue
-            if "color.png" not in kinds[frame]:
+            if "color.png" not in kinds[frame] and not poses_only:
                 faults.sample(seq_tree.where(image), "image is missing", source, scene)
                 continue
             text = seq_tree.read(pose).decode("ascii", "replace")

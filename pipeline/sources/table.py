@@ -48,7 +48,8 @@ from msapr.pipeline.sources.tree import DirTree
 
 FORMAT = "table"
 # SourceOptions fields this reader uses (besides name, on_error).
-OPTIONS = ("root", "convention", "position", "quat_order", "columns", "scenes")
+OPTIONS = ("root", "convention", "position", "quat_order", "columns", "scenes",
+           "poses_only")
 DESCRIPTION = "a table of images and poses (.csv, .parquet or .pq)"
 SUFFIXES = (".csv", ".parquet", ".pq")
 LOGICAL = ("image", "scene", "split", "seq", "frame", "x", "y", "z", "q1", "q2", "q3", "q4")
@@ -221,9 +222,11 @@ class _Candidate:
 
 
 def _row_candidate(
-    table: Table, i: int, dataset: str, root: Path, images: DirTree, faults, scenes: dict
+    table: Table, i: int, dataset: str, root: Path, images: DirTree, faults, scenes: dict,
+    poses_only: bool = False,
 ):
-    """The sample of row ``i``, or ``None`` after reporting why it is unusable.
+    """The sample of row ``i``, or ``None`` after reporting why it is unusable (a missing
+    image is one reason, unless ``poses_only``).
 
     Each scene named is entered in ``scenes`` (so one whose every row is bad is reported
     as empty rather than silently missing).
@@ -260,7 +263,7 @@ def _row_candidate(
         return None
     path = Path(image) if Path(image).is_absolute() else root / image
     exists = path.is_file() if Path(image).is_absolute() else images.is_file(image)
-    if not exists:
+    if not exists and not poses_only:
         faults.sample(location, f"image {path} is missing", source, scene)
         return None
     seq = _text(cells, "seq", i) or (PurePosixPath(source).parent.name or "main")
@@ -289,7 +292,8 @@ def load_tables(
     for file in files:
         table = read_table(file, mapping_for)
         for i in range(len(table.locations)):
-            c = _row_candidate(table, i, dataset, root, images, faults, scenes)
+            c = _row_candidate(table, i, dataset, root, images, faults, scenes,
+                               options.poses_only)
             if c is None:
                 continue
             if options.scenes and c.scene not in options.scenes:
