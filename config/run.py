@@ -127,6 +127,11 @@ class AugmentConfig:
     hue: float = 0.2
     color_p: float = 1.0  # probability of colour jitter per sample
     rotate_deg: float = 0.0  # max in-plane rotation about the optical axis; labels follow
+    # How far the random training crop may lie from the centre, as a fraction of the room the
+    # image leaves either way (1: anywhere, the paper's RandomCrop; 0: the test's centre
+    # crop). A crop is treated as pose-preserving, but its shift looks like a turn of the
+    # camera (a 16 px shift of a 128 px wide, 57 deg view is 7 deg).
+    crop_shift: float = 1.0
 
     def validate(self) -> None:
         _require(self.crop >= 1, "augment.crop", self.crop, "must be at least 1")
@@ -142,6 +147,8 @@ class AugmentConfig:
         _require(0 <= self.color_p <= 1, "augment.color_p", self.color_p, "must be in [0, 1]")
         _require(0 <= self.rotate_deg <= 180, "augment.rotate_deg", self.rotate_deg,
                  "must be in [0, 180]")
+        _require(_finite(self.crop_shift) and 0 <= self.crop_shift <= 1, "augment.crop_shift",
+                 self.crop_shift, "must be in [0, 1] (1: anywhere, 0: the centre crop)")
 
 
 @dataclass

@@ -79,6 +79,15 @@ def crop_batch(image: torch.Tensor, top: torch.Tensor, left: torch.Tensor,
     return image.permute(0, 2, 3, 1)[idx, rows[:, :, None], cols[:, None, :]].permute(0, 3, 1, 2)
 
 
+def _towards_centre(offset: torch.Tensor, room: int, shift: float) -> torch.Tensor:
+    """Offsets drawn uniformly in ``0..room`` mapped into ``shift * room / 2`` pixels of the
+    centre crop's ``room // 2`` (``augment.crop_shift``; the stream does the same when it
+    crops)."""
+    reach = int(shift * room / 2)
+    u = offset.double() / (room + 1)
+    return (room // 2 - reach + (u * (2 * reach + 1)).floor().long()).clamp_(0, room)
+
+
 class Augmenter:
     """``augment(batch, step, seed)``: a stream batch made ready for the model.
 
@@ -125,6 +134,9 @@ class Augmenter:
             if self.train:
                 top = (torch.rand(b) * (h - c + 1)).floor().long().clamp_(max=h - c)
                 left = (torch.rand(b) * (w - c + 1)).floor().long().clamp_(max=w - c)
+                if self.cfg.crop_shift < 1:  # the same draws, nearer the centre
+                    top = _towards_centre(top, h - c, self.cfg.crop_shift)
+                    left = _towards_centre(left, w - c, self.cfg.crop_shift)
             else:
                 top = torch.full((b,), (h - c) // 2, dtype=torch.long)
                 left = torch.full((b,), (w - c) // 2, dtype=torch.long)

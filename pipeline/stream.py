@@ -71,6 +71,8 @@ class SceneStream:
             their stored size, which must then be the same for all selected samples, and
             the augmenter crops them on the device.
         crop: ``"auto"``, ``"random"`` or ``"center"``: where the ``image_size`` crop lies.
+        crop_shift: how far a random crop may lie from the centre, as a fraction of the room
+            the image leaves either way (``augment.crop_shift``; 1: anywhere, 0: centred).
         resize_short: shrink each image's short side to this size first (``0``: as stored;
             never enlarges). Pass ``augment.resize_short`` when the pack keeps larger images
             than training should see; JPEGs then decode at a reduced DCT scale where the
@@ -92,7 +94,8 @@ class SceneStream:
     def __init__(self, packs: Sequence[Path | str], cfg: DataConfig, *, split: str = "train",
                  part: str | None = None, batch_size: int = 8, seed: int = 0, rank: int = 0,
                  world_size: int = 1, mode: str = "infinite", image_size: int | None = None,
-                 crop: str = "auto", resize_short: int = 0, pin_memory: bool | None = None):
+                 crop: str = "auto", resize_short: int = 0, pin_memory: bool | None = None,
+                 crop_shift: float = 1.0):
         if mode not in MODES:
             raise StreamError(f"mode={mode!r} is not one of {', '.join(MODES)}")
         if batch_size < 1:
@@ -109,6 +112,9 @@ class SceneStream:
         self.rank, self.world_size = rank, world_size
         self.image_size = image_size
         self.crop = ("center" if mode == "once" else "random") if crop == "auto" else crop
+        if not 0.0 <= crop_shift <= 1.0:
+            raise StreamError(f"crop_shift={crop_shift!r} must be in [0, 1]")
+        self.crop_shift = float(crop_shift)
         self.resize_short = int(resize_short)
         self.pin_memory = torch.cuda.is_available() if pin_memory is None else pin_memory
         self.selection: Selection = select([Path(p) for p in packs], cfg, split, part)
@@ -235,7 +241,7 @@ class SceneStream:
     def _dataset(self, start: int, end: int | None) -> _StreamDataset:
         return _StreamDataset(self.selection, self.schedule, start, end, self.image_size,
                               self.crop, self.resize_short, self.cfg.decode_scale,
-                              self.cfg.on_error)
+                              self.cfg.on_error, self.crop_shift)
 
 
 class _Loader:
@@ -306,12 +312,13 @@ class _StreamDataset(IterableDataset):
 
     def __init__(self, selection: Selection, schedule: Schedule, start: int, end: int | None,
                  image_size: int | None, crop: str, resize_short: int, draft: bool,
-                 on_error: str):
+                 on_error: str, crop_shift: float = 1.0):
         super().__init__()
         self.sel, self.sched = selection, schedule
         self.start, self.end = start, end
         self.image_size, self.crop = image_size, crop
         self.resize_short, self.draft, self.on_error = resize_short, draft, on_error
+        self.crop_shift = crop_shift
 
     def __iter__(self) -> Iterator[_Wire]:
         info = get_worker_info()
@@ -371,6 +378,9 @@ class _StreamDataset(IterableDataset):
                 h, w = img.shape[:2]
                 if self.crop == "center":
                     y, x = (h - s) // 2, (w - s) // 2
+                elif self.crop_shift < 1.0:
+                    y, x = shifted_offset(uy, h - s, self.crop_shift), shifted_offset(
+                        ux, w - s, self.crop_shift)
                 else:
                     y, x = int(uy * (h - s + 1)), int(ux * (w - s + 1))
                 img = img[y:y + s, x:x + s]
@@ -383,6 +393,14 @@ class _StreamDataset(IterableDataset):
                       "position": np.asarray(positions, np.float32).reshape(-1, 3),
                       "orientation": np.asarray(orientations, np.float32).reshape(-1, 4),
                       "scene": np.asarray(scenes, np.int64)}, keys, skipped)
+
+
+def shifted_offset(u: float, room: int, shift: float) -> int:
+    """A random crop's offset in ``0..room`` from a uniform ``u`` in [0, 1), within
+    ``shift * room / 2`` pixels of the centre crop's ``room // 2`` (what the stream and
+    :class:`msapr.pipeline.augment.Augmenter` both use for ``augment.crop_shift < 1``)."""
+    reach = int(shift * room / 2)
+    return min(max(room // 2 - reach + int(u * (2 * reach + 1)), 0), room)
 
 
 def _collate_images(images: list[np.ndarray]) -> np.ndarray:

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import re
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -130,7 +130,7 @@ def plan_trajectory(
     spec: str | Path,
     *,
     layout: Layout,
-    every: int = 1,
+    every: int | Mapping[str, int] = 1,
     seed: int = 0,
     look_alike: bool = False,
     options: SourceOptions | None = None,
@@ -142,21 +142,27 @@ def plan_trajectory(
     ``every``-th of them from the first. A sequence keeps its number (``seq-02``, ``seq4``)
     and a frame its number (``frame-000120``) where the names carry distinct numbers the
     layout can hold; otherwise they are numbered in order. A sequence with frames in both
-    splits becomes two. ``options`` are the reader's (``convention``, ``quat_order``,
-    ``position``, ``scenes``, ...).
+    splits becomes two. ``every`` may also map each scene to its own step. ``options`` are
+    the reader's (``convention``, ``quat_order``, ``position``, ``scenes``, ...).
     """
     if layout not in WORLD:
         raise SynthError(f"--layout {layout}: choose 7scenes or cambridge")
-    if not (isinstance(every, int) and every >= 1):
-        raise SynthError(f"--every {every}: give a whole number >= 1 (1: every pose)")
+    steps = dict(every) if isinstance(every, Mapping) else {}
+    for value in steps.values() if steps else [every]:
+        if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
+            raise SynthError(f"--every {value}: give a whole number >= 1 (1: every pose)")
     if not (isinstance(seed, int) and seed >= 0):
         raise SynthError(f"--seed {seed}: use a non-negative integer")
     kind = WORLD[layout]
     by_scene: dict[str, dict[tuple[str, str], list[Record]]] = {}
     for rec in read_trajectory(spec, options):
         by_scene.setdefault(rec.scene, {}).setdefault((rec.split, rec.seq), []).append(rec)
+    if isinstance(every, Mapping) and set(steps) != set(by_scene):
+        raise SynthError(f"every: give a step for each scene read ({', '.join(sorted(by_scene))})"
+                         f", not for {', '.join(sorted(steps))}")
     scenes = []
     for index, name in enumerate(sorted(by_scene)):
+        step = steps[name] if steps else every
         if not name or name in (".", "..") or name.startswith(".") or _BAD_NAME.search(name):
             raise SynthError(f"--trajectory {spec}: scene {name!r} cannot name a folder; "
                              "rename it in the file")
@@ -181,7 +187,7 @@ def plan_trajectory(
                 raise SynthError(f"--trajectory {spec}: {name}/{recs[0].seq} has {len(recs)} "
                                  f"frames; the {layout} layout numbers at most "
                                  f"{MAX_FRAME[layout]}")
-            kept = list(range(0, len(recs), every))
+            kept = list(range(0, len(recs), step))
             stems = tuple(f"frame-{ids[i]:06d}" if layout == "7scenes" else f"frame{ids[i]:05d}"
                           for i in kept)
             sequences.append(SequencePlan(

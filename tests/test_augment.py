@@ -38,6 +38,21 @@ def test_train_crop_is_the_hand_computed_window_in_0_1():
     assert torch.equal(out["orientation"], x["orientation"]) and out["key"] == x["key"]
 
 
+def test_crop_shift_keeps_the_random_crop_near_the_centre():
+    x = batch(b=64, h=20, w=30)
+    for shift, reach in ((0.0, (0, 0)), (0.5, (2, 4))):
+        aug = Augmenter(AugmentConfig(crop=12, crop_shift=shift, **NO_COLOUR), train=True)
+        out = aug(x, step=3, seed=7)
+        top, left = aug.last_params["top"], aug.last_params["left"]
+        assert (top - 4).abs().max() <= reach[0] and (left - 9).abs().max() <= reach[1]
+        assert len(set(left.tolist())) == 2 * reach[1] + 1  # every offset in reach is drawn
+        for i in range(4):
+            t, l = int(top[i]), int(left[i])
+            assert torch.equal(out["image"][i], x["image"][i, :, t:t + 12, l:l + 12] / 255.0)
+    with pytest.raises(ConfigError, match=r"augment\.crop_shift"):
+        AugmentConfig(crop_shift=1.5).validate()
+
+
 def test_test_recipe_is_the_centre_crop():
     x = batch(h=21, w=30)
     out = Augmenter(AugmentConfig(crop=12), train=False)(x, step=0, seed=0)

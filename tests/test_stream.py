@@ -391,6 +391,22 @@ def test_different_sizes_need_an_image_size_and_get_cropped_in_the_worker(mixed_
     assert key.endswith("000000") and torch.equal(img, full[:, 5:21, 1:17])
 
 
+def test_crop_shift_moves_the_workers_random_crop_towards_the_centre(mixed_sizes):
+    from msapr.pipeline.stream import shifted_offset
+
+    assert [shifted_offset(u, 14, 0.5) for u in (0.0, 0.49, 0.5, 0.9999)] == [4, 7, 7, 10]
+    assert {shifted_offset(u, 14, 0.0) for u in (0.0, 0.5, 0.9999)} == {7}
+    centred = SceneStream([mixed_sizes], cfg(val_fraction=0), batch_size=12, image_size=16,
+                          mode="once")
+    centre = dict(zip(*(lambda b: (b["key"], b["image"]))(next(iter(centred.loader()))),
+                      strict=True))
+    s = SceneStream([mixed_sizes], cfg(val_fraction=0), batch_size=4, image_size=16,
+                    crop_shift=0.0)
+    for batch in take(s, 3):
+        for key, img in zip(batch["key"], batch["image"], strict=True):
+            assert torch.equal(img, centre[key])
+
+
 def test_image_size_larger_than_the_images_is_an_error_at_start(packs):
     a, _ = packs
     with pytest.raises(StreamError, match=r"image_size=17 .*smallest is 24x16"):

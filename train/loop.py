@@ -269,7 +269,8 @@ def _train(run_cfg: RunConfig | None, packs: list[Path], out: Path, env: distrib
     seed_everything(tc.seed)
     # The crop is cut in the loader's workers (random for training, central for validation),
     # so packs whose images differ in size (indoor 4:3 and outdoor 16:9) train together.
-    geometry = {"image_size": run_cfg.augment.crop, "resize_short": run_cfg.augment.resize_short}
+    geometry = {"image_size": run_cfg.augment.crop, "resize_short": run_cfg.augment.resize_short,
+                "crop_shift": run_cfg.augment.crop_shift}
     stream = SceneStream(packs, run_cfg.data, split="train", part="train",
                          batch_size=tc.batch_size, seed=tc.seed, rank=env.rank,
                          world_size=env.world_size, mode="infinite", **geometry)

@@ -1,0 +1,199 @@
+"""Does `tiny` hold on real camera motion and on scenes its recipe was not tuned on?
+
+Renders five scenes (three indoor, two outdoor) with ``msapr synth``, packs them into one
+pack, trains one ``tiny`` model on all five, evaluates the test split and prints each scene's
+median errors as ratios to the mean-pose baseline's, its scene accuracy and where its
+misclassified images went. Scene sets (``--scenes``):
+
+* ``tuning``: the real trajectories of the reference implementation's label CSVs (``--labels``,
+  the folder of its ``abs_7scenes_pose.csv_*`` and ``abs_cambridge_pose_sorted.csv_*`` files;
+  their datasets' licences are not ours, so they are never stored here): 7Scenes chess,
+  fire, heads (every 10th pose; 400, 200, 100 training frames) and Cambridge KingsCollege
+  (every 3rd, 407) and ShopFacade (every pose, 231), with their real test sequences.
+  Targets: position <= 0.5x, orientation <= 0.4x the baseline's, scene accuracy >= 95%.
+* ``judged``: scenes the recipe was never tuned on: msapr's own camera paths with another
+  seed, other image sizes, 4 training + 1 test sequences of 50 frames per scene, and two
+  look-alike courtyards (``--look-alike``: one hue for both). Targets: position <= 0.5x,
+  orientation <= 0.25x, scene accuracy >= 95%.
+* ``judged-real``: the other real trajectories (7Scenes office, pumpkin, stairs at 50
+  frames per sequence; Cambridge OldHospital, StMarysChurch), another seed and look-alike
+  courtyards; the ``tuning`` targets.
+
+    python bench/real_motion.py --labels /tmp/refcsv --work /tmp/rm
+    python bench/real_motion.py --scenes judged --work /tmp/rm-judged --set data.mixing=uniform
+
+Exit status 0 when every scene meets its targets, 1 otherwise; ``--json FILE`` writes the
+numbers. Wall times depend on the machine's load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+# scene set -> (targets, [(dataset, layout, size, seed, look_alike, source)]) where source is
+# {"scene": every} for real trajectories (csv convention by layout) or a generated-path plan.
+SETS = {
+    "tuning": ((0.5, 0.4, 0.95), [
+        ("indoor", "7scenes", "160x120", 0, False,
+         {"trajectory": {"chess": 10, "fire": 10, "heads": 10}}),
+        ("outdoor", "cambridge", "192x108", 1, False,
+         {"trajectory": {"KingsCollege": 3, "ShopFacade": 1}}),
+    ]),
+    "judged": ((0.5, 0.25, 0.95), [
+        ("indoor", "7scenes", "176x132", 5, False,
+         {"paths": {"scenes": 3, "train_seqs": 4, "test_seqs": 1, "frames": 50}}),
+        ("outdoor", "cambridge", "160x120", 6, True,
+         {"paths": {"scenes": 2, "train_seqs": 4, "test_seqs": 1, "frames": 50}}),
+    ]),
+    "judged-real": ((0.5, 0.4, 0.95), [
+        ("indoor", "7scenes", "176x132", 3, False,
+         {"trajectory": {"office": 20, "pumpkin": 20, "stairs": 10}}),
+        ("outdoor", "cambridge", "160x120", 4, True,
+         {"trajectory": {"OldHospital": 4, "StMarysChurch": 6}}),
+    ]),
+}
+CONVENTION = {"7scenes": "c2w", "cambridge": "w2c"}  # the reference's CSVs (REFERENCE.md)
+RESIZE_SHORT = 96  # tiny's augment.resize_short: the pack holds what training reads
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--work", type=Path, required=True, help="folder for data, pack, run, report")
+    p.add_argument("--scenes", choices=sorted(SETS), default="tuning", help="scene set")
+    p.add_argument("--labels", type=Path, default=None,
+                   help="folder of the reference's label CSVs (tuning, judged-real)")
+    p.add_argument("--steps", type=int, default=None, help="train.steps (default: the preset)")
+    p.add_argument("--set", dest="sets", action="append", default=[],
+                   help="training override KEY=VALUE (repeatable)")
+    p.add_argument("--checkpoint", choices=("last", "best"), default="last",
+                   help="which checkpoint the targets judge (both are reported)")
+    p.add_argument("--reuse-data", action="store_true",
+                   help="keep WORK/data and WORK/pack from an earlier run of the same set")
+    p.add_argument("--json", type=Path, default=None, help="write the results here")
+    return p.parse_args(argv)
+
+
+def _size(text: str) -> tuple[int, int]:
+    w, h = text.lower().split("x")
+    return int(w), int(h)
+
+
+def make_data(a: argparse.Namespace) -> tuple[Path, dict[str, float]]:
+    from msapr.pipeline.pack import PackOptions, pack
+    from msapr.pipeline.sources import SourceOptions
+    from msapr.synth import plan_trajectory, write_dataset, write_plan
+
+    data, pack_dir = a.work / "data", a.work / "pack"
+    spec = {"scenes": a.scenes, "sets": SETS[a.scenes][1], "resize_short": RESIZE_SHORT,
+            "labels": str(a.labels)}
+    stamp = a.work / "data-spec.json"
+    if a.reuse_data and stamp.exists() and json.loads(stamp.read_text()) == json.loads(
+            json.dumps(spec)):
+        return pack_dir, {}
+    shutil.rmtree(data, ignore_errors=True)
+    shutil.rmtree(pack_dir, ignore_errors=True)
+    t0 = time.perf_counter()
+    roots = []
+    for name, layout, size, seed, alike, source in SETS[a.scenes][1]:
+        out = data / name
+        if "paths" in source:
+            write_dataset(out, layout=layout, size=_size(size), seed=seed, look_alike=alike,
+                          **source["paths"])
+        else:
+            if a.labels is None:
+                sys.exit(f"--scenes {a.scenes} renders real trajectories: pass --labels FOLDER "
+                         "(the reference implementation's label CSVs)")
+            steps = source["trajectory"]
+            plan = plan_trajectory(
+                f"csv:{a.labels}", layout=layout, every=steps, seed=seed, look_alike=alike,
+                options=SourceOptions(convention=CONVENTION[layout], scenes=sorted(steps)))
+            write_plan(out, plan, size=_size(size))
+        roots.append(out)
+    t1 = time.perf_counter()
+    pack(pack_dir, [str(r) for r in roots], PackOptions(resize_short=RESIZE_SHORT))
+    t2 = time.perf_counter()
+    stamp.write_text(json.dumps(spec))
+    return pack_dir, {"synth_s": t1 - t0, "pack_s": t2 - t1}
+
+
+def scene_rows(report: dict, targets: tuple[float, float, float]) -> list[dict]:
+    pos_t, ori_t, acc_t = targets
+    rows = []
+    for s in report["scenes"]:
+        pr = s["median_position_m"] / s["baseline_median_position_m"]
+        orr = s["median_orientation_deg"] / s["baseline_median_orientation_deg"]
+        rows.append({
+            "scene": f"{s['dataset']}/{s['scene']}", "n_train": s["baseline_n_train"],
+            "n_test": s["n"], "median_position_m": s["median_position_m"],
+            "baseline_median_position_m": s["baseline_median_position_m"],
+            "position_ratio": pr, "median_orientation_deg": s["median_orientation_deg"],
+            "baseline_median_orientation_deg": s["baseline_median_orientation_deg"],
+            "orientation_ratio": orr, "scene_accuracy": s["scene_accuracy"],
+            "misclassified_as": {f"{m['dataset']}/{m['scene']}": m["n"]
+                                 for m in s["misclassified_as"]},
+            "passed": pr <= pos_t and orr <= ori_t and s["scene_accuracy"] >= acc_t})
+    return rows
+
+
+def print_rows(title: str, rows: list[dict]) -> None:
+    print(f"\n{title}")
+    print(f"{'scene':<22} {'train':>5} {'test':>4} {'pos m':>7} {'base':>6} {'ratio':>5} "
+          f"{'ori deg':>7} {'base':>6} {'ratio':>5} {'scene':>6}")
+    for r in rows:
+        went = ", ".join(f"{k.split('/')[1]} {v}" for k, v in r["misclassified_as"].items())
+        print(f"{r['scene']:<22} {r['n_train']:5d} {r['n_test']:4d} "
+              f"{r['median_position_m']:7.3f} {r['baseline_median_position_m']:6.2f} "
+              f"{r['position_ratio']:5.2f} {r['median_orientation_deg']:7.2f} "
+              f"{r['baseline_median_orientation_deg']:6.2f} {r['orientation_ratio']:5.2f} "
+              f"{100 * r['scene_accuracy']:5.1f}% {'ok' if r['passed'] else 'MISS'}"
+              + (f"  (wrong: {went})" if went else ""))
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = parse_args(argv)
+    from msapr.config.run import resolve
+    from msapr.config.structured import parse_overrides
+    from msapr.evaluate.runner import evaluate
+    from msapr.train.loop import train
+
+    a.work.mkdir(parents=True, exist_ok=True)
+    pack_dir, timings = make_data(a)
+    sets = list(a.sets) + ([f"train.steps={a.steps}"] if a.steps else [])
+    cfg = resolve("tiny", overrides=parse_overrides(sets))
+    run = a.work / "run"
+    shutil.rmtree(run, ignore_errors=True)
+    t0 = time.perf_counter()
+    last = train(cfg, [pack_dir], run)
+    timings["train_s"] = time.perf_counter() - t0
+    targets = SETS[a.scenes][0]
+    results = {}
+    for name, ckpt in (("last", last), ("best", run / "best.pt")):
+        if not ckpt.exists():
+            continue
+        report = evaluate(ckpt, [pack_dir], a.work / f"report-{name}", make_plots=False,
+                          timing_images=0)
+        results[name] = {"step": report["checkpoint"]["step"],
+                         "scenes": scene_rows(report, targets)}
+        print_rows(f"{name}.pt (step {results[name]['step']})", results[name]["scenes"])
+    judged = results[a.checkpoint]["scenes"]
+    ok = all(r["passed"] for r in judged)
+    print(f"\nscene set {a.scenes}; targets: position <= {targets[0]}x, orientation <= "
+          f"{targets[1]}x the baseline's, scene accuracy >= {100 * targets[2]:.0f}% "
+          f"({a.checkpoint}.pt): {'met' if ok else 'MISSED'}")
+    print("timings: " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items())
+          + f"; steps {cfg.train.steps}, batch {cfg.train.batch_size}; overrides: "
+          + (" ".join(sets) or "none"))
+    if a.json:
+        a.json.write_text(json.dumps({"scene_set": a.scenes, "targets": targets,
+                                      "overrides": sets, "judged": a.checkpoint,
+                                      "passed": ok, "timings": timings, **results}, indent=2))
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
