@@ -211,6 +211,13 @@ def test_sequence_and_frame_numbers_kept_and_every_kth_pose(tmp_path):
         ("train", "seq-03"): ("frame-000000", "frame-000004", "frame-000008"),
         ("test", "seq-02"): ("frame-000000", "frame-000002"),
     }
+    by_scene = plan_trajectory(spec, layout="7scenes", every={"hall": 2, "yard": 3},
+                               options=SourceOptions(convention="c2w"))
+    assert [[len(s.frames) for s in sc.sequences] for sc in by_scene.scenes] == [
+        [6, 3, 2], [1, 1]]
+    with pytest.raises(MsaprError, match="a step for each scene"):
+        plan_trajectory(spec, layout="7scenes", every={"hall": 2},
+                        options=SourceOptions(convention="c2w"))
     out = write_plan(tmp_path / "out", plan, size=SIZE)
     assert (out / "hall" / "TrainSplit.txt").read_text() == "sequence1\nsequence3\n"
     assert (out / "hall" / "TestSplit.txt").read_text() == "sequence2\n"
