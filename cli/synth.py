@@ -80,6 +80,7 @@ def command(
         "w2c translation t."),
     quat_order: QuatOrder = typer.Option(
         QuatOrder.wxyz, help="With --trajectory (table): order of the quaternion columns."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress; only the result."),
 ) -> None:
     """Render N distinct textured scenes along smooth camera paths, in 7Scenes or Cambridge
     layout, with the exact pose of every frame; or, with --trajectory, along given camera
@@ -97,7 +98,7 @@ def command(
                 raise MsaprError(f"{name} needs --trajectory FILE")
         counts = {k: DEFAULTS[k] if v is None else v for k, v in counts.items()}
         root = write_dataset(out, layout=layout.value, size=(width, height), seed=seed,
-                             look_alike=look_alike, progress=True, **counts)
+                             look_alike=look_alike, progress=not quiet, **counts)
         n = counts["scenes"] * (counts["train_seqs"] + counts["test_seqs"]) * counts["frames"]
         what = (f"{counts['scenes']} scenes x {counts['train_seqs']}+{counts['test_seqs']} "
                 f"sequences x {counts['frames']} frames")
@@ -116,7 +117,7 @@ def command(
             scenes=[s for item in scene for s in item.split(",") if s])
         plan = plan_trajectory(trajectory, layout=layout.value, every=every, seed=seed,
                                look_alike=look_alike, options=options)
-        root = write_plan(out, plan, size=(width, height), progress=True)
+        root = write_plan(out, plan, size=(width, height), progress=not quiet)
         n = plan.num_frames
         seqs = sum(len(sc.sequences) for sc in plan.scenes)
         k = len(plan.scenes)

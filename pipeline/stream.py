@@ -23,6 +23,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import signal
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -32,6 +33,7 @@ import torch
 from msapr.config.errors import MsaprError
 from msapr.config.run import DataConfig
 from msapr.manifests.images import resized_size
+from msapr.pipeline.augment import centre_offset, random_offset
 from msapr.pipeline.decode import RawSample, ShardError, decode_sample, read_selected
 from msapr.pipeline.mixing import SceneDraws, epoch_samples, scene_probabilities
 from msapr.pipeline.schedule import MODES, OnceIndex, Schedule, make_schedule
@@ -41,6 +43,15 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 STATE_FORMAT = 1
 _STATE_CHECKED = ("mode", "seed", "batch_size", "world_size", "workers", "shuffle_buffer",
                   "image_size", "crop", "resize_short", "split", "part", "selection")
+
+
+def distributed_place() -> tuple[int, int]:
+    """``(rank, world_size)`` of an initialised ``torch.distributed`` process group, else
+    ``(0, 1)``."""
+    dist = torch.distributed
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
 
 
 class StreamError(MsaprError):
@@ -58,7 +69,9 @@ class SceneStream:
             default ``"train"`` for the train split, ``"all"`` for test.
         batch_size: samples per batch on this rank.
         seed: the data order's seed (shard passes, mixing, shuffle, crops).
-        rank, world_size: this process's place among the data-parallel ranks.
+        rank, world_size: this process's place among the data-parallel ranks; by default
+            from ``torch.distributed`` when its process group is initialised (a plain
+            PyTorch DDP script needs nothing more), else 0 and 1.
         mode: ``"infinite"`` (endless, step-based training), ``"epoch"`` (``loader()`` yields
             the rest of the current epoch, ``batches_per_epoch`` batches on every rank) or
             ``"once"`` (every selected sample exactly once over all ranks, in a fixed order,
@@ -70,9 +83,11 @@ class SceneStream:
             paper's recipe, whose random crop is then done here. ``None``: images come at
             their stored size, which must then be the same for all selected samples, and
             the augmenter crops them on the device.
-        crop: ``"auto"``, ``"random"`` or ``"center"``: where the ``image_size`` crop lies.
+        crop: ``"auto"``, ``"random"`` or ``"centre"``: where the ``image_size`` crop lies
+            (:func:`msapr.pipeline.augment.stream_crop` says which for a recipe).
         crop_shift: how far a random crop may lie from the centre, as a fraction of the room
-            the image leaves either way (``augment.crop_shift``; 1: anywhere, 0: centred).
+            the image leaves either way (``augment.crop_shift``; 1: anywhere, 0: centred;
+            :func:`msapr.pipeline.augment.random_offset`).
         resize_short: shrink each image's short side to this size first (``0``: as stored;
             never enlarges). Pass ``augment.resize_short`` when the pack keeps larger images
             than training should see; JPEGs then decode at a reduced DCT scale where the
@@ -92,10 +107,15 @@ class SceneStream:
     """
 
     def __init__(self, packs: Sequence[Path | str], cfg: DataConfig, *, split: str = "train",
-                 part: str | None = None, batch_size: int = 8, seed: int = 0, rank: int = 0,
-                 world_size: int = 1, mode: str = "infinite", image_size: int | None = None,
+                 part: str | None = None, batch_size: int = 8, seed: int = 0,
+                 rank: int | None = None, world_size: int | None = None,
+                 mode: str = "infinite", image_size: int | None = None,
                  crop: str = "auto", resize_short: int = 0, pin_memory: bool | None = None,
                  crop_shift: float = 1.0):
+        if rank is None or world_size is None:
+            dist_rank, dist_world = distributed_place()
+            rank = dist_rank if rank is None else rank
+            world_size = dist_world if world_size is None else world_size
         if mode not in MODES:
             raise StreamError(f"mode={mode!r} is not one of {', '.join(MODES)}")
         if batch_size < 1:
@@ -103,15 +123,15 @@ class SceneStream:
         if not 0 <= rank < world_size:
             raise StreamError(f"rank={rank} is not in 0..world_size-1 (world_size={world_size})")
         cfg.validate()
-        if crop not in ("auto", "random", "center"):
-            raise StreamError(f"crop={crop!r} must be 'auto', 'random' or 'center'")
+        if crop not in ("auto", "random", "centre"):
+            raise StreamError(f"crop={crop!r} must be 'auto', 'random' or 'centre'")
         self.cfg = cfg
         self.mode = mode
         self.batch_size = batch_size
         self.seed = int(seed)
         self.rank, self.world_size = rank, world_size
         self.image_size = image_size
-        self.crop = ("center" if mode == "once" else "random") if crop == "auto" else crop
+        self.crop = ("centre" if mode == "once" else "random") if crop == "auto" else crop
         if not 0.0 <= crop_shift <= 1.0:
             raise StreamError(f"crop_shift={crop_shift!r} must be in [0, 1]")
         self.crop_shift = float(crop_shift)
@@ -262,6 +282,7 @@ class _Loader:
             s._dataset(self._start, self._end), batch_size=None, collate_fn=_as_made,
             num_workers=workers,
             pin_memory=s.pin_memory, prefetch_factor=2 if workers else None,
+            worker_init_fn=_worker_init if workers else None,
             # Its own generator: iterating never draws from (and shifts) the global RNG.
             generator=torch.Generator().manual_seed(s.seed))
         for wire in loader:
@@ -270,6 +291,18 @@ class _Loader:
             s.skipped.extend(wire.skipped)
             s._batches += 1
             yield wire.tensors()
+
+
+def _worker_init(worker_id: int) -> None:
+    """A loader worker computes on one thread (the cores belong to the process that trains or
+    evaluates: msapr.model.threads) and ignores SIGTERM/SIGUSR1: a scheduler signals every
+    process of a job, the trainer then finishes its step and ends its workers itself
+    (msapr.train.signals); a worker killed first would fail the step instead."""
+    torch.set_num_threads(1)
+    for name in ("SIGTERM", "SIGUSR1"):
+        sig = getattr(signal, name, None)
+        if sig is not None:
+            signal.signal(sig, signal.SIG_IGN)
 
 
 def _as_made(batch: _Wire) -> _Wire:
@@ -376,13 +409,11 @@ class _StreamDataset(IterableDataset):
             if self.image_size is not None:
                 s = self.image_size
                 h, w = img.shape[:2]
-                if self.crop == "center":
-                    y, x = (h - s) // 2, (w - s) // 2
-                elif self.crop_shift < 1.0:
-                    y, x = shifted_offset(uy, h - s, self.crop_shift), shifted_offset(
-                        ux, w - s, self.crop_shift)
+                if self.crop == "centre":
+                    y, x = centre_offset(h, s), centre_offset(w, s)
                 else:
-                    y, x = int(uy * (h - s + 1)), int(ux * (w - s + 1))
+                    y = int(random_offset(h, s, uy, self.crop_shift))
+                    x = int(random_offset(w, s, ux, self.crop_shift))
                 img = img[y:y + s, x:x + s]
             images.append(img)
             positions.append(d.position)
@@ -393,14 +424,6 @@ class _StreamDataset(IterableDataset):
                       "position": np.asarray(positions, np.float32).reshape(-1, 3),
                       "orientation": np.asarray(orientations, np.float32).reshape(-1, 4),
                       "scene": np.asarray(scenes, np.int64)}, keys, skipped)
-
-
-def shifted_offset(u: float, room: int, shift: float) -> int:
-    """A random crop's offset in ``0..room`` from a uniform ``u`` in [0, 1), within
-    ``shift * room / 2`` pixels of the centre crop's ``room // 2`` (what the stream and
-    :class:`msapr.pipeline.augment.Augmenter` both use for ``augment.crop_shift < 1``)."""
-    reach = int(shift * room / 2)
-    return min(max(room // 2 - reach + int(u * (2 * reach + 1)), 0), room)
 
 
 def _collate_images(images: list[np.ndarray]) -> np.ndarray:

@@ -392,10 +392,11 @@ def test_different_sizes_need_an_image_size_and_get_cropped_in_the_worker(mixed_
 
 
 def test_crop_shift_moves_the_workers_random_crop_towards_the_centre(mixed_sizes):
-    from msapr.pipeline.stream import shifted_offset
+    from msapr.pipeline.augment import random_offset
 
-    assert [shifted_offset(u, 14, 0.5) for u in (0.0, 0.49, 0.5, 0.9999)] == [4, 7, 7, 10]
-    assert {shifted_offset(u, 14, 0.0) for u in (0.0, 0.5, 0.9999)} == {7}
+    assert [random_offset(30, 16, u, 0.5) for u in (0.0, 0.49, 0.5, 0.9999)] == [4, 7, 7, 10]
+    assert {random_offset(30, 16, u, 0.0) for u in (0.0, 0.5, 0.9999)} == {7}
+    assert [random_offset(30, 16, u) for u in (0.0, 0.5, 0.9999)] == [0, 7, 14]
     centred = SceneStream([mixed_sizes], cfg(val_fraction=0), batch_size=12, image_size=16,
                           mode="once")
     centre = dict(zip(*(lambda b: (b["key"], b["image"]))(next(iter(centred.loader()))),
