@@ -22,6 +22,9 @@ misclassified images went. Scene sets (``--scenes``):
     python bench/real_motion.py --labels /tmp/refcsv --work /tmp/rm
     python bench/real_motion.py --scenes judged --work /tmp/rm-judged --set data.mixing=uniform
 
+Column ``nearest``: the position/orientation ratios of the training view nearest each test
+image's pose (:func:`nearest_view`), how far the test walk leaves the training coverage.
+
 Exit status 0 when every scene meets its targets, 1 otherwise; ``--json FILE`` writes the
 numbers. Wall times depend on the machine's load.
 """
@@ -121,7 +124,41 @@ def make_data(a: argparse.Namespace) -> tuple[Path, dict[str, float]]:
     return pack_dir, {"synth_s": t1 - t0, "pack_s": t2 - t1}
 
 
-def scene_rows(report: dict, targets: tuple[float, float, float]) -> list[dict]:
+def nearest_view(pack_dir: Path) -> dict[str, tuple[float, float]]:
+    """Per scene ("dataset/scene"), how far its test walk leaves the training coverage: for
+    each test image the training pose nearest in position / baseline median + orientation /
+    baseline median, and the medians of that pose's position and orientation errors as
+    ratios to the mean-pose baseline's. A regressor that only recognised training views
+    would score this; a target below it asks for interpolation or more."""
+    import numpy as np
+    from msapr.geometry.pose import orientation_error_deg, position_error
+    from msapr.manifests.baseline import fit_baseline
+    from msapr.manifests.io import column_array, read_scenes, rows_of_scenes
+
+    registry = read_scenes(pack_dir)
+    out = {}
+    for dataset, scene in sorted(zip(registry.column("dataset").to_pylist(),
+                                     registry.column("scene").to_pylist(), strict=True)):
+        poses = {}
+        for split in ("train", "test"):
+            rows = rows_of_scenes([pack_dir], [(dataset, scene)], split)
+            poses[split] = column_array(rows, "position"), column_array(rows, "orientation")
+        (tp, tq), (p, q) = poses["train"], poses["test"]
+        if not len(p):
+            continue
+        base = fit_baseline(tp, tq)
+        bp, bq = (np.median(e) for e in base.errors(p, q))
+        dp = position_error(p[:, None], tp[None])
+        dq = orientation_error_deg(q[:, None], tq[None])
+        j = (dp / bp + dq / bq).argmin(axis=1)
+        i = np.arange(len(p))
+        out[f"{dataset}/{scene}"] = (float(np.median(dp[i, j]) / bp),
+                                     float(np.median(dq[i, j]) / bq))
+    return out
+
+
+def scene_rows(report: dict, targets: tuple[float, float, float],
+               nearest: dict[str, tuple[float, float]]) -> list[dict]:
     pos_t, ori_t, acc_t = targets
     rows = []
     for s in report["scenes"]:
@@ -134,6 +171,7 @@ def scene_rows(report: dict, targets: tuple[float, float, float]) -> list[dict]:
             "position_ratio": pr, "median_orientation_deg": s["median_orientation_deg"],
             "baseline_median_orientation_deg": s["baseline_median_orientation_deg"],
             "orientation_ratio": orr, "scene_accuracy": s["scene_accuracy"],
+            "nearest_view_ratios": nearest.get(f"{s['dataset']}/{s['scene']}"),
             "misclassified_as": {f"{m['dataset']}/{m['scene']}": m["n"]
                                  for m in s["misclassified_as"]},
             "passed": pr <= pos_t and orr <= ori_t and s["scene_accuracy"] >= acc_t})
@@ -143,14 +181,16 @@ def scene_rows(report: dict, targets: tuple[float, float, float]) -> list[dict]:
 def print_rows(title: str, rows: list[dict]) -> None:
     print(f"\n{title}")
     print(f"{'scene':<22} {'train':>5} {'test':>4} {'pos m':>7} {'base':>6} {'ratio':>5} "
-          f"{'ori deg':>7} {'base':>6} {'ratio':>5} {'scene':>6}")
+          f"{'ori deg':>7} {'base':>6} {'ratio':>5} {'scene':>6} {'nearest':>9}")
     for r in rows:
         went = ", ".join(f"{k.split('/')[1]} {v}" for k, v in r["misclassified_as"].items())
+        nv = r["nearest_view_ratios"] or (float("nan"), float("nan"))
         print(f"{r['scene']:<22} {r['n_train']:5d} {r['n_test']:4d} "
               f"{r['median_position_m']:7.3f} {r['baseline_median_position_m']:6.2f} "
               f"{r['position_ratio']:5.2f} {r['median_orientation_deg']:7.2f} "
               f"{r['baseline_median_orientation_deg']:6.2f} {r['orientation_ratio']:5.2f} "
-              f"{100 * r['scene_accuracy']:5.1f}% {'ok' if r['passed'] else 'MISS'}"
+              f"{100 * r['scene_accuracy']:5.1f}% {nv[0]:4.2f}/{nv[1]:4.2f} "
+              f"{'ok' if r['passed'] else 'MISS'}"
               + (f"  (wrong: {went})" if went else ""))
 
 
@@ -163,6 +203,7 @@ def main(argv: list[str] | None = None) -> int:
 
     a.work.mkdir(parents=True, exist_ok=True)
     pack_dir, timings = make_data(a)
+    nearest = nearest_view(pack_dir)
     sets = list(a.sets) + ([f"train.steps={a.steps}"] if a.steps else [])
     cfg = resolve("tiny", overrides=parse_overrides(sets))
     run = a.work / "run"
@@ -178,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
         report = evaluate(ckpt, [pack_dir], a.work / f"report-{name}", make_plots=False,
                           timing_images=0)
         results[name] = {"step": report["checkpoint"]["step"],
-                         "scenes": scene_rows(report, targets)}
+                         "scenes": scene_rows(report, targets, nearest)}
         print_rows(f"{name}.pt (step {results[name]['step']})", results[name]["scenes"])
     judged = results[a.checkpoint]["scenes"]
     ok = all(r["passed"] for r in judged)
