@@ -212,12 +212,15 @@ def main(argv: list[str] | None = None) -> int:
     last = train(cfg, [pack_dir], run)
     timings["train_s"] = time.perf_counter() - t0
     targets = SETS[a.scenes][0]
+    # the scenes the model knows (all five unless data.datasets or data.scenes chose fewer)
+    trained = [f"{e['dataset']}/{e['scene']}"
+               for e in json.loads((run / "config.json").read_text())["scenes"]]
     results = {}
     for name, ckpt in (("last", last), ("best", run / "best.pt")):
         if not ckpt.exists():
             continue
         report = evaluate(ckpt, [pack_dir], a.work / f"report-{name}", make_plots=False,
-                          timing_images=0)
+                          timing_images=0, scenes=trained)
         results[name] = {"step": report["checkpoint"]["step"],
                          "scenes": scene_rows(report, targets, nearest)}
         print_rows(f"{name}.pt (step {results[name]['step']})", results[name]["scenes"])
