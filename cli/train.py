@@ -10,7 +10,7 @@ from typing import Any
 import typer
 from msapr.config.errors import MsaprError
 from msapr.config.run import PRESETS, resolve, run_config_from_dict
-from msapr.config.structured import load_file, merge, parse_overrides, to_dict
+from msapr.config.structured import ConfigError, load_file, merge, parse_overrides, to_dict
 
 
 def _overrides(set_: list[str], **options: Any) -> dict[str, Any]:
@@ -20,7 +20,11 @@ def _overrides(set_: list[str], **options: Any) -> dict[str, Any]:
         if value is None or value == []:
             continue
         section, key = dotted.split(".")
-        out.setdefault(section, {})[key] = value
+        if not isinstance(out.setdefault(section, {}), dict):
+            raise ConfigError(f"--set {section}={out[section]!r}: {section} is a table of "
+                              f"settings, not one value; set a key of it, e.g. --set "
+                              f"{dotted}=... (`msapr config --preset tiny` lists them)")
+        out[section][key] = value
     return out
 
 
@@ -92,6 +96,7 @@ def command(
     command with `--resume auto` to continue.
     """
     from msapr.model.checkpoint import read_checkpoint
+    from msapr.storage import atomic
     from msapr.train.loop import train
 
     if steps is not None and epochs is not None:
@@ -101,6 +106,7 @@ def command(
     for d in data:
         if not d.is_dir():
             raise MsaprError(f"--data {d}: no such directory; pass a pack made by msapr pack")
+    atomic.check_output_dir(out, "--out")
     overrides = _overrides(
         set_, **{
             "train.steps": steps, "train.epochs": epochs if epochs is not None else (
@@ -110,8 +116,10 @@ def command(
             "train.threads": threads, "train.loggers": logger,
             "data.datasets": dataset, "data.scenes": scene, "data.mixing": mixing,
         })
-    length = {k: overrides["train"].pop(k) for k in ("steps", "epochs")
-              if k in overrides.get("train", {}) and (steps is not None or epochs is not None)}
+    train_set = overrides.get("train")
+    length = {k: train_set.pop(k) for k in ("steps", "epochs")
+              if isinstance(train_set, dict) and k in train_set
+              and (steps is not None or epochs is not None)}
     if resume and resume_auto:
         raise MsaprError("pass --resume or --resume auto, not both")
     if resume_auto:
@@ -147,7 +155,19 @@ def command(
     # RESUMABLE_CHANGES may differ (train.loop names any other key).
     last = train(cfg, data, out, resume=resume, init_from=init_from,
                  progress=progress and not quiet)
+    if not last.is_file():  # a run must never claim a file it did not write
+        raise MsaprError(f"the run ended without writing {last}; please report this with "
+                         f"{out / 'config.json'}")
     typer.echo(f"wrote {last}")
+    skipped: dict[str, int] = {}
+    for rank in read_checkpoint(last).get("skipped") or []:
+        for shard, n in (rank or {}).items():
+            skipped[shard] = skipped.get(shard, 0) + int(n)
+    if skipped:  # seen whatever the progress setting: the run trained on less than its data
+        typer.echo(f"skipped {sum(skipped.values())} malformed sample(s) in "
+                   f"{len(skipped)} shard(s) (data.on_error=skip; per shard in "
+                   f"{out / 'metrics.jsonl'}, kind \"skipped\"): " + ", ".join(
+                       f"{sh} {n}" for sh, n in sorted(skipped.items())), err=True)
 
 
 def resume_argv(argv: list[str]) -> list[str]:

@@ -171,6 +171,11 @@ def predict(checkpoint: str | Path, inputs: list[str | Path], scene: str | None 
     compute threads (0: :func:`msapr.model.threads.choose_threads`); ``progress``: show the
     images done and the time left (stderr).
     """
+    # Output paths first: a run must not end in a traceback after all its work.
+    for path, option, example in ((out_csv, "--csv", "predictions.csv"),
+                                  (out_json, "--json", "predictions.json")):
+        if path is not None:
+            atomic.check_output_file(Path(path), option, example)
     files = expand_inputs(inputs)
     if not files:
         raise MsaprError("no input images: name image files or directories that hold some")

@@ -23,7 +23,9 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import os
 import signal
+from collections import Counter
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -33,8 +35,15 @@ import torch
 from msapr.config.errors import MsaprError
 from msapr.config.run import DataConfig
 from msapr.manifests.images import resized_size
+from msapr.manifests.workers import die_with_parent
 from msapr.pipeline.augment import centre_offset, random_offset
-from msapr.pipeline.decode import RawSample, ShardError, decode_sample, read_selected
+from msapr.pipeline.decode import (
+    SKIP_HINT,
+    RawSample,
+    ShardError,
+    decode_sample,
+    read_selected,
+)
 from msapr.pipeline.mixing import SceneDraws, epoch_samples, scene_probabilities
 from msapr.pipeline.schedule import MODES, OnceIndex, Schedule, make_schedule
 from msapr.pipeline.selection import Selection, select
@@ -93,12 +102,17 @@ class SceneStream:
             than training should see; JPEGs then decode at a reduced DCT scale where the
             ratio allows (``data.decode_scale``).
         pin_memory: pin batches for fast copies to the GPU (default: when CUDA is available).
+        hint: what an error about a malformed sample tells the user to do (default: re-pack,
+            or set ``data.on_error="skip"``; evaluation, which cannot skip, passes its own).
 
     Batches are dicts: ``image`` uint8 ``(B, 3, H, W)`` RGB, ``position`` float32 ``(B, 3)``
     (camera centre, world), ``orientation`` float32 ``(B, 4)`` (w, x, y, z, camera-to-world),
     ``scene`` int64 ``(B,)`` (the index into :attr:`scenes`), ``key`` list[str]. Under
     ``data.on_error="skip"`` a batch loses its malformed samples (it may be smaller, even
-    empty); :attr:`skipped` lists them.
+    empty); :attr:`skipped` lists them and :attr:`skipped_per_shard` counts them. When
+    every sample of an epoch's worth of consecutive batches (of a whole ``once`` pass) is
+    skipped the loader raises :class:`StreamError`: the data are unusable, not a little
+    damaged. ``data.verify`` checks samples against their manifest rows as they are read.
 
     Resuming: :meth:`state_dict` after ``k`` batches, then :meth:`load_state_dict` on a new
     stream built with the same arguments, and its loader yields exactly the batches the first
@@ -111,7 +125,7 @@ class SceneStream:
                  rank: int | None = None, world_size: int | None = None,
                  mode: str = "infinite", image_size: int | None = None,
                  crop: str = "auto", resize_short: int = 0, pin_memory: bool | None = None,
-                 crop_shift: float = 1.0):
+                 crop_shift: float = 1.0, hint: str = SKIP_HINT):
         if rank is None or world_size is None:
             dist_rank, dist_world = distributed_place()
             rank = dist_rank if rank is None else rank
@@ -137,7 +151,9 @@ class SceneStream:
         self.crop_shift = float(crop_shift)
         self.resize_short = int(resize_short)
         self.pin_memory = torch.cuda.is_available() if pin_memory is None else pin_memory
-        self.selection: Selection = select([Path(p) for p in packs], cfg, split, part)
+        self.hint = hint
+        self.selection: Selection = select([Path(p) for p in packs], cfg, split, part,
+                                           digests=cfg.verify != "never")
         sizes = [s.n for s in self.selection.scenes]
         if mode == "once":
             self.probs = [n / sum(sizes) for n in sizes]
@@ -154,6 +170,7 @@ class SceneStream:
         self.image_hw = self._check_geometry()
         self._batches = 0  # batches handed out since the stream's start
         self.skipped: list[str] = []
+        self.skipped_per_shard: Counter[str] = Counter()
 
     # ------------------------------------------------------------------ public API
 
@@ -213,6 +230,14 @@ class SceneStream:
 
     # ------------------------------------------------------------------ internals
 
+    def _all_skipped(self, batches: int) -> None:
+        shown = ", ".join(f"{sh} ({n})" for sh, n in self.skipped_per_shard.most_common(3))
+        raise StreamError(
+            f"every sample of the last {batches} batch(es) was malformed and skipped "
+            f"(data.on_error=\"skip\"; {sum(self.skipped_per_shard.values())} skipped in all, "
+            f"most in {shown}); the first: {self.skipped[0]}. These data cannot train or "
+            "evaluate: check the packs with `msapr verify` and re-pack them with `msapr pack`")
+
     def _identity(self) -> dict[str, Any]:
         sel = self.selection
         digest = hashlib.blake2b(digest_size=16)
@@ -261,7 +286,7 @@ class SceneStream:
     def _dataset(self, start: int, end: int | None) -> _StreamDataset:
         return _StreamDataset(self.selection, self.schedule, start, end, self.image_size,
                               self.crop, self.resize_short, self.cfg.decode_scale,
-                              self.cfg.on_error, self.crop_shift)
+                              self.cfg.on_error, self.hint, self.cfg.verify, self.crop_shift)
 
 
 class _Loader:
@@ -282,22 +307,38 @@ class _Loader:
             s._dataset(self._start, self._end), batch_size=None, collate_fn=_as_made,
             num_workers=workers,
             pin_memory=s.pin_memory, prefetch_factor=2 if workers else None,
-            worker_init_fn=_worker_init if workers else None,
+            worker_init_fn=functools.partial(_worker_init, os.getpid()) if workers else None,
             # Its own generator: iterating never draws from (and shifts) the global RNG.
             generator=torch.Generator().manual_seed(s.seed))
+        # Consecutive batches whose every sample was skipped; an epoch's worth of them (a
+        # whole `once` pass) means the data are unusable (see SceneStream).
+        empty, delivered = 0, 0
+        limit = max(1, s.schedule.epoch_batches)
         for wire in loader:
             if wire.error is not None:
                 raise ShardError(wire.error)
-            s.skipped.extend(wire.skipped)
+            for shard, message in wire.skipped:
+                s.skipped.append(message)
+                s.skipped_per_shard[shard] += 1
             s._batches += 1
+            n = len(wire.keys)
+            delivered += n
+            empty = 0 if n or not wire.skipped else empty + 1
+            if empty >= limit:
+                s._all_skipped(empty)
             yield wire.tensors()
+        if s.mode == "once" and not delivered and s.skipped:
+            s._all_skipped(self._end - self._start)
 
 
-def _worker_init(worker_id: int) -> None:
-    """A loader worker computes on one thread (the cores belong to the process that trains or
-    evaluates: msapr.model.threads) and ignores SIGTERM/SIGUSR1: a scheduler signals every
-    process of a job, the trainer then finishes its step and ends its workers itself
-    (msapr.train.signals); a worker killed first would fail the step instead."""
+def _worker_init(parent: int, worker_id: int) -> None:
+    """A loader worker ends with the process ``parent`` that iterates the loader, however it
+    ends (kill -9 included: :func:`die_with_parent`), computes on one thread (the cores
+    belong to the process that trains or evaluates: msapr.model.threads) and ignores
+    SIGTERM/SIGUSR1: a scheduler signals every process of a job, the trainer then finishes
+    its step and ends its workers itself (msapr.train.signals); a worker killed first would
+    fail the step instead."""
+    die_with_parent(parent)
     torch.set_num_threads(1)
     for name in ("SIGTERM", "SIGUSR1"):
         sig = getattr(signal, name, None)
@@ -318,7 +359,7 @@ class _Wire:
     :meth:`tensors` makes the tensors in the main process."""
 
     def __init__(self, arrays: dict[str, Any] | None = None, keys: list[str] | None = None,
-                 skipped: list[str] | None = None, error: str | None = None):
+                 skipped: list[tuple[str, str]] | None = None, error: str | None = None):
         self.arrays, self.keys = arrays or {}, keys or []
         self.skipped, self.error = skipped or [], error
         self._tensors: dict[str, Any] | None = None
@@ -345,12 +386,14 @@ class _StreamDataset(IterableDataset):
 
     def __init__(self, selection: Selection, schedule: Schedule, start: int, end: int | None,
                  image_size: int | None, crop: str, resize_short: int, draft: bool,
-                 on_error: str, crop_shift: float = 1.0):
+                 on_error: str, hint: str = SKIP_HINT, verify: str = "never",
+                 crop_shift: float = 1.0):
         super().__init__()
         self.sel, self.sched = selection, schedule
         self.start, self.end = start, end
         self.image_size, self.crop = image_size, crop
         self.resize_short, self.draft, self.on_error = resize_short, draft, on_error
+        self.hint, self.verify = hint, verify
         self.crop_shift = crop_shift
 
     def __iter__(self) -> Iterator[_Wire]:
@@ -368,7 +411,7 @@ class _StreamDataset(IterableDataset):
     def _reader(self, shard: int, skip: int) -> Iterator[RawSample]:
         sh = self.sel.shards[shard]
         return read_selected(sh.path, sh.scene, functools.partial(self.sel.keeps, sh.scene),
-                          sh.n, skip=skip, on_error=self.on_error)
+                             sh.n, skip=skip, on_error=self.on_error, hint=self.hint)
 
     def _shuffled(self, worker: int) -> Iterator[_Wire]:
         sched = self.sched
@@ -379,7 +422,8 @@ class _StreamDataset(IterableDataset):
         emitter = _Emitter(self, consumer, (batches.start // sched.workers) * sched.batch_size)
         for g in batches:
             j = g // sched.workers
-            yield self._batch(emitter.take(sched.batch_size), sched.crop_rng(consumer, j))
+            yield self._batch(emitter.take(sched.batch_size), sched.crop_rng(consumer, j),
+                              verify=self._verifies(g))
 
     def _once(self, worker: int) -> Iterator[_Wire]:
         sched = self.sched
@@ -387,9 +431,18 @@ class _StreamDataset(IterableDataset):
         cursor = _OnceCursor(self)
         for g in sched.worker_batches(self.start, self.end, worker):
             lo, hi = a + g * sched.batch_size, min(a + (g + 1) * sched.batch_size, b)
-            yield self._batch(cursor.read(lo, hi), sched.crop_rng(sched.rank, g))
+            yield self._batch(cursor.read(lo, hi), sched.crop_rng(sched.rank, g),
+                              verify=self._verifies(g))
 
-    def _batch(self, samples: list[RawSample], rng: np.random.Generator) -> _Wire:
+    def _verifies(self, g: int) -> bool:
+        """Whether batch ``g`` is checked against the manifests (``data.verify``): always,
+        never, or in the stream's first epoch of batches (every ``once`` pass is one)."""
+        if self.sel.expected is None or self.verify == "never":
+            return False
+        return self.verify == "always" or g < max(1, self.sched.epoch_batches)
+
+    def _batch(self, samples: list[RawSample], rng: np.random.Generator, *,
+               verify: bool = False) -> _Wire:
         """Decode, crop and collate; the crop draws depend on the slots, not on skips."""
         u = rng.random((len(samples), 2))
         images, positions, orientations, scenes, keys, skipped = [], [], [], [], [], []
@@ -397,13 +450,14 @@ class _StreamDataset(IterableDataset):
             if raw.error is None:
                 try:
                     d = decode_sample(raw, self.sel.identities[raw.scene],
-                                      resize_short=self.resize_short, draft=self.draft)
+                                      resize_short=self.resize_short, draft=self.draft,
+                                      expected=self._expected(raw) if verify else None)
                 except ShardError as e:
                     if self.on_error == "fail":
-                        raise
+                        raise ShardError(f"{e}; {self.hint}") from None
                     raw.error = str(e)
             if raw.error is not None:
-                skipped.append(raw.error)
+                skipped.append((raw.shard, raw.error))
                 continue
             img = d.image
             if self.image_size is not None:
@@ -424,6 +478,12 @@ class _StreamDataset(IterableDataset):
                       "position": np.asarray(positions, np.float32).reshape(-1, 3),
                       "orientation": np.asarray(orientations, np.float32).reshape(-1, 4),
                       "scene": np.asarray(scenes, np.int64)}, keys, skipped)
+
+
+    def _expected(self, raw: RawSample):
+        """The manifest row of ``raw`` for ``data.verify``; a key the manifest lacks is
+        caught by the shard's sample count."""
+        return self.sel.expected.get(raw.key)
 
 
 def _collate_images(images: list[np.ndarray]) -> np.ndarray:

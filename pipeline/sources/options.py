@@ -33,6 +33,11 @@ class SourceOptions:
     # `msapr synth --trajectory` renders along). Records then point at absent files.
     poses_only: bool = False
     on_error: Literal["fail", "skip"] = "fail"
+    # Every reader keeps the images it packs inside its dataset's folder (resolved, symlinks
+    # included): a label line naming ../x.png, /etc/x.png or a symlink that leads out is a
+    # bad sample, so a label file cannot pull any image of the host into a pack. True: the
+    # user knows the images live elsewhere (`msapr pack --allow-outside-root`).
+    allow_outside: bool = False
 
     def __post_init__(self) -> None:
         for name, value, choices in (
