@@ -69,12 +69,11 @@ def command(
 
 def _print(report: dict[str, Any], out: Path) -> None:
     from msapr.console import make_console
-    from msapr.evaluate.report import dataset_tables, summary_table
+    from msapr.evaluate.report import confusion_table, dataset_tables, summary_table
 
     console = make_console()
-    tables = dataset_tables(report)
-    summary = summary_table(report)
-    for t in [*tables, *([summary] if summary is not None else [])]:
+    extra = [t for t in (summary_table(report), confusion_table(report)) if t is not None]
+    for t in [*dataset_tables(report), *extra]:
         t.print(console)
     rt = report.get("runtime") or {}
     if rt.get("ms_per_image_batch") is not None:

@@ -54,10 +54,16 @@ def centre_offset(size: int, crop: int) -> int:
     return (size - crop) // 2
 
 
-def random_offset(size: int, crop: int, u):
+def random_offset(size: int, crop: int, u, shift: float = 1.0):
     """Where a random ``crop`` starts along a side of ``size`` pixels, for ``u`` uniform in
-    ``[0, 1)`` (a float, or an array or tensor of them): every start equally likely."""
-    return u * (size - crop + 1) // 1
+    ``[0, 1)`` (a float, or an array or tensor of them): every start equally likely, or with
+    ``shift < 1`` (``augment.crop_shift``) every start within ``shift`` of the half-room
+    either side of the centre crop's (0: the centre crop)."""
+    room = size - crop
+    if shift >= 1:
+        return u * (room + 1) // 1
+    reach = int(shift * room / 2)
+    return room // 2 - reach + u * (2 * reach + 1) // 1
 
 
 def stream_crop(cfg: AugmentConfig, train: bool) -> Literal["random", "centre"]:
@@ -146,8 +152,9 @@ class Augmenter:
                 angle = (torch.rand(b) * 2 - 1) * self.cfg.rotate_deg
                 x, out["orientation"] = rotate_in_plane(x, batch["orientation"], angle)
             if self.train and self.cfg.train_crop == "random":
-                top = random_offset(h, c, torch.rand(b)).long().clamp_(max=h - c)
-                left = random_offset(w, c, torch.rand(b)).long().clamp_(max=w - c)
+                shift = self.cfg.crop_shift
+                top = random_offset(h, c, torch.rand(b), shift).long().clamp_(max=h - c)
+                left = random_offset(w, c, torch.rand(b), shift).long().clamp_(max=w - c)
             else:
                 top = torch.full((b,), centre_offset(h, c), dtype=torch.long)
                 left = torch.full((b,), centre_offset(w, c), dtype=torch.long)

@@ -102,6 +102,9 @@ class SceneStream:
             the augmenter crops them on the device.
         crop: ``"auto"``, ``"random"`` or ``"centre"``: where the ``image_size`` crop lies
             (:func:`msapr.pipeline.augment.stream_crop` says which for a recipe).
+        crop_shift: how far a random crop may lie from the centre, as a fraction of the room
+            the image leaves either way (``augment.crop_shift``; 1: anywhere, 0: centred;
+            :func:`msapr.pipeline.augment.random_offset`).
         resize_short: shrink each image's short side to this size first (``0``: as stored;
             never enlarges). Pass ``augment.resize_short`` when the pack keeps larger images
             than training should see; JPEGs then decode at a reduced DCT scale where the
@@ -130,7 +133,7 @@ class SceneStream:
                  rank: int | None = None, world_size: int | None = None,
                  mode: str = "infinite", image_size: int | None = None,
                  crop: str = "auto", resize_short: int = 0, pin_memory: bool | None = None,
-                 hint: str = SKIP_HINT):
+                 crop_shift: float = 1.0, hint: str = SKIP_HINT):
         if rank is None or world_size is None:
             dist_rank, dist_world = distributed_place()
             rank = dist_rank if rank is None else rank
@@ -151,6 +154,9 @@ class SceneStream:
         self.rank, self.world_size = rank, world_size
         self.image_size = image_size
         self.crop = ("centre" if mode == "once" else "random") if crop == "auto" else crop
+        if not 0.0 <= crop_shift <= 1.0:
+            raise StreamError(f"crop_shift={crop_shift!r} must be in [0, 1]")
+        self.crop_shift = float(crop_shift)
         self.resize_short = int(resize_short)
         self.pin_memory = torch.cuda.is_available() if pin_memory is None else pin_memory
         self.hint = hint
@@ -291,7 +297,7 @@ class SceneStream:
         return _StreamDataset(self.selection, self.schedule, start, end, self.image_size,
                               self.crop, self.resize_short, cfg.decode_scale, cfg.on_error,
                               cache, Retry(attempts=cfg.io_retries + 1), ring, self.image_hw,
-                              self.hint, cfg.verify)
+                              self.hint, cfg.verify, self.crop_shift)
 
 
 class _Loader:
@@ -467,7 +473,7 @@ class _StreamDataset(IterableDataset):
                  image_size: int | None, crop: str, resize_short: int, draft: bool,
                  on_error: str, cache: ShardCache | None = None, retry: Retry | None = None,
                  ring: _Ring | None = None, hw: tuple[int, int] = (0, 0),
-                 hint: str = SKIP_HINT, verify: str = "never"):
+                 hint: str = SKIP_HINT, verify: str = "never", crop_shift: float = 1.0):
         super().__init__()
         self.ring, self.hw = ring, hw  # hw: the delivered (H, W) of every image
         self.identities = selection.identities
@@ -479,6 +485,7 @@ class _StreamDataset(IterableDataset):
         self.resize_short, self.draft, self.on_error = resize_short, draft, on_error
         self.cache, self.retry = cache, retry or Retry()
         self.hint, self.verify = hint, verify
+        self.crop_shift = crop_shift
 
     def __iter__(self) -> Iterator[_Wire]:
         info = get_worker_info()
@@ -560,7 +567,8 @@ class _StreamDataset(IterableDataset):
                 if self.crop == "centre":
                     y, x = centre_offset(h, s), centre_offset(w, s)
                 else:
-                    y, x = int(random_offset(h, s, uy)), int(random_offset(w, s, ux))
+                    y = int(random_offset(h, s, uy, self.crop_shift))
+                    x = int(random_offset(w, s, ux, self.crop_shift))
                 img = img[y:y + s, x:x + s]
             out[n] = img
             n += 1
