@@ -7,6 +7,7 @@ from enum import StrEnum
 from pathlib import Path
 
 import typer
+from msapr.cli.choices import Convention, Position, QuatOrder
 from msapr.cli.storage import parse_storage_options, storage_option
 from msapr.config.errors import MsaprError
 from msapr.pipeline.sources.options import SourceOptions
@@ -22,21 +23,6 @@ class ImageFormat(StrEnum):
 class OnErrorChoice(StrEnum):
     fail = "fail"
     skip = "skip"
-
-
-class Convention(StrEnum):
-    c2w = "c2w"
-    w2c = "w2c"
-
-
-class Position(StrEnum):
-    centre = "centre"
-    translation = "translation"
-
-
-class QuatOrder(StrEnum):
-    wxyz = "wxyz"
-    xyzw = "xyzw"
 
 
 _UNITS = {"": 1, "k": 1 << 10, "m": 1 << 20, "g": 1 << 30}

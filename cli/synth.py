@@ -8,27 +8,13 @@ from enum import StrEnum
 from pathlib import Path
 
 import typer
+from msapr.cli.choices import Convention, Position, QuatOrder
 from msapr.config.errors import MsaprError
 
 
 class Layout(StrEnum):
     sevenscenes = "7scenes"
     cambridge = "cambridge"
-
-
-class Convention(StrEnum):
-    c2w = "c2w"
-    w2c = "w2c"
-
-
-class Position(StrEnum):
-    centre = "centre"
-    translation = "translation"
-
-
-class QuatOrder(StrEnum):
-    wxyz = "wxyz"
-    xyzw = "xyzw"
 
 
 def parse_size(text: str) -> tuple[int, int]:
