@@ -28,7 +28,7 @@ from msapr.pipeline.sources.faults import Faults, at
 from msapr.pipeline.sources.options import SourceOptions
 from msapr.pipeline.sources.records import Row, keep_good, to_records
 from msapr.pipeline.sources.scenefolders import detect_scene, load_scenes, resolve_scene_format
-from msapr.pipeline.sources.tree import Tree, outside_reason
+from msapr.pipeline.sources.tree import Tree
 
 FORMAT = "cambridge"
 OPTIONS = ("scenes", "poses_only")  # SourceOptions fields this reader uses (besides name, on_error)
@@ -111,12 +111,9 @@ def read_scene(tree: Tree, dataset: str, faults: Faults, poses_only: bool = Fals
                 continue
             seen[image] = f"{fname}:{n}"
             if not poses_only:  # a trajectory needs no images
-                real = tree.outside(image)
-                if real is not None:
-                    faults.sample(where, outside_reason(tree, image, real), source, scene)
-                    continue
-                if not tree.is_file(image):
-                    faults.sample(where, f"image {tree.where(image)} is missing", source, scene)
+                reason = tree.image_fault(image)
+                if reason is not None:
+                    faults.sample(where, reason, source, scene)
                     continue
             p = PurePosixPath(image)
             seq = p.parent.as_posix() if p.parent.name else "main"

@@ -35,7 +35,7 @@ from msapr.pipeline.sources.records import (
     select_scenes,
     to_records,
 )
-from msapr.pipeline.sources.tree import DirTree, outside_reason
+from msapr.pipeline.sources.tree import DirTree
 
 _IMAGE_HEAD = struct.Struct("<i4d3di")  # image_id, qvec, tvec, camera_id
 _POINT2D_BYTES = 24  # x, y (double), point3D_id (int64)
@@ -296,12 +296,9 @@ def _scene_records(dataset, scene, root, images: Path, entries, options, lists, 
     frames = frame_names([n for n, _, _ in kept], [(scene, s) for s in seqs])
     for (name, values, where), seq, frame in zip(kept, seqs, frames, strict=True):
         source = base + name
-        real = tree.outside(name)
-        if real is not None:
-            faults.sample(where, outside_reason(tree, name, real), source, scene)
-            continue
-        if not tree.is_file(name):
-            faults.sample(where, f"image {images / name} is missing", source, scene)
+        reason = tree.image_fault(name)
+        if reason is not None:
+            faults.sample(where, reason, source, scene)
             continue
         rows.append(Row(scene, splits[name], seq, frame, source, images / name, None, where))
         numbers.append(values)

@@ -62,6 +62,16 @@ class Tree:
         head, _, name = rel.rpartition("/")
         return self.entries(head).get(name) is True
 
+    def image_fault(self, rel: str) -> str | None:
+        """Why the image ``rel`` named by a label file cannot be packed: it leads outside
+        the tree (:func:`outside_reason`) or is missing; None when it may be read."""
+        real = self.outside(rel)
+        if real is not None:
+            return outside_reason(self, rel, real)
+        if not self.is_file(rel):
+            return f"image {self.where(rel)} is missing"
+        return None
+
 
 class DirTree(Tree):
     # Paths are joined as strings: pathlib's parsing costs more than reading a pose file.
