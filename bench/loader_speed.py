@@ -6,7 +6,11 @@ implementation reads) and in a pack as 341x256 JPEGs (quality 95, ``msapr pack``
 ``--resize-short 256``). Measured, one process each unless said:
 
 * ``decode_only_images_per_s``: decoding the pack's JPEG bytes from memory to uint8 arrays
-  with the stream's own decoder, nothing else: the limit of one core;
+  with the stream's own decoder, nothing else, in the main process: the limit of one core;
+* ``decode_only_worker_images_per_s``: the same decoding in one DataLoader worker, where the
+  stream's work runs, each measurement paired with a one-worker stream measurement right
+  after it (``--pairs`` per round); ``ratio_w1_vs_decode_only_worker`` is the median of the
+  pairs' ratios (``cpu_ratio_...``: per CPU second of the worker);
 * ``per_file_images_per_s``: a reference-style per-file loader: open the PNG file, decode,
   resize the short side to 256, random crop 224, colour jitter (0.5, 0.5, 0.5, 0.2) and
   normalise, per sample, with PIL and numpy;
@@ -19,7 +23,8 @@ implementation reads) and in a pack as 341x256 JPEGs (quality 95, ``msapr pack``
   its own process, on 127.0.0.1): warm, with every shard already in ``data.cache_dir``;
   cold, with a cache capped below one shard, so that every shard visit downloads the shard
   (and checks its sha256) as a first epoch does; and without a cache (range requests,
-  each image checked against its sha256). ``s3_*_vs_local``: each over ``images_per_s``;
+  each image checked against its sha256). ``s3_*_vs_local``: each over a one-worker local
+  stream measured right before it;
 * ``augment_cpu_images_per_s``: the train augmentation (ColorJiggle on the 224 crops) on the
   CPU, for machines without a GPU.
 
@@ -200,6 +205,48 @@ def stream_rate(pack: Path | str, workers: int, batches: int, verify: str = "nev
             "main_cpu_s_per_image": (c2 - c1) / n}
 
 
+class _DecodeOnly:
+    """An iterable dataset that only decodes: batches of 8 of the stored JPEGs, decoded with
+    the stream's decoder and dropped; each batch sends its count (an int) through the
+    worker's pipe. The decode-only baseline measured where the stream's work runs, in a
+    DataLoader worker."""
+
+    def __init__(self, jpgs: list[bytes], batch: int = 8):
+        self.jpgs, self.batch = jpgs, batch
+
+    def __iter__(self):
+        from msapr.manifests.images import decode_image
+
+        i, n = 0, len(self.jpgs)
+        while True:
+            for _ in range(self.batch):
+                decode_image(self.jpgs[i % n], "jpg")
+                i += 1
+            yield self.batch
+
+
+def decode_worker_rate(jpgs: list[bytes], batches: int) -> dict[str, float]:
+    """``_DecodeOnly`` in one DataLoader worker (one torch thread, as the stream's): images
+    per wall second after the first batch and per CPU second of the worker."""
+    import torch
+    from torch.utils.data import DataLoader, IterableDataset
+
+    ds = type("DecodeOnly", (_DecodeOnly, IterableDataset), {})(jpgs)
+    # No collation: the default would turn a numpy array into a tensor sent through shared
+    # memory, a cost of its own (the stream sends numpy arrays by value, msapr.pipeline.stream).
+    loader = DataLoader(ds, batch_size=None, num_workers=1, collate_fn=lambda b: b,
+                        worker_init_fn=lambda _: torch.set_num_threads(1))
+    it = iter(loader)
+    next(it)
+    t1, k1 = time.perf_counter(), children_cpu_s()
+    for _ in range(batches):
+        next(it)
+    t2, k2 = time.perf_counter(), children_cpu_s()
+    del it
+    n = batches * 8
+    return {"wall": n / (t2 - t1), "worker_cpu": n / (k2 - k1)}
+
+
 @contextlib.contextmanager
 def loopback_s3(pack: Path):
     """``(url of the pack, storage options)`` on a moto S3 server started in its own process
@@ -252,6 +299,8 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=4.0, help="per baseline (default 4)")
     ap.add_argument("--batches", type=int, default=120, help="stream batches per worker count")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds (default 3)")
+    ap.add_argument("--pairs", type=int, default=5, help="decode-only / stream pairs in a "
+                    "worker per round (default 5)")
     ap.add_argument("--json", action="store_true", help="print a JSON object as the last line")
     ap.add_argument("--no-s3", action="store_true", help="leave out the loopback S3 rows")
     ap.add_argument("--verify-cost", action="store_true", help="only the stream (0 and 1 "
@@ -295,14 +344,35 @@ def main() -> None:
         # the medians over rounds are reported.
         for _ in range(0 if args.verify_cost else args.rounds):
             r: dict[str, float] = {}
-            r["decode_only_images_per_s"], r["decode_only_images_per_cpu_s"] = rate(
-                lambda b: decode_image(b, "jpg"), jpgs, args.seconds)
             r["decode_only_pil_images_per_s"], _ = rate(
                 lambda b: np.asarray(Image.open(io.BytesIO(b)).convert("RGB")), jpgs,
                 args.seconds / 2)
             r["per_file_images_per_s"], r["per_file_images_per_cpu_s"] = rate(
                 lambda p: per_file_sample(p, rng), pngs, args.seconds)
-            for w in (0, 1, 2):
+            # The bar's ratio: decode-only in the main process and in a DataLoader worker, then
+            # the one-worker stream, back to back, ``--pairs`` times; medians of the rates and
+            # of each triple's ratios. The two vCPUs of a shared VM change speed from one
+            # second to the next (the same decode loop measured 0.8-1.5 ms per image within a
+            # minute); a triple sees one machine.
+            triples = []
+            for _ in range(args.pairs):
+                main_rate = rate(lambda b: decode_image(b, "jpg"), jpgs, args.batches * 8 / 1e3)
+                d = decode_worker_rate(jpgs, args.batches)
+                m = stream_rate(pack, 1, args.batches)
+                triples.append((*main_rate, d["wall"], d["worker_cpu"], m["wall"],
+                                m["worker_cpu"]))
+            a = np.array(triples)
+            for j, key in enumerate(("decode_only_images_per_s", "decode_only_images_per_cpu_s",
+                                     "decode_only_worker_images_per_s",
+                                     "decode_only_worker_images_per_cpu_s",
+                                     "stream_w1_images_per_s",
+                                     "stream_w1_images_per_worker_cpu_s")):
+                r[key] = float(np.median(a[:, j]))
+            r["ratio_w1_vs_decode_only"] = float(np.median(a[:, 4] / a[:, 0]))
+            r["cpu_ratio_w1_vs_decode_only"] = float(np.median(a[:, 5] / a[:, 1]))
+            r["ratio_w1_vs_decode_only_worker"] = float(np.median(a[:, 4] / a[:, 2]))
+            r["cpu_ratio_w1_vs_decode_only_worker"] = float(np.median(a[:, 5] / a[:, 3]))
+            for w in (0, 2):
                 m = stream_rate(pack, w, args.batches)
                 r[f"stream_w{w}_images_per_s"] = m["wall"]
                 r[f"stream_w{w}_images_per_worker_cpu_s"] = m["worker_cpu"]
@@ -313,16 +383,13 @@ def main() -> None:
                          "cold": {"storage_options": options, "cache_max_gb": 1e-9,
                                   "cache_dir": f"{tmp}/cache-cold-{len(rounds)}"},
                          "stream": {"storage_options": options}}
-                for name, data in kinds.items():
+                for name, data in kinds.items():  # each right after a local measurement
+                    local = stream_rate(pack, 1, args.batches)
                     m = stream_rate(url, 1, args.batches, **data)
                     r[f"s3_{name}_images_per_s"] = m["wall"]
                     r[f"s3_{name}_images_per_worker_cpu_s"] = m["worker_cpu"]
-                    r[f"s3_{name}_vs_local"] = m["wall"] / r["stream_w1_images_per_s"]
-            r["ratio_w1_vs_decode_only"] = (r["stream_w1_images_per_s"]
-                                            / r["decode_only_images_per_s"])
+                    r[f"s3_{name}_vs_local"] = m["wall"] / local["wall"]
             r["ratio_w1_vs_per_file"] = r["stream_w1_images_per_s"] / r["per_file_images_per_s"]
-            r["cpu_ratio_w1_vs_decode_only"] = (r["stream_w1_images_per_worker_cpu_s"]
-                                                / r["decode_only_images_per_cpu_s"])
             r["cpu_ratio_w2_vs_decode_only"] = (r["stream_w2_images_per_worker_cpu_s"]
                                                 / r["decode_only_images_per_cpu_s"])
             rounds.append(r)

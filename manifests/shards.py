@@ -231,22 +231,11 @@ class _Window:
         return self.buf[at - self.start:at - self.start + n]
 
 
-def read_sample_at(src: _Source, key: str, offset: int, size: int) -> TarSample:
-    """The sample ``key`` whose image member has its ``size`` bytes at ``offset`` of the
-    shard ``src`` (the manifest's ``offset``/``size``), without parsing the tar from its
-    start: the image, then the members that follow it under the same key (their extensions,
-    and the bytes of the label member; other members are never read).
-
-    Raises :class:`ShardReadError` when the bytes there are not that sample: a header that
-    names another member or size (the manifest and the shard disagree), or a shard that
-    ends before the sample does (truncated).
-    """
+def _image_header(block: bytes, key: str, offset: int, size: int) -> tuple[str, str]:
+    """``(base, ext)`` of the image member header ``block`` (at ``offset - 512``) that must
+    name sample ``key``'s image with ``size`` bytes; raises :class:`ShardReadError` when it
+    does not, :class:`ShardTruncated` when the file ended before it."""
     start = offset - _BLOCK
-    if start < 0:
-        raise ShardReadError(f"the manifest places sample {key!r} at byte {offset}, before "
-                             "any tar member")
-    win = _Window(src, start, _BLOCK + _padded(size) + 4 * _BLOCK)
-    block = win.get(start, _BLOCK)
     if len(block) < _BLOCK:
         raise ShardTruncated(f"the file ends before sample {key!r} (at byte {start}: "
                              "truncated?)")
@@ -259,11 +248,54 @@ def read_sample_at(src: _Source, key: str, offset: int, size: int) -> TarSample:
             f"the manifest places sample {key!r} ({size} bytes) at byte {offset}, but the "
             f"tar member there is {name!r} ({found} bytes): the shard and its manifest "
             "disagree")
-    image = win.get(offset, size)
+    return base, ext
+
+
+def _image_ext(image: bytes, key: str, offset: int, size: int, base: str, ext: str) -> str:
+    """The extension of sample ``key``'s image bytes read at ``offset`` (``ext`` from its
+    header, or its signature's when the name was cut); raises :class:`ShardTruncated` when
+    fewer than ``size`` bytes were there."""
     if len(image) < size:
         raise ShardTruncated(f"the file ends inside sample {key!r} (at byte "
                              f"{offset + len(image)}: truncated?)")
-    ext = ext.lower() if base == key else _sniff(image)
+    return ext.lower() if base == key else _sniff(image)
+
+
+def _first_member_at(key: str, offset: int) -> int:
+    start = offset - _BLOCK
+    if start < 0:
+        raise ShardReadError(f"the manifest places sample {key!r} at byte {offset}, before "
+                             "any tar member")
+    return start
+
+
+def read_image_at(src: _Source, key: str, offset: int, size: int) -> TarSample:
+    """Only the image of sample ``key`` (``size`` bytes at ``offset``, the manifest's), in one
+    read: its tar header is checked as :func:`read_sample_at` checks it, the members after it
+    are not read (a stream that has checked them already: ``data.verify``)."""
+    start = _first_member_at(key, offset)
+    buf = src.read(start, _BLOCK + size)
+    base, ext = _image_header(buf[:_BLOCK], key, offset, size)
+    image = buf[_BLOCK:]
+    ext = _image_ext(image, key, offset, size, base, ext)
+    return TarSample(key, {ext: image}, False, {ext: offset})
+
+
+def read_sample_at(src: _Source, key: str, offset: int, size: int) -> TarSample:
+    """The sample ``key`` whose image member has its ``size`` bytes at ``offset`` of the
+    shard ``src`` (the manifest's ``offset``/``size``), without parsing the tar from its
+    start: the image, then the members that follow it under the same key (their extensions,
+    and the bytes of the label member; other members are never read).
+
+    Raises :class:`ShardReadError` when the bytes there are not that sample: a header that
+    names another member or size (the manifest and the shard disagree), or a shard that
+    ends before the sample does (truncated).
+    """
+    start = _first_member_at(key, offset)
+    win = _Window(src, start, _BLOCK + _padded(size) + 4 * _BLOCK)
+    base, ext = _image_header(win.get(start, _BLOCK), key, offset, size)
+    image = win.get(offset, size)
+    ext = _image_ext(image, key, offset, size, base, ext)
     fields, offsets = {ext: image}, {ext: offset}
     repeated = False
     pos = offset + _padded(size)

@@ -27,21 +27,22 @@ against its manifest row as it is read: its label member must say the row's scen
 size, and its image bytes' sha256 must be the row's, so flipped bytes, swapped images or an
 edited pose cannot train or evaluate silently (``msapr verify`` checks a whole pack the same
 way, ahead of time). Without it (``data.verify=never``, or after the first epoch) the label
-is the manifest row's, unchecked; the tar header at the recorded offset is always checked,
-since the sample could not be read otherwise.
+is the manifest row's, unchecked, and only the image is read (``read_selected``'s
+``members``); the tar header at the recorded offset is always checked, since the sample
+could not be read otherwise.
 """
 
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
 from msapr.config.errors import MsaprError
 from msapr.manifests import sample
 from msapr.manifests.images import ImageFault, decode_image, resized_size
-from msapr.manifests.shards import ShardReadError, ShardTruncated, read_sample_at
+from msapr.manifests.shards import ShardReadError, ShardTruncated, read_image_at, read_sample_at
 from msapr.pipeline.selection import Shard
 from msapr.storage.reader import ByteSource, open_source
 from msapr.storage.remote import DEFAULT_RETRY, Retry
@@ -73,6 +74,7 @@ class RawSample:
     index: object = None  # the shard's SampleIndex
     row: int = -1
     hashed: bool = False  # the image's sha256 was checked when it was read
+    members: bool = True  # the members after the image were read and checked
 
 
 def _malformed(shard: str, key: str, why: str) -> str:
@@ -87,12 +89,15 @@ def _about(shard: str, e: Exception) -> str:
 
 def read_selected(shard: Shard, *, skip: int = 0, on_error: str = "fail",
                   cache: object | None = None, retry: Retry = DEFAULT_RETRY,
-                  hint: str = SKIP_HINT) -> Iterator[RawSample]:
+                  hint: str = SKIP_HINT, members: Callable[[], bool] = lambda: True
+                  ) -> Iterator[RawSample]:
     """The selected samples of ``shard`` (its ``samples`` index) from the ``skip``-th on,
     in tar order, undecoded, each fetched at its recorded offset (see the module docstring).
 
     ``cache``: a :class:`~msapr.storage.cache.ShardCache` for remote shards; ``hint``: what
-    an error tells the user to do. Under
+    an error tells the user to do; ``members()``, asked as each sample is read: whether to
+    read and check the members after its image (the label member, nothing else: needed to
+    verify the sample, ``data.verify``), else only its image is read. Under
     ``on_error="skip"`` a malformed or unreadable sample is returned with ``error`` set, so
     the count (and every later sample's place in the schedule) stays as the manifest says.
     """
@@ -115,8 +120,10 @@ def read_selected(shard: Shard, *, skip: int = 0, on_error: str = "fail",
             if dead is not None:
                 yield RawSample(key, path, shard.scene, {}, dead)
                 continue
+            checked = members()
             try:
-                found = read_sample_at(src, key, int(index.offset[i]), int(index.size[i]))
+                found = (read_sample_at if checked else read_image_at)(
+                    src, key, int(index.offset[i]), int(index.size[i]))
             except ShardTruncated as e:
                 last = index.keys[i - 1] if i else "(none yet)"
                 raw = RawSample(key, path, shard.scene, {},
@@ -127,7 +134,9 @@ def read_selected(shard: Shard, *, skip: int = 0, on_error: str = "fail",
                 dead = _about(path, e)
                 raw = RawSample(key, path, shard.scene, {}, dead)
             else:
-                why = sample.check_members(key, found.fields)
+                why = (sample.check_members(key, found.fields) if checked
+                       else None if set(found.fields) <= set(sample.IMAGE_EXTS)
+                       else "the member at the manifest's offset is not an image")
                 if found.repeated:
                     why = ("a member is repeated, or the sample's members are not adjacent in "
                            "the tar")
@@ -138,7 +147,7 @@ def read_selected(shard: Shard, *, skip: int = 0, on_error: str = "fail",
                                "was changed or corrupted after packing)")
                 raw = RawSample(key, path, shard.scene, found.fields,
                                 _malformed(path, key, why) if why else None, index, i,
-                                hashed=check_digest)
+                                hashed=check_digest, members=checked)
             if raw.error and on_error == "fail":
                 raise ShardError(f"{raw.error}; {hint}")
             yield raw
@@ -170,6 +179,10 @@ def decode_sample(raw: RawSample, identity: tuple[str, str], *, resize_short: in
     position, orientation = index.position[i], index.orientation[i]
     try:
         if verify:  # the label is the manifest row's; the shard's copy must say the same
+            if not raw.members:
+                raise ShardError(_malformed(raw.shard, raw.key, "read without its label "
+                                            "member, so it cannot be verified (a loader bug); "
+                                            "set data.verify=never and report it"))
             why = sample.label_disagrees(raw.fields[sample.LABEL_EXT], identity, position,
                                          orientation, width, height)
             if why:

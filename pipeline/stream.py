@@ -486,6 +486,10 @@ class _StreamDataset(IterableDataset):
         self.cache, self.retry = cache, retry or Retry()
         self.hint, self.verify = hint, verify
         self.crop_shift = crop_shift
+        # Whether the batch being made verifies (data.verify): its samples are then read with
+        # the members after their images. Verifying batches come first (_verifies), so a
+        # sample read ahead for a later batch is read at least as carefully as it needs.
+        self._checking = True
 
     def __iter__(self) -> Iterator[_Wire]:
         info = get_worker_info()
@@ -504,7 +508,8 @@ class _StreamDataset(IterableDataset):
 
     def _reader(self, shard: int, skip: int) -> Iterator[RawSample]:
         return read_selected(self.sel.shards[shard], skip=skip, on_error=self.on_error,
-                             cache=self.cache, retry=self.retry, hint=self.hint)
+                             cache=self.cache, retry=self.retry, hint=self.hint,
+                             members=lambda: self._checking)
 
     def _shuffled(self, worker: int) -> Iterator[_Wire]:
         sched = self.sched
@@ -515,8 +520,9 @@ class _StreamDataset(IterableDataset):
         emitter = _Emitter(self, consumer, (batches.start // sched.workers) * sched.batch_size)
         for g in batches:
             j = g // sched.workers
+            self._checking = self._verifies(g)
             yield self._batch(emitter.take(sched.batch_size), sched.crop_rng(consumer, j), g,
-                              verify=self._verifies(g))
+                              verify=self._checking)
 
     def _once(self, worker: int) -> Iterator[_Wire]:
         sched = self.sched
@@ -524,8 +530,9 @@ class _StreamDataset(IterableDataset):
         cursor = _OnceCursor(self)
         for g in sched.worker_batches(self.start, self.end, worker):
             lo, hi = a + g * sched.batch_size, min(a + (g + 1) * sched.batch_size, b)
+            self._checking = self._verifies(g)
             yield self._batch(cursor.read(lo, hi), sched.crop_rng(sched.rank, g), g,
-                              verify=self._verifies(g))
+                              verify=self._checking)
 
     def _verifies(self, g: int) -> bool:
         """Whether batch ``g`` is checked against the manifests (``data.verify``): always,

@@ -226,10 +226,17 @@ def test_verify_checks_the_recorded_offsets(copy):
     assert len(found) == 2
 
 
+def _cut(path, n, tmp_path):
+    """A copy of the file ``path`` with only its first ``n`` bytes."""
+    out = tmp_path / f"cut-{n}.tar"
+    out.write_bytes(path.read_bytes()[:n])
+    return out
+
+
 def test_a_sample_is_read_at_its_offset_whatever_its_name_length(tmp_path):
     """Offsets from the writer, the tar parsed from there: long names (GNU long-name
     members) and a label member that is missing or followed by an extra member."""
-    from msapr.manifests.shards import ShardReadError, read_sample_at
+    from msapr.manifests.shards import ShardReadError, read_image_at, read_sample_at
     from msapr.storage.reader import LocalSource
 
     long_key = "k" * 150
@@ -255,6 +262,17 @@ def test_a_sample_is_read_at_its_offset_whatever_its_name_length(tmp_path):
         read_sample_at(src, "d", *where["a"])
     with pytest.raises(ShardReadError, match="ends before sample"):
         read_sample_at(src, "z", 10 ** 6, 4)
+    # Image only (a stream past its verified epoch): the same image, the same header checks.
+    for k in where:
+        image = read_image_at(src, k, *where[k]).fields
+        assert image == {e: b for e, b in got[k].fields.items() if e in ("jpg", "png")}
+    with pytest.raises(ShardReadError, match=r"places sample 'd' .*'a.jpg' \(4 bytes\)"):
+        read_image_at(src, "d", *where["a"])
+    with pytest.raises(ShardReadError, match="ends before sample"):
+        read_image_at(src, "z", 10 ** 6, 4)
+    offset, size = where["c"]
+    with pytest.raises(ShardReadError, match="ends inside sample 'c'"):
+        read_image_at(LocalSource(_cut(path, offset + 2, tmp_path)), "c", offset, size)
 
 
 def test_stock_webdataset_reads_a_packed_shard(packed):

@@ -583,3 +583,17 @@ def test_once_mode_rank_without_a_share(packs):
     s = SceneStream([a, b], cfg(workers=1), batch_size=2, part="all", mode="once", rank=0,
                     world_size=100)
     assert s.batches_per_epoch == 0 and list(s.loader()) == [] and s.epoch == 0
+
+
+def test_the_verify_setting_never_changes_the_batches(packs):
+    """Past the verified epoch samples are read image-only; the batches are the same."""
+    a, b = packs
+    streams = {v: SceneStream([a, b], cfg(verify=v), batch_size=4, seed=3, mode="infinite")
+               for v in ("always", "first-epoch", "never")}
+    n = streams["always"].batches_per_epoch * 5 // 2
+    got = {v: take(s, n) for v, s in streams.items()}
+    for v in ("first-epoch", "never"):
+        assert keys_of(got[v]) == keys_of(got["always"])
+        assert torch.equal(_images(got[v]), _images(got["always"]))
+        for x, y in zip(got[v], got["always"], strict=True):
+            assert torch.equal(x["position"], y["position"])
