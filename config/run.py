@@ -79,6 +79,13 @@ class ModelConfig:
     drop_connect: float = 0.2
     normalize_mean: tuple[float, float, float] = IMAGENET_MEAN
     normalize_std: tuple[float, float, float] = IMAGENET_STD
+    # What the position head regresses. "world": world coordinates in metres (the paper).
+    # "scene": each scene's camera centres standardised, (x - centre_s) / scale_s, with the
+    # centre and scale (mean of the scene's training camera centres, their RMS distance from
+    # it) fixed when training starts and saved with the weights; the model still outputs
+    # metres, and the position loss is measured in scale_s units, so a 1 m room weighs as
+    # much as a 100 m courtyard.
+    position_frame: Literal["world", "scene"] = "world"
 
     def validate(self) -> None:
         if self.d_model % self.nhead:

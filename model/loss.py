@@ -5,7 +5,9 @@
       or  beta_x L_x + beta_q L_q                        (``learn_weights=False``)
     loss = L_p + scene_weight * NLL(scene log-probabilities, ground-truth scene)
 
-``x0``: ground-truth camera centre (world); ``q0``: ground-truth unit quaternion (w, x, y, z),
+``x0``: ground-truth camera centre (world); L_x is in metres, or with
+``model.position_frame="scene"`` in units of each sample's scene scale (the model's
+``position_scale`` output); ``q0``: ground-truth unit quaternion (w, x, y, z),
 camera-to-world, as the stream delivers them. ``s_x`` and ``s_q`` are parameters of this
 module (trainable only with ``learn_weights``), so a wrapper that holds model and loss puts
 them under DDP with everything else.
@@ -29,10 +31,14 @@ class PoseLoss(nn.Module):
     def forward(self, outputs: dict[str, torch.Tensor], position: torch.Tensor,
                 orientation: torch.Tensor, scene: torch.Tensor) -> dict[str, torch.Tensor]:
         """``outputs``: the model's dict (``position (B, 3)``, ``orientation (B, 4)``,
-        ``scene_log_probs (B, N)``); targets ``position (B, 3)``, ``orientation (B, 4)`` and
-        ``scene (B,)``. Returns scalar tensors ``loss`` (the total), ``pose`` (L_p),
-        ``position`` (L_x), ``orientation`` (L_q), ``scene_nll``, ``s_x``, ``s_q``."""
-        l_x = torch.linalg.vector_norm(position - outputs["position"], dim=-1).mean()
+        ``scene_log_probs (B, N)``, optional ``position_scale (B,)``); targets
+        ``position (B, 3)``, ``orientation (B, 4)`` and ``scene (B,)``. Returns scalar tensors
+        ``loss`` (the total), ``pose`` (L_p), ``position`` (L_x), ``orientation`` (L_q),
+        ``scene_nll``, ``s_x``, ``s_q``."""
+        l_x = torch.linalg.vector_norm(position - outputs["position"], dim=-1)
+        if "position_scale" in outputs:  # the scene's position frame unit (1 for metres)
+            l_x = l_x / outputs["position_scale"]
+        l_x = l_x.mean()
         q = F.normalize(outputs["orientation"], dim=-1)
         l_q = torch.linalg.vector_norm(orientation - q, dim=-1).mean()
         if self.cfg.learn_weights:

@@ -20,6 +20,7 @@ control flow: ``torch.export`` captures it with a dynamic batch size.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from msapr.config.errors import MsaprError
@@ -120,8 +121,13 @@ class MSTransformer(nn.Module):
         # or earlier generations, so adding scenes leaves the old scenes' outputs exactly as
         # they were. With one generation there is no mask: the paper's model.
         self.register_buffer("scene_generation", torch.zeros(num_scenes, dtype=torch.long))
+        # Each scene's position frame (model.position_frame): position = centre + scale * the
+        # head's output. The identity (0, 1) unless set_position_frames() sets it.
+        self.register_buffer("position_centre", torch.zeros(num_scenes, 3))
+        self.register_buffer("position_scale", torch.ones(num_scenes))
         self._query_mask: torch.Tensor | None = None
         self.register_load_state_dict_pre_hook(_default_generation)
+        self.register_load_state_dict_pre_hook(_default_position_frames)
         self.register_load_state_dict_post_hook(lambda module, _: module._update_query_mask())
         # Convolutions run faster on channels-last tensors (oneDNN on CPUs, tensor cores on
         # GPUs), and a channels-last map flattens into a contiguous token sequence for free.
@@ -169,8 +175,9 @@ class MSTransformer(nn.Module):
         """``images`` float RGB in [0, 1] ``(B, 3, H, W)``; ``scene`` LongTensor ``(B,)`` of
         scene indices to select (training: the ground truth), else each image's argmax.
 
-        Returns ``position (B, 3)``, ``orientation (B, 4)`` (unit, w-first, camera-to-world),
-        ``scene_log_probs (B, N)``, ``scene (B,)`` (the index used), and with
+        Returns ``position (B, 3)`` (metres, world), ``orientation (B, 4)`` (unit, w-first,
+        camera-to-world), ``scene_log_probs (B, N)``, ``scene (B,)`` (the index used),
+        ``position_scale (B,)`` (that scene's position frame scale: the loss's unit), and with
         ``return_attention`` also ``attention``: head-averaged weights of the last encoder
         layer ``position_encoder (B, T_x, T_x)`` / ``orientation_encoder (B, T_q, T_q)`` and
         of the last decoder cross-attention ``position_decoder (B, N, T_x)`` /
@@ -190,10 +197,13 @@ class MSTransformer(nn.Module):
         if scene is None:
             scene = log_probs.argmax(dim=-1)
         index = scene.view(-1, 1, 1).expand(-1, 1, ex.shape[-1])
-        position = self.position.head(ex.gather(1, index).squeeze(1))
+        scale = self.position_scale[scene]
+        position = (self.position_centre[scene]
+                    + scale.unsqueeze(-1) * self.position.head(ex.gather(1, index).squeeze(1)))
         q = self.orientation.head(eq.gather(1, index).squeeze(1))
         out = {
             "position": position,
+            "position_scale": scale,
             "orientation": F.normalize(q.float(), dim=-1),
             "scene_log_probs": log_probs,
             "scene": scene,
@@ -206,6 +216,20 @@ class MSTransformer(nn.Module):
                 "orientation_decoder": att_q["decoder"],
             }
         return out
+
+    def set_position_frames(self, scenes: list[int], positions: list[np.ndarray]) -> None:
+        """Fix the position frame of each scene index in ``scenes`` from its training camera
+        centres (``positions[i]``, ``(n, 3)`` metres, world): centre = their mean, scale =
+        their RMS distance from it (at least 1 mm). See ``model.position_frame``."""
+        with torch.no_grad():
+            for s, xyz in zip(scenes, positions, strict=True):
+                xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
+                if not len(xyz):
+                    raise ValueError(f"scene index {s} has no training positions")
+                centre = xyz.mean(axis=0)
+                rms = float(np.sqrt(((xyz - centre) ** 2).sum(axis=1).mean()))
+                self.position_centre[s] = torch.from_numpy(centre)
+                self.position_scale[s] = max(rms, 1e-3)
 
     def _update_query_mask(self) -> None:
         g = self.scene_generation
@@ -238,6 +262,9 @@ class MSTransformer(nn.Module):
             branch.queries = new
         g = self.scene_generation
         self.scene_generation = torch.cat([g, g.new_full((n,), int(g.max()) + 1)])
+        self.position_centre = torch.cat([self.position_centre,
+                                          self.position_centre.new_zeros(n, 3)])
+        self.position_scale = torch.cat([self.position_scale, self.position_scale.new_ones(n)])
         self._update_query_mask()
         return self.num_scenes
 
@@ -266,6 +293,15 @@ def _default_generation(module: MSTransformer, state_dict: dict, prefix: str, *a
     if key not in state_dict:
         n = state_dict[prefix + "position.queries.weight"].shape[0]
         state_dict[key] = torch.zeros(n, dtype=torch.long)
+
+
+def _default_position_frames(module: MSTransformer, state_dict: dict, prefix: str,
+                             *args) -> None:
+    """State dicts from before position frames existed (and the reference's): world
+    coordinates, the identity frame."""
+    n = state_dict[prefix + "position.queries.weight"].shape[0]
+    state_dict.setdefault(prefix + "position_centre", torch.zeros(n, 3))
+    state_dict.setdefault(prefix + "position_scale", torch.ones(n))
 
 
 def build_model(cfg: ModelConfig, num_scenes: int, load_backbone_weights: bool = True

@@ -128,6 +128,11 @@ class Selection:
     def sizes(self) -> set[tuple[int, int]]:
         return {wh for s in self.scenes for wh in s.sizes}
 
+    def positions(self, scene: int) -> np.ndarray:
+        """The camera centres ``(n, 3)`` of scene index ``scene``'s selected samples."""
+        parts = [self.shards[k].samples.position for k in self.scenes[scene].shards]
+        return np.concatenate(parts) if parts else np.zeros((0, 3))
+
     def keeps(self, scene: int, key: str) -> bool:
         """Whether sample ``key`` of scene index ``scene`` belongs to the selected part."""
         if self.part == "all":

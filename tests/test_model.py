@@ -701,3 +701,37 @@ def test_written_msapr_checkpoint_loads(tmp_path):
     assert names[1] == ("7scenes", "fire") and cfg.model.d_model == 32
     with pytest.raises(MsaprError, match="3 scenes but 2"):
         write_msapr_checkpoint(tmp_path / "ref.pth", tmp_path / "x.pt", scenes[:2], "c2w")
+
+
+def test_position_frames_map_the_head_into_each_scenes_metres_and_the_loss_into_its_unit():
+    torch.manual_seed(0)
+    model = build_model(small_cfg(position_frame="scene"), 3,
+                        load_backbone_weights=False).eval()
+    x, scene = images(3), torch.tensor([0, 1, 2])
+    with torch.no_grad():
+        world = model(x, scene=scene)
+    assert torch.equal(world["position_scale"], torch.ones(3))  # identity until set
+    far = torch.tensor([[100.0, 50.0, 0.0], [110.0, 50.0, 0.0], [100.0, 70.0, 0.0]])
+    near = torch.tensor([[1.0, 2.0, 3.0], [1.1, 2.0, 3.0]])
+    model.set_position_frames([2, 0], [far.numpy(), near.numpy()])
+    centre_2 = far.mean(0)
+    scale_2 = (far - centre_2).square().sum(1).mean().sqrt()
+    torch.testing.assert_close(model.position_centre[2], centre_2)
+    torch.testing.assert_close(model.position_scale[2], scale_2)
+    torch.testing.assert_close(model.position_scale[0], torch.tensor(0.05))
+    with torch.no_grad():
+        framed = model(x, scene=scene)
+    expect = model.position_centre + model.position_scale[:, None] * world["position"]
+    torch.testing.assert_close(framed["position"], expect)
+    # The loss measures each sample's position error in its scene's scale.
+    target = framed["position"] + torch.tensor([[0.05, 0, 0], [3.0, 0, 0], [0, 0, scale_2]])
+    loss = PoseLoss(preset("tiny").loss)(framed, target, framed["orientation"], scene)
+    torch.testing.assert_close(loss["position"], torch.tensor((1.0 + 3.0 + 1.0) / 3))
+    # Saved with the weights; a state dict from before frames existed loads as the identity.
+    again = build_model(small_cfg(position_frame="scene"), 3, load_backbone_weights=False)
+    again.load_state_dict(model.state_dict())
+    torch.testing.assert_close(again.position_centre, model.position_centre)
+    old = {k: v for k, v in model.state_dict().items() if not k.startswith("position_")}
+    again.load_state_dict(old)
+    assert torch.equal(again.position_scale, torch.ones(3))
+    assert model.add_scenes(1) == 4 and float(model.position_scale[3]) == 1.0

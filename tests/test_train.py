@@ -230,6 +230,26 @@ def test_a_non_finite_loss_stops_the_run_with_a_clear_message(small_pack, tmp_pa
     assert read_checkpoint(tmp_path / "r" / "last.pt")["step"] == 1  # the last good step
 
 
+def test_scene_position_frames_are_fixed_from_the_training_part_and_saved(small_pack,
+                                                                          tmp_path):
+    from msapr.model.checkpoint import load_model
+    from msapr.pipeline.selection import select
+    from msapr.train.loop import train
+
+    cfg = _cfg("train.steps=1", "train.checkpoint_every=1", "model.position_frame=scene")
+    last = train(cfg, [small_pack], tmp_path / "r", progress=False)
+    model, _, scenes = load_model(last)
+    selection = select([small_pack], cfg.data, "train", "train")  # validation part held out
+    assert [tuple(s) for s in scenes] == selection.identities
+    for i in range(len(scenes)):
+        xyz = selection.positions(i)
+        assert len(xyz) == selection.scenes[i].n > 0
+        centre = xyz.mean(axis=0)
+        rms = np.sqrt(((xyz - centre) ** 2).sum(axis=1).mean())
+        np.testing.assert_allclose(model.position_centre[i].numpy(), centre, rtol=1e-6)
+        np.testing.assert_allclose(float(model.position_scale[i]), rms, rtol=1e-6)
+
+
 @pytest.mark.slow
 def test_cli_refuses_what_would_make_a_different_run(small_pack, tmp_path):
     run = tmp_path / "run"

@@ -372,9 +372,15 @@ class _Run:
             load_weights(model, self.source, self.source_path)
             scenes = old if self.saved is not None else incremental.add_scenes(
                 model, old, data_scenes)
+            new = scenes[len(old):] if self.saved is None else []
         else:
             model = build_model(cfg.model, num_scenes=len(data_scenes))
-            scenes = data_scenes
+            scenes = new = data_scenes
+        if cfg.model.position_frame == "scene" and new:  # fixed once, when a scene joins
+            selection = self.streams[0].selection
+            at = {s: i for i, s in enumerate(data_scenes)}
+            model.set_position_frames([scenes.index(s) for s in new],
+                                      [selection.positions(at[s]) for s in new])
         return model, scenes
 
     def _stage_dir(self, plan: StagePlan) -> Path:
