@@ -497,6 +497,10 @@ def _preset_tiny() -> dict[str, Any]:
             "dropout": 0.0,
             "attn_dropout": 0.0,
             "head_hidden": 256,
+            # Each scene's positions standardised, the position loss in scene units: on real
+            # camera motion the small rooms' position errors 0.59x -> 0.52x the baseline,
+            # the courtyards far below the bar either way (bench/RESULTS.md).
+            "position_frame": "scene",
         },
         # 96 px crops of images packed at --resize-short 96: cheaper than 112 px for the same
         # errors, and the random crop's shift stays within +-16 px (a few degrees of heading,
