@@ -104,6 +104,7 @@ def reference_model_config(sd: dict[str, torch.Tensor], nhead: int = 8,
         head_hidden=int(sd["regressor_head_t.fc_h.weight"].shape[0]),
         pos_embed_size=int(sd["backbone.1.row_embed.weight"].shape[0]),
         share_pos_embed=True,
+        position_frame="world",  # its heads regress world coordinates
     )
     cfg.validate()
     return cfg, int(n)

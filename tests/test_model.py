@@ -614,6 +614,9 @@ def test_reference_state_dict_imports_by_name_and_shape():
     assert (cfg.enc_layers_position, cfg.dec_layers_position,
             cfg.enc_layers_orientation, cfg.dec_layers_orientation) == (2, 1, 1, 2)
     assert (cfg.position_endpoint, cfg.orientation_endpoint) == (4, 3) and cfg.share_pos_embed
+    # Its heads regress world coordinates, whatever the base config says.
+    assert import_reference(sd, "c2w", nhead=4, base=small_cfg(position_frame="scene")
+                            )[1].position_frame == "world"
     mine = model.state_dict()
     pairs = [("query_embed_t.weight", "position.queries.weight"),
              ("query_embed_rot.weight", "orientation.queries.weight"),
