@@ -74,6 +74,15 @@ def check_members(key: str, fields: dict[str, bytes]) -> str | None:
     return None
 
 
+def check_image_member(key: str, fields: dict[str, bytes]) -> str | None:
+    """Why ``fields``, read image-only (the member at the manifest's offset, nothing after
+    it), is not sample ``key``'s image, or None."""
+    if len(fields) != 1 or next(iter(fields)) not in IMAGE_EXTS:
+        return (f"the member at the manifest's offset is not {key}'s image "
+                "(.jpg, .png or .webp)")
+    return None
+
+
 def image_ext(fields: dict[str, bytes]) -> str:
     """The extension of the image member of a checked sample."""
     return next(e for e in fields if e in IMAGE_EXTS)

@@ -134,9 +134,8 @@ def read_selected(shard: Shard, *, skip: int = 0, on_error: str = "fail",
                 dead = _about(path, e)
                 raw = RawSample(key, path, shard.scene, {}, dead)
             else:
-                why = (sample.check_members(key, found.fields) if checked
-                       else None if set(found.fields) <= set(sample.IMAGE_EXTS)
-                       else "the member at the manifest's offset is not an image")
+                why = (sample.check_members if checked else sample.check_image_member)(
+                    key, found.fields)
                 if found.repeated:
                     why = ("a member is repeated, or the sample's members are not adjacent in "
                            "the tar")

@@ -236,6 +236,7 @@ def _cut(path, n, tmp_path):
 def test_a_sample_is_read_at_its_offset_whatever_its_name_length(tmp_path):
     """Offsets from the writer, the tar parsed from there: long names (GNU long-name
     members) and a label member that is missing or followed by an extra member."""
+    from msapr.manifests import sample
     from msapr.manifests.shards import ShardReadError, read_image_at, read_sample_at
     from msapr.storage.reader import LocalSource
 
@@ -266,6 +267,8 @@ def test_a_sample_is_read_at_its_offset_whatever_its_name_length(tmp_path):
     for k in where:
         image = read_image_at(src, k, *where[k]).fields
         assert image == {e: b for e, b in got[k].fields.items() if e in ("jpg", "png")}
+        assert sample.check_image_member(k, image) is None
+    assert "not d's image" in sample.check_image_member("d", {"txt": b"x"})
     with pytest.raises(ShardReadError, match=r"places sample 'd' .*'a.jpg' \(4 bytes\)"):
         read_image_at(src, "d", *where["a"])
     with pytest.raises(ShardReadError, match="ends before sample"):
