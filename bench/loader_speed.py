@@ -14,8 +14,9 @@ implementation reads) and in a pack as 341x256 JPEGs (quality 95, ``msapr pack``
 * ``per_file_images_per_s``: a reference-style per-file loader: open the PNG file, decode,
   resize the short side to 256, random crop 224, colour jitter (0.5, 0.5, 0.5, 0.2) and
   normalise, per sample, with PIL and numpy;
-* ``stream_w{0,1,2}_images_per_s``: ``SceneStream`` (infinite mode, batch 8, the 224 crop done
-  in the worker, augmentation off since it runs on the GPU) with 0 / 1 / 2 DataLoader
+* ``stream_w{0,1,2}_images_per_s``: ``SceneStream`` (infinite mode, batch 8, the recipe's
+  ``resize_short=256`` and 224 crop done in the worker, augmentation off since it runs on the
+  GPU) with 0 / 1 / 2 DataLoader
   workers, timed from the first batch on (worker start-up reported separately);
   ``images_per_s`` is the one-worker figure;
 * ``s3_warm_images_per_s``, ``s3_cold_images_per_s``, ``s3_stream_images_per_s``: the same
@@ -189,7 +190,10 @@ def stream_rate(pack: Path | str, workers: int, batches: int, verify: str = "nev
 
     cfg = DataConfig(workers=workers, val_fraction=0.0, shuffle_buffer=256, verify=verify,
                      **data)
-    stream = SceneStream([pack], cfg, batch_size=8, mode="infinite", image_size=224)
+    # The recipe's resize (augment.resize_short, what `msapr train` passes): a no-op on
+    # these 341x256 images, as on a pack stored at the recipe's size.
+    stream = SceneStream([pack], cfg, batch_size=8, mode="infinite", image_size=224,
+                         resize_short=256)
     t0 = time.perf_counter()
     it = iter(stream.loader())
     next(it)

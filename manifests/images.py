@@ -177,7 +177,9 @@ def decode_image(data: bytes, ext: str, *, resize_short: int = 0,
     if not has_signature(data, ext):
         raise ImageFault(f"the bytes are not a {fmt} file (wrong signature)")
     limit = max_pixels()
-    if ext == "jpg" and resize_short <= 0 and _RsDecoder is not None:
+    if ext == "jpg" and _RsDecoder is not None:
+        # The fast decoder whenever the image needs no resize: the stream's usual case, a
+        # pack stored at the recipe's short side (341x256 under resize_short=256).
         dec = _rs_decoder.get(os.getpid())
         if dec is None:
             dec = _rs_decoder[os.getpid()] = _RsDecoder()
@@ -185,11 +187,13 @@ def decode_image(data: bytes, ext: str, *, resize_short: int = 0,
             size = dec.read_header(data)  # the fast decoder has no bound: check it first
             if size.width * size.height > limit:
                 raise _too_large(size.width, size.height, limit)
-            return dec.decode(data)
+            if resized_size(size.width, size.height, resize_short) == (size.width,
+                                                                       size.height):
+                return dec.decode(data)
         except ImageFault:
             raise
-        except Exception as e:  # kornia_rs raises plain Exception (libjpeg-turbo's message)
-            raise ImageFault(f"cannot decode the {fmt} image ({e})") from None
+        except Exception:  # kornia_rs refuses some valid JPEGs (CMYK): Pillow decides
+            pass  # below, and names what is wrong when the bytes are broken
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", Image.DecompressionBombWarning)
         try:

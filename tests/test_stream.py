@@ -441,6 +441,16 @@ def test_jpeg_decoders_agree():
     data = encode(image_of(5, 40, 30))
     ref = np.array(Image.open(io.BytesIO(data)).convert("RGB"))
     assert np.array_equal(decode_image(data, "jpg"), ref)
+    # A resize that changes nothing (a pack stored at the recipe's short side) gives the
+    # same pixels; so do JPEGs in other modes (greyscale, CMYK: Pillow's conversion).
+    for short in (30, 31, 256):
+        assert np.array_equal(decode_image(data, "jpg", resize_short=short), ref)
+    for mode in ("L", "CMYK"):
+        buf = io.BytesIO()
+        Image.fromarray(image_of(6, 40, 30)).convert(mode).save(buf, "JPEG", quality=90)
+        want = np.array(Image.open(io.BytesIO(buf.getvalue())).convert("RGB"))
+        for short in (0, 30):
+            assert np.array_equal(decode_image(buf.getvalue(), "jpg", resize_short=short), want)
 
 
 # ----------------------------------------------------------------------------- bad shards
