@@ -22,6 +22,10 @@ misclassified images went. Scene sets (``--scenes``):
     python bench/real_motion.py --labels /tmp/refcsv --work /tmp/rm
     python bench/real_motion.py --scenes judged --work /tmp/rm-judged --set data.mixing=uniform
 
+The pack holds the images at the recipe's ``augment.resize_short`` (``tiny``'s 96, or what
+``--set augment.resize_short=N`` says, with ``augment.crop`` at most that), so ``--set``
+can also try another input size.
+
 Column ``nearest``: the position/orientation ratios of the training view nearest each test
 image's pose (:func:`nearest_view`), how far the test walk leaves the training coverage.
 
@@ -61,7 +65,6 @@ SETS = {
     ]),
 }
 CONVENTION = {"7scenes": "c2w", "cambridge": "w2c"}  # the reference's CSVs (REFERENCE.md)
-RESIZE_SHORT = 96  # tiny's augment.resize_short: the pack holds what training reads
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -86,13 +89,15 @@ def _size(text: str) -> tuple[int, int]:
     return int(w), int(h)
 
 
-def make_data(a: argparse.Namespace) -> tuple[Path, dict[str, float]]:
+def make_data(a: argparse.Namespace, resize_short: int) -> tuple[Path, dict[str, float]]:
+    """Render and pack the scene set (the pack at the recipe's ``augment.resize_short``, so
+    it holds what training reads), or reuse WORK's data made with the same spec."""
     from msapr.pipeline.pack import PackOptions, pack
     from msapr.pipeline.sources import SourceOptions
     from msapr.synth import plan_trajectory, write_dataset, write_plan
 
     data, pack_dir = a.work / "data", a.work / "pack"
-    spec = {"scenes": a.scenes, "sets": SETS[a.scenes][1], "resize_short": RESIZE_SHORT,
+    spec = {"scenes": a.scenes, "sets": SETS[a.scenes][1], "resize_short": resize_short,
             "labels": str(a.labels)}
     stamp = a.work / "data-spec.json"
     if a.reuse_data and stamp.exists() and json.loads(stamp.read_text()) == json.loads(
@@ -118,7 +123,7 @@ def make_data(a: argparse.Namespace) -> tuple[Path, dict[str, float]]:
             write_plan(out, plan, size=_size(size))
         roots.append(out)
     t1 = time.perf_counter()
-    pack(pack_dir, [str(r) for r in roots], PackOptions(resize_short=RESIZE_SHORT))
+    pack(pack_dir, [str(r) for r in roots], PackOptions(resize_short=resize_short))
     t2 = time.perf_counter()
     stamp.write_text(json.dumps(spec))
     return pack_dir, {"synth_s": t1 - t0, "pack_s": t2 - t1}
@@ -202,10 +207,10 @@ def main(argv: list[str] | None = None) -> int:
     from msapr.train.loop import train
 
     a.work.mkdir(parents=True, exist_ok=True)
-    pack_dir, timings = make_data(a)
-    nearest = nearest_view(pack_dir)
     sets = list(a.sets) + ([f"train.steps={a.steps}"] if a.steps else [])
     cfg = resolve("tiny", overrides=parse_overrides(sets))
+    pack_dir, timings = make_data(a, cfg.augment.resize_short)
+    nearest = nearest_view(pack_dir)
     run = a.work / "run"
     shutil.rmtree(run, ignore_errors=True)
     t0 = time.perf_counter()
