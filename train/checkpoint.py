@@ -109,16 +109,16 @@ def write(run_dir: Path, ckpt: dict[str, Any], *, periodic: bool, keep: int) -> 
     """Write ``ckpt`` as ``RUN/last.pt`` (and as ``RUN/step-NNNNNNN.pt`` when ``periodic``).
 
     Periodic files beyond the newest ``keep`` are deleted (``keep <= 0`` keeps none besides
-    ``last.pt``). Returns the path of ``last.pt``.
+    ``last.pt``). ``last.pt`` is written first and the periodic file is a link to it, so a
+    process killed at any moment leaves ``last.pt`` the newest complete checkpoint (at worst
+    without its periodic twin). Returns the path of ``last.pt``.
     """
     run_dir = Path(run_dir)
     last = run_dir / "last.pt"
+    save_checkpoint(ckpt, last)
     if periodic and keep > 0:
-        step_file = save_checkpoint(ckpt, run_dir / periodic_name(int(ckpt["step"])))
-        atomic.link(step_file, last)
+        atomic.link(last, run_dir / periodic_name(int(ckpt["step"])))
         prune(run_dir, keep)
-    else:
-        save_checkpoint(ckpt, last)
     return last
 
 
