@@ -129,7 +129,8 @@ class AugmentConfig:
     workers, then colour jitter with torchvision's ColorJitter semantics and an optional
     in-plane rotation on the training device.
 
-    Crops are treated as pose-preserving, as the paper does. Flips and zoom have no correct
+    Crops are treated as pose-preserving, as the paper does, unless ``crop_turn_fov`` is set
+    (the label then turns with the crop). Flips and zoom have no correct
     absolute-pose label and are not offered; an in-plane rotation updates the label exactly.
     """
 
@@ -161,6 +162,12 @@ class AugmentConfig:
     # crop). A crop is treated as pose-preserving, but its shift looks like a turn of the
     # camera (a 16 px shift of a 128 px wide, 57 deg view is 7 deg).
     crop_shift: float = 1.0
+    # Pose-consistent crops: > 0 is the stored images' horizontal field of view in degrees,
+    # and a random training crop then turns the orientation label to what a camera looking
+    # at the crop's centre would have (a yaw and a pitch of atan(shift / focal), no roll; the
+    # position is unchanged). 0: the crop keeps the label, as the paper and the reference do.
+    # 7Scenes' Kinect (585 px focal, 640 px wide) sees 57.3 deg, msapr's renders the same.
+    crop_turn_fov: float = 0.0
 
     def validate(self) -> None:
         _require(self.crop >= 1, "augment.crop", self.crop, "must be at least 1")
@@ -175,6 +182,9 @@ class AugmentConfig:
                  "must be in [0, 180]")
         _require(_finite(self.crop_shift) and 0 <= self.crop_shift <= 1, "augment.crop_shift",
                  self.crop_shift, "must be in [0, 1] (1: anywhere, 0: the centre crop)")
+        _require(_finite(self.crop_turn_fov) and 0 <= self.crop_turn_fov < 180,
+                 "augment.crop_turn_fov", self.crop_turn_fov,
+                 "must be in [0, 180) degrees (the images' horizontal field of view; 0: off)")
 
 
 @dataclass

@@ -117,6 +117,22 @@ def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
                      aw * bz + ax * by - ay * bx + az * bw), axis=-1)
 
 
+def turn_to_ray(q: np.ndarray, ray: np.ndarray) -> np.ndarray:
+    """The orientation of the camera ``q`` (..., 4, camera-to-world) turned in place to look
+    along ``ray`` (..., 3), a direction in its own frame (x right, y down, z forward; ``z >
+    0``): a yaw about the camera's y axis, then a pitch about the turned x axis, no roll, so
+    the turned camera's x axis stays perpendicular to the original y axis. Canonical
+    (``w >= 0``). A zero-offset ray ``(0, 0, z)`` leaves ``q`` as it is."""
+    ray = _f64(ray)
+    rx, ry, rz = ray[..., 0], ray[..., 1], ray[..., 2]
+    yaw = np.arctan2(rx, rz)
+    pitch = np.arctan2(ry, np.hypot(rx, rz))  # positive: looking down (y is down)
+    zero = np.zeros_like(yaw)
+    q_yaw = np.stack((np.cos(yaw / 2), zero, np.sin(yaw / 2), zero), axis=-1)
+    q_pitch = np.stack((np.cos(pitch / 2), -np.sin(pitch / 2), zero, zero), axis=-1)
+    return canonical_quat(quat_multiply(_f64(q), quat_multiply(q_yaw, q_pitch)))
+
+
 def quat_conjugate(q: np.ndarray) -> np.ndarray:
     """The inverse rotation of a unit w-first quaternion (the vector part negated)."""
     return _f64(q) * np.array([1.0, -1.0, -1.0, -1.0])

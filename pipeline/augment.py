@@ -16,14 +16,20 @@ The window is cut in the stream's loader workers when images differ in size
 Normalisation is not part of either: the model normalises with its backbone's statistics.
 
 Poses. A crop is treated as pose-preserving, as the paper does (it moves the principal point
-off centre, which an absolute-pose regressor is asked to ignore). Flips and zoom/rescale have
-no correct label for an absolute pose (a mirrored image is no view of the scene; a zoom is a
-change of focal length, not of pose), so they are not offered (``AugmentConfig`` has no such
-setting; unknown settings are errors). An in-plane rotation by ``theta`` about the image
-centre (counter-clockwise as displayed) is the view of the same camera rolled about its
-optical axis: the camera-to-world orientation becomes ``q * q_z(theta)`` (w-first,
-``q_z = (cos theta/2, 0, 0, sin theta/2)``), the position is unchanged. It is exact for a
-camera whose principal point is the image centre; corners without data are black.
+off centre, which an absolute-pose regressor is asked to ignore), unless
+``augment.crop_turn_fov`` gives the images' horizontal field of view: a random training crop
+is then labelled as the view of the same camera turned to look at the crop's centre (a yaw
+and a pitch of ``atan(shift / focal)`` about the image centre, no roll, position unchanged;
+:func:`crop_ray`, :func:`msapr.geometry.pose.turn_to_ray`), which is what the window shows
+up to the small perspective difference between a shifted window and a turned camera. Flips
+and zoom/rescale have no correct label for an absolute pose (a mirrored image is no view of
+the scene; a zoom is a change of focal length, not of pose), so they are not offered
+(``AugmentConfig`` has no such setting; unknown settings are errors). An in-plane rotation
+by ``theta`` about the image centre (counter-clockwise as displayed) is the view of the same
+camera rolled about its optical axis: the camera-to-world orientation becomes
+``q * q_z(theta)`` (w-first, ``q_z = (cos theta/2, 0, 0, sin theta/2)``), the position is
+unchanged. It is exact for a camera whose principal point is the image centre; corners
+without data are black.
 
 Determinism: every random parameter is drawn from torch's global CPU generator, seeded from
 ``(seed, step)`` inside ``torch.random.fork_rng`` (the caller's RNG state is left as it
@@ -41,6 +47,7 @@ from kornia.augmentation import ColorJiggle
 from kornia.geometry.transform import rotate
 from msapr.config.errors import MsaprError
 from msapr.config.run import AugmentConfig
+from msapr.geometry.pose import turn_to_ray
 from msapr.geometry.pose_torch import canonical_quat, quat_multiply
 from msapr.pipeline.color import color_jitter, sample_jitter
 
@@ -64,6 +71,18 @@ def random_offset(size: int, crop: int, u, shift: float = 1.0):
         return u * (room + 1) // 1
     reach = int(shift * room / 2)
     return room // 2 - reach + u * (2 * reach + 1) // 1
+
+
+def crop_ray(top, left, crop: int, height, width, fov_deg: float) -> np.ndarray:
+    """The direction (..., 3) in the camera's frame (x right, y down, z forward) of the centre
+    of the ``crop x crop`` window at ``top``/``left`` of an image ``height x width`` (arrays
+    or numbers) whose horizontal field of view is ``fov_deg``, the principal point at the
+    image centre: ``(dx, dy, focal)`` in pixels; the centre crop's is ``(0, 0, focal)``."""
+    width = np.asarray(width, np.float64)
+    focal = width / 2 / np.tan(np.radians(fov_deg) / 2)
+    dx = np.asarray(left, np.float64) - (width - crop) / 2
+    dy = np.asarray(top, np.float64) - (np.asarray(height, np.float64) - crop) / 2
+    return np.stack(np.broadcast_arrays(dx, dy, focal), axis=-1)
 
 
 def stream_crop(cfg: AugmentConfig, train: bool) -> Literal["random", "centre"]:
@@ -112,9 +131,10 @@ class Augmenter:
 
     ``batch["image"]`` uint8 ``(B, 3, H, W)`` on any device becomes float32
     ``(B, 3, crop, crop)`` in ``[0, 1]`` on that device; ``orientation`` is updated when a
-    rotation is applied; other entries pass through. ``train=False`` gives the test recipe
-    (centre crop, nothing random). The parameters used last are in :attr:`last_params`
-    (``top``, ``left``, ``angle_deg``, CPU tensors).
+    rotation is applied, and for a random crop with ``crop_turn_fov``; other entries pass
+    through. ``train=False`` gives the test recipe (centre crop, nothing random). The
+    parameters used last are in :attr:`last_params` (``top``, ``left``, ``angle_deg``, CPU
+    tensors).
     """
 
     def __init__(self, cfg: AugmentConfig, train: bool):
@@ -160,6 +180,11 @@ class Augmenter:
                 left = torch.full((b,), centre_offset(w, c), dtype=torch.long)
             if (h, w) != (c, c):
                 x = crop_batch(x, top, left, c)
+                if self.train and self.cfg.train_crop == "random" and self.cfg.crop_turn_fov:
+                    q = out["orientation"]
+                    ray = crop_ray(top.numpy(), left.numpy(), c, h, w, self.cfg.crop_turn_fov)
+                    turned = turn_to_ray(q.detach().cpu().double().numpy(), ray)
+                    out["orientation"] = torch.from_numpy(turned).to(q.device, q.dtype)
             factors = torch.tensor([[1.0, 1.0, 1.0, 0.0]]).expand(b, 4)
             if self.jiggle is not None and b:
                 x = self.jiggle(x)

@@ -37,9 +37,10 @@ import numpy as np
 import torch
 from msapr.config.errors import MsaprError
 from msapr.config.run import DataConfig
+from msapr.geometry.pose import turn_to_ray
 from msapr.manifests.images import resized_size
 from msapr.manifests.workers import die_with_parent
-from msapr.pipeline.augment import centre_offset, random_offset
+from msapr.pipeline.augment import centre_offset, crop_ray, random_offset
 from msapr.pipeline.decode import (
     SKIP_HINT,
     RawSample,
@@ -105,6 +106,10 @@ class SceneStream:
         crop_shift: how far a random crop may lie from the centre, as a fraction of the room
             the image leaves either way (``augment.crop_shift``; 1: anywhere, 0: centred;
             :func:`msapr.pipeline.augment.random_offset`).
+        crop_turn_fov: when > 0 (``augment.crop_turn_fov``, the images' horizontal field of
+            view in degrees), a random crop's ``orientation`` is that of the camera turned to
+            look at the crop's centre (:func:`msapr.pipeline.augment.crop_ray`); 0: the
+            crop keeps the label.
         resize_short: shrink each image's short side to this size first (``0``: as stored;
             never enlarges). Pass ``augment.resize_short`` when the pack keeps larger images
             than training should see; JPEGs then decode at a reduced DCT scale where the
@@ -133,7 +138,8 @@ class SceneStream:
                  rank: int | None = None, world_size: int | None = None,
                  mode: str = "infinite", image_size: int | None = None,
                  crop: str = "auto", resize_short: int = 0, pin_memory: bool | None = None,
-                 crop_shift: float = 1.0, hint: str = SKIP_HINT):
+                 crop_shift: float = 1.0, crop_turn_fov: float = 0.0,
+                 hint: str = SKIP_HINT):
         if rank is None or world_size is None:
             dist_rank, dist_world = distributed_place()
             rank = dist_rank if rank is None else rank
@@ -157,6 +163,9 @@ class SceneStream:
         if not 0.0 <= crop_shift <= 1.0:
             raise StreamError(f"crop_shift={crop_shift!r} must be in [0, 1]")
         self.crop_shift = float(crop_shift)
+        if not 0.0 <= crop_turn_fov < 180.0:
+            raise StreamError(f"crop_turn_fov={crop_turn_fov!r} must be in [0, 180) degrees")
+        self.crop_turn_fov = float(crop_turn_fov)
         self.resize_short = int(resize_short)
         self.pin_memory = torch.cuda.is_available() if pin_memory is None else pin_memory
         self.hint = hint
@@ -297,7 +306,7 @@ class SceneStream:
         return _StreamDataset(self.selection, self.schedule, start, end, self.image_size,
                               self.crop, self.resize_short, cfg.decode_scale, cfg.on_error,
                               cache, Retry(attempts=cfg.io_retries + 1), ring, self.image_hw,
-                              self.hint, cfg.verify, self.crop_shift)
+                              self.hint, cfg.verify, self.crop_shift, self.crop_turn_fov)
 
 
 class _Loader:
@@ -473,7 +482,8 @@ class _StreamDataset(IterableDataset):
                  image_size: int | None, crop: str, resize_short: int, draft: bool,
                  on_error: str, cache: ShardCache | None = None, retry: Retry | None = None,
                  ring: _Ring | None = None, hw: tuple[int, int] = (0, 0),
-                 hint: str = SKIP_HINT, verify: str = "never", crop_shift: float = 1.0):
+                 hint: str = SKIP_HINT, verify: str = "never", crop_shift: float = 1.0,
+                 crop_turn_fov: float = 0.0):
         super().__init__()
         self.ring, self.hw = ring, hw  # hw: the delivered (H, W) of every image
         self.identities = selection.identities
@@ -486,6 +496,7 @@ class _StreamDataset(IterableDataset):
         self.cache, self.retry = cache, retry or Retry()
         self.hint, self.verify = hint, verify
         self.crop_shift = crop_shift
+        self.crop_turn_fov = crop_turn_fov
         # Whether the batch being made verifies (data.verify): its samples are then read with
         # the members after their images. Verifying batches come first (_verifies), so a
         # sample read ahead for a later batch is read at least as carefully as it needs.
@@ -548,6 +559,8 @@ class _StreamDataset(IterableDataset):
         while it is still in the CPU's cache."""
         u = rng.random((len(samples), 2))
         positions, orientations, scenes, keys, skipped = [], [], [], [], []
+        turns = []  # (top, left, height, width) of each random crop, with crop_turn_fov
+        turn = self.crop_turn_fov > 0 and self.crop != "centre" and self.image_size is not None
         if self.ring is not None:
             k, out = self.ring.slot(self._worker, self._made)
         else:
@@ -577,6 +590,8 @@ class _StreamDataset(IterableDataset):
                     y = int(random_offset(h, s, uy, self.crop_shift))
                     x = int(random_offset(w, s, ux, self.crop_shift))
                 img = img[y:y + s, x:x + s]
+                if turn:
+                    turns.append((y, x, h, w))
             out[n] = img
             n += 1
             positions.append(d.position)
@@ -584,6 +599,10 @@ class _StreamDataset(IterableDataset):
             scenes.append(raw.scene)
             keys.append(raw.key)
             del d, img  # the decoder's next output reuses this memory, still in cache
+        if turns:
+            top, left, height, width = np.asarray(turns, np.float64).T
+            orientations = turn_to_ray(np.asarray(orientations), crop_ray(
+                top, left, self.image_size, height, width, self.crop_turn_fov))
         arrays = {"position": np.asarray(positions, np.float32).reshape(-1, 3),
                   "orientation": np.asarray(orientations, np.float32).reshape(-1, 4),
                   "scene": np.asarray(scenes, np.int64)}

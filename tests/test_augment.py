@@ -157,6 +157,31 @@ def test_random_rotation_in_the_augmenter_keeps_points_on_their_projection():
     assert torch.allclose(torch.atan2(r_rel[:, 1, 0], r_rel[:, 0, 0]), 2 * half, atol=1e-6)
 
 
+def test_crop_turn_labels_a_random_crop_as_the_camera_turned_to_its_centre():
+    x = batch(b=16, h=20, w=30, seed=5)
+    fov = 60.0
+    f, cx, cy = 15 / math.tan(math.radians(fov) / 2), 14.5, 9.5  # the 30x20 image's camera
+    aug = Augmenter(AugmentConfig(crop=12, crop_turn_fov=fov, **NO_COLOUR), train=True)
+    out = aug(x, step=3, seed=7)
+    top, left = aug.last_params["top"].double(), aug.last_params["left"].double()
+    assert len(set(left.tolist())) > 1
+    # The point seen at the window's centre is at the turned camera's principal point.
+    centre = torch.stack((left + 5.5, top + 5.5), -1)
+    world = scene_point(centre, x["position"], x["orientation"], f, cx, cy)
+    seen = project(world, x["position"], out["orientation"], f, 5.5, 5.5)
+    assert torch.allclose(seen, torch.full_like(seen, 5.5), atol=1e-4)
+    assert torch.equal(out["position"], x["position"])
+    q = out["orientation"]
+    assert q.dtype == x["orientation"].dtype and (q[:, 0] >= 0).all()
+    # The images are the plain crops; the test recipe (centre crop) keeps the label.
+    plain = Augmenter(AugmentConfig(crop=12, **NO_COLOUR), train=True)(x, step=3, seed=7)
+    assert torch.equal(out["image"], plain["image"])
+    test = Augmenter(AugmentConfig(crop=12, crop_turn_fov=fov, **NO_COLOUR), train=False)
+    assert torch.equal(test(x, step=3, seed=7)["orientation"], x["orientation"])
+    with pytest.raises(ConfigError, match=r"augment\.crop_turn_fov"):
+        AugmentConfig(crop_turn_fov=180).validate()
+
+
 def test_crop_larger_than_the_images_is_an_error():
     aug = Augmenter(AugmentConfig(crop=24), train=True)
     with pytest.raises(AugmentError, match=r"augment.crop=24 is larger than the images \(30x20\)"):

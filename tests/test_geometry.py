@@ -74,6 +74,23 @@ def test_quat_multiply_is_matrix_product_and_conjugate_inverts():
                                atol=1e-12)
 
 
+def test_turn_to_ray_points_the_optical_axis_along_the_ray_without_roll():
+    rng = np.random.default_rng(4)
+    q = pose.canonical_quat(rng.normal(size=(40, 4)))
+    ray = np.c_[rng.uniform(-50, 50, 40), rng.uniform(-40, 40, 40), rng.uniform(60, 200, 40)]
+    turned = pose.turn_to_ray(q, ray)
+    r, t = pose.quat_to_matrix(q), pose.quat_to_matrix(turned)
+    unit = ray / np.linalg.norm(ray, axis=1, keepdims=True)
+    np.testing.assert_allclose(t[:, :, 2], np.einsum("nij,nj->ni", r, unit), atol=1e-12)
+    # No roll: the turned x axis stays perpendicular to the original y (down) axis.
+    np.testing.assert_allclose(np.einsum("ni,ni->n", t[:, :, 0], r[:, :, 1]), 0, atol=1e-12)
+    assert (turned[:, 0] >= 0).all()
+    np.testing.assert_allclose(pose.turn_to_ray(q, np.array([0.0, 0.0, 3.0])), q, atol=1e-15)
+    # Hand value: a ray to the right (+x) is a yaw about the camera's y axis.
+    np.testing.assert_allclose(pose.quat_to_matrix(pose.turn_to_ray(
+        np.array([1.0, 0, 0, 0]), np.array([1.0, 0, 1]))), _rot("y", 45), atol=1e-12)
+
+
 def test_chordal_mean_of_a_rotation_and_its_negative_is_that_rotation():
     q = pose.matrix_to_quat(_rot("z", 30))
     np.testing.assert_allclose(pose.chordal_mean_quat(np.stack([q, -q, q])), q, atol=1e-12)

@@ -408,6 +408,40 @@ def test_crop_shift_moves_the_workers_random_crop_towards_the_centre(mixed_sizes
             assert torch.equal(img, centre[key])
 
 
+def test_crop_turn_labels_each_workers_crop_as_the_camera_turned_to_its_centre(mixed_sizes):
+    from msapr.geometry.pose import quat_to_matrix
+
+    fov, s = 50.0, 16
+    plain = SceneStream([mixed_sizes], cfg(val_fraction=0), batch_size=4, image_size=s)
+    turned = SceneStream([mixed_sizes], cfg(val_fraction=0), batch_size=4, image_size=s,
+                         crop_turn_fov=fov)
+    moved = 0
+    for a, b in zip(take(plain, 3), take(turned, 3), strict=True):
+        assert a["key"] == b["key"] and torch.equal(a["image"], b["image"])
+        assert torch.equal(a["position"], b["position"])
+        for key, img, q in zip(b["key"], b["image"], b["orientation"].double().numpy(),
+                               strict=True):
+            i = int(key.rsplit("_", 1)[1])
+            w, h = _mixed_size(i)
+            full = torch.from_numpy(np.array(Image.open(io.BytesIO(
+                encode(image_of(i, w, h)))).convert("RGB"))).permute(2, 0, 1)
+            (y, x), = [(y, x) for y in range(h - s + 1) for x in range(w - s + 1)
+                       if torch.equal(img, full[:, y:y + s, x:x + s])]
+            # The turned camera's optical axis is the ray through the window's centre.
+            focal = w / 2 / np.tan(np.radians(fov) / 2)
+            ray = np.array([x + (s - 1) / 2 - (w - 1) / 2, y + (s - 1) / 2 - (h - 1) / 2, focal])
+            want = quat_to_matrix(np.asarray(pose_of(i)[1])) @ (ray / np.linalg.norm(ray))
+            np.testing.assert_allclose(quat_to_matrix(q)[:, 2], want, atol=1e-6)
+            moved += bool(ray[0] or ray[1])
+    assert moved > 0
+    # Centre crops (once mode: evaluation) keep the label.
+    once = SceneStream([mixed_sizes], cfg(val_fraction=0), batch_size=12, image_size=s,
+                       mode="once", crop_turn_fov=fov)
+    batch = next(iter(once.loader()))
+    want = [pose_of(int(k.rsplit("_", 1)[1]))[1] for k in batch["key"]]
+    np.testing.assert_allclose(batch["orientation"].numpy(), want, atol=1e-7)
+
+
 def test_image_size_larger_than_the_images_is_an_error_at_start(packs):
     a, _ = packs
     with pytest.raises(StreamError, match=r"image_size=17 .*smallest is 24x16"):

@@ -242,7 +242,8 @@ def train_stream(cfg: RunConfig, packs: Sequence[Path], env: distributed.DistEnv
     return SceneStream(packs, cfg.data, split="train", part="train", batch_size=tc.batch_size,
                        seed=tc.seed, rank=env.rank, world_size=env.world_size,
                        mode="infinite", image_size=ac.crop, crop=stream_crop(ac, train=True),
-                       resize_short=ac.resize_short, crop_shift=ac.crop_shift)
+                       resize_short=ac.resize_short, crop_shift=ac.crop_shift,
+                       crop_turn_fov=ac.crop_turn_fov)
 
 
 def plan_run(run_cfg: RunConfig, packs: Sequence[Path], env: distributed.DistEnv
