@@ -166,7 +166,7 @@ class AugmentConfig:
     # and a random training crop then turns the orientation label to what a camera looking
     # at the crop's centre would have (a yaw and a pitch of atan(shift / focal), no roll; the
     # position is unchanged). 0: the crop keeps the label, as the paper and the reference do.
-    # 7Scenes' Kinect (585 px focal, 640 px wide) sees 57.3 deg, msapr's renders the same.
+    # 7Scenes' Kinect (585 px focal, 640 px wide) sees 57.4 deg, msapr's renders the same.
     crop_turn_fov: float = 0.0
 
     def validate(self) -> None:
