@@ -130,8 +130,8 @@ class AugmentConfig:
     in-plane rotation on the training device.
 
     Crops are treated as pose-preserving, as the paper does, unless ``crop_turn_fov`` is set
-    (the label then turns with the crop). Flips and zoom have no correct
-    absolute-pose label and are not offered; an in-plane rotation updates the label exactly.
+    (the label then turns with the crop). Flips and zoom have no correct absolute-pose label
+    and are not offered; an in-plane rotation updates the label exactly.
     """
 
     crop: int = 224  # square crop side (paper: 224 of the 256 short side)
