@@ -171,7 +171,8 @@ class Augmenter:
             if self.train and self.cfg.rotate_deg > 0:
                 angle = (torch.rand(b) * 2 - 1) * self.cfg.rotate_deg
                 x, out["orientation"] = rotate_in_plane(x, batch["orientation"], angle)
-            if self.train and self.cfg.train_crop == "random":
+            random_crop = stream_crop(self.cfg, self.train) == "random"
+            if random_crop:
                 shift = self.cfg.crop_shift
                 top = random_offset(h, c, torch.rand(b), shift).long().clamp_(max=h - c)
                 left = random_offset(w, c, torch.rand(b), shift).long().clamp_(max=w - c)
@@ -180,7 +181,7 @@ class Augmenter:
                 left = torch.full((b,), centre_offset(w, c), dtype=torch.long)
             if (h, w) != (c, c):
                 x = crop_batch(x, top, left, c)
-                if self.train and self.cfg.train_crop == "random" and self.cfg.crop_turn_fov:
+                if random_crop and self.cfg.crop_turn_fov:
                     q = out["orientation"]
                     ray = crop_ray(top.numpy(), left.numpy(), c, h, w, self.cfg.crop_turn_fov)
                     turned = turn_to_ray(q.detach().cpu().double().numpy(), ray)
