@@ -2,14 +2,48 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
+
+# The suite runs on pytest-xdist's workers, one per CPU (`-n auto --dist loadscope` in
+# pyproject.toml: each test file on one worker, so its fixtures are built once). The files
+# that take longest go first, so that the workers finish together instead of one of them
+# starting a two-minute file last (their times on 2 cores: bench/RESULTS.md, "Test suite").
+LONGEST_FIRST = ["test_train.py", "test_train_quality.py", "test_kill.py", "test_output.py",
+                 "test_demo.py", "test_cluster.py", "test_export.py", "test_api.py"]
+
+
+def pytest_xdist_auto_num_workers(config) -> int:
+    """``-n auto``: the CPUs this process may use (affinity, cgroup quota), not the machine's."""
+    from msapr.manifests.workers import usable_cpus
+
+    return max(1, int(usable_cpus()))
+
+
+def _share_the_cpus() -> None:
+    """Each worker's share of the CPUs as its compute threads (unless OMP_NUM_THREADS is set),
+    for the tests' own torch and the commands they start, and threads that sleep when they
+    wait: two workers with two spinning threads each on two cores take turns."""
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    if workers > 1 and "OMP_NUM_THREADS" not in os.environ:
+        from msapr.manifests.workers import usable_cpus
+
+        os.environ["OMP_NUM_THREADS"] = str(max(1, int(usable_cpus()) // workers))
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+_share_the_cpus()
 
 
 def pytest_collection_modifyitems(items):
-    """Every test not marked ``slow`` is ``quick``: ``pytest -m quick`` is the inner loop."""
+    """Every test not marked ``slow`` is ``quick``: ``pytest -m quick`` is the inner loop. The
+    longest files are moved to the front (a stable sort: each file's tests keep their order)."""
     for item in items:
         if item.get_closest_marker("slow") is None:
             item.add_marker(pytest.mark.quick)
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
 
 
 @pytest.fixture(scope="session")
