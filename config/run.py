@@ -271,6 +271,10 @@ class TrainConfig:
     # more ranks takes fewer steps per epoch). Decays then fall on epoch boundaries.
     epochs: float = 0.0
     grad_clip: float = 0.0  # max gradient norm; 0 disables
+    # A moving average of the weights, what validation, best.pt, eval and --init-from use:
+    # each step it keeps min(ema_decay, (1 + n) / (10 + n)) of itself after n updates (a
+    # memory of about the last n / 9 steps, at most 1 / (1 - ema_decay)). 0: off (the paper).
+    ema_decay: float = 0.0
     amp: Literal["none", "bf16"] = "none"
     # NHWC activations for the backbone's convolutions: faster CPU steps (oneDNN; timings in
     # bench/RESULTS.md) and the layout GPU convolutions prefer; the same math.
@@ -313,6 +317,8 @@ class TrainConfig:
                  "must be at least 1 (or set train.epochs)")
         _require(_finite(self.grad_clip) and self.grad_clip >= 0, "train.grad_clip",
                  self.grad_clip, "must be >= 0 (0: no clipping)")
+        _require(_finite(self.ema_decay) and 0 <= self.ema_decay < 1, "train.ema_decay",
+                 self.ema_decay, "must be in [0, 1) (0: no weight average)")
         for name in ("lr_step", "val_every", "checkpoint_every", "keep_checkpoints"):
             _require(getattr(self, name) >= 0, f"train.{name}", getattr(self, name),
                      "must be >= 0 (0: off)")

@@ -5,8 +5,11 @@ A checkpoint loads with ``torch.load(path, weights_only=True)``, so a file from 
 run code. Keys:
 
 * ``step`` (int): optimiser steps done;
-* ``model``: state_dict of the MS-Transformer; ``criterion``: state_dict of ``PoseLoss``
-  (its learned ``s_x``, ``s_q``);
+* ``model``: state_dict of the MS-Transformer as trained; ``criterion``: state_dict of
+  ``PoseLoss`` (its learned ``s_x``, ``s_q``);
+* ``ema`` (optional): state_dict of the moving average of the weights (``train.ema_decay``;
+  ``ema_updates``: how many steps it has followed), the model the run hands on: what
+  :func:`load_model` and ``--init-from`` load when it is there (``--resume`` reads both);
 * ``optimizer``, ``scheduler``: their state_dicts (``scheduler`` is ``None`` without decays);
 * ``config``: ``to_dict(RunConfig)``, the resolved settings;
 * ``scenes``: ``[{"dataset": str, "scene": str}, ...]``; list position = the model's scene index;
@@ -129,19 +132,22 @@ def _check_fields(ckpt: dict[str, Any], path: Path) -> None:
         run_config_from_dict(ckpt["config"])
     except MsaprError as e:
         raise CheckpointError(f"checkpoint {path}: its saved config does not load: {e}") from None
-    for field in ("model", "criterion"):
+    for field in ("model", "criterion", "ema"):
         state = ckpt.get(field)
-        if field == "criterion" and state is None:
+        if field != "model" and state is None:
             continue
         if not isinstance(state, dict) or not all(
                 isinstance(k, str) and torch.is_tensor(v) for k, v in state.items()):
             raise _bad(path, field, "is not a state_dict (names -> tensors)")
+    if ckpt.get("ema") is not None and not (_is_int(ckpt.get("ema_updates"))
+                                            and ckpt["ema_updates"] >= 0):
+        raise _bad(path, "ema_updates", f"is {ckpt.get('ema_updates')!r}, not a step count")
 
 
 def check_weights(ckpt: dict[str, Any], path: str | Path) -> None:
-    """Refuse weights (``model``, ``criterion``) holding NaN or infinities: such a model
+    """Refuse weights (``model``, ``criterion``, ``ema``) holding NaN or infinities: such a model
     gives the same pose for every image, which must not pass as a result."""
-    for field in ("model", "criterion"):
+    for field in ("model", "criterion", "ema"):
         for name, t in (ckpt.get(field) or {}).items():
             if t.is_floating_point() and not bool(torch.isfinite(t).all()):
                 n = int((~torch.isfinite(t)).sum())
@@ -215,16 +221,20 @@ def _rng_fault(state: Any) -> str | None:
     return None
 
 
-def load_weights(model: torch.nn.Module, ckpt: dict[str, Any], path: str | Path) -> None:
-    """``model.load_state_dict(ckpt["model"])``, or a :class:`CheckpointError` saying that
-    the weights do not fit the architecture and scene count."""
+def load_weights(model: torch.nn.Module, ckpt: dict[str, Any], path: str | Path, *,
+                 averaged: bool = True) -> None:
+    """``model.load_state_dict`` of the checkpoint's weights, or a :class:`CheckpointError`
+    saying that they do not fit the architecture and scene count. ``averaged``: the moving
+    average (``ema``) when the run kept one, the model a run hands on; else (``--resume``)
+    the weights as trained (``model``)."""
+    field = "ema" if averaged and ckpt.get("ema") is not None else "model"
     try:
-        model.load_state_dict(ckpt["model"])
+        model.load_state_dict(ckpt[field])
     except RuntimeError as e:
         first = str(e).strip().splitlines()
         detail = "; ".join(line.strip() for line in first[1:4]) or first[0]
         raise CheckpointError(
-            f"checkpoint {path}: field 'model': the weights do not fit its config and its "
+            f"checkpoint {path}: field {field!r}: the weights do not fit its config and its "
             f"{len(ckpt['scenes'])} scenes ({detail}); the file is damaged or its fields "
             "were edited: use another checkpoint of the run") from None
 

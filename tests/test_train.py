@@ -274,3 +274,80 @@ def test_cli_refuses_what_would_make_a_different_run(small_pack, tmp_path):
                       "--steps", "3", "--no-progress")
     assert extended.returncode == 0, extended.stderr
     assert [s for s, _ in _losses(run)] == [1, 2, 3]
+
+
+# ----------------------------------------------------------------------------- weight average
+
+
+def test_the_weight_average_follows_its_formula_and_copies_integer_buffers():
+    from msapr.train.average import WeightAverage
+
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(3, 2), torch.nn.BatchNorm1d(2))
+    avg = WeightAverage(net, decay=0.5)
+    want = net[0].weight.detach().clone()
+    for n in range(6):
+        with torch.no_grad():
+            net[0].weight.add_(1.0)
+        net[1].num_batches_tracked += 3
+        d = 0.0 if n == 0 else min(0.5, (1 + n) / (10 + n))  # the first update copies
+        want = want * d + net[0].weight.detach() * (1 - d)
+        avg.update(net)
+        assert torch.allclose(avg.module[0].weight, want, atol=1e-6), n
+        assert int(avg.module[1].num_batches_tracked) == int(net[1].num_batches_tracked)
+    assert avg.updates == 6 and not avg.module.training
+    assert not any(p.requires_grad for p in avg.module.parameters())
+    with pytest.raises(MsaprError, match=r"train\.ema_decay"):
+        from msapr.config.run import TrainConfig
+
+        TrainConfig(ema_decay=1.0).validate()
+
+
+def _ema_run(steps: int = 6) -> dict:
+    from msapr.config.run import merge, preset
+
+    return merge(preset("tiny"), {
+        "augment": {"crop": 32, "resize_short": 48},
+        "data": {"workers": 0, "val_fraction": 0.1},
+        "train": {"batch_size": 4, "steps": steps, "log_every": 1, "val_every": 3,
+                  "checkpoint_every": 3, "ema_decay": 0.9}})
+
+
+def test_a_run_with_a_weight_average_resumes_exactly_and_hands_the_average_on(small_pack,
+                                                                              tmp_path):
+    from msapr.model.checkpoint import load_model
+    from msapr.train.loop import train
+
+    class Stop(Exception):
+        pass
+
+    def stop(step, _batch):
+        if step == 5:
+            raise Stop
+
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    train(_ema_run(), [small_pack], whole, progress=False)
+    with pytest.raises(Stop):
+        train(_ema_run(), [small_pack], cut, progress=False, on_batch=stop)
+    assert read_checkpoint(cut / "last.pt")["step"] == 3
+    train(None, [small_pack], cut, resume=True, progress=False)
+    a, b = read_checkpoint(whole / "last.pt"), read_checkpoint(cut / "last.pt")
+    assert a["ema_updates"] == b["ema_updates"] == 6
+    for field in ("model", "ema"):
+        for k, v in a[field].items():
+            assert torch.equal(v, b[field][k]), (field, k)
+    assert any(not torch.equal(v, a["model"][k]) for k, v in a["ema"].items())
+    # What eval, predict and export load is the average.
+    model, _, _ = load_model(whole / "last.pt")
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, a["ema"][k]), k
+    # A run started from this one (--init-from) starts from the average too: with a step
+    # size of 1e-12 its weights after one step are the average's (BatchNorm's statistics
+    # moved with the step's batch).
+    cfg = _ema_run(steps=1)
+    cfg.train.lr, cfg.train.ema_decay, cfg.train.val_every = 1e-12, 0.0, 0
+    train(cfg, [small_pack], tmp_path / "next", init_from=whole / "last.pt", progress=False)
+    c = read_checkpoint(tmp_path / "next" / "last.pt")
+    assert "ema" not in c
+    for k, _ in model.named_parameters():
+        assert torch.allclose(c["model"][k], a["ema"][k], atol=1e-8), k

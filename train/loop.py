@@ -61,6 +61,7 @@ from msapr.pipeline.stream import SceneStream
 from msapr.storage import atomic
 from msapr.storage.remote import location
 from msapr.train import checkpoint, distributed, incremental, tracking
+from msapr.train.average import WeightAverage
 from msapr.train.plan import StagePlan, plan_stage
 from msapr.train.progress import Progress
 from msapr.train.signals import StopSignals
@@ -370,7 +371,8 @@ class _Run:
         if self.source is not None:
             old = checkpoint_scenes(self.source)
             model = build_model(cfg.model, num_scenes=len(old), load_backbone_weights=False)
-            load_weights(model, self.source, self.source_path)
+            # --resume continues the weights as trained, --init-from takes their average.
+            load_weights(model, self.source, self.source_path, averaged=self.saved is None)
             scenes = old if self.saved is not None else incremental.add_scenes(
                 model, old, data_scenes)
             new = scenes[len(old):] if self.saved is None else []
@@ -467,6 +469,7 @@ class _Run:
         params += [p for p in criterion.parameters() if p.requires_grad]
         optimizer = build_optimizer(params, tc)
         scheduler = build_scheduler(optimizer, plan)
+        average = WeightAverage(task.model, tc.ema_decay) if tc.ema_decay > 0 else None
 
         step, best_score, rank_state = 0, None, None
         if saved is not None:
@@ -476,11 +479,13 @@ class _Run:
                 optimizer.load_state_dict(saved["optimizer"])
                 if scheduler is not None and saved.get("scheduler") is not None:
                     scheduler.load_state_dict(saved["scheduler"])
+                if average is not None:
+                    average.load_state_dict(saved["ema"], saved["ema_updates"])
             except (ValueError, KeyError, TypeError, RuntimeError, IndexError) as e:
                 raise CheckpointError(
-                    f"checkpoint {self.last}: field 'optimizer' (or 'scheduler') does not fit "
-                    f"this stage's parameters ({type(e).__name__}: {e}); the file is damaged: "
-                    "use another checkpoint of the run") from None
+                    f"checkpoint {self.last}: field 'optimizer' (or 'scheduler', 'ema') does "
+                    f"not fit this stage's parameters ({type(e).__name__}: {e}); the file is "
+                    "damaged: use another checkpoint of the run") from None
             if saved.get("world_size", 1) == env.world_size and saved.get("stream"):
                 rank_state = {"stream": saved["stream"][env.rank], "rng": saved["rng"][env.rank]}
                 stream.load_state_dict(rank_state["stream"])
@@ -526,6 +531,8 @@ class _Run:
         def make_checkpoint(states: list[dict[str, Any]]) -> dict[str, Any]:
             return {
                 "step": step0 + step, "model": task.model.state_dict(),
+                **({} if average is None else {"ema": average.state_dict(),
+                                               "ema_updates": average.updates}),
                 "criterion": task.criterion.state_dict(), "optimizer": optimizer.state_dict(),
                 "scheduler": scheduler.state_dict() if scheduler is not None else None,
                 "config": to_dict(self.run_cfg), "scenes": _scene_dicts(self.model_scenes),
@@ -598,6 +605,8 @@ class _Run:
                                            grad_clip=tc.grad_clip, check=sync)
             if scheduler is not None:
                 scheduler.step()
+            if average is not None:
+                average.update(task.model)
             window = values if window is None else window + values
             window_steps += 1
 
@@ -637,7 +646,8 @@ class _Run:
             if do_val and val_stream is not None:
                 with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
                     result = summarize(
-                        collect(task.model, val_stream.loader(),
+                        collect(task.model if average is None else average.module,
+                                val_stream.loader(),
                                 lambda b: test_view(to_device(b, device), step=0, seed=0),
                                 lut, amp),
                         self.model_scenes, baselines)
