@@ -518,16 +518,21 @@ def _preset_tiny() -> dict[str, Any]:
             # the courtyards far below the bar either way (bench/RESULTS.md).
             "position_frame": "scene",
         },
-        # 96 px crops of images packed at --resize-short 96: cheaper than 112 px for the same
-        # errors, and the random crop's shift stays within +-16 px (a few degrees of heading,
-        # which a crop treated as pose-preserving turns into label noise).
-        "augment": {"crop": 96, "resize_short": 96, "brightness": 0.2, "contrast": 0.2,
-                    "saturation": 0.2, "hue": 0.05, "color_jitter": "jiggle"},
-        # Learned loss weights barely move in 2000 steps (Adam: about lr per step), so s_x,
+        # 96 px crops of images with a 108 px short side (cheaper than 112 px crops for the
+        # same errors), pose-consistent: each random crop is labelled as the camera turned to
+        # look at its centre (up to about 6 degrees), for a 57.4 degree horizontal field of
+        # view, 7Scenes' Kinect's and msapr's renders' (Cambridge's camera: about 60). Set
+        # augment.crop_turn_fov to your camera's; even 20% off it turns the label most of
+        # the way, where 0 (the paper's crop) leaves the whole turn as label noise.
+        "augment": {"crop": 96, "resize_short": 108, "crop_turn_fov": 57.358,
+                    "brightness": 0.2, "contrast": 0.2, "saturation": 0.2, "hue": 0.05,
+                    "color_jitter": "jiggle"},
+        # Learned loss weights barely move in a short run (Adam: about lr per step), so s_x,
         # s_q keep the 7Scenes initial values. A decay at 70% of the steps lowers the final
-        # errors more than a longer constant-rate run; the step counts tried are in
-        # bench/RESULTS.md ("tiny accuracy on rendered scenes").
-        "train": {"batch_size": 16, "lr": 5e-4, "steps": 2000, "lr_step": 1400,
+        # errors more than a longer constant-rate run; 3000 steps rather than 2000 for the
+        # small rooms of real camera motion (bench/RESULTS.md, "tiny on real camera motion";
+        # the step counts tried on rendered scenes: "tiny accuracy on rendered scenes").
+        "train": {"batch_size": 16, "lr": 5e-4, "steps": 3000, "lr_step": 2100,
                   "val_every": 250, "checkpoint_every": 250},
     }
 
