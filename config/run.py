@@ -168,6 +168,12 @@ class AugmentConfig:
     # position is unchanged). 0: the crop keeps the label, as the paper and the reference do.
     # 7Scenes' Kinect (585 px focal, 640 px wide) sees 57.4 deg, msapr's renders the same.
     crop_turn_fov: float = 0.0
+    # Views from new directions: > 0 turns each training view about the camera's centre by
+    # a random yaw and a random pitch, each uniform in [-turn_deg, turn_deg] degrees, the
+    # crop reprojected to what the turned camera sees (exact for a pinhole camera, whatever
+    # the scene's depth; black beyond the image) and the orientation label turned with it;
+    # the position is unchanged. Needs crop_turn_fov (the field of view gives the focal).
+    turn_deg: float = 0.0
 
     def validate(self) -> None:
         _require(self.crop >= 1, "augment.crop", self.crop, "must be at least 1")
@@ -185,6 +191,11 @@ class AugmentConfig:
         _require(_finite(self.crop_turn_fov) and 0 <= self.crop_turn_fov < 180,
                  "augment.crop_turn_fov", self.crop_turn_fov,
                  "must be in [0, 180) degrees (the images' horizontal field of view; 0: off)")
+        _require(_finite(self.turn_deg) and 0 <= self.turn_deg <= 45, "augment.turn_deg",
+                 self.turn_deg, "must be in [0, 45] degrees (0: off)")
+        _require(not self.turn_deg or self.crop_turn_fov > 0, "augment.turn_deg",
+                 self.turn_deg, "needs augment.crop_turn_fov, the images' horizontal field of "
+                 "view in degrees (the turn's focal length comes from it)")
 
 
 @dataclass

@@ -29,7 +29,9 @@ by ``theta`` about the image centre (counter-clockwise as displayed) is the view
 camera rolled about its optical axis: the camera-to-world orientation becomes
 ``q * q_z(theta)`` (w-first, ``q_z = (cos theta/2, 0, 0, sin theta/2)``), the position is
 unchanged. It is exact for a camera whose principal point is the image centre; corners
-without data are black.
+without data are black. A turn (``augment.turn_deg``, :func:`turn_view`) is the view of the
+same camera turned about its centre by a yaw and a pitch: the window reprojected through a
+homography, exact whatever the scene's depth, the label ``q * q_yaw * q_pitch``.
 
 Determinism: every random parameter is drawn from torch's global CPU generator, seeded from
 ``(seed, step)`` inside ``torch.random.fork_rng`` (the caller's RNG state is left as it
@@ -44,7 +46,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 from kornia.augmentation import ColorJiggle
-from kornia.geometry.transform import rotate
+from kornia.geometry.transform import rotate, warp_perspective
 from msapr.config.errors import MsaprError
 from msapr.config.run import AugmentConfig
 from msapr.geometry.pose import turn_to_ray
@@ -73,13 +75,19 @@ def random_offset(size: int, crop: int, u, shift: float = 1.0):
     return room // 2 - reach + u * (2 * reach + 1) // 1
 
 
+def focal_px(width, fov_deg: float) -> np.ndarray:
+    """The focal length in pixels of images ``width`` pixels wide (a number or an array)
+    whose horizontal field of view is ``fov_deg`` degrees."""
+    return np.asarray(width, np.float64) / 2 / np.tan(np.radians(fov_deg) / 2)
+
+
 def crop_ray(top, left, crop: int, height, width, fov_deg: float) -> np.ndarray:
     """The direction (..., 3) in the camera's frame (x right, y down, z forward) of the centre
     of the ``crop x crop`` window at ``top``/``left`` of an image ``height x width`` (arrays
     or numbers) whose horizontal field of view is ``fov_deg``, the principal point at the
     image centre: ``(dx, dy, focal)`` in pixels; the centre crop's is ``(0, 0, focal)``."""
     width = np.asarray(width, np.float64)
-    focal = width / 2 / np.tan(np.radians(fov_deg) / 2)
+    focal = focal_px(width, fov_deg)
     dx = np.asarray(left, np.float64) - (width - crop) / 2
     dy = np.asarray(top, np.float64) - (np.asarray(height, np.float64) - crop) / 2
     return np.stack(np.broadcast_arrays(dx, dy, focal), axis=-1)
@@ -114,6 +122,49 @@ def rotate_in_plane(image: torch.Tensor, orientation: torch.Tensor,
     return out, q.to(orientation.dtype)
 
 
+def turn_matrix(yaw_deg: torch.Tensor, pitch_deg: torch.Tensor) -> torch.Tensor:
+    """``(B, 3, 3)`` float64 rotations from a turned camera's frame to the camera's own: a yaw
+    about its y axis (positive: to the right), then a pitch about the turned x axis (positive:
+    down, y being down), no roll, as :func:`msapr.geometry.pose.turn_to_ray`. The third
+    column is the direction the turned camera looks along."""
+    psi = torch.deg2rad(yaw_deg.to(torch.float64))
+    phi = torch.deg2rad(pitch_deg.to(torch.float64))
+    cy, sy, cp, sp = psi.cos(), psi.sin(), phi.cos(), phi.sin()
+    zero = torch.zeros_like(psi)
+    # R_y(yaw) @ R_x(-pitch)
+    return torch.stack((
+        torch.stack((cy, -sy * sp, sy * cp), -1),
+        torch.stack((zero, cp, sp), -1),
+        torch.stack((-sy, -cy * sp, cy * cp), -1),
+    ), -2)
+
+
+def turn_view(image: torch.Tensor, orientation: torch.Tensor, focal: torch.Tensor,
+              yaw_deg: torch.Tensor, pitch_deg: torch.Tensor
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+    """What the camera of each float image ``(B, C, H, W)`` would see turned about its
+    centre by ``yaw_deg`` and ``pitch_deg`` ``(B,)`` (:func:`turn_matrix`), with its
+    orientation ``(B, 4)`` (camera-to-world, w, x, y, z) turned to match.
+
+    A turn about the centre moves no point relative to another, whatever its depth, so the
+    new view is the old one reprojected through the homography ``K R^T K^-1`` (``K``: focal
+    ``focal`` ``(B,)`` pixels, principal point at the image centre): exact for a pinhole
+    camera, up to bilinear resampling; where the turned camera sees beyond the image is
+    black. The position does not change."""
+    b, _, h, w = image.shape
+    rot = turn_matrix(yaw_deg, pitch_deg)  # (B, 3, 3), turned frame -> camera frame
+    f = focal.to(torch.float64).reshape(b)
+    k = torch.zeros(b, 3, 3, dtype=torch.float64)
+    k[:, 0, 0], k[:, 1, 1], k[:, 2, 2] = f, f, 1.0
+    k[:, 0, 2], k[:, 1, 2] = (w - 1) / 2, (h - 1) / 2
+    # source pixel -> turned pixel (kornia's warp maps source to destination points)
+    m = k @ rot.transpose(1, 2) @ torch.linalg.inv(k)
+    out = warp_perspective(image, m.to(image.device, image.dtype), (h, w), mode="bilinear",
+                           padding_mode="zeros", align_corners=True)
+    turned = turn_to_ray(orientation.detach().cpu().double().numpy(), rot[:, :, 2].numpy())
+    return out, torch.from_numpy(turned).to(orientation.device, orientation.dtype)
+
+
 def crop_batch(image: torch.Tensor, top: torch.Tensor, left: torch.Tensor,
                size: int) -> torch.Tensor:
     """Per-sample ``size x size`` windows of ``image (B, C, H, W)`` at ``top``/``left``
@@ -131,10 +182,11 @@ class Augmenter:
 
     ``batch["image"]`` uint8 ``(B, 3, H, W)`` on any device becomes float32
     ``(B, 3, crop, crop)`` in ``[0, 1]`` on that device; ``orientation`` is updated when a
-    rotation is applied, and for a random crop with ``crop_turn_fov``; other entries pass
-    through. ``train=False`` gives the test recipe (centre crop, nothing random). The
-    parameters used last are in :attr:`last_params` (``top``, ``left``, ``angle_deg``, CPU
-    tensors).
+    rotation or a turn is applied, and for a random crop with ``crop_turn_fov``; other
+    entries pass through. A turn takes each image's focal length from ``batch["focal"]``
+    (the stream's, when it cut the crop) or else from ``crop_turn_fov`` and the width. ``train=False`` gives the test recipe (centre crop, nothing random). The
+    parameters used last are in :attr:`last_params` (``top``, ``left``, ``angle_deg``, and
+    ``yaw_deg``, ``pitch_deg`` with a turn; CPU tensors).
     """
 
     def __init__(self, cfg: AugmentConfig, train: bool):
@@ -186,6 +238,14 @@ class Augmenter:
                     ray = crop_ray(top.numpy(), left.numpy(), c, h, w, self.cfg.crop_turn_fov)
                     turned = turn_to_ray(q.detach().cpu().double().numpy(), ray)
                     out["orientation"] = torch.from_numpy(turned).to(q.device, q.dtype)
+            if self.train and self.cfg.turn_deg > 0 and b:
+                yaw = (torch.rand(b) * 2 - 1) * self.cfg.turn_deg
+                pitch = (torch.rand(b) * 2 - 1) * self.cfg.turn_deg
+                focal = batch.get("focal")
+                if focal is None:  # cut here: the images are as stored
+                    focal = torch.full((b,), float(focal_px(w, self.cfg.crop_turn_fov)))
+                x, out["orientation"] = turn_view(x, out["orientation"], focal.cpu(), yaw,
+                                                  pitch)
             factors = torch.tensor([[1.0, 1.0, 1.0, 0.0]]).expand(b, 4)
             if self.jiggle is not None and b:
                 x = self.jiggle(x)
@@ -195,6 +255,8 @@ class Augmenter:
                                                cfg.saturation, cfg.hue, cfg.color_p)
                 x = color_jitter(x, factors, order)
         self.last_params = {"top": top, "left": left, "angle_deg": angle, "jitter": factors}
+        if self.train and self.cfg.turn_deg > 0 and b:
+            self.last_params.update(yaw_deg=yaw, pitch_deg=pitch)
         out["image"] = x.clamp_(0.0, 1.0).contiguous()
         return out
 

@@ -40,7 +40,7 @@ from msapr.config.run import DataConfig
 from msapr.geometry.pose import turn_to_ray
 from msapr.manifests.images import resized_size
 from msapr.manifests.workers import die_with_parent
-from msapr.pipeline.augment import centre_offset, crop_ray, random_offset
+from msapr.pipeline.augment import centre_offset, crop_ray, focal_px, random_offset
 from msapr.pipeline.decode import (
     SKIP_HINT,
     RawSample,
@@ -559,6 +559,7 @@ class _StreamDataset(IterableDataset):
         while it is still in the CPU's cache."""
         u = rng.random((len(samples), 2))
         positions, orientations, scenes, keys, skipped = [], [], [], [], []
+        focals = []  # with crop_turn_fov: each image's focal length in pixels
         turns = []  # (top, left, height, width) of each random crop, with crop_turn_fov
         turn = self.crop_turn_fov > 0 and self.crop != "centre" and self.image_size is not None
         if self.ring is not None:
@@ -592,6 +593,8 @@ class _StreamDataset(IterableDataset):
                 img = img[y:y + s, x:x + s]
                 if turn:
                     turns.append((y, x, h, w))
+            if self.crop_turn_fov > 0:
+                focals.append(focal_px(d.image.shape[1], self.crop_turn_fov))
             out[n] = img
             n += 1
             positions.append(d.position)
@@ -606,6 +609,8 @@ class _StreamDataset(IterableDataset):
         arrays = {"position": np.asarray(positions, np.float32).reshape(-1, 3),
                   "orientation": np.asarray(orientations, np.float32).reshape(-1, 4),
                   "scene": np.asarray(scenes, np.int64)}
+        if self.crop_turn_fov > 0:
+            arrays["focal"] = np.asarray(focals, np.float32).reshape(-1)
         ring = None
         if self.ring is not None and n:
             self._made += 1

@@ -10,9 +10,12 @@ import pytest
 import torch
 from msapr.config.run import AugmentConfig
 from msapr.config.structured import ConfigError, from_dict
+from msapr.geometry.pose import c2w_matrix
 from msapr.geometry.pose_torch import canonical_quat, quat_to_matrix
-from msapr.pipeline.augment import Augmenter, AugmentError, rotate_in_plane
+from msapr.pipeline.augment import Augmenter, AugmentError, focal_px, rotate_in_plane, turn_view
 from msapr.pipeline.color import color_jitter, sample_jitter
+from msapr.synth.render import Camera, Renderer
+from msapr.synth.scenes import build_scene
 
 NO_COLOUR = dict(brightness=0.0, contrast=0.0, saturation=0.0, hue=0.0)
 
@@ -180,6 +183,81 @@ def test_crop_turn_labels_a_random_crop_as_the_camera_turned_to_its_centre():
     assert torch.equal(test(x, step=3, seed=7)["orientation"], x["orientation"])
     with pytest.raises(ConfigError, match=r"augment\.crop_turn_fov"):
         AugmentConfig(crop_turn_fov=180).validate()
+
+
+def test_turned_view_keeps_points_of_any_depth_on_their_projection():
+    b, n, f = 4, 41, 30.0
+    c = (n - 1) / 2
+    g = torch.Generator().manual_seed(4)
+    position = torch.randn(b, 3, generator=g, dtype=torch.float64)
+    orientation = canonical_quat(torch.randn(b, 4, generator=g, dtype=torch.float64)).float()
+    uv = torch.tensor([[24.0, 14.0], [14.0, 26.0], [26.0, 25.0], [15.0, 15.0]], dtype=torch.float64)
+    depth = torch.tensor([0.5, 2.0, 8.0, 40.0], dtype=torch.float64)  # parallax plays no part
+    world = torch.cat([scene_point(uv[i:i + 1], position[i:i + 1], orientation[i:i + 1], f, c, c,
+                                   depth=float(depth[i])) for i in range(b)])
+    yy, xx = torch.meshgrid(torch.arange(n), torch.arange(n), indexing="ij")
+    blobs = torch.stack([torch.exp(-((xx - u) ** 2 + (yy - v) ** 2) / 2.0) for u, v in uv])
+    image = (blobs[:, None].expand(b, 3, n, n) * 255).round().to(torch.uint8)
+    cfg = AugmentConfig(crop=n, turn_deg=12.0, crop_turn_fov=float(2 * np.degrees(
+        np.arctan(n / 2 / f))), **NO_COLOUR)
+    aug = Augmenter(cfg, train=True)
+    # The stream's crops carry each image's focal length (here: the crop is the image).
+    x = {"image": image, "orientation": orientation, "position": position,
+         "focal": torch.full((b,), f)}
+    out = aug(x, step=5, seed=1)
+    yaw, pitch = aug.last_params["yaw_deg"], aug.last_params["pitch_deg"]
+    assert (yaw.abs() <= 12).all() and (pitch.abs() <= 12).all()
+    assert yaw.abs().min() > 0.5 and pitch.abs().min() > 0.5  # really turned
+    assert torch.equal(out["position"], position)
+    want = project(world, position, out["orientation"], f, c, c)
+    assert (want - uv).norm(dim=-1).min() > 1  # the points moved
+    for i in range(b):
+        w = out["image"][i, 0].double()
+        centroid = torch.stack(((w * xx).sum() / w.sum(), (w * yy).sum() / w.sum()))
+        assert torch.allclose(centroid, want[i], atol=0.3), (centroid, want[i])
+    # Same step, same turn; the focal from the field of view when the batch has none.
+    del x["focal"]
+    again = Augmenter(cfg, train=True)(x, step=5, seed=1)
+    assert torch.allclose(again["image"], out["image"], atol=1e-5)
+    assert torch.allclose(again["orientation"], out["orientation"], atol=1e-6)
+    # The test recipe never turns.
+    test = Augmenter(cfg, train=False)(x, step=5, seed=1)
+    assert torch.equal(test["orientation"], orientation)
+
+
+def test_turned_view_is_what_the_turned_camera_renders():
+    """On a rendered room: the warped view matches a render from the turned pose."""
+    scene = build_scene("indoor", 3, 0)
+    camera = Camera.for_size(96, 72)
+    renderer = Renderer(scene, camera)
+    walk = scene.walkable
+    position = np.zeros(3)
+    for axis, lo, hi in zip(walk.horizontal, walk.lo, walk.hi, strict=True):
+        position[axis] = (lo + hi) / 2
+    position[1] = -1.5  # indoor: y down, the floor at y = 0
+    q = torch.tensor([[1.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
+    seen = renderer.render(c2w_matrix(position, q[0].numpy()))
+    image = torch.from_numpy(seen).permute(2, 0, 1)[None].double() / 255
+    fov = float(np.degrees(2 * np.arctan(camera.width / 2 / camera.fx)))
+    for yaw, pitch in ((8.0, 0.0), (0.0, -9.0), (-6.0, 5.0)):
+        out, turned = turn_view(image, q, torch.tensor([focal_px(camera.width, fov)]),
+                                torch.tensor([yaw]), torch.tensor([pitch]))
+        truth = renderer.render(c2w_matrix(position, turned[0].numpy())) / 255.0
+        warped = out[0].permute(1, 2, 0).numpy()
+        inside = out[0].sum(0).numpy() > 0
+        inside[:2], inside[-2:], inside[:, :2], inside[:, -2:] = False, False, False, False
+        assert inside.mean() > 0.6
+        err = np.abs(warped - truth).mean(-1)[inside].mean()
+        unturned = np.abs(seen / 255.0 - truth).mean(-1)[inside].mean()
+        assert err < 0.15 * unturned and err < 0.02, (yaw, pitch, err, unturned)
+
+
+def test_turn_needs_the_field_of_view_and_a_sane_range():
+    with pytest.raises(ConfigError, match=r"augment\.turn_deg.*crop_turn_fov"):
+        AugmentConfig(turn_deg=5).validate()
+    with pytest.raises(ConfigError, match=r"augment\.turn_deg"):
+        AugmentConfig(turn_deg=60, crop_turn_fov=57.0).validate()
+    AugmentConfig(turn_deg=5, crop_turn_fov=57.0).validate()
 
 
 def test_crop_larger_than_the_images_is_an_error():

@@ -419,6 +419,7 @@ def test_crop_turn_labels_each_workers_crop_as_the_camera_turned_to_its_centre(m
     for a, b in zip(take(plain, 3), take(turned, 3), strict=True):
         assert a["key"] == b["key"] and torch.equal(a["image"], b["image"])
         assert torch.equal(a["position"], b["position"])
+        assert "focal" not in a and b["focal"].shape == (len(b["key"]),)
         for key, img, q in zip(b["key"], b["image"], b["orientation"].double().numpy(),
                                strict=True):
             i = int(key.rsplit("_", 1)[1])
@@ -429,6 +430,7 @@ def test_crop_turn_labels_each_workers_crop_as_the_camera_turned_to_its_centre(m
                        if torch.equal(img, full[:, y:y + s, x:x + s])]
             # The turned camera's optical axis is the ray through the window's centre.
             focal = w / 2 / np.tan(np.radians(fov) / 2)
+            assert float(b["focal"][b["key"].index(key)]) == pytest.approx(focal, rel=1e-6)
             ray = np.array([x + (s - 1) / 2 - (w - 1) / 2, y + (s - 1) / 2 - (h - 1) / 2, focal])
             want = quat_to_matrix(np.asarray(pose_of(i)[1])) @ (ray / np.linalg.norm(ray))
             np.testing.assert_allclose(quat_to_matrix(q)[:, 2], want, atol=1e-6)
