@@ -162,8 +162,57 @@ def nearest_view(pack_dir: Path) -> dict[str, tuple[float, float]]:
     return out
 
 
+def look_alike_view(pack_dir: Path, side: int = 24) -> dict[str, tuple[float, float]]:
+    """Per scene, what recognising images by their pixels gives (image retrieval, the
+    baseline absolute pose regression is known to behave like): for each test image the
+    training image of its scene most alike (the test recipe's centre crop, grey, ``side``
+    x ``side``, zero mean, cosine similarity) and the medians of that image's position and
+    orientation errors as ratios to the mean-pose baseline's."""
+    import io
+
+    import numpy as np
+    from msapr.geometry.pose import orientation_error_deg, position_error
+    from msapr.manifests.baseline import fit_baseline
+    from msapr.manifests.io import column_array, read_scenes, rows_of_scenes
+    from PIL import Image
+
+    def pixels(rows) -> np.ndarray:
+        out = []
+        for shard, offset, size in zip(rows.column("shard").to_pylist(),
+                                       rows.column("offset").to_pylist(),
+                                       rows.column("size").to_pylist(), strict=True):
+            with open(pack_dir / shard, "rb") as f:
+                f.seek(offset)
+                img = Image.open(io.BytesIO(f.read(size))).convert("L")
+            w, h = img.size
+            c = min(w, h) * 96 // 108  # tiny's centre crop of its stored images
+            left, top = (w - c) // 2, (h - c) // 2
+            img = img.crop((left, top, left + c, top + c)).resize((side, side), Image.BILINEAR)
+            v = np.asarray(img, np.float64).ravel()
+            v -= v.mean()
+            out.append(v / (np.linalg.norm(v) + 1e-9))
+        return np.stack(out)
+
+    registry = read_scenes(pack_dir)
+    out = {}
+    for dataset, scene in sorted(zip(registry.column("dataset").to_pylist(),
+                                     registry.column("scene").to_pylist(), strict=True)):
+        train_rows = rows_of_scenes([pack_dir], [(dataset, scene)], "train")
+        test_rows = rows_of_scenes([pack_dir], [(dataset, scene)], "test")
+        if not test_rows.num_rows:
+            continue
+        tp, tq = column_array(train_rows, "position"), column_array(train_rows, "orientation")
+        p, q = column_array(test_rows, "position"), column_array(test_rows, "orientation")
+        bp, bq = (np.median(e) for e in fit_baseline(tp, tq).errors(p, q))
+        j = (pixels(test_rows) @ pixels(train_rows).T).argmax(axis=1)
+        out[f"{dataset}/{scene}"] = (float(np.median(position_error(p, tp[j])) / bp),
+                                     float(np.median(orientation_error_deg(q, tq[j])) / bq))
+    return out
+
+
 def scene_rows(report: dict, targets: tuple[float, float, float],
-               nearest: dict[str, tuple[float, float]]) -> list[dict]:
+               nearest: dict[str, tuple[float, float]],
+               alike: dict[str, tuple[float, float]]) -> list[dict]:
     pos_t, ori_t, acc_t = targets
     rows = []
     for s in report["scenes"]:
@@ -177,6 +226,7 @@ def scene_rows(report: dict, targets: tuple[float, float, float],
             "baseline_median_orientation_deg": s["baseline_median_orientation_deg"],
             "orientation_ratio": orr, "scene_accuracy": s["scene_accuracy"],
             "nearest_view_ratios": nearest.get(f"{s['dataset']}/{s['scene']}"),
+            "look_alike_view_ratios": alike.get(f"{s['dataset']}/{s['scene']}"),
             "misclassified_as": {f"{m['dataset']}/{m['scene']}": m["n"]
                                  for m in s["misclassified_as"]},
             "passed": pr <= pos_t and orr <= ori_t and s["scene_accuracy"] >= acc_t})
@@ -186,15 +236,17 @@ def scene_rows(report: dict, targets: tuple[float, float, float],
 def print_rows(title: str, rows: list[dict]) -> None:
     print(f"\n{title}")
     print(f"{'scene':<22} {'train':>5} {'test':>4} {'pos m':>7} {'base':>6} {'ratio':>5} "
-          f"{'ori deg':>7} {'base':>6} {'ratio':>5} {'scene':>6} {'nearest':>9}")
+          f"{'ori deg':>7} {'base':>6} {'ratio':>5} {'scene':>6} {'nearest':>9} {'alike':>9}")
     for r in rows:
         went = ", ".join(f"{k.split('/')[1]} {v}" for k, v in r["misclassified_as"].items())
         nv = r["nearest_view_ratios"] or (float("nan"), float("nan"))
+        lv = r["look_alike_view_ratios"] or (float("nan"), float("nan"))
         print(f"{r['scene']:<22} {r['n_train']:5d} {r['n_test']:4d} "
               f"{r['median_position_m']:7.3f} {r['baseline_median_position_m']:6.2f} "
               f"{r['position_ratio']:5.2f} {r['median_orientation_deg']:7.2f} "
               f"{r['baseline_median_orientation_deg']:6.2f} {r['orientation_ratio']:5.2f} "
               f"{100 * r['scene_accuracy']:5.1f}% {nv[0]:4.2f}/{nv[1]:4.2f} "
+              f"{lv[0]:4.2f}/{lv[1]:4.2f} "
               f"{'ok' if r['passed'] else 'MISS'}"
               + (f"  (wrong: {went})" if went else ""))
 
@@ -210,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
     sets = list(a.sets) + ([f"train.steps={a.steps}"] if a.steps else [])
     cfg = resolve("tiny", overrides=parse_overrides(sets))
     pack_dir, timings = make_data(a, cfg.augment.resize_short)
-    nearest = nearest_view(pack_dir)
+    nearest, alike = nearest_view(pack_dir), look_alike_view(pack_dir)
     run = a.work / "run"
     shutil.rmtree(run, ignore_errors=True)
     t0 = time.perf_counter()
@@ -227,7 +279,7 @@ def main(argv: list[str] | None = None) -> int:
         report = evaluate(ckpt, [pack_dir], a.work / f"report-{name}", make_plots=False,
                           timing_images=0, scenes=trained)
         results[name] = {"step": report["checkpoint"]["step"],
-                         "scenes": scene_rows(report, targets, nearest)}
+                         "scenes": scene_rows(report, targets, nearest, alike)}
         print_rows(f"{name}.pt (step {results[name]['step']})", results[name]["scenes"])
     judged = results[a.checkpoint]["scenes"]
     ok = all(r["passed"] for r in judged)
