@@ -5,12 +5,16 @@ readers or in `msapr synth`, manifests, registry) changes these digests: a refac
 leave them as they are, and a deliberate format change updates them here, with the reason in
 its commit.
 
-Two digests. ``content``: every tar member's name and every label JSON byte for byte, plus
-every manifest, registry and rejects row (image hashes left out): it depends only on msapr
-and numpy. ``files``: the sha256 of every shard file's bytes, which also depends on the
-image encoder (Pillow's libjpeg), so it is compared only with the Pillow version it was
-recorded with. (Manifest files' bytes name the absolute source folder, a temporary one
-here, so their rows are pinned, not their bytes.)
+Two digests. ``content``: every tar member's name and every label JSON, plus every
+manifest, registry and rejects row (image hashes left out), each number to 9 significant
+digits: the 7Scenes reader's rotation projection runs in LAPACK, whose kernels differ per
+CPU (OpenBLAS picks them at run time) by an ulp or two in the quaternions, so it depends on
+msapr and numpy, not on the machine. ``files``: the sha256 of every shard file's bytes, which
+also depends on the image encoder (Pillow's libjpeg) and on those last bits, so it is
+compared only where Pillow's version and LAPACK's answer to a fixed problem
+(:func:`_lapack_fingerprint`) are those it was recorded with. (Manifest files' bytes name
+the absolute source folder, a temporary one here, so their rows are pinned, not their
+bytes.)
 
 History: recorded on 2026-12-16 before the layering refactor, then updated once by it: pose
 math moved from torch to numpy (readers and `synth` must not import torch), and numpy's
@@ -20,7 +24,11 @@ order, shard cut, image and column stayed the same; 7 pose fields of 66 rows mov
 readers that fetch a sample at its place in the shard (schema version 2), manifest rows
 gained ``offset`` and ``size`` (where each image's bytes lie): ``content`` changed by those
 two columns alone (without them it is the previous digest, 660dbe00...cb30), ``files`` not
-at all (the shards are byte for byte the same).
+at all (the shards are byte for byte the same). On 2026-12-17 (a session on an AMD EPYC
+VM, OpenBLAS's Haswell kernels, where the earlier digests were recorded on a Xeon) the
+comparison became machine-independent (numbers to 9 digits, the files digest tied to
+LAPACK's bits): both digests recorded again, nothing else changed (the files digest differed
+on this machine before, by the quaternions' last bits in the label members).
 """
 
 from __future__ import annotations
@@ -30,6 +38,7 @@ import json
 import tarfile
 from pathlib import Path
 
+import numpy as np
 import PIL
 import pyarrow.parquet as pq
 import pytest
@@ -37,9 +46,9 @@ from msapr.pipeline.pack import PackOptions, pack
 from msapr.pipeline.sources import SourceOptions
 from msapr.synth import write_dataset
 
-GOLDEN_CONTENT = "60bd4ae9ef2fbebe54948f3c900ba608b46af0ed86c21dda55accf05afee31ee"
-GOLDEN_FILES = "925756ff4d4721e31acf4529705b78d7940df43cc06587555ef270506bbc1a37"
-RECORDED_WITH = {"pillow": "13.0.0"}
+GOLDEN_CONTENT = "3b4c62a1e1b452487b0968896334963b7afc4aff26d5cec83f69234dad1ef7ec"
+GOLDEN_FILES = "531ce68d9e87af83a081da981c7fcf2337a48dfedd46e4c2d860412fcb51f9a6"
+RECORDED_WITH = {"pillow": "13.0.0", "lapack": "2a753e9a1837ff35"}
 
 SMALL = {"scenes": 2, "train_seqs": 1, "test_seqs": 1, "frames": 5, "size": (40, 30)}
 
@@ -64,6 +73,28 @@ def _write_tables(root: Path, cambridge: Path) -> tuple[Path, Path]:
     return root / "tab" / "poses.csv", root / "ref" / "labels.csv"
 
 
+def _lapack_fingerprint() -> str:
+    """The bits of LAPACK's rotation projection (the 7Scenes reader's) of fixed matrices."""
+    from msapr.geometry.pose import pose_from_c2w_matrix
+
+    rng = np.random.default_rng(0)
+    m = np.tile(np.eye(4), (64, 1, 1))
+    m[:, :3, :3] += rng.normal(0, 0.01, (64, 3, 3))
+    _, q = pose_from_c2w_matrix(m)
+    return hashlib.sha256(np.ascontiguousarray(q).tobytes()).hexdigest()[:16]
+
+
+def _rounded(value):
+    """``value`` (JSON-like) with every float to 9 significant digits."""
+    if isinstance(value, float):
+        return float(f"{value:.9g}")
+    if isinstance(value, list):
+        return [_rounded(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _rounded(v) for k, v in value.items()}
+    return value
+
+
 def _digests(out: Path) -> tuple[str, str]:
     content, files = hashlib.sha256(), hashlib.sha256()
     for p in sorted(q for q in out.rglob("*") if q.is_file()):
@@ -75,12 +106,13 @@ def _digests(out: Path) -> tuple[str, str]:
                 for m in tar.getmembers():
                     content.update(f"{m.name}\n".encode())
                     if m.name.endswith(".json"):
-                        content.update(tar.extractfile(m).read())
+                        label = json.loads(tar.extractfile(m).read())
+                        content.update(json.dumps(_rounded(label)).encode())
         elif p.suffix == ".parquet":
             rows = pq.read_table(p).to_pylist()
             for row in rows:
                 row.pop("sha256", None)
-            content.update(json.dumps(rows, sort_keys=True).encode())
+            content.update(json.dumps(_rounded(rows), sort_keys=True).encode())
     return content.hexdigest(), files.hexdigest()
 
 
@@ -105,7 +137,7 @@ def test_pack_content_is_pinned(golden_pack):
 
 
 def test_pack_bytes_are_pinned(golden_pack):
-    versions = {"pillow": PIL.__version__}
+    versions = {"pillow": PIL.__version__, "lapack": _lapack_fingerprint()}
     _, files = _digests(golden_pack)
     if versions != RECORDED_WITH:
         pytest.skip(f"file bytes were recorded with {RECORDED_WITH}, this is {versions}")
