@@ -23,7 +23,8 @@ def command(
     storage_option: list[str] = storage_option(),
 ) -> None:
     """Per dataset, scene and split: samples, shards (count x samples each, MB), stored
-    image sizes and the camera centres' extent (x, y, z in metres). Reads only the
+    image sizes, horizontal fields of view (degrees; - where the pack does not know them)
+    and the camera centres' extent (x, y, z in metres). Reads only the
     manifests; `msapr verify` checks the shards' bytes."""
     from msapr.console import print_table
     from msapr.manifests.inspect import inspect_pack
@@ -33,8 +34,8 @@ def command(
         typer.echo(json.dumps(summary, indent=2))
         return
     t = summary["totals"]
-    header = ["scene", "id", "split", "samples", "shards", "MB", "size", "x (m)", "y (m)",
-              "z (m)"]
+    header = ["scene", "id", "split", "samples", "shards", "MB", "size", "fov", "x (m)",
+              "y (m)", "z (m)"]
     rows: list[list[str]] = []
     styles: list[str | None] = []
     sections: list[int] = []
@@ -45,7 +46,7 @@ def command(
                 rows.append([
                     f"{d['dataset']}/{sc['scene']}", str(sc["scene_id"]), split,
                     str(s["samples"]), f"{s['shards']} x {lo if lo == hi else f'{lo}-{hi}'}",
-                    _mb(s["bytes"]), ", ".join(s["image_sizes"]),
+                    _mb(s["bytes"]), ", ".join(s["image_sizes"]), _fovs(s["fields_of_view"]),
                     *_extent(s["position_min"], s["position_max"]),
                 ])
                 styles.append(None)
@@ -59,10 +60,15 @@ def command(
             notes.append(f"{d['dataset']}: label quaternions renormalised "
                          f"({', '.join(renorm)})")
         for note in notes:
-            rows.append([note, *[""] * 9])
+            rows.append([note, *[""] * 10])
             styles.append("yellow")
         sections.append(len(rows) - 1)
     print_table(
         f"{summary['root']}: {t['datasets']} datasets, {t['scenes']} scenes, "
         f"{t['samples']} samples, {t['shards']} shards, {_mb(t['bytes'])} MB",
-        header, rows, "lrlrlrllll", styles=styles, sections=sections)
+        header, rows, "lrlrlrlrlll", styles=styles, sections=sections)
+
+
+def _fovs(fovs: dict[str, int]) -> str:
+    """``{"57.36": 20}`` -> ``"57.4"``; unknown -> ``"-"``; several -> all, comma-separated."""
+    return ", ".join("-" if k == "unknown" else f"{float(k):.1f}" for k in fovs)

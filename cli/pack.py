@@ -110,6 +110,11 @@ def command(
     test_list: Path = typer.Option(
         None, help=_for("test_list") + "file listing the test images."),
     images: Path = typer.Option(None, help=_for("images") + "the image folder."),
+    hfov: float = typer.Option(
+        None, "--hfov", metavar="DEG", help="Every image's horizontal field of view in "
+        "degrees, recorded in the manifests (pose-consistent crops, augment.crop_turn_fov, use "
+        "it). Default: what the dataset's files say (7Scenes: 57.4, COLMAP: its cameras; "
+        "Cambridge, csv, table: unknown)."),
     scenes: list[str] = typer.Option(
         [], "--scenes", help="Pack only these scenes (comma-separated or repeated; "
         + _for("scenes").rstrip(": ") + ")."
@@ -170,6 +175,7 @@ def command(
         scenes=[s.strip() for item in scenes for s in item.split(",") if s.strip()],
         on_error=on_error.value,
         allow_outside=allow_outside,
+        hfov_deg=hfov,
     )
     options = PackOptions(
         resize_short=resize_short,

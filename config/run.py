@@ -162,11 +162,12 @@ class AugmentConfig:
     # crop). A crop is treated as pose-preserving, but its shift looks like a turn of the
     # camera (a 16 px shift of a 128 px wide, 57 deg view is 7 deg).
     crop_shift: float = 1.0
-    # Pose-consistent crops: > 0 is the stored images' horizontal field of view in degrees,
-    # and a random training crop then turns the orientation label to what a camera looking
-    # at the crop's centre would have (a yaw and a pitch of atan(shift / focal), no roll; the
-    # position is unchanged). 0: the crop keeps the label, as the paper and the reference do.
-    # 7Scenes' Kinect (585 px focal, 640 px wide) sees 57.4 deg, msapr's renders the same.
+    # Pose-consistent crops: > 0 turns a random training crop's orientation label to what a
+    # camera looking at the crop's centre would have (a yaw and a pitch of atan(shift /
+    # focal), no roll; the position is unchanged), for each image's horizontal field of view:
+    # the pack's (manifest column hfov_deg: 7Scenes' Kinect 57.4 deg, a COLMAP camera's, or
+    # `msapr pack --hfov`) where it records one, else this value in degrees. 0: the crop
+    # keeps the label, as the paper and the reference do. msapr's renders see 57.4 deg.
     crop_turn_fov: float = 0.0
     # Views from new directions: > 0 turns each training view about the camera's centre by
     # a random yaw and a random pitch, each uniform in [-turn_deg, turn_deg] degrees, the
@@ -531,10 +532,11 @@ def _preset_tiny() -> dict[str, Any]:
         },
         # 96 px crops of images with a 108 px short side (cheaper than 112 px crops for the
         # same errors), pose-consistent: each random crop is labelled as the camera turned to
-        # look at its centre (up to about 6 degrees), for a 57.4 degree horizontal field of
-        # view, 7Scenes' Kinect's and msapr's renders' (Cambridge's camera: about 60). Set
-        # augment.crop_turn_fov to your camera's; even 20% off it turns the label most of
-        # the way, where 0 (the paper's crop) leaves the whole turn as label noise.
+        # look at its centre (up to about 6 degrees), for each image's field of view as the
+        # pack records it (7Scenes, COLMAP, `pack --hfov`), else 57.4 degrees, msapr's
+        # renders' (Cambridge's camera: about 60). Images of another camera in a pack that
+        # does not know it: `pack --hfov` or augment.crop_turn_fov; even 20% off turns the
+        # label most of the way, where 0 (the paper's crop) leaves the whole turn as noise.
         "augment": {"crop": 96, "resize_short": 108, "crop_turn_fov": 57.358,
                     "brightness": 0.2, "contrast": 0.2, "saturation": 0.2, "hue": 0.05,
                     "color_jitter": "jiggle"},

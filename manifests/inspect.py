@@ -29,11 +29,13 @@ def inspect_pack(root: Path | RemotePath | str, storage_options: dict | None = N
          "datasets": [{"dataset", "rejects", "scenes": [{"scene", "scene_id",
              "splits": {"train"|"test": {"samples", "shards", "bytes",
                  "shard_samples": [min, max], "shard_bytes": [min, max],
-                 "image_sizes": {"341x256": n}, "position_min": [3], "position_max": [3],
+                 "image_sizes": {"341x256": n}, "fields_of_view": {"57.36": n,
+                 "unknown": n}, "position_min": [3], "position_max": [3],
                  "renormalised": n}}}]}]}
 
     ``renormalised``: samples whose label quaternion's norm was off 1 by more than print
-    rounding (the reader normalised it).
+    rounding (the reader normalised it). ``fields_of_view``: the images' horizontal fields of
+    view in degrees (the manifests' ``hfov_deg``, to 2 decimals; ``unknown`` where none).
 
     ``bytes`` are the shard files' sizes on disk (None for a missing file); for a pack at a
     URL (read with ``storage_options``), the sizes its manifests' shard index records (no
@@ -50,7 +52,7 @@ def inspect_pack(root: Path | RemotePath | str, storage_options: dict | None = N
                     recorded.update({k: v.get("bytes") for k, v in shard_index(table).items()})
     groups: dict[tuple[str, str, str], list[dict]] = defaultdict(list)
     for row in manifest.select(["dataset", "scene", "split", "shard", "position", "width",
-                                "height"]).to_pylist():
+                                "height", "hfov_deg"]).to_pylist():
         groups[(row["dataset"], row["scene"], row["split"])].append(row)
 
     datasets: dict[str, dict] = {}
@@ -97,6 +99,8 @@ def _split_summary(root: Path | RemotePath, rows: list[dict], recorded: dict) ->
         "shard_samples": [min(per_shard.values()), max(per_shard.values())],
         "shard_bytes": [min(known), max(known)] if known else None,
         "image_sizes": dict(sorted(image_sizes.items())),
+        "fields_of_view": dict(sorted(Counter(
+            "unknown" if r["hfov_deg"] is None else f"{r['hfov_deg']:.2f}" for r in rows).items())),
         "position_min": pos.min(axis=0).tolist(),
         "position_max": pos.max(axis=0).tolist(),
     }

@@ -29,6 +29,7 @@ import pyarrow.parquet as pq
 from msapr.config.errors import MsaprError
 from msapr.manifests.schema import (
     MANIFEST_SCHEMA,
+    OPTIONAL_COLUMNS,
     REJECTS_SCHEMA,
     SCENES_SCHEMA,
     SCHEMA_VERSION,
@@ -99,8 +100,9 @@ def _parquet(path: Location) -> pa.Table:
 
 
 def read_table(path: Location | str, schema: pa.Schema) -> pa.Table:
-    """Read a pack file and check it against ``schema`` (extra columns are dropped). The
-    table keeps the file's schema metadata (pose convention, versions, shard index)."""
+    """Read a pack file and check it against ``schema`` (extra columns are dropped, a
+    missing optional column reads as nulls). The table keeps the file's schema metadata
+    (pose convention, versions, shard index)."""
     path = location(path)
     try:
         table = _parquet(path)
@@ -117,6 +119,8 @@ def read_table(path: Location | str, schema: pa.Schema) -> pa.Table:
             "repack the dataset with this version of msapr"
         )
     for field in schema:
+        if field.name not in table.schema.names and field.name in OPTIONAL_COLUMNS:
+            table = table.append_column(field, pa.nulls(table.num_rows, field.type))
         if field.name not in table.schema.names:
             raise MsaprError(f"{path}: column {field.name!r} is missing; repack the dataset")
         if not table.schema.field(field.name).type.equals(field.type):

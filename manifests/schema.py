@@ -20,6 +20,9 @@ from msapr.geometry.pose import POSE_CONVENTION
 # 2: manifests record where each image's bytes lie in its shard (offset, size).
 SCHEMA_VERSION = "2"
 SPLITS = ("train", "test")
+# Columns added to a schema after its version was written: nullable, and a file without one
+# (written by an earlier msapr of the same version) reads as if it were all null.
+OPTIONAL_COLUMNS = frozenset({"hfov_deg"})
 
 
 def metadata() -> dict[bytes, bytes]:
@@ -47,6 +50,9 @@ MANIFEST_SCHEMA = pa.schema(
         pa.field("orientation", pa.list_(pa.float64(), 4), nullable=False),  # w,x,y,z c2w
         pa.field("width", pa.int32(), nullable=False),  # stored image size
         pa.field("height", pa.int32(), nullable=False),
+        # The image's horizontal field of view (degrees; pinhole, principal point at the
+        # centre) where its dataset's files say it or `pack --hfov` did; null: unknown.
+        pa.field("hfov_deg", pa.float64(), nullable=True),
         pa.field("sha256", pa.string(), nullable=False),  # of the stored image bytes
         pa.field("source", pa.string(), nullable=False),  # original path, relative to its root
     ],

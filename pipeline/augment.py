@@ -81,11 +81,12 @@ def focal_px(width, fov_deg: float) -> np.ndarray:
     return np.asarray(width, np.float64) / 2 / np.tan(np.radians(fov_deg) / 2)
 
 
-def crop_ray(top, left, crop: int, height, width, fov_deg: float) -> np.ndarray:
+def crop_ray(top, left, crop: int, height, width, fov_deg) -> np.ndarray:
     """The direction (..., 3) in the camera's frame (x right, y down, z forward) of the centre
     of the ``crop x crop`` window at ``top``/``left`` of an image ``height x width`` (arrays
-    or numbers) whose horizontal field of view is ``fov_deg``, the principal point at the
-    image centre: ``(dx, dy, focal)`` in pixels; the centre crop's is ``(0, 0, focal)``."""
+    or numbers) whose horizontal field of view is ``fov_deg`` (degrees, one or per image),
+    the principal point at the image centre: ``(dx, dy, focal)`` in pixels; the centre
+    crop's is ``(0, 0, focal)``."""
     width = np.asarray(width, np.float64)
     focal = focal_px(width, fov_deg)
     dx = np.asarray(left, np.float64) - (width - crop) / 2
@@ -183,10 +184,12 @@ class Augmenter:
     ``batch["image"]`` uint8 ``(B, 3, H, W)`` on any device becomes float32
     ``(B, 3, crop, crop)`` in ``[0, 1]`` on that device; ``orientation`` is updated when a
     rotation or a turn is applied, and for a random crop with ``crop_turn_fov``; other
-    entries pass through. A turn takes each image's focal length from ``batch["focal"]``
-    (the stream's, when it cut the crop) or else from ``crop_turn_fov`` and the width. ``train=False`` gives the test recipe (centre crop, nothing random). The
-    parameters used last are in :attr:`last_params` (``top``, ``left``, ``angle_deg``, and
-    ``yaw_deg``, ``pitch_deg`` with a turn; CPU tensors).
+    entries pass through. A crop's turn and a view's turn take each image's focal length
+    from ``batch["focal"]`` (the stream's, from the pack's field of view or
+    ``crop_turn_fov``) or else from ``crop_turn_fov`` and the width. ``train=False`` gives
+    the test recipe (centre crop, nothing random). The parameters used last are in
+    :attr:`last_params` (``top``, ``left``, ``angle_deg``, and ``yaw_deg``, ``pitch_deg``
+    with a turn; CPU tensors).
     """
 
     def __init__(self, cfg: AugmentConfig, train: bool):
@@ -235,7 +238,11 @@ class Augmenter:
                 x = crop_batch(x, top, left, c)
                 if random_crop and self.cfg.crop_turn_fov:
                     q = out["orientation"]
-                    ray = crop_ray(top.numpy(), left.numpy(), c, h, w, self.cfg.crop_turn_fov)
+                    fov = self.cfg.crop_turn_fov
+                    if batch.get("focal") is not None:  # per image, as the stream found it
+                        f = batch["focal"].cpu().double().numpy()
+                        fov = np.degrees(2 * np.arctan(w / 2 / f))
+                    ray = crop_ray(top.numpy(), left.numpy(), c, h, w, fov)
                     turned = turn_to_ray(q.detach().cpu().double().numpy(), ray)
                     out["orientation"] = torch.from_numpy(turned).to(q.device, q.dtype)
             if self.train and self.cfg.turn_deg > 0 and b:

@@ -600,6 +600,7 @@ def _fingerprint(shard: _Shard, opts: PackOptions, stat: _StatCache) -> str:
                     str(r.path),
                     r.member,
                     stat(r.path),
+                    r.hfov_deg,
                 ]
             ).encode()
         )
@@ -715,7 +716,7 @@ def _encode_shards(
                                    (sample.LABEL_EXT, sample.label_bytes(lab))])
                 offset, size = writer.last[spec.image_format]
                 rows.append({"key": s.key, "shard": shard.rel, "offset": offset, "size": size,
-                             **lab, "sha256": enc.sha256})
+                             **lab, "hfov_deg": r.hfov_deg, "sha256": enc.sha256})
             if writer.samples:
                 sha, size = writer.commit()
             else:

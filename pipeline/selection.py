@@ -74,6 +74,7 @@ class SampleIndex:
     width: np.ndarray  # (n,) stored image size
     height: np.ndarray
     sha256: tuple[str, ...]  # of the image bytes
+    hfov: np.ndarray  # (n,) float64 horizontal field of view (degrees), NaN where unknown
 
 
 @dataclass(frozen=True, eq=False)
@@ -291,7 +292,8 @@ class _Group:
             keys=tuple(k for k, keep in zip(self.keys, kept.tolist(), strict=True) if keep),
             offset=c["offset"][rows], size=c["size"][rows], position=c["position"][rows],
             orientation=c["orientation"][rows], width=c["width"][rows],
-            height=c["height"][rows], sha256=tuple(c["sha256"][i] for i in rows.tolist()))
+            height=c["height"][rows], sha256=tuple(c["sha256"][i] for i in rows.tolist()),
+            hfov=c["hfov_deg"][rows])
 
 
 def _collect(pack: Path | RemotePath, dataset: str, split: str,
@@ -304,7 +306,8 @@ def _collect(pack: Path | RemotePath, dataset: str, split: str,
         return
     index = shard_index(table)
     arrays = {c: column_array(table, c) for c in ("offset", "size", "position", "orientation",
-                                                   "width", "height")}
+                                                   "width", "height", "hfov_deg")}
+    arrays["hfov_deg"] = arrays["hfov_deg"].astype(np.float64)  # nulls: NaN
     arrays["offset"] = arrays["offset"].astype(np.int64)
     arrays["size"] = arrays["size"].astype(np.int64)
     bad = stored_pose_faults(arrays["position"], arrays["orientation"])

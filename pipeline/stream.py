@@ -106,10 +106,11 @@ class SceneStream:
         crop_shift: how far a random crop may lie from the centre, as a fraction of the room
             the image leaves either way (``augment.crop_shift``; 1: anywhere, 0: centred;
             :func:`msapr.pipeline.augment.random_offset`).
-        crop_turn_fov: when > 0 (``augment.crop_turn_fov``, the images' horizontal field of
-            view in degrees), a random crop's ``orientation`` is that of the camera turned to
-            look at the crop's centre (:func:`msapr.pipeline.augment.crop_ray`); 0: the
-            crop keeps the label.
+        crop_turn_fov: when > 0 (``augment.crop_turn_fov``), a random crop's
+            ``orientation`` is that of the camera turned to look at the crop's centre
+            (:func:`msapr.pipeline.augment.crop_ray`), for each image's horizontal field of
+            view: its manifest's ``hfov_deg`` where the pack records one, else this value
+            (degrees); 0: the crop keeps the label.
         resize_short: shrink each image's short side to this size first (``0``: as stored;
             never enlarges). Pass ``augment.resize_short`` when the pack keeps larger images
             than training should see; JPEGs then decode at a reduced DCT scale where the
@@ -560,7 +561,7 @@ class _StreamDataset(IterableDataset):
         u = rng.random((len(samples), 2))
         positions, orientations, scenes, keys, skipped = [], [], [], [], []
         focals = []  # with crop_turn_fov: each image's focal length in pixels
-        turns = []  # (top, left, height, width) of each random crop, with crop_turn_fov
+        turns = []  # (top, left, height, width, fov) of each random crop, with crop_turn_fov
         turn = self.crop_turn_fov > 0 and self.crop != "centre" and self.image_size is not None
         if self.ring is not None:
             k, out = self.ring.slot(self._worker, self._made)
@@ -582,6 +583,10 @@ class _StreamDataset(IterableDataset):
                 skipped.append((raw.shard, raw.error))
                 continue
             img = d.image
+            if self.crop_turn_fov > 0:  # the manifest's field of view, else the option's
+                fov = float(raw.index.hfov[raw.row])
+                fov = fov if fov == fov else self.crop_turn_fov
+                focals.append(focal_px(d.image.shape[1], fov))
             if self.image_size is not None:
                 s = self.image_size
                 h, w = img.shape[:2]
@@ -592,9 +597,7 @@ class _StreamDataset(IterableDataset):
                     x = int(random_offset(w, s, ux, self.crop_shift))
                 img = img[y:y + s, x:x + s]
                 if turn:
-                    turns.append((y, x, h, w))
-            if self.crop_turn_fov > 0:
-                focals.append(focal_px(d.image.shape[1], self.crop_turn_fov))
+                    turns.append((y, x, h, w, fov))
             out[n] = img
             n += 1
             positions.append(d.position)
@@ -603,9 +606,9 @@ class _StreamDataset(IterableDataset):
             keys.append(raw.key)
             del d, img  # the decoder's next output reuses this memory, still in cache
         if turns:
-            top, left, height, width = np.asarray(turns, np.float64).T
+            top, left, height, width, fov = np.asarray(turns, np.float64).T
             orientations = turn_to_ray(np.asarray(orientations), crop_ray(
-                top, left, self.image_size, height, width, self.crop_turn_fov))
+                top, left, self.image_size, height, width, fov))
         arrays = {"position": np.asarray(positions, np.float32).reshape(-1, 3),
                   "orientation": np.asarray(orientations, np.float32).reshape(-1, 4),
                   "scene": np.asarray(scenes, np.int64)}

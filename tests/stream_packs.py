@@ -54,13 +54,13 @@ def add_member(tar: tarfile.TarFile, name: str, data: bytes) -> None:
 def write_pack(root: Path, scenes: dict[tuple[str, str], list[int]], *, split: str = "train",
                size: Callable[[int], tuple[int, int]] = lambda i: (24, 16), fmt: str = "jpg",
                start: int = 0, tamper: Callable[[str, dict[str, bytes]], dict] | None = None,
-               ) -> Path:
+               hfov: Callable[[int], float | None] = lambda i: None) -> Path:
     """A pack at ``root``: for each (dataset, scene), shards of the given sample counts.
 
     Sample numbers run from ``start`` across the whole pack (distinct poses and images);
     ``size(i)`` gives sample ``i``'s stored ``(width, height)``. ``tamper(key, members)``
     may return other members for a sample (to write malformed shards); the manifest still
-    lists the sample.
+    lists the sample. ``hfov(i)``: the manifest's field of view of sample ``i`` (None: none).
     """
     root = Path(root)
     rows: dict[str, list[dict]] = {}
@@ -92,7 +92,8 @@ def write_pack(root: Path, scenes: dict[tuple[str, str], list[int]], *, split: s
                         "dataset": dataset, "scene": scene,
                         "scene_id": scene_id, "split": split, "seq": f"seq-{s:02d}",
                         "position": pos, "orientation": ori, "width": w, "height": h,
-                        "sha256": hashlib.sha256(img).hexdigest(), "source": label["source"]})
+                        "sha256": hashlib.sha256(img).hexdigest(), "source": label["source"],
+                        "hfov_deg": hfov(i)})
                     positions.append(pos)
                     i += 1
             with tarfile.open(root / rel) as tar:  # where each member's bytes landed

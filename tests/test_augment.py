@@ -183,6 +183,13 @@ def test_crop_turn_labels_a_random_crop_as_the_camera_turned_to_its_centre():
     assert torch.equal(test(x, step=3, seed=7)["orientation"], x["orientation"])
     with pytest.raises(ConfigError, match=r"augment\.crop_turn_fov"):
         AugmentConfig(crop_turn_fov=180).validate()
+    # Each image's focal length from the batch (the stream's: the pack's field of view)
+    # wins over the option's: half the images here have a 40 degree camera.
+    focal = torch.where(torch.arange(16) % 2 == 0, f, 15 / math.tan(math.radians(20)))
+    out = aug({**x, "focal": focal}, step=3, seed=7)
+    world = scene_point(centre, x["position"], x["orientation"], focal.double(), cx, cy)
+    seen = project(world, x["position"], out["orientation"], focal.double(), 5.5, 5.5)
+    assert torch.allclose(seen, torch.full_like(seen, 5.5), atol=1e-4)
 
 
 def test_turned_view_keeps_points_of_any_depth_on_their_projection():

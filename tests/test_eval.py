@@ -114,7 +114,8 @@ def _write_manifest(path, rows):
     for i, r in enumerate(rows):
         full = {"key": f"{r['dataset']}_{r['scene']}_s_{i:06d}", "shard": "x.tar",
                 "offset": 512, "size": 1, "scene_id": 0, "split": "train", "seq": "s",
-                "width": 8, "height": 8, "sha256": "0", "source": "x.png", **r}
+                "width": 8, "height": 8, "hfov_deg": None, "sha256": "0", "source": "x.png",
+                **r}
         for k in cols:
             cols[k].append(full[k])
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -28,7 +28,9 @@ at all (the shards are byte for byte the same). On 2026-12-17 (a session on an A
 VM, OpenBLAS's Haswell kernels, where the earlier digests were recorded on a Xeon) the
 comparison became machine-independent (numbers to 9 digits, the files digest tied to
 LAPACK's bits): both digests recorded again, nothing else changed (the files digest differed
-on this machine before, by the quaternions' last bits in the label members).
+on this machine before, by the quaternions' last bits in the label members). Then manifest
+rows gained ``hfov_deg`` (each image's field of view where its dataset says it): ``content``
+changed by that column alone, ``files`` not at all.
 """
 
 from __future__ import annotations
@@ -46,7 +48,7 @@ from msapr.pipeline.pack import PackOptions, pack
 from msapr.pipeline.sources import SourceOptions
 from msapr.synth import write_dataset
 
-GOLDEN_CONTENT = "3b4c62a1e1b452487b0968896334963b7afc4aff26d5cec83f69234dad1ef7ec"
+GOLDEN_CONTENT = "1973c9a37948f47bbda1b300ac667c8060c3d5e403af0eb301a498e2ff2314b0"
 GOLDEN_FILES = "531ce68d9e87af83a081da981c7fcf2337a48dfedd46e4c2d860412fcb51f9a6"
 RECORDED_WITH = {"pillow": "13.0.0", "lapack": "2a753e9a1837ff35"}
 

@@ -37,7 +37,7 @@ def test_pack_command_offers_every_source_option():
     from msapr.cli import pack as cli_pack
 
     params = set(inspect.signature(cli_pack.command).parameters)
-    renamed = {"format": "fmt", "columns": "column"}  # --format, --column
+    renamed = {"format": "fmt", "columns": "column", "hfov_deg": "hfov"}  # --format, --column
     not_packing = {"poses_only"}  # msapr synth --trajectory's: a pack needs the images
     missing = {f.name for f in dataclasses.fields(SourceOptions)
                if renamed.get(f.name, f.name) not in params and f.name not in not_packing}

@@ -109,7 +109,16 @@ def _colmap_images(n):
     return [(i + 1, Q_W2C, T_W2C, f"db/img{i:03d}.jpg") for i in range(n)]
 
 
-def write_colmap(project: Path, n=4, binary=False, images=None) -> Path:
+# COLMAP cameras: (camera_id, model name, model id, width, height, params).
+CAMERAS = [(1, "PINHOLE", 1, 640, 480, (320.0, 330.0, 320.0, 240.0)),  # 90 degrees
+           (2, "SIMPLE_RADIAL", 2, 400, 300, (600.0, 200.0, 150.0, 0.01)),  # 2 atan(1/3)
+           (3, "OPENCV_FISHEYE", 5, 400, 300, (150.0, 150.0, 200.0, 150.0, 0, 0, 0, 0))]
+
+
+def write_colmap(project: Path, n=4, binary=False, images=None, cameras=None,
+                 camera_of=lambda k: 1) -> Path:
+    """A COLMAP project; image ``k`` (0-based) seen by camera ``camera_of(k)``; ``cameras``
+    (rows like :data:`CAMERAS`) written to a cameras file when given."""
     images = _colmap_images(n) if images is None else images
     model = project / "sparse" / "0"
     model.mkdir(parents=True)
@@ -118,16 +127,28 @@ def write_colmap(project: Path, n=4, binary=False, images=None) -> Path:
         (project / "images" / name).write_bytes(PNG)
     if binary:
         data = struct.pack("<Q", len(images))
-        for image_id, q, t, name in images:
-            data += struct.pack("<i4d3di", image_id, *q, *t, 1) + name.encode() + b"\0"
+        for k, (image_id, q, t, name) in enumerate(images):
+            data += struct.pack("<i4d3di", image_id, *q, *t, camera_of(k)) + name.encode() + b"\0"
             data += struct.pack("<Q", 1) + struct.pack("<ddq", 1.0, 2.0, -1)
         (model / "images.bin").write_bytes(data)
     else:
         lines = ["# Image list with two lines of data per image:", "# comment"]
-        for image_id, q, t, name in images:
-            lines.append(f"{image_id} {' '.join(map(str, q))} {' '.join(map(str, t))} 1 {name}")
+        for k, (image_id, q, t, name) in enumerate(images):
+            lines.append(f"{image_id} {' '.join(map(str, q))} {' '.join(map(str, t))} "
+                         f"{camera_of(k)} {name}")
             lines.append("")  # no 2D points: an empty line, as COLMAP writes it
         (model / "images.txt").write_text("\n".join(lines) + "\n")
+    if cameras is not None and binary:
+        data = struct.pack("<Q", len(cameras))
+        for cam, _, model_id, w, h, params in cameras:
+            data += struct.pack("<iiQQ", cam, model_id, w, h) + struct.pack(
+                f"<{len(params)}d", *params)
+        (model / "cameras.bin").write_bytes(data)
+    elif cameras is not None:
+        lines = ["# Camera list with one line of data per camera:"]
+        lines += [f"{cam} {name} {w} {h} {' '.join(map(str, params))}"
+                  for cam, name, _, w, h, params in cameras]
+        (model / "cameras.txt").write_text("\n".join(lines) + "\n")
     return project
 
 
@@ -677,6 +698,89 @@ def test_colmap_needs_a_split_rule_and_checks_lists(tmp_path):
     test_list.write_text("db/img001.jpg\ndb/nope.jpg\n")
     with pytest.raises(SourceError, match=r"test.txt:2: db/nope.jpg is not an image of the COLMAP"):
         load_source(str(project), SourceOptions(test_list=test_list))
+
+
+# ----------------------------------------------------------------------------- field of view
+
+
+def test_7scenes_records_the_kinects_field_of_view_and_cambridge_none(tmp_path):
+    res = load_source(str(write_7scenes(tmp_path / "7Scenes", scenes=("chess",), frames=2)))
+    want = 2 * np.degrees(np.arctan(320 / 585))  # 585 px focal, 640 px wide: 57.36 degrees
+    assert [r.hfov_deg for r in res.records] == pytest.approx([want] * 4, rel=1e-12)
+    res = load_source(str(write_cambridge(tmp_path / "Cambridge", scenes=("KingsCollege",),
+                                          frames=2)))
+    assert {r.hfov_deg for r in res.records} == {None}  # its files do not say
+
+
+@pytest.mark.parametrize("binary", [False, True])
+def test_colmap_field_of_view_comes_from_each_images_camera(tmp_path, binary):
+    project = write_colmap(tmp_path / "office", n=4, binary=binary, cameras=CAMERAS,
+                           camera_of=lambda k: [1, 2, 3, 9][k])
+    res = load_source(str(project), SourceOptions(test_every=2))
+    # PINHOLE 640 px at fx 320: 90; SIMPLE_RADIAL 400 px at f 600; a fisheye and an
+    # unknown camera: no pinhole field of view.
+    want = [90.0, 2 * np.degrees(np.arctan(200 / 600)), None, None]
+    got = [r.hfov_deg for r in res.records]
+    assert got[:2] == pytest.approx(want[:2], rel=1e-12) and got[2:] == want[2:]
+    # Without a cameras file the field of view is unknown (the poses read as before).
+    none = write_colmap(tmp_path / "plain", n=2, binary=binary)
+    assert {r.hfov_deg for r in load_source(str(none), SourceOptions(test_every=2)).records} \
+        == {None}
+
+
+def test_colmap_damaged_cameras_file_is_named(tmp_path):
+    project = write_colmap(tmp_path / "office", n=2, cameras=CAMERAS)
+    f = project / "sparse/0/cameras.txt"
+    f.write_text(f.read_text().replace("PINHOLE 640 480 320.0 330.0", "PINHOLE 640 480 320.0"))
+    with pytest.raises(SourceError, match=r"cameras.txt:2: .*PINHOLE takes 4 parameters, "
+                       r"found 3.*--hfov"):
+        load_source(str(project), SourceOptions(test_every=2))
+    project = write_colmap(tmp_path / "bin", n=2, binary=True, cameras=CAMERAS)
+    f = project / "sparse/0/cameras.bin"
+    f.write_bytes(f.read_bytes()[:-8])
+    with pytest.raises(SourceError, match=r"cameras.bin: truncated or damaged at byte"):
+        load_source(str(project), SourceOptions(test_every=2))
+
+
+def test_hfov_option_sets_every_images_field_of_view_and_is_checked(tmp_path):
+    root = write_cambridge(tmp_path / "Cambridge", scenes=("KingsCollege",), frames=2)
+    res = load_source(str(root), SourceOptions(hfov_deg=62.5))
+    assert {r.hfov_deg for r in res.records} == {62.5}
+    seven = write_7scenes(tmp_path / "7Scenes", scenes=("chess",), frames=1)
+    assert {r.hfov_deg for r in load_source(str(seven), SourceOptions(hfov_deg=60)).records} \
+        == {60.0}  # the user's word over the dataset's documented calibration
+    for bad in (0.0, 180.0, -5.0):
+        with pytest.raises(SourceError, match=r"--hfov: .* in \(0, 180\)"):
+            SourceOptions(hfov_deg=bad)
+
+
+def test_pack_records_the_field_of_view_and_old_manifests_read_as_unknown(tmp_path):
+    import pyarrow.parquet as pq
+    from msapr.manifests.io import read_manifests
+
+    seven = write_7scenes(tmp_path / "7Scenes", scenes=("chess",), frames=2)
+    cam = write_cambridge(tmp_path / "Cambridge", scenes=("KingsCollege",), frames=2)
+    out = tmp_path / "pack"
+    pack(out, [str(seven)], PackOptions(workers=0))
+    pack(out, [str(cam)], PackOptions(workers=0))
+    rows = read_manifests(out).to_pylist()
+    fov = {(r["dataset"], r["hfov_deg"] is None) for r in rows}
+    assert fov == {("7Scenes", False), ("Cambridge", True)}
+    assert {round(r["hfov_deg"], 3) for r in rows if r["dataset"] == "7Scenes"} == {57.358}
+    fovs = {d["dataset"]: [s["fields_of_view"] for sc in d["scenes"]
+                           for s in sc["splits"].values()] for d in inspect_pack(out)["datasets"]}
+    assert fovs == {"7Scenes": [{"57.36": 2}, {"57.36": 2}],
+                    "Cambridge": [{"unknown": 2}, {"unknown": 2}]}
+    # A manifest written before the column existed (same schema version) reads as unknown.
+    for f in (out / "manifests").glob("7Scenes-*.parquet"):
+        table = pq.read_table(f)
+        pq.write_table(table.drop_columns(["hfov_deg"]), f)
+    rows = read_manifests(out).to_pylist()
+    assert len(rows) == 8 and {r["hfov_deg"] for r in rows} == {None}
+    # Packing again with --hfov records it (those shards are made again: their rows changed).
+    report = pack(out, [str(cam)], PackOptions(workers=0), SourceOptions(hfov_deg=59.8))
+    assert {r["hfov_deg"] for r in read_manifests(out, ["Cambridge"]).to_pylist()} == {59.8}
+    assert report is not None
 
 
 def test_colmap_truncated_binary(tmp_path):

@@ -408,13 +408,14 @@ def test_crop_shift_moves_the_workers_random_crop_towards_the_centre(mixed_sizes
             assert torch.equal(img, centre[key])
 
 
-def test_crop_turn_labels_each_workers_crop_as_the_camera_turned_to_its_centre(mixed_sizes):
+def _check_turned_crops(pack, s: int, option: float, fov_of) -> None:
+    """Each random crop of ``pack`` (crop_turn_fov=``option``) is labelled as the camera
+    turned to look at its centre, for sample ``i``'s field of view ``fov_of(i)``."""
     from msapr.geometry.pose import quat_to_matrix
 
-    fov, s = 50.0, 16
-    plain = SceneStream([mixed_sizes], cfg(val_fraction=0), batch_size=4, image_size=s)
-    turned = SceneStream([mixed_sizes], cfg(val_fraction=0), batch_size=4, image_size=s,
-                         crop_turn_fov=fov)
+    plain = SceneStream([pack], cfg(val_fraction=0), batch_size=4, image_size=s)
+    turned = SceneStream([pack], cfg(val_fraction=0), batch_size=4, image_size=s,
+                         crop_turn_fov=option)
     moved = 0
     for a, b in zip(take(plain, 3), take(turned, 3), strict=True):
         assert a["key"] == b["key"] and torch.equal(a["image"], b["image"])
@@ -429,19 +430,35 @@ def test_crop_turn_labels_each_workers_crop_as_the_camera_turned_to_its_centre(m
             (y, x), = [(y, x) for y in range(h - s + 1) for x in range(w - s + 1)
                        if torch.equal(img, full[:, y:y + s, x:x + s])]
             # The turned camera's optical axis is the ray through the window's centre.
-            focal = w / 2 / np.tan(np.radians(fov) / 2)
+            focal = w / 2 / np.tan(np.radians(fov_of(i)) / 2)
             assert float(b["focal"][b["key"].index(key)]) == pytest.approx(focal, rel=1e-6)
             ray = np.array([x + (s - 1) / 2 - (w - 1) / 2, y + (s - 1) / 2 - (h - 1) / 2, focal])
             want = quat_to_matrix(np.asarray(pose_of(i)[1])) @ (ray / np.linalg.norm(ray))
             np.testing.assert_allclose(quat_to_matrix(q)[:, 2], want, atol=1e-6)
             moved += bool(ray[0] or ray[1])
     assert moved > 0
+
+
+def test_crop_turn_labels_each_workers_crop_as_the_camera_turned_to_its_centre(mixed_sizes):
+    fov, s = 50.0, 16
+    _check_turned_crops(mixed_sizes, s, fov, lambda i: fov)
     # Centre crops (once mode: evaluation) keep the label.
     once = SceneStream([mixed_sizes], cfg(val_fraction=0), batch_size=12, image_size=s,
                        mode="once", crop_turn_fov=fov)
     batch = next(iter(once.loader()))
     want = [pose_of(int(k.rsplit("_", 1)[1]))[1] for k in batch["key"]]
     np.testing.assert_allclose(batch["orientation"].numpy(), want, atol=1e-7)
+
+
+def test_crop_turn_takes_each_images_field_of_view_from_the_manifest(tmp_path):
+    # Samples whose manifest row records a field of view are turned for it; the others for
+    # the option's (the pack does not know their camera).
+    def recorded(i):
+        return (70.0 if i % 3 else 35.0) if i < 8 else None
+
+    pack = write_pack(tmp_path / "fov", {("d", "wide"): [6], ("d", "tall"): [6]},
+                      size=_mixed_size, hfov=recorded)
+    _check_turned_crops(pack, 16, 50.0, lambda i: recorded(i) or 50.0)
 
 
 def test_image_size_larger_than_the_images_is_an_error_at_start(packs):

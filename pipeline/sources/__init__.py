@@ -14,6 +14,8 @@ presence is checked. Bad samples follow ``options.on_error``: ``fail`` raises
 
 from __future__ import annotations
 
+import dataclasses
+
 from msapr.pipeline.sources.base import Layout, Record, Reject, SourceResult
 from msapr.pipeline.sources.detect import detect, parse_spec, resolve
 from msapr.pipeline.sources.errors import SourceError
@@ -49,4 +51,8 @@ def load_source(spec: str, options: SourceOptions | None = None) -> SourceResult
             raise SourceError(f"{spec}: says format {fmt!r} but --format is {options.format!r}")
         fmt = options.format
     layout = resolve(fmt, path)
-    return reader(layout.format).load(layout, options)
+    result = reader(layout.format).load(layout, options)
+    if options.hfov_deg is not None:  # --hfov: the user's field of view for every image
+        result.records = [dataclasses.replace(r, hfov_deg=float(options.hfov_deg))
+                          for r in result.records]
+    return result

@@ -35,6 +35,9 @@ class Record:
     entry inside it (``"inner.zip!/entry"`` for a zip inside that zip, see
     :mod:`msapr.pipeline.sources.archives`). ``source`` is the image's path relative to the
     dataset root, as the user knows it (it maps a shard key back to the file).
+    ``hfov_deg``: the image's horizontal field of view in degrees (a pinhole camera, the
+    principal point at the image centre), when the dataset's files say it (7Scenes'
+    documented Kinect, a COLMAP camera) or ``msapr pack --hfov`` does; None otherwise.
     """
 
     dataset: str
@@ -47,6 +50,7 @@ class Record:
     source: str
     path: Path
     member: str | None = None
+    hfov_deg: float | None = None
 
     def read_bytes(self) -> bytes:
         if self.member is None:

@@ -1,12 +1,14 @@
 """A COLMAP (or hloc) model: ``images.bin`` or ``images.txt`` plus an image folder.
 
 Each image has a world-to-camera rotation ``qvec`` (w, x, y, z) and translation ``tvec``
-(``X_cam = R X_world + t``); the camera centre is ``C = -R^T t``. Cameras and 3D points
-are not read. A model has no train/test split of its own, so one is required: every
-``--test-every K``-th image by sorted name (``i % K == 0``, 0-based) is test, or list
-files (``--train-list`` / ``--test-list``, one image name per line, first field; ``#``
-comments). With one list only, the other split is every other image; with both, images
-in neither are left out.
+(``X_cam = R X_world + t``); the camera centre is ``C = -R^T t``. Each image's horizontal
+field of view comes from its camera (``cameras.bin`` or ``cameras.txt`` beside the images
+file: ``2 atan(width / 2 f)``, ``f`` the model's first parameter; unknown for fisheye models
+or without the file). 3D points are not read. A model has no train/test split of its own, so
+one is required: every ``--test-every K``-th image by sorted name (``i % K == 0``, 0-based)
+is test, or list files (``--train-list`` / ``--test-list``, one image name per line, first
+field; ``#`` comments). With one list only, the other split is every other image; with both,
+images in neither are left out.
 
 ``PATH`` is a project folder (``images.bin|txt`` in it, in ``sparse/0/`` or in ``sparse/``;
 images in ``images/`` beside the model, or ``--images``): one scene named after the
@@ -16,6 +18,7 @@ scene each, list entries then written ``<scene>/<image name>``.
 
 from __future__ import annotations
 
+import math
 import struct
 from pathlib import Path, PurePosixPath
 
@@ -39,6 +42,16 @@ from msapr.pipeline.sources.tree import DirTree
 
 _IMAGE_HEAD = struct.Struct("<i4d3di")  # image_id, qvec, tvec, camera_id
 _POINT2D_BYTES = 24  # x, y (double), point3D_id (int64)
+_CAMERA_HEAD = struct.Struct("<iiQQ")  # camera_id, model_id, width, height
+# COLMAP's camera models: id -> (name, number of parameters, pinhole: whether the first
+# parameter is a pinhole focal length, so that the field of view is 2 atan(width / 2 f)).
+CAMERA_MODELS = {
+    0: ("SIMPLE_PINHOLE", 3, True), 1: ("PINHOLE", 4, True), 2: ("SIMPLE_RADIAL", 4, True),
+    3: ("RADIAL", 5, True), 4: ("OPENCV", 8, True), 5: ("OPENCV_FISHEYE", 8, False),
+    6: ("FULL_OPENCV", 12, True), 7: ("FOV", 5, True), 8: ("SIMPLE_RADIAL_FISHEYE", 4, False),
+    9: ("RADIAL_FISHEYE", 5, False), 10: ("THIN_PRISM_FISHEYE", 12, False),
+}
+_MODEL_IDS = {name: k for k, (name, _, _) in CAMERA_MODELS.items()}
 
 
 FORMAT = "colmap"
@@ -75,7 +88,7 @@ def resolve(path: Path) -> Layout:
     raise SourceError(f"{path}: not a COLMAP model folder (images.bin or images.txt)")
 
 def read_images_txt(file: Path, faults: Faults, scene: str) -> list[tuple]:
-    """``(name, numbers[7], location)`` per image of an ``images.txt``.
+    """``(name, numbers[7], camera_id, location)`` per image of an ``images.txt``.
 
     Two lines per image: ``IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME`` and its 2D points
     (possibly empty), as COLMAP writes them.
@@ -106,7 +119,8 @@ def read_images_txt(file: Path, faults: Faults, scene: str) -> list[tuple]:
             bad = next(t for t in tokens[1:8] if not _is_number(t))
             faults.sample(where, f"{bad!r} is not a number", f"{scene}: {where}", scene)
             continue
-        out.append((" ".join(tokens[9:]), numbers, where))
+        camera = int(tokens[8]) if tokens[8].isdigit() else None
+        out.append((" ".join(tokens[9:]), numbers, camera, where))
     return out
 
 
@@ -119,14 +133,14 @@ def _is_number(t: str) -> bool:
 
 
 def read_images_bin(file: Path) -> list[tuple]:
-    """``(name, numbers[7], location)`` per image of an ``images.bin``."""
+    """``(name, numbers[7], camera_id, location)`` per image of an ``images.bin``."""
     data = file.read_bytes()
     out = []
     try:
         (count,) = struct.unpack_from("<Q", data, 0)
         offset = 8
         for k in range(count):
-            image_id, *numbers, _camera = _IMAGE_HEAD.unpack_from(data, offset)
+            image_id, *numbers, camera = _IMAGE_HEAD.unpack_from(data, offset)
             offset += _IMAGE_HEAD.size
             end = data.index(b"\0", offset)
             name = data[offset:end].decode("utf-8")
@@ -135,13 +149,81 @@ def read_images_bin(file: Path) -> list[tuple]:
             offset += 8 + points * _POINT2D_BYTES
             if offset > len(data):
                 raise struct.error("2D points run past the end")
-            out.append((name, numbers, f"{file} (image #{k + 1}, id {image_id})"))
+            out.append((name, numbers, camera, f"{file} (image #{k + 1}, id {image_id})"))
     except (struct.error, ValueError, UnicodeDecodeError) as e:
         raise SourceError(
             f"{file}: truncated or damaged at byte {offset} ({e}); write the model again "
             "(colmap model_converter) or use its images.txt"
         ) from e
     return out
+
+
+def _hfov(model_id: int, width: float, params: list[float]) -> float | None:
+    """The horizontal field of view of a camera, or None (fisheye, or no sane focal)."""
+    _, _, pinhole = CAMERA_MODELS[model_id]
+    if not pinhole or not params or not math.isfinite(params[0]) or params[0] <= 0 or width <= 0:
+        return None
+    return math.degrees(2 * math.atan(width / (2 * params[0])))
+
+
+def read_cameras_txt(file: Path) -> dict[int, float | None]:
+    """``camera_id -> horizontal field of view`` (degrees, None if unknown) of a
+    ``cameras.txt``: lines ``CAMERA_ID MODEL WIDTH HEIGHT PARAMS...``."""
+    try:
+        lines = file.read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise SourceError(f"{file}: cannot read ({e})") from e
+    out: dict[int, float | None] = {}
+    for n, line in enumerate(lines, 1):
+        tokens = line.split()
+        if not tokens or tokens[0].startswith("#"):
+            continue
+        model = _MODEL_IDS.get(tokens[1]) if len(tokens) > 1 else None
+        try:
+            if model is None:
+                raise ValueError(f"unknown camera model {tokens[1:2]}")
+            if len(tokens) != 4 + CAMERA_MODELS[model][1]:
+                raise ValueError(f"{tokens[1]} takes {CAMERA_MODELS[model][1]} parameters, "
+                                 f"found {len(tokens) - 4}")
+            out[int(tokens[0])] = _hfov(model, float(tokens[2]), [float(t) for t in tokens[4:]])
+        except ValueError as e:
+            raise SourceError(
+                f"{at(str(file), n)}: expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS... ({e}); "
+                "fix the line, or delete the file and pass --hfov DEG") from None
+    return out
+
+
+def read_cameras_bin(file: Path) -> dict[int, float | None]:
+    """``camera_id -> horizontal field of view`` of a ``cameras.bin``."""
+    data = file.read_bytes()
+    out: dict[int, float | None] = {}
+    offset = 0
+    try:
+        (count,) = struct.unpack_from("<Q", data, 0)
+        offset = 8
+        for _ in range(count):
+            camera, model, width, _height = _CAMERA_HEAD.unpack_from(data, offset)
+            offset += _CAMERA_HEAD.size
+            if model not in CAMERA_MODELS:
+                raise ValueError(f"unknown camera model id {model}")
+            n = CAMERA_MODELS[model][1]
+            params = list(struct.unpack_from(f"<{n}d", data, offset))
+            offset += 8 * n
+            out[camera] = _hfov(model, float(width), params)
+    except (struct.error, ValueError) as e:
+        raise SourceError(
+            f"{file}: truncated or damaged at byte {offset} ({e}); write the model again "
+            "(colmap model_converter), or delete the file and pass --hfov DEG") from e
+    return out
+
+
+def read_fovs(model: Path) -> dict[int, float | None]:
+    """The model's cameras' fields of view (empty without a cameras file)."""
+    if (model / "cameras.bin").is_file():
+        return read_cameras_bin(model / "cameras.bin")
+    if (model / "cameras.txt").is_file():
+        return read_cameras_txt(model / "cameras.txt")
+    return {}
 
 
 def read_model(model: Path, faults: Faults, scene: str) -> list[tuple]:
@@ -260,6 +342,8 @@ def load(layout: Layout, options: SourceOptions) -> SourceResult:
         project, model = projects[scene]
         images = _image_folder(project, model, options.images)
         entries = read_model(model, faults, scene)
+        fovs = read_fovs(model)
+        entries = [(n, v, fovs.get(c), w) for n, v, c, w in entries]  # camera -> its fov
         known.update(prefix_of[scene] + e[0] for e in entries)
         records += _scene_records(
             name, scene, root, images, entries, options, lists, prefix_of[scene], faults
@@ -279,22 +363,23 @@ def _scene_records(dataset, scene, root, images: Path, entries, options, lists, 
         base = images.as_posix() + "/"
     seen: dict[str, str] = {}
     unique = []
-    for name, numbers, where in entries:
+    for name, numbers, fov, where in entries:
         source = base + name
         if name in seen:
             reason = f"{name} is registered again (first at {earlier(seen[name], where)})"
             faults.sample(where, reason, source, scene)
             continue
         seen[name] = where
-        unique.append((name, numbers, where))
+        unique.append((name, numbers, fov, where))
     splits = _splits([e[0] for e in unique], options, lists, prefix)
     rows: list[Row] = []
     numbers: list[list[float]] = []
-    kept = [(n, v, w) for n, v, w in unique if splits[n] is not None]
-    seqs = [PurePosixPath(n).parent.as_posix().replace("/", "-") for n, _, _ in kept]
+    fovs: list[float | None] = []
+    kept = [e for e in unique if splits[e[0]] is not None]
+    seqs = [PurePosixPath(e[0]).parent.as_posix().replace("/", "-") for e in kept]
     seqs = [s if s != "." else "main" for s in seqs]
-    frames = frame_names([n for n, _, _ in kept], [(scene, s) for s in seqs])
-    for (name, values, where), seq, frame in zip(kept, seqs, frames, strict=True):
+    frames = frame_names([e[0] for e in kept], [(scene, s) for s in seqs])
+    for (name, values, fov, where), seq, frame in zip(kept, seqs, frames, strict=True):
         source = base + name
         reason = tree.image_fault(name)
         if reason is not None:
@@ -302,6 +387,7 @@ def _scene_records(dataset, scene, root, images: Path, entries, options, lists, 
             continue
         rows.append(Row(scene, splits[name], seq, frame, source, images / name, None, where))
         numbers.append(values)
+        fovs.append(fov)
     if not rows:
         return []
     arr = np.asarray(numbers, dtype=np.float64)
@@ -313,5 +399,6 @@ def _scene_records(dataset, scene, root, images: Path, entries, options, lists, 
         return []
     positions, orientations = pose_from_w2c(quats[keep], arr[keep, 4:])
     return to_records(
-        dataset, [r for r, k in zip(rows, keep, strict=True) if k], positions, orientations
+        dataset, [r for r, k in zip(rows, keep, strict=True) if k], positions, orientations,
+        hfov_deg=[f for f, k in zip(fovs, keep, strict=True) if k],
     )

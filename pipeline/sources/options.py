@@ -38,6 +38,10 @@ class SourceOptions:
     # bad sample, so a label file cannot pull any image of the host into a pack. True: the
     # user knows the images live elsewhere (`msapr pack --allow-outside-root`).
     allow_outside: bool = False
+    # Every image's horizontal field of view in degrees, recorded in the manifests in place
+    # of what the reader found (`msapr pack --hfov`): for datasets whose files do not say it
+    # (Cambridge, csv, table) or say it wrongly. None: the reader's (or none).
+    hfov_deg: float | None = None
 
     def __post_init__(self) -> None:
         for name, value, choices in (
@@ -49,5 +53,8 @@ class SourceOptions:
             if value not in choices:
                 shown = ", ".join(repr(c) for c in choices if c is not None)
                 raise SourceError(f"{name}: {value!r} is not one of {shown}")
+        if self.hfov_deg is not None and not 0 < self.hfov_deg < 180:
+            raise SourceError(f"--hfov: {self.hfov_deg} must be a field of view in degrees, "
+                              "in (0, 180): the image's width as an angle seen from the camera")
         if self.test_every < 0:
             raise SourceError(f"--test-every: {self.test_every} must be >= 1 (or 0: not used)")

@@ -42,9 +42,12 @@ def merge_reasons(*lists: list[str | None]) -> list[str | None]:
 
 
 def to_records(
-    dataset: str, rows: list[Row], positions: np.ndarray, orientations: np.ndarray
+    dataset: str, rows: list[Row], positions: np.ndarray, orientations: np.ndarray,
+    hfov_deg: float | list[float | None] | None = None,
 ) -> list[Record]:
-    """Records from rows and their converted poses (N, 3) centres, (N, 4) w,x,y,z c2w."""
+    """Records from rows and their converted poses (N, 3) centres, (N, 4) w,x,y,z c2w, and
+    the images' horizontal fields of view (one for all, one per row, or None: unknown)."""
+    fovs = hfov_deg if isinstance(hfov_deg, list) else [hfov_deg] * len(rows)
     return [
         Record(
             dataset=dataset,
@@ -57,10 +60,11 @@ def to_records(
             source=r.source,
             path=r.path,
             member=r.member,
+            hfov_deg=fov,
         )
         # "+ 0.0" turns -0.0 (from sign flips) into 0.0, so manifests print cleanly.
-        for r, p, q in zip(
-            rows, (positions + 0.0).tolist(), (orientations + 0.0).tolist(), strict=True
+        for r, p, q, fov in zip(
+            rows, (positions + 0.0).tolist(), (orientations + 0.0).tolist(), fovs, strict=True
         )
     ]
 

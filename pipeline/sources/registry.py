@@ -27,7 +27,7 @@ from msapr.pipeline.sources.errors import SourceError
 # is tried before the generic table, scene folders before COLMAP models).
 READERS: tuple[ModuleType, ...] = (sevenscenes, cambridge, colmap, csvref, table)
 FORMATS: tuple[str, ...] = tuple(r.FORMAT for r in READERS)
-COMMON_OPTIONS = ("format", "name", "on_error", "allow_outside")
+COMMON_OPTIONS = ("format", "name", "on_error", "allow_outside", "hfov_deg")
 
 
 def reader(fmt: str) -> ModuleType:

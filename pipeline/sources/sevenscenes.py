@@ -30,6 +30,9 @@ from msapr.pipeline.sources.scenefolders import detect_scene, load_scenes, resol
 from msapr.pipeline.sources.tree import Tree, outside_reason
 
 FORMAT = "7scenes"
+# The dataset's documented calibration: focal length 585 px, principal point (320, 240), for
+# its 640x480 images: a horizontal field of view of 2 atan(320 / 585) = 57.36 degrees.
+HFOV_DEG = math.degrees(2 * math.atan(320 / 585))
 OPTIONS = ("scenes", "poses_only")  # SourceOptions fields this reader uses (besides name, on_error)
 DESCRIPTION = "a 7Scenes scene folder or zip (TrainSplit.txt, TestSplit.txt), or a root of them"
 SPLIT_FILES = {"train": "TrainSplit.txt", "test": "TestSplit.txt"}
@@ -189,4 +192,4 @@ def read_scene(tree: Tree, dataset: str, faults: Faults, poses_only: bool = Fals
         return []
     rows = [r for r, k in zip(rows, keep, strict=True) if k]
     positions, quats = pose_from_c2w_matrix(matrices[keep])
-    return to_records(dataset, rows, positions, quats)
+    return to_records(dataset, rows, positions, quats, hfov_deg=HFOV_DEG)
