@@ -316,6 +316,13 @@ def _collect(pack: Path | RemotePath, dataset: str, split: str,
         fault = stored_pose_fault(row["position"], row["orientation"])
         raise SelectionError(f"{path}: sample {row['key']!r}: {fault} ({len(bad)} such "
                              "rows); re-pack the dataset with `msapr pack`")
+    fov = arrays["hfov_deg"]
+    bad = np.flatnonzero(~np.isnan(fov) & ~((fov > 0) & (fov < 180)))
+    if len(bad):
+        row = table.slice(int(bad[0]), 1).to_pylist()[0]
+        raise SelectionError(f"{path}: sample {row['key']!r}: field of view hfov_deg="
+                             f"{row['hfov_deg']!r} is not in (0, 180) degrees ({len(bad)} such "
+                             "rows); re-pack the dataset with `msapr pack` (--hfov DEG)")
     cols = {c: table.column(c).to_pylist()
             for c in ("key", "shard", "dataset", "scene", "width", "height", "sha256")}
     arrays["sha256"] = cols["sha256"]

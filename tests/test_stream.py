@@ -459,6 +459,10 @@ def test_crop_turn_takes_each_images_field_of_view_from_the_manifest(tmp_path):
     pack = write_pack(tmp_path / "fov", {("d", "wide"): [6], ("d", "tall"): [6]},
                       size=_mixed_size, hfov=recorded)
     _check_turned_crops(pack, 16, 50.0, lambda i: recorded(i) or 50.0)
+    bad = write_pack(tmp_path / "bad", {("d", "s"): [3]}, hfov=lambda i: -10.0 if i == 1 else 60.0)
+    with pytest.raises(SelectionError, match=r"d-train.parquet: sample 'd_s_seq-00_000001': "
+                       r"field of view hfov_deg=-10.0 is not in \(0, 180\)"):
+        SceneStream([bad], cfg(), batch_size=2, image_size=16, crop_turn_fov=50.0)
 
 
 def test_image_size_larger_than_the_images_is_an_error_at_start(packs):
