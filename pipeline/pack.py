@@ -381,6 +381,9 @@ def _pack_dataset(
     index: dict[str, dict[str, dict]] = {split: {} for split in SPLITS}
     for shard in plan:
         d = done[shard.rel]
+        fov = {s.key: s.record.hfov_deg for s in shard.samples}
+        for row in d.rows:  # the reader's (or --hfov's) now, also in a kept shard's rows
+            row["hfov_deg"] = fov.get(row["key"])
         rows[shard.split] += d.rows
         rejects += d.rejects
         index[shard.split][shard.rel] = {
@@ -573,7 +576,9 @@ class _StatCache:
 def _fingerprint(shard: _Shard, opts: PackOptions, stat: _StatCache) -> str:
     """A hash of everything that decides a shard's bytes and rows: format version, encoding
     options, and per sample its key, labels, source file and its size/mtime. (The error
-    policy only decides whether a shard with rejects may be kept: see ``_reuse``.)"""
+    policy only decides whether a shard with rejects may be kept: see ``_reuse``. A sample's
+    field of view is in its manifest row only, set from the record whether or not the shard
+    is kept.)"""
     h = hashlib.sha256()
     head = [
         PACK_FORMAT,
@@ -600,7 +605,6 @@ def _fingerprint(shard: _Shard, opts: PackOptions, stat: _StatCache) -> str:
                     str(r.path),
                     r.member,
                     stat(r.path),
-                    r.hfov_deg,
                 ]
             ).encode()
         )

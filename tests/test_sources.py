@@ -777,10 +777,15 @@ def test_pack_records_the_field_of_view_and_old_manifests_read_as_unknown(tmp_pa
         pq.write_table(table.drop_columns(["hfov_deg"]), f)
     rows = read_manifests(out).to_pylist()
     assert len(rows) == 8 and {r["hfov_deg"] for r in rows} == {None}
-    # Packing again with --hfov records it (those shards are made again: their rows changed).
+    # Packing again records what the reader says now (the shards are kept: only rows change),
+    # and --hfov what it says.
+    report = pack(out, [str(seven)], PackOptions(workers=0)).datasets[0]
+    assert report.encoded == 0 and report.reused == report.shards
+    assert {round(r["hfov_deg"], 3) for r in read_manifests(out, ["7Scenes"]).to_pylist()} \
+        == {57.358}
     report = pack(out, [str(cam)], PackOptions(workers=0), SourceOptions(hfov_deg=59.8))
+    assert report.datasets[0].encoded == 0
     assert {r["hfov_deg"] for r in read_manifests(out, ["Cambridge"]).to_pylist()} == {59.8}
-    assert report is not None
 
 
 def test_colmap_truncated_binary(tmp_path):
