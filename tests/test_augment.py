@@ -132,12 +132,17 @@ def test_rotating_90_degrees_moves_a_points_projection_with_the_label():
     assert want[0].tolist() == pytest.approx([10.0, 8.0])
 
 
+def random_cameras(b: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``b`` random camera centres (float64) and orientations (float32, w >= 0)."""
+    g = torch.Generator().manual_seed(seed)
+    position = torch.randn(b, 3, generator=g, dtype=torch.float64)
+    return position, canonical_quat(torch.randn(b, 4, generator=g, dtype=torch.float64)).float()
+
+
 def test_random_rotation_in_the_augmenter_keeps_points_on_their_projection():
     b, n, f = 4, 41, 30.0
     c = (n - 1) / 2
-    g = torch.Generator().manual_seed(2)
-    position = torch.randn(b, 3, generator=g, dtype=torch.float64)
-    orientation = canonical_quat(torch.randn(b, 4, generator=g, dtype=torch.float64)).float()
+    position, orientation = random_cameras(b, 2)
     uv = torch.tensor([[28.0, 12.0], [10.0, 30.0], [33.0, 33.0], [8.0, 9.0]], dtype=torch.float64)
     world = scene_point(uv, position, orientation, f, c, c)
     yy, xx = torch.meshgrid(torch.arange(n), torch.arange(n), indexing="ij")
@@ -195,9 +200,7 @@ def test_crop_turn_labels_a_random_crop_as_the_camera_turned_to_its_centre():
 def test_turned_view_keeps_points_of_any_depth_on_their_projection():
     b, n, f = 4, 41, 30.0
     c = (n - 1) / 2
-    g = torch.Generator().manual_seed(4)
-    position = torch.randn(b, 3, generator=g, dtype=torch.float64)
-    orientation = canonical_quat(torch.randn(b, 4, generator=g, dtype=torch.float64)).float()
+    position, orientation = random_cameras(b, 4)
     uv = torch.tensor([[24.0, 14.0], [14.0, 26.0], [26.0, 25.0], [15.0, 15.0]], dtype=torch.float64)
     depth = torch.tensor([0.5, 2.0, 8.0, 40.0], dtype=torch.float64)  # parallax plays no part
     world = torch.cat([scene_point(uv[i:i + 1], position[i:i + 1], orientation[i:i + 1], f, c, c,
