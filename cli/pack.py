@@ -100,7 +100,7 @@ def command(
     ),
     column: list[str] = typer.Option(
         [], "--column", metavar="LOGICAL=ACTUAL", help=_for("columns") + "read a logical "
-        "column (image, scene, split, seq, frame, x, y, z, q1..q4) from another column. "
+        "column (image, scene, split, seq, frame, x, y, z, q1..q4, hfov) from another column. "
         "Repeatable."
     ),
     test_every: int = typer.Option(
@@ -113,8 +113,8 @@ def command(
     hfov: float = typer.Option(
         None, "--hfov", metavar="DEG", help="Every image's horizontal field of view in "
         "degrees, recorded in the manifests (pose-consistent crops, augment.crop_turn_fov, use "
-        "it). Default: what the dataset's files say (7Scenes: 57.4, COLMAP: its cameras; "
-        "Cambridge, csv, table: unknown)."),
+        "it). Default: what the dataset's files say (7Scenes: 57.4, COLMAP: its cameras, "
+        "table: its hfov column; Cambridge, csv: unknown)."),
     scenes: list[str] = typer.Option(
         [], "--scenes", help="Pack only these scenes (comma-separated or repeated; "
         + _for("scenes").rstrip(": ") + ")."

@@ -742,6 +742,23 @@ def test_colmap_damaged_cameras_file_is_named(tmp_path):
         load_source(str(project), SourceOptions(test_every=2))
 
 
+def test_table_field_of_view_column_per_row(tmp_path):
+    (tmp_path / "imgs").mkdir()
+    lines = ["image,split,x,y,z,qw,qx,qy,qz,FOV"]
+    for i, fov in enumerate(["60", "", "wide", "200", "35.5"]):
+        (tmp_path / "imgs" / f"a{i}.png").write_bytes(PNG)
+        lines.append(f"imgs/a{i}.png,train,1,2,3,{','.join(map(str, Q_C2W))},{fov}")
+    (tmp_path / "poses.csv").write_text("\n".join(lines) + "\n")
+    res = load_source(str(tmp_path / "poses.csv"), SourceOptions(on_error="skip"))
+    assert [(r.frame, r.hfov_deg) for r in res.records] == [
+        ("a0", 60.0), ("a1", None), ("a4", 35.5)]  # an empty cell: unknown
+    assert [re.sub(r".*poses.csv:(\d+): column 'hfov': (\S+) is not a field of view .*",
+                   r"\1 \2", j.reason) for j in res.rejects] == ["4 'wide'", "5 '200'"]
+    with pytest.raises(SourceError, match=r"poses.csv:4: column 'hfov': 'wide' is not a field "
+                       r"of view in degrees"):
+        load_source(str(tmp_path / "poses.csv"))
+
+
 def test_hfov_option_sets_every_images_field_of_view_and_is_checked(tmp_path):
     root = write_cambridge(tmp_path / "Cambridge", scenes=("KingsCollege",), frames=2)
     res = load_source(str(root), SourceOptions(hfov_deg=62.5))

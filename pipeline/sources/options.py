@@ -40,7 +40,8 @@ class SourceOptions:
     allow_outside: bool = False
     # Every image's horizontal field of view in degrees, recorded in the manifests in place
     # of what the reader found (`msapr pack --hfov`): for datasets whose files do not say it
-    # (Cambridge, csv, table) or say it wrongly. None: the reader's (or none).
+    # (Cambridge, csv, a table without an hfov column) or say it wrongly. None: the
+    # reader's (or none).
     hfov_deg: float | None = None
 
     def __post_init__(self) -> None:

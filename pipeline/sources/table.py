@@ -12,6 +12,8 @@ logical      needed    found by default under (case-insensitive)
 ``scene``    no        scene (default: one scene named after the dataset)
 ``seq``      no        seq, sequence (default: the image's folder, else ``main``)
 ``frame``    no        frame (default: the image's file name without extension)
+``hfov``     no        hfov, hfov_deg, fov: the image's horizontal field of view in
+                       degrees (default, or an empty cell: unknown; ``--hfov`` overrides)
 ===========  ========  ============================================================
 
 Conventions are explicit options: ``--quat-order`` (the order of q1..q4: ``wxyz`` or
@@ -52,7 +54,8 @@ OPTIONS = ("root", "convention", "position", "quat_order", "columns", "scenes",
            "poses_only")
 DESCRIPTION = "a table of images and poses (.csv, .parquet or .pq)"
 SUFFIXES = (".csv", ".parquet", ".pq")
-LOGICAL = ("image", "scene", "split", "seq", "frame", "x", "y", "z", "q1", "q2", "q3", "q4")
+LOGICAL = ("image", "scene", "split", "seq", "frame", "x", "y", "z", "q1", "q2", "q3", "q4",
+           "hfov")
 REQUIRED = ("image", "split", "x", "y", "z", "q1", "q2", "q3", "q4")
 NUMERIC = ("x", "y", "z", "q1", "q2", "q3", "q4")
 ALIASES = {
@@ -61,6 +64,7 @@ ALIASES = {
     "split": ("split",),
     "seq": ("seq", "sequence"),
     "frame": ("frame",),
+    "hfov": ("hfov", "hfov_deg", "fov"),
     "x": ("x", "tx", "t1"),
     "y": ("y", "ty", "t2"),
     "z": ("z", "tz", "t3"),
@@ -220,6 +224,7 @@ class _Candidate:
     path: Path
     location: str
     numbers: list[float]
+    hfov: float | None = None
 
 
 def _row_candidate(
@@ -271,9 +276,17 @@ def _row_candidate(
     if not exists and not poses_only:
         faults.sample(location, f"image {path} is missing", source, scene)
         return None
+    hfov = None
+    if _text(cells, "hfov", i):
+        hfov = _number(cells["hfov"][i])
+        if hfov is None or not 0 < hfov < 180:
+            reason = (f"column 'hfov': {cells['hfov'][i]!r} is not a field of view in degrees "
+                      "(in (0, 180); leave the cell empty where it is unknown)")
+            faults.sample(location, reason, source, scene)
+            return None
     seq = _text(cells, "seq", i) or (PurePosixPath(source).parent.name or "main")
     frame = _text(cells, "frame", i)
-    return _Candidate(scene, split, seq, frame, source, path, location, numbers)
+    return _Candidate(scene, split, seq, frame, source, path, location, numbers, hfov)
 
 
 def load_tables(
@@ -314,6 +327,7 @@ def load_tables(
     derived = frame_names([c.source for c in found], [(c.scene, c.seq) for c in found])
     rows: list[Row] = []
     numbers: list[list[float]] = []
+    fovs: list[float | None] = []
     frames: dict[tuple[str, str, str], str] = {}
     for c, frame in zip(found, derived, strict=True):
         key = (c.scene, c.seq, c.frame or frame)
@@ -325,6 +339,7 @@ def load_tables(
         frames[key] = c.location
         rows.append(Row(c.scene, c.split, c.seq, key[2], c.source, c.path, None, c.location))
         numbers.append(c.numbers)
+        fovs.append(c.hfov)
     records: list[Record] = []
     if rows:
         arr = np.asarray(numbers, dtype=np.float64)
@@ -339,7 +354,8 @@ def load_tables(
             positions, orientations = convert_poses(
                 arr[keep, :3], quats[keep], convention, position
             )
-            records = to_records(dataset, kept, positions, orientations)
+            records = to_records(dataset, kept, positions, orientations,
+                                 hfov_deg=[v for v, k in zip(fovs, keep, strict=True) if k])
     return finish(dataset, fmt, root, records, faults, {s: scenes[s] for s in chosen})
 
 
