@@ -81,14 +81,13 @@ def focal_px(width, fov_deg: float) -> np.ndarray:
     return np.asarray(width, np.float64) / 2 / np.tan(np.radians(fov_deg) / 2)
 
 
-def crop_ray(top, left, crop: int, height, width, fov_deg) -> np.ndarray:
+def crop_ray(top, left, crop: int, height, width, focal) -> np.ndarray:
     """The direction (..., 3) in the camera's frame (x right, y down, z forward) of the centre
-    of the ``crop x crop`` window at ``top``/``left`` of an image ``height x width`` (arrays
-    or numbers) whose horizontal field of view is ``fov_deg`` (degrees, one or per image),
-    the principal point at the image centre: ``(dx, dy, focal)`` in pixels; the centre
-    crop's is ``(0, 0, focal)``."""
+    of the ``crop x crop`` window at ``top``/``left`` of an image ``height x width`` whose
+    focal length is ``focal`` pixels (arrays or numbers; :func:`focal_px` from a field of
+    view), the principal point at the image centre: ``(dx, dy, focal)`` in pixels; the
+    centre crop's is ``(0, 0, focal)``."""
     width = np.asarray(width, np.float64)
-    focal = focal_px(width, fov_deg)
     dx = np.asarray(left, np.float64) - (width - crop) / 2
     dy = np.asarray(top, np.float64) - (np.asarray(height, np.float64) - crop) / 2
     return np.stack(np.broadcast_arrays(dx, dy, focal), axis=-1)
@@ -238,11 +237,10 @@ class Augmenter:
                 x = crop_batch(x, top, left, c)
                 if random_crop and self.cfg.crop_turn_fov:
                     q = out["orientation"]
-                    fov = self.cfg.crop_turn_fov
-                    if batch.get("focal") is not None:  # per image, as the stream found it
-                        f = batch["focal"].cpu().double().numpy()
-                        fov = np.degrees(2 * np.arctan(w / 2 / f))
-                    ray = crop_ray(top.numpy(), left.numpy(), c, h, w, fov)
+                    focal = batch.get("focal")  # per image, as the stream found it
+                    focal = (focal_px(w, self.cfg.crop_turn_fov) if focal is None
+                             else focal.cpu().double().numpy())
+                    ray = crop_ray(top.numpy(), left.numpy(), c, h, w, focal)
                     turned = turn_to_ray(q.detach().cpu().double().numpy(), ray)
                     out["orientation"] = torch.from_numpy(turned).to(q.device, q.dtype)
             if self.train and self.cfg.turn_deg > 0 and b:

@@ -561,7 +561,7 @@ class _StreamDataset(IterableDataset):
         u = rng.random((len(samples), 2))
         positions, orientations, scenes, keys, skipped = [], [], [], [], []
         focals = []  # with crop_turn_fov: each image's focal length in pixels
-        turns = []  # (top, left, height, width, fov) of each random crop, with crop_turn_fov
+        turns = []  # (top, left, height, width) of each random crop, with crop_turn_fov
         turn = self.crop_turn_fov > 0 and self.crop != "centre" and self.image_size is not None
         if self.ring is not None:
             k, out = self.ring.slot(self._worker, self._made)
@@ -597,7 +597,7 @@ class _StreamDataset(IterableDataset):
                     x = int(random_offset(w, s, ux, self.crop_shift))
                 img = img[y:y + s, x:x + s]
                 if turn:
-                    turns.append((y, x, h, w, fov))
+                    turns.append((y, x, h, w))
             out[n] = img
             n += 1
             positions.append(d.position)
@@ -606,9 +606,9 @@ class _StreamDataset(IterableDataset):
             keys.append(raw.key)
             del d, img  # the decoder's next output reuses this memory, still in cache
         if turns:
-            top, left, height, width, fov = np.asarray(turns, np.float64).T
+            top, left, height, width = np.asarray(turns, np.float64).T
             orientations = turn_to_ray(np.asarray(orientations), crop_ray(
-                top, left, self.image_size, height, width, fov))
+                top, left, self.image_size, height, width, np.asarray(focals)))
         arrays = {"position": np.asarray(positions, np.float32).reshape(-1, 3),
                   "orientation": np.asarray(orientations, np.float32).reshape(-1, 4),
                   "scene": np.asarray(scenes, np.int64)}
