@@ -94,7 +94,7 @@ def epoch_samples(probs: Sequence[float], sizes: Sequence[int], override: int = 
 
 
 class SceneDraws:
-    """The seeded sequence of scene draws of one consumer (a rank's DataLoader worker).
+    """The seeded sequence of scene draws of one consumer (a rank's loader worker).
 
     Draw ``m`` is ``searchsorted(cdf, u_m)`` for the ``m``-th double ``u_m`` of a PCG64
     stream seeded with ``(seed, consumer)``; doubles are generated one 64-bit output each,

@@ -1,12 +1,13 @@
-"""The stream's schedule: which batch each rank and DataLoader worker makes, from which shards.
+"""The stream's schedule: which batch each rank and loader worker makes, from which shards.
 
 Everything here is arithmetic on indices and seeds (no I/O), so a resumed stream recomputes
 exactly where an uninterrupted one would be. Terms:
 
 * a **rank** makes the batches ``g = 0, 1, 2, ...`` of its stream (every rank the same
-  number: DDP never waits on a rank that ran out). Its ``W = max(1, workers)`` DataLoader
+  number: DDP never waits on a rank that ran out). Its ``W = max(1, workers)`` loader
   workers take turns: batch ``g`` is made by worker role ``g % W`` as that role's batch
-  ``j = g // W``; torch's DataLoader returns worker batches in that same round-robin order.
+  ``j = g // W``; the stream takes worker batches in that same round-robin order (so does
+  torch's DataLoader, used where processes are spawned).
 * a **consumer** is one (rank, role) pair, ``c = rank * W + role``, of ``C = world_size * W``.
   Each consumer has its own infinite sample stream; its batch ``j`` is samples
   ``[j B, (j + 1) B)`` of it.
@@ -70,7 +71,7 @@ class Schedule:
     batch_size: int
     rank: int
     world_size: int
-    workers: int  # logical roles per rank, max(1, DataLoader workers)
+    workers: int  # logical roles per rank, max(1, loader workers)
     block: int  # shuffle block size (samples)
     probs: tuple[float, ...]  # p_s per scene index
     scene_tags: tuple[int, ...]  # per scene: a stable number from (dataset, scene)
@@ -86,9 +87,9 @@ class Schedule:
         return self.rank * self.workers + role
 
     def worker_batches(self, start: int, end: int | None, worker: int) -> range:
-        """The rank batches ``g`` in ``[start, end)`` that DataLoader worker ``worker`` makes
+        """The rank batches ``g`` in ``[start, end)`` that loader worker ``worker`` makes
         when a loader starts at batch ``start``: every ``W``-th from ``start + worker``, so
-        that torch's round-robin order over workers is the order of ``g``. ``end=None``:
+        that the round-robin order over workers is the order of ``g``. ``end=None``:
         endless (a range too long to ever finish)."""
         stop = end if end is not None else start + (1 << 62)
         return range(start + worker, stop, self.workers)

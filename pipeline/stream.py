@@ -11,9 +11,11 @@ for batch in stream.loader():       # endless in "infinite" mode
 
 Stages, in order (each in its own module): select scenes and shards from the packs'
 manifests (:mod:`~msapr.pipeline.selection`), mix scenes (:mod:`~msapr.pipeline.mixing`),
-schedule shards over ranks and DataLoader workers and shuffle
+schedule shards over ranks and loader workers and shuffle
 (:mod:`~msapr.pipeline.schedule`), read and decode safely (:mod:`~msapr.pipeline.decode`),
-crop to a common size where image sizes differ, collate uint8 batches, pin them. Augmentation
+crop to a common size where image sizes differ, collate uint8 batches, pin them. Loader
+workers are forked processes on Linux (:mod:`~msapr.pipeline.forked`: a pipe each way, the
+images in shared memory), torch DataLoader workers where processes are spawned. Augmentation
 and the conversion to float happen on the training device
 (:mod:`msapr.pipeline.augment`).
 """
@@ -48,6 +50,7 @@ from msapr.pipeline.decode import (
     decode_sample,
     read_selected,
 )
+from msapr.pipeline.forked import ForkedWorkers
 from msapr.pipeline.mixing import SceneDraws, epoch_samples, scene_probabilities
 from msapr.pipeline.schedule import MODES, OnceIndex, Schedule, make_schedule
 from msapr.pipeline.selection import Selection, select
@@ -81,7 +84,7 @@ class SceneStream:
             (``s3://bucket/pack``, ``gs://``, ``az://``, ``https://``, ``pipe:...``; read
             with ``cfg.storage_options``, remote shards through ``cfg.cache_dir``), mixed
             freely. Where a pack lies changes nothing in the data or the state.
-        cfg: what to select and how to mix (``DataConfig``; ``cfg.workers`` DataLoader workers).
+        cfg: what to select and how to mix (``DataConfig``; ``cfg.workers`` loader workers).
         split: ``"train"`` or ``"test"``.
         part: ``"train"`` / ``"val"`` (the held-out part of the train split) / ``"all"``;
             default ``"train"`` for the train split, ``"all"`` for test.
@@ -211,7 +214,7 @@ class SceneStream:
         return self._batches // max(1, self.schedule.epoch_batches)
 
     def loader(self) -> _Loader:
-        """An iterable over the next batches, made by ``data.workers`` DataLoader workers:
+        """An iterable over the next batches, made by ``data.workers`` loader workers:
         endless (``infinite``), to the end of the current epoch (``epoch``), or the rest of
         the pass, a new pass once one is complete (``once``). ``len()`` of it: the batches
         it will yield (``infinite``: a very large number)."""
@@ -311,7 +314,9 @@ class SceneStream:
 
 
 class _Loader:
-    """What :meth:`SceneStream.loader` returns: iterating it runs a DataLoader."""
+    """What :meth:`SceneStream.loader` returns: iterating it starts the loader workers
+    (``data.workers``; 0: batches are made in this process) and ends them when the iteration
+    ends, is closed, or is dropped."""
 
     def __init__(self, stream: SceneStream, start: int, end: int | None):
         self._stream, self._start, self._end = stream, start, end
@@ -325,19 +330,31 @@ class _Loader:
             raise StreamError("this loader was already used; call stream.loader() again")
         workers = s.cfg.workers
         ring = _Ring.make(workers, _PREFETCH, s.batch_size, s.image_hw)
-        loader = DataLoader(
-            s._dataset(self._start, self._end, ring), batch_size=None, collate_fn=_as_made,
-            num_workers=workers,
-            pin_memory=s.pin_memory, prefetch_factor=_PREFETCH if workers else None,
-            worker_init_fn=functools.partial(_worker_init, os.getpid()) if workers else None,
-            # Its own generator: iterating never draws from (and shifts) the global RNG.
-            generator=torch.Generator().manual_seed(s.seed))
+        dataset = s._dataset(self._start, self._end, ring)
+        pool: ForkedWorkers | None = None
+        n = self._end - self._start if self._end is not None else None
+        if n == 0:
+            wires: Iterator[_Wire] = iter(())
+        elif workers == 0:  # in this process
+            wires = dataset.batches(0)
+        elif ring is not None:  # forked workers (Linux): msapr.pipeline.forked
+            pool = ForkedWorkers(dataset.batches, workers, ahead=_PREFETCH,
+                                 init=functools.partial(_worker_init, os.getpid()))
+            wires = _in_turn(pool, n)
+        else:  # spawned workers: torch's DataLoader, which pickles the dataset for each
+            wires = iter(DataLoader(
+                dataset, batch_size=None, collate_fn=_as_made, num_workers=workers,
+                pin_memory=s.pin_memory, prefetch_factor=_PREFETCH,
+                worker_init_fn=functools.partial(_worker_init, os.getpid()),
+                # Its own generator: iterating never draws from (and shifts) the global RNG.
+                generator=torch.Generator().manual_seed(s.seed)))
+        pin = s.pin_memory and (workers == 0 or pool is not None)
         # Consecutive batches whose every sample was skipped; an epoch's worth of them (a
         # whole `once` pass) means the data are unusable (see SceneStream).
         empty, delivered = 0, 0
         limit = max(1, s.schedule.epoch_batches)
         try:
-            for wire in loader:
+            for i, wire in enumerate(wires):
                 if wire.error is not None:
                     raise ShardError(wire.error)
                 for shard, message in wire.skipped:
@@ -349,27 +366,41 @@ class _Loader:
                 empty = 0 if n or not wire.skipped else empty + 1
                 if empty >= limit:
                     s._all_skipped(empty)
-                yield wire.tensors()
+                batch = (wire.pin_memory() if pin else wire).tensors()  # out of the ring
+                if pool is not None:
+                    pool.release(i % workers)
+                yield batch
             if s.mode == "once" and not delivered and s.skipped:
                 s._all_skipped(self._end - self._start)
         finally:
+            if pool is not None:
+                pool.close()
             if ring is not None:
                 _RINGS.pop(ring.id, None)
 
 
-_PREFETCH = 2  # batches each DataLoader worker makes ahead
+def _in_turn(pool: ForkedWorkers, n: int | None) -> Iterator[_Wire]:
+    """The loader's ``n`` batches (``None``: endless), batch ``i`` from worker ``i % W``:
+    the rank's batch order (:meth:`Schedule.worker_batches`)."""
+    workers = len(pool.pids)
+    for i in itertools.count() if n is None else range(n):
+        yield pool.get(i % workers)
+
+
+_PREFETCH = 2  # batches each loader worker makes ahead
 _RINGS: dict[int, _Ring] = {}  # the rings of this process's running loaders, by id
 _RING_IDS = itertools.count()
 
 
 class _Ring:
-    """Shared memory for the images of the batches in flight from the DataLoader workers:
+    """Shared memory for the images of the batches in flight from the loader workers:
     an anonymous shared mapping made before the workers fork, ``slots`` batch images per
     worker. A worker collates its ``c``-th batch straight into its slot ``c % slots`` and
-    sends the rest of the batch (small) through its pipe; the main process (or the pin
-    thread) copies the image out when the batch arrives. A worker is never more than
-    ``prefetch`` batches ahead of the batch the main process is taking, so with ``slots =
-    prefetch + 3`` a slot is never rewritten before it is read; each slot's header holds the
+    sends the rest of the batch (small) through its pipe; the main process copies the image
+    out when the batch arrives. A worker is never more than ``prefetch`` batches ahead of
+    the batches the main process has copied out (:mod:`~msapr.pipeline.forked`'s tokens), so
+    with ``slots = prefetch + 3`` a slot is never rewritten before it is read; each slot's
+    header holds the
     batch number written into it, checked before and after the copy. Measured here this
     saves the worker the pickling and the pipe transfer of the images (a tenth of its time).
     Only with forked workers (Linux' default), where the mapping is inherited."""
@@ -432,8 +463,8 @@ class _Wire:
     """A batch on its way from a worker: numpy arrays, sent by value through the worker's
     pipe. Measured here, that costs the worker less than torch's shared-memory tensors (a new
     shared-memory file, its page faults and a file-descriptor transfer for every tensor of
-    every batch). The DataLoader's pin-memory thread calls :meth:`pin_memory`; otherwise
-    :meth:`tensors` makes the tensors in the main process."""
+    every batch). :meth:`tensors` makes the tensors in the main process, :meth:`pin_memory`
+    pinned ones (also called by a DataLoader's pin-memory thread)."""
 
     def __init__(self, arrays: dict[str, Any] | None = None, keys: list[str] | None = None,
                  skipped: list[tuple[str, str]] | None = None, error: str | None = None,
@@ -477,7 +508,7 @@ class _Wire:
 
 
 class _StreamDataset(IterableDataset):
-    """The per-worker batch maker; plain data, so DataLoader workers get a copy."""
+    """The per-worker batch maker; plain data, so loader workers get a copy."""
 
     def __init__(self, selection: Selection, schedule: Schedule, start: int, end: int | None,
                  image_size: int | None, crop: str, resize_short: int, draft: bool,
@@ -504,11 +535,15 @@ class _StreamDataset(IterableDataset):
         self._checking = True
 
     def __iter__(self) -> Iterator[_Wire]:
+        """A torch DataLoader worker's batches (platforms that do not fork)."""
         info = get_worker_info()
-        worker = info.id if info is not None else 0
-        self._worker = worker
         if info is None:
             self.ring = None  # in the main process: no copy to save
+        return self.batches(info.id if info is not None else 0)
+
+    def batches(self, worker: int) -> Iterator[_Wire]:
+        """Worker ``worker``'s batches, in order (see :meth:`Schedule.worker_batches`)."""
+        self._worker = worker
         try:
             if self.sched.mode == "once":
                 yield from self._once(worker)
@@ -558,7 +593,7 @@ class _StreamDataset(IterableDataset):
         """Decode, crop and collate; the crop draws depend on the slots, not on skips. Each
         image is copied into the batch (a ring slot with workers) right after it is decoded,
         while it is still in the CPU's cache."""
-        u = rng.random((len(samples), 2))
+        u = rng.random((len(samples), 2)).tolist()  # Python floats: cheaper arithmetic
         positions, orientations, scenes, keys, skipped = [], [], [], [], []
         focals = []  # with crop_turn_fov: each image's focal length in pixels
         turns = []  # (top, left, height, width) of each random crop, with crop_turn_fov

@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import pickle
 import shutil
+import signal
+import sys
 from collections import Counter
 from pathlib import Path
 
@@ -664,3 +667,65 @@ def test_the_verify_setting_never_changes_the_batches(packs):
         assert torch.equal(_images(got[v]), _images(got["always"]))
         for x, y in zip(got[v], got["always"], strict=True):
             assert torch.equal(x["position"], y["position"])
+
+
+def _live_children() -> set[int]:
+    """PIDs of this process's children that have not ended (zombies are ended, unreaped)."""
+    kids = set()
+    for d in Path("/proc").iterdir():
+        try:
+            stat = (d / "stat").read_text()
+        except (OSError, ValueError):
+            continue
+        state, ppid = stat[stat.rindex(")") + 2:].split()[:2]
+        if int(ppid) == os.getpid():
+            if state != "Z":
+                kids.add(int(d.name))
+    return kids
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="forked workers")
+def test_a_loader_left_early_ends_and_reaps_its_workers(packs):
+    a, b = packs
+    before = _live_children()
+    it = iter(SceneStream([a, b], cfg(workers=2), batch_size=4).loader())
+    next(it)
+    workers = _live_children() - before
+    assert len(workers) == 2
+    it.close()
+    for pid in workers:
+        with pytest.raises(ChildProcessError):  # reaped: no zombie left behind
+            os.waitpid(pid, os.WNOHANG)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="forked workers")
+def test_a_killed_loader_worker_is_an_error_naming_it(packs):
+    a, b = packs
+    before = _live_children()
+    it = iter(SceneStream([a, b], cfg(workers=1), batch_size=4).loader())
+    next(it)
+    (pid,) = _live_children() - before
+    os.kill(pid, signal.SIGKILL)
+    with pytest.raises(MsaprError, match=rf"loader worker 0 \(pid {pid}\) was killed by signal "
+                                         "SIGKILL.*data.workers=0"):
+        for _ in range(10):
+            next(it)
+
+
+def test_torch_dataloader_workers_give_the_same_batches(packs, monkeypatch):
+    """Where processes are spawned (no shared ring) the stream runs torch DataLoader workers;
+    forced here by taking the ring away, the batches are the same as the forked workers'."""
+    from msapr.pipeline import stream as stream_module
+
+    a, b = packs
+
+    def batches():
+        return take(SceneStream([a, b], cfg(workers=2), batch_size=4, seed=5), 7)
+
+    forked = batches()
+    monkeypatch.setattr(stream_module._Ring, "make", classmethod(lambda cls, *args: None))
+    loaded = batches()
+    assert keys_of(loaded) == keys_of(forked)
+    for x, y in zip(loaded, forked, strict=True):
+        assert torch.equal(x["image"], y["image"])
+        assert torch.equal(x["orientation"], y["orientation"])
