@@ -7,17 +7,18 @@ implementation reads) and in a pack as 341x256 JPEGs (quality 95, ``msapr pack``
 
 * ``decode_only_images_per_s``: decoding the pack's JPEG bytes from memory to uint8 arrays
   with the stream's own decoder, nothing else, in the main process: the limit of one core;
-* ``decode_only_worker_images_per_s``: the same decoding in one DataLoader worker, where the
-  stream's work runs, each measurement paired with a one-worker stream measurement right
-  after it (``--pairs`` per round); ``ratio_w1_vs_decode_only_worker`` is the median of the
-  pairs' ratios (``cpu_ratio_...``: per CPU second of the worker);
+* ``decode_only_worker_images_per_s``: the same decoding in one loader worker of the
+  stream's own kind (msapr.pipeline.forked), where the stream's work runs, each measurement
+  paired with a one-worker stream measurement right after it (``--pairs`` per round);
+  ``ratio_w1_vs_decode_only_worker`` is the median of the pairs' ratios (``cpu_ratio_...``:
+  per CPU second of the worker);
 * ``per_file_images_per_s``: a reference-style per-file loader: open the PNG file, decode,
   resize the short side to 256, random crop 224, colour jitter (0.5, 0.5, 0.5, 0.2) and
   normalise, per sample, with PIL and numpy;
 * ``stream_w{0,1,2}_images_per_s``: ``SceneStream`` (infinite mode, batch 8, the recipe's
   ``resize_short=256`` and 224 crop done in the worker, augmentation off since it runs on the
-  GPU) with 0 / 1 / 2 DataLoader
-  workers, timed from the first batch on (worker start-up reported separately);
+  GPU) with 0 / 1 / 2 loader workers, timed from the first batch on (worker start-up
+  reported separately);
   ``images_per_s`` is the one-worker figure;
 * ``s3_warm_images_per_s``, ``s3_cold_images_per_s``, ``s3_stream_images_per_s``: the same
   one-worker stream reading the pack from a loopback S3 server (moto's standalone server, in
@@ -30,7 +31,7 @@ implementation reads) and in a pack as 341x256 JPEGs (quality 95, ``msapr pack``
   CPU, for machines without a GPU.
 
 Besides images per wall-clock second, each loader is also measured per CPU second of the
-process doing the work (``*_per_cpu_s``; for the stream, of its DataLoader workers, read
+process doing the work (``*_per_cpu_s``; for the stream, of its loader workers, read
 from ``/proc``), which is what "per worker" means and is far less sensitive to other jobs
 on a shared machine. ``--rounds`` interleaves all measurements and the medians are
 reported. The last line of ``--json`` output is one JSON object. Compare ratios within one
@@ -140,7 +141,7 @@ def rate(fn, items: list, seconds: float) -> tuple[float, float]:
 
 
 def children_cpu_s() -> float:
-    """CPU seconds used so far by this process's live children (the DataLoader workers)."""
+    """CPU seconds used so far by this process's live children (the loader workers)."""
     me, total = os.getpid(), 0
     for d in os.listdir("/proc"):
         if not d.isdigit():
@@ -209,44 +210,35 @@ def stream_rate(pack: Path | str, workers: int, batches: int, verify: str = "nev
             "main_cpu_s_per_image": (c2 - c1) / n}
 
 
-class _DecodeOnly:
-    """An iterable dataset that only decodes: batches of 8 of the stored JPEGs, decoded with
-    the stream's decoder and dropped; each batch sends its count (an int) through the
-    worker's pipe. The decode-only baseline measured where the stream's work runs, in a
-    DataLoader worker."""
+def _decode_only(jpgs: list[bytes], batch: int = 8):
+    """Batches of ``batch`` of the stored JPEGs, decoded with the stream's decoder and
+    dropped; each batch sends only its count (an int) back."""
+    from msapr.manifests.images import decode_image
 
-    def __init__(self, jpgs: list[bytes], batch: int = 8):
-        self.jpgs, self.batch = jpgs, batch
-
-    def __iter__(self):
-        from msapr.manifests.images import decode_image
-
-        i, n = 0, len(self.jpgs)
-        while True:
-            for _ in range(self.batch):
-                decode_image(self.jpgs[i % n], "jpg")
-                i += 1
-            yield self.batch
+    i, n = 0, len(jpgs)
+    while True:
+        for _ in range(batch):
+            decode_image(jpgs[i % n], "jpg")
+            i += 1
+        yield batch
 
 
 def decode_worker_rate(jpgs: list[bytes], batches: int) -> dict[str, float]:
-    """``_DecodeOnly`` in one DataLoader worker (one torch thread, as the stream's): images
-    per wall second after the first batch and per CPU second of the worker."""
+    """Decode-only batches in one loader worker of the stream's own kind (a forked process
+    on one torch thread, msapr.pipeline.forked; the same prefetch): images per wall second
+    after the first batch and per CPU second of the worker."""
     import torch
-    from torch.utils.data import DataLoader, IterableDataset
+    from msapr.pipeline.forked import ForkedWorkers
 
-    ds = type("DecodeOnly", (_DecodeOnly, IterableDataset), {})(jpgs)
-    # No collation: the default would turn a numpy array into a tensor sent through shared
-    # memory, a cost of its own (the stream sends numpy arrays by value, msapr.pipeline.stream).
-    loader = DataLoader(ds, batch_size=None, num_workers=1, collate_fn=lambda b: b,
-                        worker_init_fn=lambda _: torch.set_num_threads(1))
-    it = iter(loader)
-    next(it)
-    t1, k1 = time.perf_counter(), children_cpu_s()
-    for _ in range(batches):
-        next(it)
-    t2, k2 = time.perf_counter(), children_cpu_s()
-    del it
+    with ForkedWorkers(lambda w: _decode_only(jpgs), 1, ahead=2,
+                       init=lambda w: torch.set_num_threads(1)) as pool:
+        pool.get(0)
+        pool.release(0)
+        t1, k1 = time.perf_counter(), children_cpu_s()
+        for _ in range(batches):
+            pool.get(0)
+            pool.release(0)
+        t2, k2 = time.perf_counter(), children_cpu_s()
     n = batches * 8
     return {"wall": n / (t2 - t1), "worker_cpu": n / (k2 - k1)}
 
@@ -314,7 +306,7 @@ def main() -> None:
     import torch
     from msapr.manifests.images import decode_image
 
-    torch.set_num_threads(1)  # one core per measured loader, as a DataLoader worker has
+    torch.set_num_threads(1)  # one core per measured loader, as a loader worker has
     out: dict = {"images": args.images, "recipe": "stored 341x256 JPEG q95 -> 224 crop",
                  "cpu_count": os.cpu_count(), "python": platform.python_version(),
                  "torch": torch.__version__}
@@ -353,7 +345,7 @@ def main() -> None:
                 args.seconds / 2)
             r["per_file_images_per_s"], r["per_file_images_per_cpu_s"] = rate(
                 lambda p: per_file_sample(p, rng), pngs, args.seconds)
-            # The bar's ratio: decode-only in the main process and in a DataLoader worker, then
+            # The bar's ratio: decode-only in the main process and in a loader worker, then
             # the one-worker stream, back to back, ``--pairs`` times; medians of the rates and
             # of each triple's ratios. The two vCPUs of a shared VM change speed from one
             # second to the next (the same decode loop measured 0.8-1.5 ms per image within a
