@@ -43,6 +43,10 @@ _ITEM, _END, _CRASH = 0, 1, 2
 _HEAD = struct.Struct("<BQ")
 _POLL_S = 5.0  # how often a parent waiting for a result checks that its worker lives
 _GRACE_S = 1.0  # how long close() lets workers exit on their own before killing them
+# The parent's ends of the pipes of every pool of this process that is open: a worker
+# closes them all, so that only a pool's own parent holds them (a worker of one pool must
+# not keep another pool's pipes open, or that pool's workers would not see it close them).
+_PARENT_FDS: set[int] = set()
 
 
 class WorkerDied(MsaprError):
@@ -113,24 +117,32 @@ class ForkedWorkers:
         self._data: list[int] = []
         self._tokens: list[int] = []
         self._ended: list[bool] = []
+        self.returncodes: list[int | None] = []  # as subprocess's: -N if killed by signal N
         try:
             for w in range(workers):
                 data_r, data_w = os.pipe()
                 tok_r, tok_w = os.pipe()
-                pid = os.fork()
+                try:
+                    pid = os.fork()
+                except OSError:
+                    for fd in (data_r, data_w, tok_r, tok_w):
+                        os.close(fd)
+                    raise
                 if pid == 0:  # the child keeps only its own two ends
                     try:
-                        for fd in (*self._data, *self._tokens, data_r, tok_w):
+                        for fd in (*_PARENT_FDS, data_r, tok_w):
                             os.close(fd)
                         _work(make, w, data_w, tok_r, ahead, init)
                     finally:
                         os._exit(1)
                 os.close(data_w)
                 os.close(tok_r)
+                _PARENT_FDS.update((data_r, tok_w))
                 self._pids.append(pid)
                 self._data.append(data_r)
                 self._tokens.append(tok_w)
                 self._ended.append(False)
+                self.returncodes.append(None)
         except BaseException:
             self.close()
             raise
@@ -191,6 +203,8 @@ class ForkedWorkers:
         if done == 0:
             return None
         self._pids[worker] = -pid  # reaped: never signalled again (its PID may be reused)
+        self.returncodes[worker] = (-os.WTERMSIG(status) if os.WIFSIGNALED(status)
+                                    else os.WEXITSTATUS(status))
         return status
 
     def _check_alive(self, worker: int) -> None:
@@ -217,7 +231,8 @@ class ForkedWorkers:
     def close(self) -> None:
         """Stop every worker: close the pipes, let them exit, kill what is left."""
         for fd in (*self._tokens, *self._data):
-            with contextlib.suppress(OSError):
+            if fd in _PARENT_FDS:
+                _PARENT_FDS.discard(fd)
                 os.close(fd)
         self._tokens, self._data = [-1] * len(self._pids), [-1] * len(self._pids)
         deadline = time.monotonic() + _GRACE_S

@@ -117,3 +117,14 @@ def test_workers_ignore_ctrl_c_and_the_parent_ends_them():
         os.kill(pool.pids[0], signal.SIGINT)
         pool.release(0)
         assert pool.get(0) == 1
+
+
+def test_closing_a_pool_ends_its_workers_while_another_pool_is_open():
+    """A worker of a second pool holds none of the first pool's pipes, so the first pool's
+    workers see it close them and exit by themselves (not killed after the grace)."""
+    first = ForkedWorkers(_counting(), 1, ahead=1)
+    with ForkedWorkers(_counting(), 2, ahead=1) as second:
+        assert first.get(0) == 0 and second.get(1) == 1000
+        first.close()
+        assert first.returncodes == [0]
+    assert second.returncodes == [0, 0]
