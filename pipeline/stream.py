@@ -474,14 +474,17 @@ class _Wire:
         self.ring = ring  # (ring id, slot, batch number, images): the image is in a _Ring
         self._tensors: dict[str, Any] | None = None
 
-    def _image_from_ring(self) -> None:
+    def _image_from_ring(self, pin: bool = False) -> None:
+        """Copy the image out of its ring slot: into pinned memory with ``pin`` (one copy)."""
         ring_id, k, number, n = self.ring
         ring = _RINGS.get(ring_id)
         if ring is None:
             raise StreamError("a batch arrived after its loader was closed")
         headers = ring.headers()
         _, data = ring.slot(k // ring.slots, k % ring.slots)
-        image = np.array(data[:n]) if headers[k] == number else None
+        image = None
+        if headers[k] == number:
+            image = torch.from_numpy(data[:n]).pin_memory() if pin else np.array(data[:n])
         if image is None or headers[k] != number:
             raise StreamError(f"batch {number}'s image was overwritten before it was read "
                               "(a loader bug); set data.workers=0 and report it")
@@ -493,16 +496,23 @@ class _Wire:
         if self._tensors is None:
             if self.ring is not None:
                 self._image_from_ring()
-            t = {k: torch.from_numpy(v) for k, v in self.arrays.items()}
+            t = {k: v if isinstance(v, torch.Tensor) else torch.from_numpy(v)
+                 for k, v in self.arrays.items()}
             t["image"] = t["image"].permute(0, 3, 1, 2)  # (B, H, W, 3) -> (B, 3, H, W)
             t["key"] = self.keys
             self._tensors = t
         return self._tensors
 
     def pin_memory(self, device: str | None = None) -> _Wire:
+        """The batch with its tensors in pinned memory (the image copied once, from its ring
+        slot when it is in one)."""
+        pinned = set()
+        if self.ring is not None and self._tensors is None:
+            self._image_from_ring(pin=True)
+            pinned.add("image")
         t = self.tensors()
         for k, v in t.items():
-            if isinstance(v, torch.Tensor):
+            if isinstance(v, torch.Tensor) and k not in pinned:
                 t[k] = v.pin_memory()
         return self
 

@@ -729,3 +729,19 @@ def test_torch_dataloader_workers_give_the_same_batches(packs, monkeypatch):
     for x, y in zip(loaded, forked, strict=True):
         assert torch.equal(x["image"], y["image"])
         assert torch.equal(x["orientation"], y["orientation"])
+
+
+def test_pinned_batches_copy_the_image_once_out_of_the_workers_ring(packs, monkeypatch):
+    # No CUDA here: stand in for pinning (a copy) to count what is pinned.
+    a, b = packs
+    plain = take(SceneStream([a, b], cfg(workers=1), batch_size=4, seed=2), 3)
+    pinned = []
+    monkeypatch.setattr(torch.Tensor, "pin_memory",
+                        lambda self, *args: pinned.append(tuple(self.shape)) or self.clone())
+    batches = take(SceneStream([a, b], cfg(workers=1), batch_size=4, seed=2, pin_memory=True), 3)
+    images = [shape for shape in pinned if len(shape) == 4]
+    assert len(images) == 3 and len(pinned) == 3 * 4  # image, position, orientation, scene
+    assert images[0][-1] == 3  # copied straight out of the ring: (B, H, W, 3)
+    for x, y in zip(batches, plain, strict=True):
+        assert x["key"] == y["key"] and torch.equal(x["image"], y["image"])
+        assert torch.equal(x["position"], y["position"])
