@@ -25,6 +25,7 @@ its PID and what happened; workers also end with their parent (``init`` is expec
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import os
 import pickle
@@ -34,6 +35,7 @@ import struct
 import sys
 import time
 import traceback
+import weakref
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -47,6 +49,7 @@ _GRACE_S = 1.0  # how long close() lets workers exit on their own before killing
 # closes them all, so that only a pool's own parent holds them (a worker of one pool must
 # not keep another pool's pipes open, or that pool's workers would not see it close them).
 _PARENT_FDS: set[int] = set()
+_OPEN: weakref.WeakSet[ForkedWorkers] = weakref.WeakSet()  # closed at exit, before teardown
 
 
 class WorkerDied(MsaprError):
@@ -143,6 +146,7 @@ class ForkedWorkers:
                 self._tokens.append(tok_w)
                 self._ended.append(False)
                 self.returncodes.append(None)
+            _OPEN.add(self)
         except BaseException:
             self.close()
             raise
@@ -230,6 +234,7 @@ class ForkedWorkers:
 
     def close(self) -> None:
         """Stop every worker: close the pipes, let them exit, kill what is left."""
+        _OPEN.discard(self)
         for fd in (*self._tokens, *self._data):
             if fd in _PARENT_FDS:
                 _PARENT_FDS.discard(fd)
@@ -248,3 +253,11 @@ class ForkedWorkers:
     def __del__(self) -> None:
         with contextlib.suppress(Exception):
             self.close()
+
+
+@atexit.register
+def _close_open() -> None:
+    """End the workers of pools still open when the interpreter exits (a loader that was
+    never finished or closed), while everything close() needs still exists."""
+    for pool in list(_OPEN):
+        pool.close()

@@ -128,3 +128,19 @@ def test_closing_a_pool_ends_its_workers_while_another_pool_is_open():
         first.close()
         assert first.returncodes == [0]
     assert second.returncodes == [0, 0]
+
+
+def test_a_pool_left_open_at_exit_is_closed_quietly(tmp_path):
+    """A script that never closes its loader exits cleanly: its workers are ended at exit
+    (before the interpreter tears its modules down), nothing is printed."""
+    import subprocess
+
+    script = tmp_path / "left_open.py"
+    script.write_text(
+        "import itertools, os\n"
+        "from msapr.pipeline.forked import ForkedWorkers\n"
+        "pool = ForkedWorkers(lambda w: itertools.count(), 2, ahead=1)\n"
+        "assert pool.get(0) == 0\n")
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0 and done.stderr == ""
