@@ -684,13 +684,17 @@ def _live_children() -> set[int]:
     return kids
 
 
+def _started(packs, workers: int):
+    """A loader that has made its first batch, and the PIDs of its workers."""
+    before = _live_children()
+    it = iter(SceneStream(list(packs), cfg(workers=workers), batch_size=4).loader())
+    next(it)
+    return it, _live_children() - before
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="forked workers")
 def test_a_loader_left_early_ends_and_reaps_its_workers(packs):
-    a, b = packs
-    before = _live_children()
-    it = iter(SceneStream([a, b], cfg(workers=2), batch_size=4).loader())
-    next(it)
-    workers = _live_children() - before
+    it, workers = _started(packs, 2)
     assert len(workers) == 2
     it.close()
     for pid in workers:
@@ -700,11 +704,7 @@ def test_a_loader_left_early_ends_and_reaps_its_workers(packs):
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="forked workers")
 def test_a_killed_loader_worker_is_an_error_naming_it(packs):
-    a, b = packs
-    before = _live_children()
-    it = iter(SceneStream([a, b], cfg(workers=1), batch_size=4).loader())
-    next(it)
-    (pid,) = _live_children() - before
+    it, (pid,) = _started(packs, 1)
     os.kill(pid, signal.SIGKILL)
     with pytest.raises(MsaprError, match=rf"loader worker 0 \(pid {pid}\) was killed by signal "
                                          "SIGKILL.*data.workers=0"):
