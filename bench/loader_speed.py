@@ -395,6 +395,10 @@ def main() -> None:
         out[k] = float(np.median([r[k] for r in rounds]))
     if not args.verify_cost:
         out["images_per_s"] = out["stream_w1_images_per_s"]
+        # The bar as written: the ratio of the two medians (the paired ratio's
+        # median, ratio_w1_vs_decode_only, is the steadier estimate of the same thing).
+        out["images_per_s_vs_decode_only"] = (out["images_per_s"]
+                                              / out["decode_only_images_per_s"])
     out["rounds"] = args.rounds
     out = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in out.items()}
     width = max(map(len, out))
