@@ -2,10 +2,10 @@
 takes them, with one pipe each way and nothing else.
 
 Used by :mod:`msapr.pipeline.stream` on Linux (where processes fork) in place of torch's
-DataLoader workers. Measured here, the DataLoader's machinery costs a worker 0.2-0.4 ms a
-batch (its index queue, the feeder thread that pickles each result, the hand-offs of the
-interpreter lock between the two): 5-8% of decoding a batch of eight 341x256 JPEGs. These
-workers send each result from their own thread and receive no index at all:
+DataLoader workers. Measured here, the DataLoader's machinery costs a worker about 0.25 ms
+a batch (its index queue, the feeder thread that pickles each result, the hand-offs of the
+interpreter lock between the two): some 5% of decoding a batch of eight 341x256 JPEGs.
+These workers send each result from their own thread and receive no index at all:
 what worker ``w`` makes is the caller's iterator ``make(w)``, fixed in advance.
 
 Protocol, per worker: a data pipe (the worker writes messages: a kind, a length, the
