@@ -520,8 +520,8 @@ class _Wire:
         return self._tensors
 
     def pin_memory(self, device: str | None = None) -> _Wire:
-        """The batch with its tensors in pinned memory (an image in the ring is pinned as
-        it comes out of it, not copied out first and pinned after)."""
+        """The batch with its tensors in pinned memory (an image in the ring: its crops
+        gathered out of it, then pinned)."""
         pinned = set()
         if self.ring is not None and self._tensors is None:
             self._image_from_ring(pin=True)
