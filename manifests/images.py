@@ -4,7 +4,7 @@ conversion of any image mode to 8-bit RGB, the pixel limit, and decoding to arra
 Used by `pack` (encode), the stream and `verify` (decode stored samples) and `predict`
 (users' own files), so every path sees the same pixels for the same file.
 
-Only Pillow, numpy and (when installed) simplejpeg: no torch, so `pack` and `verify` workers
+Only Pillow, numpy and (when installed) kornia_rs: no torch, so `pack` and `verify` workers
 start in a fraction of a second.
 """
 
@@ -20,11 +20,11 @@ import numpy as np
 from msapr.config.errors import MsaprError
 from PIL import Image, UnidentifiedImageError
 
-try:  # libjpeg-turbo straight to arrays, into a caller's buffer too: about 1.5x PIL's
-    import simplejpeg as _turbo  # decode + copy on these images
-except ImportError:  # pragma: no cover - a dependency, but stay usable without it
-    _turbo = None
-_TURBO_SPACES = ("YCbCr", "Gray")  # JPEG colour spaces the fast decoder converts as Pillow does
+try:  # kornia's libjpeg-turbo decoder, about 1.5x PIL's decode + copy on these images
+    from kornia_rs.io import ImageDecoder as _RsDecoder
+except ImportError:  # pragma: no cover - kornia_rs ships with kornia, but stay usable without
+    _RsDecoder = None
+_rs_decoder: dict[int, object] = {}  # one per process (a worker does not share its parent's)
 
 # Stored image member extension -> Pillow format name (`msapr pack --image-format`).
 IMAGE_FORMATS = {"jpg": "JPEG", "png": "PNG", "webp": "WEBP"}
@@ -165,37 +165,35 @@ def has_signature(data: bytes, ext: str) -> bool:
     return data.startswith(_MAGIC[ext]) and (ext != "webp" or data[8:12] == b"WEBP")
 
 
-def decode_image(data: bytes, ext: str, *, resize_short: int = 0, draft: bool = True,
-                 out: np.ndarray | None = None) -> np.ndarray:
+def decode_image(data: bytes, ext: str, *, resize_short: int = 0,
+                 draft: bool = True) -> np.ndarray:
     """``(H, W, 3)`` uint8 RGB from stored image bytes of format ``ext`` (jpg, png, webp).
 
     ``resize_short > 0`` shrinks the short side to that size by :func:`resized_size`
     (bilinear); for JPEGs, ``draft`` first lets the decoder skip DCT detail the resize would
-    discard. ``out``: a writable C-contiguous uint8 buffer of at least ``H * W * 3`` bytes
-    that a JPEG needing no resize is decoded into, its start then being the returned array
-    (other images ignore it: use the returned array, never ``out`` itself). Raises
-    :class:`ImageFault` for bytes that are not a decodable image of ``ext``.
+    discard. Raises :class:`ImageFault` for bytes that are not a decodable image of ``ext``.
     """
     fmt = IMAGE_FORMATS[ext]
     if not has_signature(data, ext):
         raise ImageFault(f"the bytes are not a {fmt} file (wrong signature)")
     limit = max_pixels()
-    if ext == "jpg" and _turbo is not None:
+    if ext == "jpg" and _RsDecoder is not None:
         # The fast decoder whenever the image needs no resize: the stream's usual case, a
         # pack stored at the recipe's short side (341x256 under resize_short=256).
+        dec = _rs_decoder.get(os.getpid())
+        if dec is None:
+            dec = _rs_decoder[os.getpid()] = _RsDecoder()
         try:
-            height, width, colorspace, _ = _turbo.decode_jpeg_header(data)
-            if width * height > limit:  # the fast decoder has no bound: check it first
-                raise _too_large(width, height, limit)
-            # CMYK and YCCK (Adobe) JPEGs are Pillow's: its conversion is the pack's rule.
-            if colorspace in _TURBO_SPACES and resized_size(width, height, resize_short) == (
-                    width, height):
-                fits = out is not None and out.nbytes >= width * height * 3
-                return _turbo.decode_jpeg(data, "RGB", buffer=out if fits else None)
+            size = dec.read_header(data)  # the fast decoder has no bound: check it first
+            if size.width * size.height > limit:
+                raise _too_large(size.width, size.height, limit)
+            if resized_size(size.width, size.height, resize_short) == (size.width,
+                                                                       size.height):
+                return dec.decode(data)
         except ImageFault:
             raise
-        except Exception:  # bytes it refuses: Pillow decides below, and names what is wrong
-            pass
+        except Exception:  # kornia_rs refuses some valid JPEGs (CMYK): Pillow decides
+            pass  # below, and names what is wrong when the bytes are broken
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", Image.DecompressionBombWarning)
         try:

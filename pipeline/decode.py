@@ -168,13 +168,11 @@ class Decoded:
 
 
 def decode_sample(raw: RawSample, identity: tuple[str, str], *, resize_short: int = 0,
-                  draft: bool = True, verify: bool = False,
-                  out: np.ndarray | None = None) -> Decoded:
+                  draft: bool = True, verify: bool = False) -> Decoded:
     """Decode one checked sample of scene ``identity``, its label from the manifest row;
     raises :class:`ShardError` naming the shard and key when its content is malformed, or
     (``verify``: ``data.verify``) when its label member or image bytes are not the
-    manifest's. ``out``: a buffer the image may be decoded into
-    (:func:`~msapr.manifests.images.decode_image`)."""
+    manifest's."""
     index, i = raw.index, raw.row
     width, height = int(index.width[i]), int(index.height[i])
     position, orientation = index.position[i], index.orientation[i]
@@ -189,8 +187,7 @@ def decode_sample(raw: RawSample, identity: tuple[str, str], *, resize_short: in
             if why:
                 raise ValueError(why)
         ext = sample.image_ext(raw.fields)
-        image = decode_image(raw.fields[ext], ext, resize_short=resize_short, draft=draft,
-                             out=out)
+        image = decode_image(raw.fields[ext], ext, resize_short=resize_short, draft=draft)
         w, h = resized_size(width, height, resize_short)
         if image.shape != (h, w, 3):
             raise ValueError(f"the image decodes to shape {image.shape}, the manifest's "

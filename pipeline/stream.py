@@ -302,12 +302,6 @@ class SceneStream:
         (w, h), = delivered
         return h, w
 
-    def _largest_image(self) -> int:
-        """Bytes of the largest decoded image of the selection (after ``resize_short``)."""
-        return max((3 * w * h for info in self.selection.scenes for w, h in
-                    (resized_size(*size, self.resize_short) for size in info.sizes)),
-                   default=3 * self.image_hw[0] * self.image_hw[1])
-
     def _dataset(self, start: int, end: int | None, ring: _Ring | None = None
                  ) -> _StreamDataset:
         cfg = self.cfg
@@ -335,7 +329,7 @@ class _Loader:
         if s._batches != self._start:
             raise StreamError("this loader was already used; call stream.loader() again")
         workers = s.cfg.workers
-        ring = _Ring.make(workers, _PREFETCH, s.batch_size, s.image_hw, s._largest_image())
+        ring = _Ring.make(workers, _PREFETCH, s.batch_size, s.image_hw)
         dataset = s._dataset(self._start, self._end, ring)
         pool: ForkedWorkers | None = None
         n = self._end - self._start if self._end is not None else None
@@ -400,39 +394,34 @@ _RING_IDS = itertools.count()
 
 class _Ring:
     """Shared memory for the images of the batches in flight from the loader workers:
-    an anonymous shared mapping made before the workers fork, ``slots`` batches per worker,
-    each slot one region per image large enough for the selection's largest decoded image.
-    A worker decodes its ``c``-th batch's JPEGs straight into the regions of its slot ``c %
-    slots`` (other images: their crop is copied there) and sends the rest of the batch
-    (small: labels, keys, where each image and its crop lie) through its pipe; the main
-    process copies the crops out when the batch arrives. A worker is never more than
-    ``prefetch`` batches ahead of the batches the main process has copied out
-    (:mod:`~msapr.pipeline.forked`'s tokens), so with ``slots = prefetch + 1`` a slot is
-    never rewritten before it is read; each slot's header holds the batch number written
-    into it, checked before and after the copy. Measured here this saves the worker the
-    pickling and the pipe transfer of the images (a tenth of its time), and decoding in
-    place the copy of each crop (4%). Only with forked workers (Linux' default), where the
-    mapping is inherited."""
+    an anonymous shared mapping made before the workers fork, ``slots`` batch images per
+    worker. A worker collates its ``c``-th batch straight into its slot ``c % slots`` and
+    sends the rest of the batch (small) through its pipe; the main process copies the image
+    out when the batch arrives. A worker is never more than ``prefetch`` batches ahead of
+    the batches the main process has copied out (:mod:`~msapr.pipeline.forked`'s tokens), so
+    with ``slots = prefetch + 3`` a slot is never rewritten before it is read; each slot's
+    header holds the
+    batch number written into it, checked before and after the copy. Measured here this
+    saves the worker the pickling and the pipe transfer of the images (a tenth of its time).
+    Only with forked workers (Linux' default), where the mapping is inherited."""
 
-    def __init__(self, workers: int, slots: int, batch: int, image_bytes: int,
-                 hw: tuple[int, int]):
+    def __init__(self, workers: int, slots: int, shape: tuple[int, ...]):
         self.id = next(_RING_IDS)
-        self.workers, self.slots, self.hw = workers, slots, hw
-        self.shape = (batch, image_bytes)  # a slot: one region per image of a batch
-        self.slot_bytes = batch * image_bytes
+        self.workers, self.slots, self.shape = workers, slots, shape
+        self.slot_bytes = int(np.prod(shape))
         self.head = 64 * (-(-8 * workers * slots // 64))
         self.buf = mmap.mmap(-1, self.head + workers * slots * self.slot_bytes)
         self._headers: np.ndarray | None = None
         _RINGS[self.id] = self
 
     @classmethod
-    def make(cls, workers: int, prefetch: int, batch: int, hw: tuple[int, int],
-             image_bytes: int) -> _Ring | None:
+    def make(cls, workers: int, prefetch: int, batch: int, hw: tuple[int, int]
+             ) -> _Ring | None:
         method = torch.multiprocessing.get_start_method(allow_none=True)
         if workers < 1 or not sys.platform.startswith("linux") or method not in (None,
                                                                                   "fork"):
             return None
-        return cls(workers, prefetch + 1, batch, max(image_bytes, 3 * hw[0] * hw[1]), hw)
+        return cls(workers, prefetch + 3, (batch, *hw, 3))
 
     def __getstate__(self):
         raise TypeError("the loader's shared ring reaches workers by fork only")
@@ -443,7 +432,7 @@ class _Ring:
         return self._headers
 
     def slot(self, worker: int, index: int) -> tuple[int, np.ndarray]:
-        """``(header index, the slot's (B, image bytes) regions)``."""
+        """``(header index, the slot's (B, H, W, 3) array)``."""
         k = worker * self.slots + index % self.slots
         data = np.frombuffer(self.buf, np.uint8, self.slot_bytes,
                              self.head + k * self.slot_bytes).reshape(self.shape)
@@ -479,33 +468,28 @@ class _Wire:
 
     def __init__(self, arrays: dict[str, Any] | None = None, keys: list[str] | None = None,
                  skipped: list[tuple[str, str]] | None = None, error: str | None = None,
-                 ring: tuple[int, int, int, int] | None = None,
-                 places: np.ndarray | None = None):
+                 ring: tuple[int, int, int, int] | None = None):
         self.arrays, self.keys = arrays or {}, keys or []
         self.skipped, self.error = skipped or [], error
         self.ring = ring  # (ring id, slot, batch number, images): the image is in a _Ring
-        self.places = places  # with a ring: (n, 4) per image (h, w, y, x) of it and its crop
         self._tensors: dict[str, Any] | None = None
 
     def _image_from_ring(self, pin: bool = False) -> None:
-        """Copy each image's crop out of its ring region (then into pinned memory with
-        ``pin``)."""
+        """Copy the image out of its ring slot: into pinned memory with ``pin`` (one copy)."""
         ring_id, k, number, n = self.ring
         ring = _RINGS.get(ring_id)
         if ring is None:
             raise StreamError("a batch arrived after its loader was closed")
         headers = ring.headers()
-        _, regions = ring.slot(k // ring.slots, k % ring.slots)
-        H, W = ring.hw
-        image = np.empty((n, H, W, 3), np.uint8)
+        _, data = ring.slot(k // ring.slots, k % ring.slots)
+        image = None
         if headers[k] == number:
-            for i, (h, w, y, x) in enumerate(self.places.tolist()):
-                image[i] = regions[i, :h * w * 3].reshape(h, w, 3)[y:y + H, x:x + W]
-        if headers[k] != number:
+            image = torch.from_numpy(data[:n]).pin_memory() if pin else np.array(data[:n])
+        if image is None or headers[k] != number:
             raise StreamError(f"batch {number}'s image was overwritten before it was read "
                               "(a loader bug); set data.workers=0 and report it")
-        self.arrays["image"] = torch.from_numpy(image).pin_memory() if pin else image
-        self.ring = self.places = None
+        self.arrays["image"] = image
+        self.ring = None
 
     def tensors(self) -> dict[str, Any]:
         """The batch in the documented format; the image is channels-last in memory."""
@@ -520,8 +504,8 @@ class _Wire:
         return self._tensors
 
     def pin_memory(self, device: str | None = None) -> _Wire:
-        """The batch with its tensors in pinned memory (an image in the ring: its crops
-        gathered out of it, then pinned)."""
+        """The batch with its tensors in pinned memory (the image copied once, from its ring
+        slot when it is in one)."""
         pinned = set()
         if self.ring is not None and self._tensors is None:
             self._image_from_ring(pin=True)
@@ -624,20 +608,18 @@ class _StreamDataset(IterableDataset):
         focals = []  # with crop_turn_fov: each image's focal length in pixels
         turns = []  # (top, left, height, width) of each random crop, with crop_turn_fov
         turn = self.crop_turn_fov > 0 and self.crop != "centre" and self.image_size is not None
-        places = []  # with a ring: (h, w, y, x) of each image in its region and of its crop
         if self.ring is not None:
-            k, regions = self.ring.slot(self._worker, self._made)
+            k, out = self.ring.slot(self._worker, self._made)
         else:
             out = np.empty((len(samples), *self.hw, 3), np.uint8)
         n = 0
         identities = self.identities
         for (ux, uy), raw in zip(u, samples, strict=True):
-            region = regions[n] if self.ring is not None else None
             if raw.error is None:
                 try:
                     d = decode_sample(raw, identities[raw.scene],
                                       resize_short=self.resize_short, draft=self.draft,
-                                      verify=verify, out=region)
+                                      verify=verify)
                 except ShardError as e:
                     if self.on_error == "fail":
                         raise ShardError(f"{e}; {self.hint}") from None
@@ -650,26 +632,18 @@ class _StreamDataset(IterableDataset):
                 fov = float(raw.index.hfov[raw.row])
                 fov = fov if fov == fov else self.crop_turn_fov
                 focals.append(focal_px(d.image.shape[1], fov))
-            h, w = img.shape[:2]
-            y = x = 0
             if self.image_size is not None:
                 s = self.image_size
+                h, w = img.shape[:2]
                 if self.crop == "centre":
                     y, x = centre_offset(h, s), centre_offset(w, s)
                 else:
                     y = int(random_offset(h, s, uy, self.crop_shift))
                     x = int(random_offset(w, s, ux, self.crop_shift))
+                img = img[y:y + s, x:x + s]
                 if turn:
                     turns.append((y, x, h, w))
-            if region is None:
-                out[n] = img[y:y + s, x:x + s] if self.image_size is not None else img
-            elif img.ctypes.data == region.ctypes.data:  # decoded in place: crop on the way out
-                places.append((h, w, y, x))
-            else:  # decoded elsewhere: its crop goes into the region
-                crop = img[y:y + s, x:x + s] if self.image_size is not None else img
-                ch, cw = crop.shape[:2]
-                region[:ch * cw * 3].reshape(ch, cw, 3)[...] = crop
-                places.append((ch, cw, 0, 0))
+            out[n] = img
             n += 1
             positions.append(d.position)
             orientations.append(d.orientation)
@@ -690,12 +664,9 @@ class _StreamDataset(IterableDataset):
             self._made += 1
             self.ring.headers()[k] = g
             ring = (self.ring.id, k, g, n)
-        elif self.ring is None:
-            arrays["image"] = out[:n]
         else:
-            arrays["image"] = np.empty((0, *self.hw, 3), np.uint8)
-        return _Wire(arrays, keys, skipped, ring=ring,
-                     places=np.asarray(places, np.int64).reshape(-1, 4) if ring else None)
+            arrays["image"] = out[:n] if self.ring is None else out[:0].copy()
+        return _Wire(arrays, keys, skipped, ring=ring)
 
 
 class _Emitter:

@@ -505,18 +505,12 @@ def test_jpeg_decoders_agree():
     # same pixels; so do JPEGs in other modes (greyscale, CMYK: Pillow's conversion).
     for short in (30, 31, 256):
         assert np.array_equal(decode_image(data, "jpg", resize_short=short), ref)
-    # Into a caller's buffer (the stream's ring): the same pixels, at the buffer's start.
-    buffer = np.full(40 * 30 * 3 + 100, 7, np.uint8)
-    into = decode_image(data, "jpg", out=buffer)
-    assert np.array_equal(into, ref) and into.ctypes.data == buffer.ctypes.data
-    assert np.array_equal(decode_image(data, "jpg", out=buffer[:10]), ref)  # too small: ignored
     for mode in ("L", "CMYK"):
         buf = io.BytesIO()
         Image.fromarray(image_of(6, 40, 30)).convert(mode).save(buf, "JPEG", quality=90)
         want = np.array(Image.open(io.BytesIO(buf.getvalue())).convert("RGB"))
         for short in (0, 30):
             assert np.array_equal(decode_image(buf.getvalue(), "jpg", resize_short=short), want)
-        assert np.array_equal(decode_image(buf.getvalue(), "jpg", out=buffer), want)
 
 
 # ----------------------------------------------------------------------------- bad shards
