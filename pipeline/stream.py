@@ -332,15 +332,15 @@ class _Loader:
         ring = _Ring.make(workers, _PREFETCH, s.batch_size, s.image_hw)
         dataset = s._dataset(self._start, self._end, ring)
         pool: ForkedWorkers | None = None
-        n = self._end - self._start if self._end is not None else None
-        if n == 0:
+        count = self._end - self._start if self._end is not None else None
+        if count == 0:
             wires: Iterator[_Wire] = iter(())
         elif workers == 0:  # in this process
             wires = dataset.batches(0)
         elif ring is not None:  # forked workers (Linux): msapr.pipeline.forked
             pool = ForkedWorkers(dataset.batches, workers, ahead=_PREFETCH,
                                  init=functools.partial(_worker_init, os.getpid()))
-            wires = _in_turn(pool, n)
+            wires = _in_turn(pool, count)
         else:  # spawned workers: torch's DataLoader, which pickles the dataset for each
             wires = iter(DataLoader(
                 dataset, batch_size=None, collate_fn=_as_made, num_workers=workers,
@@ -400,10 +400,10 @@ class _Ring:
     out when the batch arrives. A worker is never more than ``prefetch`` batches ahead of
     the batches the main process has copied out (:mod:`~msapr.pipeline.forked`'s tokens), so
     with ``slots = prefetch + 3`` a slot is never rewritten before it is read; each slot's
-    header holds the
-    batch number written into it, checked before and after the copy. Measured here this
-    saves the worker the pickling and the pipe transfer of the images (a tenth of its time).
-    Only with forked workers (Linux' default), where the mapping is inherited."""
+    header holds the batch number written into it, checked before and after the copy.
+    Measured here this saves the worker the pickling and the pipe transfer of the images (a
+    tenth of its time). Only with forked workers (Linux' default), where the mapping is
+    inherited."""
 
     def __init__(self, workers: int, slots: int, shape: tuple[int, ...]):
         self.id = next(_RING_IDS)
