@@ -159,7 +159,8 @@ class ForkedWorkers:
 
     @property
     def pids(self) -> list[int]:
-        return list(self._pids)
+        """The workers' process IDs, by worker."""
+        return [abs(pid) for pid in self._pids]
 
     def get(self, worker: int) -> Any:
         """Worker ``worker``'s next item; raises :class:`WorkerDied`, :class:`WorkerFailed`,
