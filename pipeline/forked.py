@@ -175,8 +175,8 @@ class ForkedWorkers:
         if kind == _END:
             raise EOFError(f"loader worker {worker} has no more items")
         self._reap(worker)
-        raise WorkerFailed(f"loader worker {worker} (pid {self._pids[worker]}) failed; its "
-                           f"traceback:\n{payload.decode('utf-8', 'replace')}")
+        raise WorkerFailed(f"loader worker {worker} (pid {abs(self._pids[worker])}) failed; "
+                           f"its traceback:\n{payload.decode('utf-8', 'replace')}")
 
     def release(self, worker: int) -> None:
         with contextlib.suppress(BrokenPipeError):  # it has ended: get() tells how

@@ -92,8 +92,8 @@ def test_an_exception_in_a_worker_comes_back_with_its_traceback():
 
     with ForkedWorkers(make, 1, ahead=2) as pool:
         assert pool.get(0) == 1
-        with pytest.raises(WorkerFailed, match=r"(?s)loader worker 0 .*ValueError: a bug in "
-                                               "the batch maker"):
+        with pytest.raises(WorkerFailed, match=rf"(?s)loader worker 0 \(pid {pool.pids[0]}\) "
+                                               "failed.*ValueError: a bug in the batch maker"):
             pool.get(0)
 
 
