@@ -25,6 +25,12 @@ SPLITS = ("train", "test")
 OPTIONAL_COLUMNS = frozenset({"hfov_deg"})
 
 
+def is_field_of_view(deg):
+    """Whether ``deg`` (a number, or elementwise an array) is a usable ``hfov_deg``: a
+    horizontal field of view in (0, 180) degrees (NaN is not)."""
+    return (deg > 0) & (deg < 180)
+
+
 def metadata() -> dict[bytes, bytes]:
     return {
         b"msapr.pose_convention": POSE_CONVENTION.encode(),

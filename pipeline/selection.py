@@ -42,7 +42,7 @@ from msapr.manifests.io import (
     read_scenes,
     shard_index,
 )
-from msapr.manifests.schema import MANIFEST_SCHEMA, SPLITS
+from msapr.manifests.schema import MANIFEST_SCHEMA, SPLITS, is_field_of_view
 from msapr.storage.remote import RemotePath, location
 
 PARTS = ("train", "val", "all")
@@ -317,7 +317,7 @@ def _collect(pack: Path | RemotePath, dataset: str, split: str,
         raise SelectionError(f"{path}: sample {row['key']!r}: {fault} ({len(bad)} such "
                              "rows); re-pack the dataset with `msapr pack`")
     fov = arrays["hfov_deg"]
-    bad = np.flatnonzero(~np.isnan(fov) & ~((fov > 0) & (fov < 180)))
+    bad = np.flatnonzero(~np.isnan(fov) & ~is_field_of_view(fov))
     if len(bad):
         row = table.slice(int(bad[0]), 1).to_pylist()[0]
         raise SelectionError(f"{path}: sample {row['key']!r}: field of view hfov_deg="

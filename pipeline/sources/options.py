@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from msapr.manifests.schema import is_field_of_view
 from msapr.pipeline.sources.errors import SourceError
 
 
@@ -54,7 +55,7 @@ class SourceOptions:
             if value not in choices:
                 shown = ", ".join(repr(c) for c in choices if c is not None)
                 raise SourceError(f"{name}: {value!r} is not one of {shown}")
-        if self.hfov_deg is not None and not 0 < self.hfov_deg < 180:
+        if self.hfov_deg is not None and not is_field_of_view(self.hfov_deg):
             raise SourceError(f"--hfov: {self.hfov_deg} must be a field of view in degrees, "
                               "in (0, 180): the image's width as an angle seen from the camera")
         if self.test_every < 0:

@@ -32,6 +32,7 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 from msapr.geometry.checks import check_finite, check_quaternions
 from msapr.geometry.pose import canonical_quat, pose_from_w2c, quat_c2w_from_w2c
+from msapr.manifests.schema import is_field_of_view
 from msapr.pipeline.sources.base import Layout, Record, SourceResult
 from msapr.pipeline.sources.errors import SourceError
 from msapr.pipeline.sources.faults import Faults, earlier
@@ -279,7 +280,7 @@ def _row_candidate(
     hfov = None
     if _text(cells, "hfov", i):
         hfov = _number(cells["hfov"][i])
-        if hfov is None or not 0 < hfov < 180:
+        if hfov is None or not is_field_of_view(hfov):
             reason = (f"column 'hfov': {cells['hfov'][i]!r} is not a field of view in degrees "
                       "(in (0, 180); leave the cell empty where it is unknown)")
             faults.sample(location, reason, source, scene)
