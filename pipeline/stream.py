@@ -506,13 +506,12 @@ class _Wire:
     def pin_memory(self, device: str | None = None) -> _Wire:
         """The batch with its tensors in pinned memory (the image copied once, from its ring
         slot when it is in one)."""
-        pinned = set()
-        if self.ring is not None and self._tensors is None:
+        from_ring = self.ring is not None and self._tensors is None
+        if from_ring:
             self._image_from_ring(pin=True)
-            pinned.add("image")
         t = self.tensors()
         for k, v in t.items():
-            if isinstance(v, torch.Tensor) and k not in pinned:
+            if isinstance(v, torch.Tensor) and not (from_ring and k == "image"):
                 t[k] = v.pin_memory()
         return self
 
