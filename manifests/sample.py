@@ -85,7 +85,10 @@ def check_image_member(key: str, fields: dict[str, bytes]) -> str | None:
 
 def image_ext(fields: dict[str, bytes]) -> str:
     """The extension of the image member of a checked sample."""
-    return next(e for e in fields if e in IMAGE_EXTS)
+    for ext in fields:  # a loop, not next(generator): once per sample read
+        if ext in IMAGE_EXTS:
+            return ext
+    raise ValueError(f"no image member among {sorted(fields)}")
 
 
 def label_disagrees(data: bytes, identity: tuple[str, str], position: Sequence[float],

@@ -125,7 +125,7 @@ class ShardTruncated(ShardReadError):
     """A shard that ends before a sample its manifest places in it does."""
 
 
-@dataclass
+@dataclass(slots=True)
 class TarSample:
     """One sample as found in a shard: a run of adjacent members sharing ``key``.
 

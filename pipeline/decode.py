@@ -58,7 +58,7 @@ class ShardError(MsaprError):
     """A shard that is not what ``msapr pack`` writes; names the shard and the sample key."""
 
 
-@dataclass
+@dataclass(slots=True)
 class RawSample:
     """A sample as read from its shard, not decoded: ``fields`` maps extension to bytes;
     ``row`` is its place in the shard's :class:`~msapr.pipeline.selection.SampleIndex`
@@ -115,24 +115,26 @@ def read_selected(shard: Shard, *, skip: int = 0, on_error: str = "fail",
             raise ShardError(_about(path, e)) from None
         check_digest = src.remote
         dead: str | None = None  # a remote read failed for good: the rest is not tried
+        keys, offsets, sizes = index.keys, index.offset.tolist(), index.size.tolist()
+        scene = shard.scene
         for i in range(skip, shard.n):
-            key = index.keys[i]
+            key = keys[i]
             if dead is not None:
-                yield RawSample(key, path, shard.scene, {}, dead)
+                yield RawSample(key, path, scene, {}, dead)
                 continue
             checked = members()
             try:
                 found = (read_sample_at if checked else read_image_at)(
-                    src, key, int(index.offset[i]), int(index.size[i]))
+                    src, key, offsets[i], sizes[i])
             except ShardTruncated as e:
                 last = index.keys[i - 1] if i else "(none yet)"
-                raw = RawSample(key, path, shard.scene, {},
+                raw = RawSample(key, path, scene, {},
                                 f"shard {path} cannot be read past sample {last!r} ({e})")
             except ShardReadError as e:
-                raw = RawSample(key, path, shard.scene, {}, _malformed(path, key, str(e)))
+                raw = RawSample(key, path, scene, {}, _malformed(path, key, str(e)))
             except MsaprError as e:  # a remote read that failed for good mid-shard
                 dead = _about(path, e)
-                raw = RawSample(key, path, shard.scene, {}, dead)
+                raw = RawSample(key, path, scene, {}, dead)
             else:
                 why = (sample.check_members if checked else sample.check_image_member)(
                     key, found.fields)
@@ -144,7 +146,7 @@ def read_selected(shard: Shard, *, skip: int = 0, on_error: str = "fail",
                     if hashlib.sha256(image).hexdigest() != index.sha256[i]:
                         why = ("the image bytes differ from the manifest's sha256 (the object "
                                "was changed or corrupted after packing)")
-                raw = RawSample(key, path, shard.scene, found.fields,
+                raw = RawSample(key, path, scene, found.fields,
                                 _malformed(path, key, why) if why else None, index, i,
                                 hashed=check_digest, members=checked)
             if raw.error and on_error == "fail":
@@ -160,7 +162,7 @@ def read_selected(shard: Shard, *, skip: int = 0, on_error: str = "fail",
             src.close()
 
 
-@dataclass
+@dataclass(slots=True)
 class Decoded:
     image: np.ndarray  # (H, W, 3) uint8
     position: np.ndarray  # (3,) float64
@@ -188,11 +190,13 @@ def decode_sample(raw: RawSample, identity: tuple[str, str], *, resize_short: in
                 raise ValueError(why)
         ext = sample.image_ext(raw.fields)
         image = decode_image(raw.fields[ext], ext, resize_short=resize_short, draft=draft)
-        w, h = resized_size(width, height, resize_short)
-        if image.shape != (h, w, 3):
-            raise ValueError(f"the image decodes to shape {image.shape}, the manifest's "
-                             f"{width}x{height} RGB"
-                             + (f" resized to {w}x{h}" if (w, h) != (width, height) else ""))
+        if image.shape != (height, width, 3):  # resized, or not the manifest's image
+            w, h = resized_size(width, height, resize_short)
+            if image.shape != (h, w, 3):
+                raise ValueError(f"the image decodes to shape {image.shape}, the manifest's "
+                                 f"{width}x{height} RGB"
+                                 + (f" resized to {w}x{h}" if (w, h) != (width, height)
+                                    else ""))
         # After decoding: a broken image says how it is broken. A remote image read without
         # a cache was hashed already (read_selected).
         if verify and not raw.hashed and (
@@ -201,4 +205,4 @@ def decode_sample(raw: RawSample, identity: tuple[str, str], *, resize_short: in
                              "swapped images; data.verify)")
     except (ValueError, ImageFault) as e:
         raise ShardError(_malformed(raw.shard, raw.key, str(e))) from None
-    return Decoded(image=image, position=position, orientation=orientation)
+    return Decoded(image, position, orientation)

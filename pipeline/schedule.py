@@ -26,6 +26,9 @@ Shuffled modes (``infinite`` and ``epoch``). A consumer's stream is built in thr
    shuffle buffer, a block's content is known from its position, so resuming costs at most
    one block of reading (no decoding) per worker.
 
+A batch's random crops take two doubles per slot from the consumer's own stream of them
+(:class:`CropDraws`, seeded with ``(seed, c)``), batch ``j`` from double ``2 B j`` on.
+
 ``epoch`` mode cuts the same endless stream into epochs of ``epoch_batches`` batches per rank
 (an epoch's size in samples is defined in :mod:`msapr.pipeline.mixing`); ``infinite`` does
 not cut it. ``once`` mode (evaluation): the selected samples in a fixed order (scene index,
@@ -121,10 +124,10 @@ class Schedule:
         """The emission order (a permutation of ``range(self.block)``) of a block."""
         return _rng(self.seed, _BLOCK_TAG, consumer, block).permutation(self.block).tolist()
 
-    def crop_rng(self, consumer: int, j: int) -> np.random.Generator:
-        """The generator of the per-sample crops of consumer batch ``j`` (or, in ``once``
-        mode, rank batch ``j`` with ``consumer`` the rank)."""
-        return _rng(self.seed, _CROP_TAG, consumer, j)
+    def crop_draws(self, consumer: int) -> CropDraws:
+        """The per-sample crop draws of ``consumer``'s batches (in ``once`` mode: of the
+        rank's batches, ``consumer`` the rank)."""
+        return CropDraws(self.seed, consumer, self.batch_size)
 
     # -------------------------------------------------------------- once mode
 
@@ -136,6 +139,33 @@ class Schedule:
         """This rank's samples ``[a, b)`` of the ``once`` order."""
         n = sum(self.shard_sizes[i] for i in self.once_order())
         return self.rank * n // self.world_size, (self.rank + 1) * n // self.world_size
+
+
+class CropDraws:
+    """The crop draws of one consumer's batches: two uniforms in ``[0, 1)`` per sample.
+
+    Batch ``j``'s draws are doubles ``[2 B j, 2 B j + 2 n)`` of one PCG64 stream seeded with
+    ``(seed, consumer)`` (``B`` the batch size, ``n`` the batch's samples). Each double is
+    one 64-bit output, so the generator jumps to any batch (``PCG64.advance``) and a resumed
+    stream draws what an uninterrupted one does, without seeding a generator per batch (a
+    ``SeedSequence`` and its generator cost about 50 us a batch: some 2% of a loader
+    worker's time, bench/RESULTS.md).
+    """
+
+    def __init__(self, seed: int, consumer: int, batch_size: int):
+        self._bits = np.random.PCG64(np.random.SeedSequence(
+            [int(seed) & _U64, _CROP_TAG, int(consumer) & _U64]))
+        self._gen = np.random.Generator(self._bits)
+        self._per_batch = 2 * batch_size
+        self._at = 0  # doubles drawn so far
+
+    def batch(self, j: int, n: int) -> list[list[float]]:
+        """The ``n`` ``[u_x, u_y]`` pairs of batch ``j`` (Python floats)."""
+        start = j * self._per_batch
+        if start != self._at:  # mod 2**128, the state's period: backwards too
+            self._bits.advance((start - self._at) % (1 << 128))
+        self._at = start + 2 * n
+        return self._gen.random((n, 2)).tolist()
 
 
 def epoch_batches(epoch_samples: int, batch_size: int, world_size: int) -> int:

@@ -574,21 +574,23 @@ class _StreamDataset(IterableDataset):
             return
         consumer = sched.consumer(batches.start % sched.workers)
         emitter = _Emitter(self, consumer, (batches.start // sched.workers) * sched.batch_size)
+        crops = sched.crop_draws(consumer)
         for g in batches:
             j = g // sched.workers
             self._checking = self._verifies(g)
-            yield self._batch(emitter.take(sched.batch_size), sched.crop_rng(consumer, j), g,
-                              verify=self._checking)
+            samples = emitter.take(sched.batch_size)
+            yield self._batch(samples, crops.batch(j, len(samples)), g, verify=self._checking)
 
     def _once(self, worker: int) -> Iterator[_Wire]:
         sched = self.sched
         a, b = sched.once_range()
         cursor = _OnceCursor(self)
+        crops = sched.crop_draws(sched.rank)
         for g in sched.worker_batches(self.start, self.end, worker):
             lo, hi = a + g * sched.batch_size, min(a + (g + 1) * sched.batch_size, b)
             self._checking = self._verifies(g)
-            yield self._batch(cursor.read(lo, hi), sched.crop_rng(sched.rank, g), g,
-                              verify=self._checking)
+            samples = cursor.read(lo, hi)
+            yield self._batch(samples, crops.batch(g, len(samples)), g, verify=self._checking)
 
     def _verifies(self, g: int) -> bool:
         """Whether batch ``g`` is checked against the manifests (``data.verify``): always,
@@ -597,28 +599,28 @@ class _StreamDataset(IterableDataset):
             return False
         return self.verify == "always" or g < max(1, self.sched.epoch_batches)
 
-    def _batch(self, samples: list[RawSample], rng: np.random.Generator, g: int, *,
+    def _batch(self, samples: list[RawSample], u: list[list[float]], g: int, *,
                verify: bool = False) -> _Wire:
-        """Decode, crop and collate; the crop draws depend on the slots, not on skips. Each
-        image is copied into the batch (a ring slot with workers) right after it is decoded,
-        while it is still in the CPU's cache."""
-        u = rng.random((len(samples), 2)).tolist()  # Python floats: cheaper arithmetic
+        """Decode, crop and collate; ``u``: the crop draws of the batch's slots (a skipped
+        sample does not move the others'). Each image is copied into the batch (a ring slot
+        with workers) right after it is decoded, while it is still in the CPU's cache."""
         positions, orientations, scenes, keys, skipped = [], [], [], [], []
-        focals = []  # with crop_turn_fov: each image's focal length in pixels
+        widths, fovs = [], []  # with crop_turn_fov: each image's width and field of view
         turns = []  # (top, left, height, width) of each random crop, with crop_turn_fov
-        turn = self.crop_turn_fov > 0 and self.crop != "centre" and self.image_size is not None
+        size, crop, shift, fov_default = (self.image_size, self.crop, self.crop_shift,
+                                          self.crop_turn_fov)
+        turn = fov_default > 0 and crop != "centre" and size is not None
         if self.ring is not None:
             k, out = self.ring.slot(self._worker, self._made)
         else:
             out = np.empty((len(samples), *self.hw, 3), np.uint8)
         n = 0
-        identities = self.identities
+        identities, resize_short, draft = self.identities, self.resize_short, self.draft
         for (ux, uy), raw in zip(u, samples, strict=True):
             if raw.error is None:
                 try:
-                    d = decode_sample(raw, identities[raw.scene],
-                                      resize_short=self.resize_short, draft=self.draft,
-                                      verify=verify)
+                    d = decode_sample(raw, identities[raw.scene], resize_short=resize_short,
+                                      draft=draft, verify=verify)
                 except ShardError as e:
                     if self.on_error == "fail":
                         raise ShardError(f"{e}; {self.hint}") from None
@@ -627,19 +629,18 @@ class _StreamDataset(IterableDataset):
                 skipped.append((raw.shard, raw.error))
                 continue
             img = d.image
-            if self.crop_turn_fov > 0:  # the manifest's field of view, else the option's
+            h, w = img.shape[:2]
+            if fov_default > 0:  # the manifest's field of view, else the option's
                 fov = float(raw.index.hfov[raw.row])
-                fov = fov if fov == fov else self.crop_turn_fov
-                focals.append(focal_px(d.image.shape[1], fov))
-            if self.image_size is not None:
-                s = self.image_size
-                h, w = img.shape[:2]
-                if self.crop == "centre":
-                    y, x = centre_offset(h, s), centre_offset(w, s)
+                widths.append(w)
+                fovs.append(fov if fov == fov else fov_default)
+            if size is not None:
+                if crop == "centre":
+                    y, x = centre_offset(h, size), centre_offset(w, size)
                 else:
-                    y = int(random_offset(h, s, uy, self.crop_shift))
-                    x = int(random_offset(w, s, ux, self.crop_shift))
-                img = img[y:y + s, x:x + s]
+                    y = int(random_offset(h, size, uy, shift))
+                    x = int(random_offset(w, size, ux, shift))
+                img = img[y:y + size, x:x + size]
                 if turn:
                     turns.append((y, x, h, w))
             out[n] = img
@@ -649,15 +650,17 @@ class _StreamDataset(IterableDataset):
             scenes.append(raw.scene)
             keys.append(raw.key)
             del d, img  # the decoder's next output reuses this memory, still in cache
+        if fov_default > 0:
+            focals = focal_px(np.asarray(widths, np.float64), np.asarray(fovs, np.float64))
         if turns:
             top, left, height, width = np.asarray(turns, np.float64).T
             orientations = turn_to_ray(np.asarray(orientations), crop_ray(
-                top, left, self.image_size, height, width, np.asarray(focals)))
+                top, left, size, height, width, focals))
         arrays = {"position": np.asarray(positions, np.float32).reshape(-1, 3),
                   "orientation": np.asarray(orientations, np.float32).reshape(-1, 4),
                   "scene": np.asarray(scenes, np.int64)}
-        if self.crop_turn_fov > 0:
-            arrays["focal"] = np.asarray(focals, np.float32).reshape(-1)
+        if fov_default > 0:
+            arrays["focal"] = focals.astype(np.float32)
         ring = None
         if self.ring is not None and n:
             self._made += 1

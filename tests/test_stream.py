@@ -172,6 +172,25 @@ def test_draws_follow_the_probabilities_and_skip_exactly():
     assert not (SceneDraws(probs, 4, 1).take(100) == SceneDraws(probs, 3, 1).take(100)).all()
 
 
+def test_crop_draws_of_a_batch_are_the_same_in_any_order():
+    """Batch j's crop draws depend on (seed, consumer, j) only: drawn in order, after a jump
+    (a resumed worker), backwards, or as a short last batch (a prefix of the full one)."""
+    from msapr.pipeline.schedule import CropDraws
+
+    ordered = CropDraws(7, 2, 4)
+    in_order = [ordered.batch(j, 4) for j in range(6)]
+    assert all(len(b) == 4 and all(len(p) == 2 and 0 <= min(p) and max(p) < 1 for p in b)
+               for b in in_order)
+    jumping = CropDraws(7, 2, 4)
+    for j in (5, 2, 3, 0, 4, 1):
+        assert jumping.batch(j, 4) == in_order[j]
+    assert CropDraws(7, 2, 4).batch(3, 2) == in_order[3][:2]
+    flat = [u for b in in_order for p in b for u in p]
+    assert len(set(flat)) == len(flat)  # no batch repeats another's draws
+    assert CropDraws(7, 3, 4).batch(0, 4) != in_order[0]
+    assert CropDraws(8, 2, 4).batch(0, 4) != in_order[0]
+
+
 @pytest.mark.parametrize("mixing", ["natural", "uniform", "temperature"])
 def test_observed_scene_proportions_in_the_stream(packs, mixing):
     a, b = packs
