@@ -130,35 +130,30 @@ def make_data(a: argparse.Namespace, resize_short: int) -> tuple[Path, dict[str,
 
 
 def nearest_view(pack_dir: Path) -> dict[str, tuple[float, float]]:
-    """Per scene ("dataset/scene"), how far its test walk leaves the training coverage: for
-    each test image the training pose nearest in position / baseline median + orientation /
-    baseline median, and the medians of that pose's position and orientation errors as
-    ratios to the mean-pose baseline's. A regressor that only recognised training views
-    would score this; a target below it asks for interpolation or more."""
+    """Per scene ("dataset/scene"), how far its test walk leaves the training coverage: the
+    medians of the nearest training pose's errors (``msapr eval``'s oracle reference,
+    :meth:`msapr.manifests.baseline.TrainingPoses.nearest`) as ratios to the mean-pose
+    baseline's. A regressor that only recognised training views would score this; a target
+    below it asks for interpolation or more."""
     import numpy as np
-    from msapr.geometry.pose import orientation_error_deg, position_error
-    from msapr.manifests.baseline import fit_baseline
+    from msapr.manifests.baseline import training_poses_from_packs
     from msapr.manifests.io import column_array, read_scenes, rows_of_scenes
 
     registry = read_scenes(pack_dir)
+    scenes = sorted(zip(registry.column("dataset").to_pylist(),
+                        registry.column("scene").to_pylist(), strict=True))
+    training = training_poses_from_packs([pack_dir], scenes)
     out = {}
-    for dataset, scene in sorted(zip(registry.column("dataset").to_pylist(),
-                                     registry.column("scene").to_pylist(), strict=True)):
-        poses = {}
-        for split in ("train", "test"):
-            rows = rows_of_scenes([pack_dir], [(dataset, scene)], split)
-            poses[split] = column_array(rows, "position"), column_array(rows, "orientation")
-        (tp, tq), (p, q) = poses["train"], poses["test"]
+    for dataset, scene in scenes:
+        rows = rows_of_scenes([pack_dir], [(dataset, scene)], "test")
+        p, q = column_array(rows, "position"), column_array(rows, "orientation")
         if not len(p):
             continue
-        base = fit_baseline(tp, tq)
-        bp, bq = (np.median(e) for e in base.errors(p, q))
-        dp = position_error(p[:, None], tp[None])
-        dq = orientation_error_deg(q[:, None], tq[None])
-        j = (dp / bp + dq / bq).argmin(axis=1)
-        i = np.arange(len(p))
-        out[f"{dataset}/{scene}"] = (float(np.median(dp[i, j]) / bp),
-                                     float(np.median(dq[i, j]) / bq))
+        train = training[(dataset, scene)]
+        bp, bq = (np.median(e) for e in train.baseline().errors(p, q))
+        near = train.nearest(p, q)
+        out[f"{dataset}/{scene}"] = (float(np.median(near.position_error) / bp),
+                                     float(np.median(near.orientation_error) / bq))
     return out
 
 

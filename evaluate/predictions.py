@@ -1,30 +1,36 @@
 """One row per evaluated image: ground truth, prediction, errors, scene probabilities.
 
 :class:`Predictions` is what the runner collects from the model; :func:`to_table` adds the
-per-image errors (model and baseline) and gives the Arrow table that is written as
-``predictions.parquet`` and from which every number of the report is computed, so a reader
-can recompute any report value from the file.
+per-image errors (model, mean-pose baseline, nearest training pose) and gives the Arrow
+table that is written as ``predictions.parquet`` and from which every number of the report is
+computed, so a reader can recompute any report value from the file.
 
 Columns of ``predictions.parquet`` (poses in the project convention: camera centre in world
 metres, quaternion w, x, y, z of the camera-to-world rotation):
 
-=============================  ==================  =============================================
-column                         type                meaning
-=============================  ==================  =============================================
-key                            string              the sample's key in the pack
-dataset, scene, seq            string              ground-truth scene and sequence
-scene_index                    int64               model's index of the true scene
-position_gt, orientation_gt    list<f64>[3], [4]   ground-truth pose
-position, orientation          list<f64>[3], [4]   predicted pose (of the predicted scene's query)
-position_error_m               float64             ``||x - x_gt||``
-orientation_error_deg          float64             ``2 acos(|<q, q_gt>|)``, clamped
-pred_scene_index               int64               the scene the model chose (argmax)
-pred_dataset, pred_scene       string              its name
-scene_correct                  bool                ``pred_scene_index == scene_index``
-scene_probs                    list<f32>[S]        softmax over the model's S scenes
-baseline_position_error_m      float64             error of the scene's mean-pose baseline
-baseline_orientation_error_deg float64
-=============================  ==================  =============================================
+===================================  ================  ===================================
+column                               type              meaning
+===================================  ================  ===================================
+key                                  string            the sample's key in the pack
+dataset, scene, seq                  string            true scene and sequence
+scene_index                          int64             model's index of the true scene
+position_gt, orientation_gt          list<f64>[3],[4]  ground-truth pose
+position, orientation                list<f64>[3],[4]  predicted pose (the chosen
+                                                       scene's query)
+position_error_m                     float64           ``||x - x_gt||``
+orientation_error_deg                float64           ``2 acos(|<q, q_gt>|)``, clamped
+pred_scene_index                     int64             the scene the model chose
+pred_dataset, pred_scene             string            its name
+scene_correct                        bool              ``pred_scene_index == scene_index``
+scene_probs                          list<f32>[S]      softmax over the model's S scenes
+baseline_position_error_m            float64           the mean-pose baseline's errors
+baseline_orientation_error_deg       float64
+nearest_train_key                    string            the training sample whose pose is
+                                                       nearest the true one (the oracle;
+                                                       null without the training poses)
+nearest_train_position_error_m       float64           its pose's errors (NaN without)
+nearest_train_orientation_error_deg  float64
+===================================  ================  ===================================
 
 The schema metadata ``msapr.model_scenes`` holds the JSON list ``[[dataset, scene], ...]``
 naming the entries of ``scene_probs`` (index = the model's scene index).
@@ -40,7 +46,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 from msapr.geometry.pose import POSE_CONVENTION, orientation_error_deg, position_error
-from msapr.manifests.baseline import SceneBaseline
+from msapr.manifests.baseline import SceneBaseline, TrainingPoses
 from msapr.storage import atomic
 
 
@@ -90,18 +96,27 @@ class Predictions:
         return cls(model_scenes=parts[0].model_scenes, **kw)
 
 
-def to_table(pred: Predictions, baselines: dict[tuple[str, str], SceneBaseline]) -> pa.Table:
-    """The full per-image table (columns in the module docstring), rows in input order."""
+def to_table(pred: Predictions, baselines: dict[tuple[str, str], SceneBaseline],
+             training: dict[tuple[str, str], TrainingPoses] | None = None) -> pa.Table:
+    """The full per-image table (columns in the module docstring), rows in input order.
+    ``training``: each scene's training poses, for the nearest-training-pose columns (null
+    and NaN without)."""
     n = len(pred.key)
     pos_err = position_error(pred.position, pred.position_gt)
     ori_err = orientation_error_deg(pred.orientation, pred.orientation_gt)
-    b_pos = np.full(n, np.nan)
-    b_ori = np.full(n, np.nan)
-    for scene in sorted(set(zip(pred.dataset, pred.scene, strict=True))):
-        mask = np.array([(d, s) == scene for d, s in zip(pred.dataset, pred.scene, strict=True)])
-        b_pos[mask], b_ori[mask] = baselines[scene].errors(
-            pred.position_gt[mask], pred.orientation_gt[mask]
-        )
+    b_pos, b_ori = np.full(n, np.nan), np.full(n, np.nan)
+    n_pos, n_ori = np.full(n, np.nan), np.full(n, np.nan)
+    n_key: list[str | None] = [None] * n
+    ident = list(zip(pred.dataset, pred.scene, strict=True))
+    for scene in sorted(set(ident)):
+        mask = np.array([s == scene for s in ident])
+        gt = pred.position_gt[mask], pred.orientation_gt[mask]
+        b_pos[mask], b_ori[mask] = baselines[scene].errors(*gt)
+        if training is not None:
+            near = training[scene].nearest(*gt)
+            n_pos[mask], n_ori[mask] = near.position_error, near.orientation_error
+            for i, k in zip(np.flatnonzero(mask), near.key, strict=True):
+                n_key[i] = k
     names = pred.model_scenes
     probs = np.asarray(pred.scene_probs, np.float32)
     columns = {
@@ -125,6 +140,9 @@ def to_table(pred: Predictions, baselines: dict[tuple[str, str], SceneBaseline])
         ),
         "baseline_position_error_m": pa.array(b_pos),
         "baseline_orientation_error_deg": pa.array(b_ori),
+        "nearest_train_key": pa.array(n_key, pa.string()),
+        "nearest_train_position_error_m": pa.array(n_pos),
+        "nearest_train_orientation_error_deg": pa.array(n_ori),
     }
     meta = {
         b"msapr.model_scenes": json.dumps([list(s) for s in names]).encode(),

@@ -40,6 +40,7 @@ SCENE_KEYS = (
     "scene_accuracy", "recall", "scene_right", "scene_wrong", "misclassified_as",
     "baseline_median_position_m", "baseline_median_orientation_deg",
     "baseline_position", "baseline_orientation", "baseline_n_train",
+    "nearest_train_median_position_m", "nearest_train_median_orientation_deg",
 )
 
 
@@ -67,6 +68,7 @@ def build_report(
     pred_scene = np.asarray(column_array(table, "pred_scene"), dtype=object)
     b_pos = column_array(table, "baseline_position_error_m")
     b_ori = column_array(table, "baseline_orientation_error_deg")
+    n_pos, n_ori = _nearest_columns(table)
 
     scenes = []
     for scene_id, (d, s) in enumerate(model_scenes):
@@ -75,6 +77,7 @@ def build_report(
             continue
         summary = scene_summary(pos[mask], ori[mask], correct[mask])
         base = error_summary(b_pos[mask], b_ori[mask])
+        near = error_summary(n_pos[mask & ~np.isnan(n_pos)], n_ori[mask & ~np.isnan(n_ori)])
         bl = baselines[(d, s)]
         entry = {"dataset": d, "scene": s, "scene_id": scene_id, **summary,
                  "baseline_median_position_m": base["median_position_m"],
@@ -82,6 +85,8 @@ def build_report(
                  "baseline_position": [float(v) for v in bl.position],
                  "baseline_orientation": [float(v) for v in bl.orientation],
                  "baseline_n_train": bl.n_train,
+                 "nearest_train_median_position_m": near["median_position_m"],
+                 "nearest_train_median_orientation_deg": near["median_orientation_deg"],
                  "misclassified_as": _misclassified(pred_dataset[mask & ~correct],
                                                     pred_scene[mask & ~correct])}
         scenes.append({k: entry[k] for k in SCENE_KEYS})
@@ -114,6 +119,15 @@ def build_report(
     }
 
 
+def _nearest_columns(table: pa.Table) -> tuple[np.ndarray, np.ndarray]:
+    """The nearest training pose's per-image errors (NaN where unknown, also for a table
+    written before the columns existed)."""
+    names = ("nearest_train_position_error_m", "nearest_train_orientation_error_deg")
+    if not all(n in table.column_names for n in names):
+        return np.full(table.num_rows, np.nan), np.full(table.num_rows, np.nan)
+    return tuple(np.asarray(column_array(table, n), np.float64) for n in names)
+
+
 def _misclassified(datasets: np.ndarray, scenes: np.ndarray) -> list[dict[str, Any]]:
     """The scenes a scene's misclassified images were given to: ``{dataset, scene, n}``,
     most images first (ties by name)."""
@@ -134,7 +148,9 @@ def _group(name, entries, mask, pos, ori, correct) -> dict[str, Any]:
         "scenes": [f"{e['dataset']}/{e['scene']}" for e in entries],
         **average_of_medians(entries, ("median_position_m", "median_orientation_deg",
                                        "baseline_median_position_m",
-                                       "baseline_median_orientation_deg")),
+                                       "baseline_median_orientation_deg",
+                                       "nearest_train_median_position_m",
+                                       "nearest_train_median_orientation_deg")),
         "scene_accuracy": float(correct[mask].mean()) if mask.any() else None,
         "recall": recalls(pos[mask], ori[mask]),
     }
@@ -197,7 +213,8 @@ class ReportTable:
 
 def dataset_tables(report: dict[str, Any]) -> list[ReportTable]:
     """Per dataset, the paper's table: a column per scene and the average of the per-scene
-    medians last; rows for the model, the mean-pose baseline and scene accuracy."""
+    medians last; rows for the model, the two references (the mean-pose baseline, and the
+    nearest training pose where known) and scene accuracy."""
     method = method_name(report)
     tables = []
     for ds in report["datasets"]:
@@ -212,12 +229,20 @@ def dataset_tables(report: dict[str, Any]) -> list[ReportTable]:
                for e in entries],
              fmt_pose(ds["avg_baseline_median_position_m"],
                       ds["avg_baseline_median_orientation_deg"])],
-            ["Scene accuracy", *[fmt_pct(e["scene_accuracy"]) for e in entries],
-             fmt_pct(ds["scene_accuracy"])],
         ]
+        if any(e.get("nearest_train_median_position_m") is not None for e in entries):
+            rows.append(
+                ["Nearest training pose",
+                 *[fmt_pose(e["nearest_train_median_position_m"],
+                            e["nearest_train_median_orientation_deg"]) for e in entries],
+                 fmt_pose(ds.get("avg_nearest_train_median_position_m"),
+                          ds.get("avg_nearest_train_median_orientation_deg"))])
+        dim = tuple(range(1, len(rows)))
+        rows.append(["Scene accuracy", *[fmt_pct(e["scene_accuracy"]) for e in entries],
+                     fmt_pct(ds["scene_accuracy"])])
         tables.append(ReportTable(
             f"{ds['dataset']}: median position/orientation error ({ds['n']} images)",
-            header, rows, "l" + "r" * (len(header) - 1), dim=(1,)))
+            header, rows, "l" + "r" * (len(header) - 1), dim=dim))
     return tables
 
 
@@ -308,7 +333,10 @@ def render_markdown(report: dict[str, Any]) -> str:
         "",
         "Median position/orientation error per scene; *Average* is the mean of the per-scene "
         "medians, as the MS-Transformer paper reports it. The baseline predicts each scene's "
-        "mean training position and chordal-mean training rotation.",
+        "mean training position and chordal-mean training rotation. The nearest training "
+        "pose is an oracle: for each image the training pose closest to its true pose, what "
+        "a model that only recognised its training views could score at best; where it is "
+        "far off, the test images leave the training coverage.",
         "",
     ]
     for t in dataset_tables(report):

@@ -28,8 +28,8 @@ from msapr.evaluate import curves, plots
 from msapr.evaluate.metrics import confusion_matrix
 from msapr.evaluate.predictions import Predictions, to_table, write_parquet
 from msapr.evaluate.report import build_report, render_markdown
-from msapr.manifests.baseline import SceneBaseline, baselines_from_packs
-from msapr.manifests.io import column_array, positions_by_scene, rows_of_scenes
+from msapr.manifests.baseline import SceneBaseline, TrainingPoses, training_poses_from_packs
+from msapr.manifests.io import column_array, rows_of_scenes
 from msapr.model.checkpoint import load_model
 from msapr.model.device import resolve_device
 from msapr.model.inference import inference_model
@@ -152,18 +152,20 @@ def write_outputs(
     meta: dict[str, Any],
     runtime: dict[str, Any],
     train_positions: dict[tuple[str, str], np.ndarray] | None = None,
+    training: dict[tuple[str, str], TrainingPoses] | None = None,
     make_plots: bool = True,
     run_dir: Path | None = None,
 ) -> dict[str, Any]:
     """Write the report directory ``out`` (replacing an earlier report there) and return the
     report. ``train_positions`` (per scene, (M, 3)) draws the training cameras behind the
-    trajectories; ``run_dir``: the checkpoint's run folder, whose training curves join the
+    trajectories; ``training`` (per scene) gives the nearest-training-pose reference;
+    ``run_dir``: the checkpoint's run folder, whose training curves join the
     plots (``plots/training_*.png``, the checkpoint's step marked)."""
     out = Path(out)
     check_report_dir(out)
     with atomic.staged_dir(out, replace=True) as tmp:
         (tmp / "plots").mkdir()
-        table = to_table(pred, baselines)
+        table = to_table(pred, baselines, training)
         write_parquet(table, tmp / "predictions.parquet")
         report = build_report(table, pred.model_scenes, baselines, meta=meta, runtime=runtime)
         plot_files = (_write_plots(tmp, table, report, pred.model_scenes, train_positions or {})
@@ -304,9 +306,9 @@ def evaluate(
         bar.message(f"timing {min(len(kept), timing_images)} images one by one")
         runtime |= time_batch1(model, kept, dev)
 
-    baselines = baselines_from_packs(packs, data_scenes)
-    train_pos = (positions_by_scene(rows_of_scenes(packs, data_scenes, "train"))
-                 if make_plots else None)
+    training = training_poses_from_packs(packs, data_scenes)
+    baselines = {s: t.baseline() for s, t in training.items()}
+    train_pos = {s: t.position for s, t in training.items()} if make_plots else None
     step, ck_version = _checkpoint_info(checkpoint)
     meta = {
         "msapr_version": MSAPR_VERSION,
@@ -319,7 +321,7 @@ def evaluate(
     if make_plots:
         bar.message("drawing the plots")
     return write_outputs(out, pred, baselines, meta=meta, runtime=runtime,
-                         train_positions=train_pos, make_plots=make_plots,
+                         train_positions=train_pos, training=training, make_plots=make_plots,
                          run_dir=curves.run_of_checkpoint(checkpoint))
 
 

@@ -313,14 +313,3 @@ def rows_of_scenes(packs: Sequence[Location | str], scenes: Iterable[tuple[str, 
         ident = pc.binary_join_element_wise(t["dataset"], t["scene"], "\x00")
         tables.append(t.filter(pc.is_in(ident, pa.array(sorted(names)))))
     return pa.concat_tables(tables) if tables else MANIFEST_SCHEMA.empty_table()
-
-
-def positions_by_scene(rows: pa.Table) -> dict[tuple[str, str], np.ndarray]:
-    """``(dataset, scene) -> (N, 3)`` camera centres of manifest ``rows``."""
-    pos = column_array(rows, "position")
-    ident = list(zip(rows.column("dataset").to_pylist(), rows.column("scene").to_pylist(),
-                     strict=True))
-    out: dict[tuple[str, str], list[int]] = {}
-    for i, s in enumerate(ident):
-        out.setdefault(s, []).append(i)
-    return {s: pos[idx] for s, idx in out.items()}

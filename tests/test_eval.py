@@ -14,7 +14,12 @@ from msapr.evaluate.report import SCENE_KEYS, fmt_pose
 from msapr.evaluate.runner import match_scenes, predict_batches, write_outputs
 from msapr.geometry import pose, pose_torch
 from msapr.geometry.pose import chordal_mean_quat
-from msapr.manifests.baseline import baselines_from_packs, fit_baseline
+from msapr.manifests.baseline import (
+    TrainingPoses,
+    baselines_from_packs,
+    fit_baseline,
+    training_poses_from_packs,
+)
 from msapr.manifests.io import column_array
 from msapr.manifests.schema import MANIFEST_SCHEMA
 
@@ -144,6 +149,47 @@ def test_baselines_from_manifests_and_missing_scene_error(tmp_path):
         baselines_from_packs([tmp_path], [("d", "a"), ("d", "zzz")])
 
 
+def test_nearest_training_pose_by_hand():
+    # A scene whose training cameras stand 1 m apart on x, each turned a further 10 deg.
+    train = TrainingPoses(["t0", "t1", "t2"], np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0.0]]),
+                          np.stack([_qz(0), _qz(10), _qz(20)]))
+    assert train.spread() == pytest.approx((1.0, 10.0))
+    q = np.array([[0, 0, 0], [1.2, 0, 0], [0.1, 0, 0], [5, 0, 0.0]])
+    near = train.nearest(q, np.stack([_qz(0), _qz(11), _qz(19), _qz(30)]))
+    # the exact pose; the nearest in both; 0.1 m and 19 deg from t0 (0.1 + 1.9 spreads)
+    # loses to 0.9 m and 9 deg from t1 (0.9 + 0.9); beyond the walk's end: its last pose
+    assert near.key == ["t0", "t1", "t1", "t2"] and near.index.tolist() == [0, 1, 1, 2]
+    np.testing.assert_allclose(near.position_error, [0, 0.2, 0.9, 3], atol=1e-12)
+    np.testing.assert_allclose(near.orientation_error, [0, 1, 9, 10], atol=1e-9)
+    # a camera that never moves: spread 1 instead of 0, the answer its one pose
+    still = TrainingPoses(["only"], np.zeros((1, 3)), _qz(0)[None])
+    assert still.spread() == (1.0, 1.0) and still.nearest(q, np.tile(_qz(5), (4, 1))).key == [
+        "only"] * 4
+
+
+def test_nearest_training_pose_is_the_same_in_any_chunking():
+    rng = np.random.default_rng(3)
+    train = TrainingPoses([f"t{i}" for i in range(300)], rng.normal(0, 2, (300, 3)),
+                          pose.canonical_quat(rng.normal(size=(300, 4))))
+    p, q = rng.normal(0, 2, (70, 3)), pose.canonical_quat(rng.normal(size=(70, 4)))
+    sp, sq = train.spread()
+    brute = (pose.position_error(p[:, None], train.position[None]) / sp
+             + pose.orientation_error_deg(q[:, None], train.orientation[None]) / sq).argmin(1)
+    for chunk in (1, 7, 512):
+        assert train.nearest(p, q, chunk=chunk).index.tolist() == brute.tolist()
+
+
+def test_training_poses_from_manifests_keep_keys_and_order(tmp_path):
+    rows = [{"dataset": "d", "scene": s, "position": [float(i), 0.0, 0.0],
+             "orientation": list(_qz(i))} for i, s in enumerate("abab")]
+    _write_manifest(tmp_path / "manifests" / "d-train.parquet", rows)
+    got = training_poses_from_packs([tmp_path], [("d", "b"), ("d", "a")])
+    assert got[("d", "a")].key == ["d_a_s_000000", "d_a_s_000002"]
+    np.testing.assert_allclose(got[("d", "b")].position[:, 0], [1, 3])
+    with pytest.raises(MsaprError, match="d/c"):
+        training_poses_from_packs([tmp_path], [("d", "c")])
+
+
 # ----------------------------------------------------------------------------- plots
 
 
@@ -207,11 +253,13 @@ def fake_report(tmp_path_factory):
         to_model_index=to_model, prepare=lambda b: {**b, "image": b["image"].float() / 255},
         keep_for_timing=3)
     assert kept.shape == (3, 3, 6, 6) and timing["n_timed_batch"] == 15
-    baselines = {s: fit_baseline(rng.normal(0, 5, (10, 3)), rng.normal(size=(10, 4)))
-                 for s in DATA_SCENES}
+    training = {s: TrainingPoses([f"{s[1]}_t{i}" for i in range(10)], rng.normal(0, 5, (10, 3)),
+                                 pose.canonical_quat(rng.normal(size=(10, 4))))
+                for s in DATA_SCENES}
+    baselines = {s: t.baseline() for s, t in training.items()}
     out = tmp_path_factory.mktemp("eval") / "report"
     meta = {"checkpoint": {"path": "run/best.pt", "step": 7}, "packs": ["p"], "split": "test"}
-    report = write_outputs(out, pred, baselines, meta=meta, runtime=timing)
+    report = write_outputs(out, pred, baselines, meta=meta, runtime=timing, training=training)
     return out, report, pred
 
 
@@ -251,6 +299,13 @@ def test_report_medians_recomputed_from_predictions_parquet(fake_report):
         assert e["baseline_median_position_m"] == np.median(
             column_array(t, "baseline_position_error_m")[m])
         assert e["scene_accuracy"] == column_array(t, "scene_correct")[m].mean()
+        assert e["nearest_train_median_position_m"] == np.median(
+            column_array(t, "nearest_train_position_error_m")[m])
+        assert e["nearest_train_median_orientation_deg"] == np.median(
+            column_array(t, "nearest_train_orientation_error_deg")[m])
+    # the nearest training key names a training sample of the image's own scene
+    keys = column_array(t, "nearest_train_key")
+    assert all(k.startswith(f"{sc}_t") for k, sc in zip(keys, s, strict=True))
     for ds in report["datasets"]:
         entries = [e for e in report["scenes"] if e["dataset"] == ds["dataset"]]
         assert ds["avg_median_position_m"] == pytest.approx(
@@ -285,6 +340,7 @@ def test_markdown_and_plots_written(fake_report):
     md = (out / "report.md").read_text()
     assert "| Method | Kings | Average |" in md and "| Method | chess | fire | Average |" in md
     assert "Mean-pose baseline" in md and "m/" in md and "°" in md
+    assert "| Nearest training pose |" in md
     for rel in report["files"]["plots"]:
         assert (out / rel).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     names = {p.split("/")[-1] for p in report["files"]["plots"]}
@@ -299,8 +355,11 @@ def test_report_folder_is_replaced_whole_and_foreign_folders_refused(fake_report
     write_outputs(out, pred, baselines, meta={}, runtime={}, make_plots=False)
     stale = out / "plots" / "trajectory_old_scene.png"
     stale.write_bytes(b"x")
-    write_outputs(out, pred, baselines, meta={}, runtime={}, make_plots=False)
+    report = write_outputs(out, pred, baselines, meta={}, runtime={}, make_plots=False)
     assert not stale.exists() and (out / "report.json").exists()
+    # without the training poses the oracle's numbers are missing, not made up
+    assert all(e["nearest_train_median_position_m"] is None for e in report["scenes"])
+    assert "Nearest training pose" not in (out / "report.md").read_text()
     assert not list(out.parent.glob(".*tmp*")) and not list(out.parent.glob(".*old*"))
     foreign = tmp_path / "mine"
     foreign.mkdir()
