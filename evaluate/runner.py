@@ -157,11 +157,13 @@ def write_outputs(
     run_dir: Path | None = None,
 ) -> dict[str, Any]:
     """Write the report directory ``out`` (replacing an earlier report there) and return the
-    report. ``train_positions`` (per scene, (M, 3)) draws the training cameras behind the
-    trajectories; ``training`` (per scene) gives the nearest-training-pose reference;
-    ``run_dir``: the checkpoint's run folder, whose training curves join the
-    plots (``plots/training_*.png``, the checkpoint's step marked)."""
+    report. ``training`` (per scene) gives the nearest-training-pose reference and the
+    training cameras drawn behind the trajectories (``train_positions``, per scene (M, 3),
+    overrides the latter); ``run_dir``: the checkpoint's run folder, whose training curves join
+    the plots (``plots/training_*.png``, the checkpoint's step marked)."""
     out = Path(out)
+    if train_positions is None:
+        train_positions = {s: t.position for s, t in (training or {}).items()}
     check_report_dir(out)
     with atomic.staged_dir(out, replace=True) as tmp:
         (tmp / "plots").mkdir()
@@ -308,7 +310,6 @@ def evaluate(
 
     training = training_poses_from_packs(packs, data_scenes)
     baselines = {s: t.baseline() for s, t in training.items()}
-    train_pos = {s: t.position for s, t in training.items()} if make_plots else None
     step, ck_version = _checkpoint_info(checkpoint)
     meta = {
         "msapr_version": MSAPR_VERSION,
@@ -321,7 +322,7 @@ def evaluate(
     if make_plots:
         bar.message("drawing the plots")
     return write_outputs(out, pred, baselines, meta=meta, runtime=runtime,
-                         train_positions=train_pos, training=training, make_plots=make_plots,
+                         training=training, make_plots=make_plots,
                          run_dir=curves.run_of_checkpoint(checkpoint))
 
 

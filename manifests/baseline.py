@@ -87,10 +87,11 @@ class TrainingPoses:
         return (sp if sp > 0 else 1.0), (sq if sq > 0 else 1.0)
 
     def nearest(self, position: np.ndarray, orientation: np.ndarray,
-                chunk: int = 512) -> NearestPoses:
+                chunk: int = 256) -> NearestPoses:
         """For each query pose ``(M, 3)``, ``(M, 4)``, the training pose minimising
         ``position distance / spread_p + angle / spread_q`` (:meth:`spread`); ties go to the
-        first training row. Memory ``chunk x N`` per step, so large scenes are fine."""
+        first training row. Memory ``chunk x N`` per step (arrays of up to 60 MB for 7000
+        training poses), so large scenes are fine."""
         position = np.asarray(position, np.float64).reshape(-1, 3)
         orientation = np.asarray(orientation, np.float64).reshape(-1, 4)
         if not len(self.key):
