@@ -205,9 +205,29 @@ def look_alike_view(pack_dir: Path, side: int = 24) -> dict[str, tuple[float, fl
     return out
 
 
+def scene_nll(report_dir: Path) -> dict[str, float]:
+    """Per scene, the mean negative log-probability the model gives each image's true scene
+    (from ``predictions.parquet``): a measure of the classifier that moves with every image,
+    where the accuracy of a scene with a few hard frames moves in whole images between
+    seeds."""
+    import numpy as np
+    import pyarrow.parquet as pq
+    from msapr.manifests.io import column_array
+
+    t = pq.read_table(report_dir / "predictions.parquet")
+    probs = column_array(t, "scene_probs").astype(np.float64)
+    true = column_array(t, "scene_index").astype(np.int64)
+    nll = -np.log(np.maximum(probs[np.arange(len(true)), true], 1e-12))
+    names = [f"{d}/{s}" for d, s in zip(column_array(t, "dataset"), column_array(t, "scene"),
+                                          strict=True)]
+    return {n: float(nll[[i for i, m in enumerate(names) if m == n]].mean())
+            for n in sorted(set(names))}
+
+
 def scene_rows(report: dict, targets: tuple[float, float, float],
                nearest: dict[str, tuple[float, float]],
-               alike: dict[str, tuple[float, float]]) -> list[dict]:
+               alike: dict[str, tuple[float, float]],
+               nll: dict[str, float] | None = None) -> list[dict]:
     pos_t, ori_t, acc_t = targets
     rows = []
     for s in report["scenes"]:
@@ -220,6 +240,7 @@ def scene_rows(report: dict, targets: tuple[float, float, float],
             "position_ratio": pr, "median_orientation_deg": s["median_orientation_deg"],
             "baseline_median_orientation_deg": s["baseline_median_orientation_deg"],
             "orientation_ratio": orr, "scene_accuracy": s["scene_accuracy"],
+            "scene_nll": (nll or {}).get(f"{s['dataset']}/{s['scene']}"),
             "nearest_view_ratios": nearest.get(f"{s['dataset']}/{s['scene']}"),
             "look_alike_view_ratios": alike.get(f"{s['dataset']}/{s['scene']}"),
             "misclassified_as": {f"{m['dataset']}/{m['scene']}": m["n"]
@@ -231,7 +252,8 @@ def scene_rows(report: dict, targets: tuple[float, float, float],
 def print_rows(title: str, rows: list[dict]) -> None:
     print(f"\n{title}")
     print(f"{'scene':<22} {'train':>5} {'test':>4} {'pos m':>7} {'base':>6} {'ratio':>5} "
-          f"{'ori deg':>7} {'base':>6} {'ratio':>5} {'scene':>6} {'nearest':>9} {'alike':>9}")
+          f"{'ori deg':>7} {'base':>6} {'ratio':>5} {'scene':>6} {'nll':>5} {'nearest':>9} "
+          f"{'alike':>9}")
     for r in rows:
         went = ", ".join(f"{k.split('/')[1]} {v}" for k, v in r["misclassified_as"].items())
         nv = r["nearest_view_ratios"] or (float("nan"), float("nan"))
@@ -240,7 +262,8 @@ def print_rows(title: str, rows: list[dict]) -> None:
               f"{r['median_position_m']:7.3f} {r['baseline_median_position_m']:6.2f} "
               f"{r['position_ratio']:5.2f} {r['median_orientation_deg']:7.2f} "
               f"{r['baseline_median_orientation_deg']:6.2f} {r['orientation_ratio']:5.2f} "
-              f"{100 * r['scene_accuracy']:5.1f}% {nv[0]:4.2f}/{nv[1]:4.2f} "
+              f"{100 * r['scene_accuracy']:5.1f}% {r.get('scene_nll') or float('nan'):5.3f} "
+              f"{nv[0]:4.2f}/{nv[1]:4.2f} "
               f"{lv[0]:4.2f}/{lv[1]:4.2f} "
               f"{'ok' if r['passed'] else 'MISS'}"
               + (f"  (wrong: {went})" if went else ""))
@@ -271,10 +294,11 @@ def main(argv: list[str] | None = None) -> int:
     for name, ckpt in (("last", last), ("best", run / "best.pt")):
         if not ckpt.exists():
             continue
-        report = evaluate(ckpt, [pack_dir], a.work / f"report-{name}", make_plots=False,
-                          timing_images=0, scenes=trained)
+        out = a.work / f"report-{name}"
+        report = evaluate(ckpt, [pack_dir], out, make_plots=False, timing_images=0,
+                          scenes=trained)
         results[name] = {"step": report["checkpoint"]["step"],
-                         "scenes": scene_rows(report, targets, nearest, alike)}
+                         "scenes": scene_rows(report, targets, nearest, alike, scene_nll(out))}
         print_rows(f"{name}.pt (step {results[name]['step']})", results[name]["scenes"])
     judged = results[a.checkpoint]["scenes"]
     ok = all(r["passed"] for r in judged)
