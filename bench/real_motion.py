@@ -28,6 +28,9 @@ can also try another input size.
 
 Column ``nearest``: the position/orientation ratios of the training view nearest each test
 image's pose (:func:`nearest_view`), how far the test walk leaves the training coverage.
+Column ``alike``: the same for the training image most alike in pixels
+(:func:`look_alike_view`). Column ``nll``: the mean negative log-probability of the true scene
+(:func:`scene_nll`), the scene classifier's measure that moves with every image.
 
 Exit status 0 when every scene meets its targets, 1 otherwise; ``--json FILE`` writes the
 numbers. Wall times depend on the machine's load.
