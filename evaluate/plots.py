@@ -54,19 +54,24 @@ def _cdf(ax, values: np.ndarray, **kw) -> None:
 
 def plot_error_cdf(table: pa.Table, dataset: str, scenes: Sequence[str], path: Path) -> Path:
     """Cumulative distribution of position and orientation errors, one curve per scene of
-    ``dataset`` (solid: model, dotted: the scene's mean-pose baseline, same colour). The error
-    axis is logarithmic: errors of one model span centimetres to metres."""
+    ``dataset`` (solid: model, dotted: the scene's mean-pose baseline, dash-dot: its nearest
+    training pose where the table has it; same colour). The error axis is logarithmic: errors
+    of one model span centimetres to metres."""
     fig = _figure(11, 4.2)
     from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
     axes = fig.subplots(1, 2)
     cmap = _colours(len(scenes))
-    cols = (("position_error_m", "baseline_position_error_m", "position error [m]", "m"),
+    cols = (("position_error_m", "baseline_position_error_m",
+             "nearest_train_position_error_m", "position error [m]", "m"),
             ("orientation_error_deg", "baseline_orientation_error_deg",
-             "orientation error [°]", "°"))
-    for ax, (col, bcol, label, unit) in zip(axes, cols, strict=True):
+             "nearest_train_orientation_error_deg", "orientation error [°]", "°"))
+    oracle = False
+    for ax, (col, bcol, ncol, label, unit) in zip(axes, cols, strict=True):
         values = column_array(table, col)
         base = column_array(table, bcol)
+        near = (np.asarray(column_array(table, ncol), np.float64)
+                if ncol in table.column_names else np.full(len(values), np.nan))
         lo, hi = np.inf, 0.0
         for i, scene in enumerate(scenes):
             mask = _scene_mask(table, dataset, scene)
@@ -76,6 +81,9 @@ def plot_error_cdf(table: pa.Table, dataset: str, scenes: Sequence[str], path: P
             med = float(np.median(v))
             _cdf(ax, v, color=cmap[i], lw=1.8, label=f"{scene} (median {med:.3g}{unit})")
             _cdf(ax, base[mask], color=cmap[i], lw=1.0, ls=":", alpha=0.9)
+            if np.isfinite(near[mask]).all():
+                _cdf(ax, near[mask], color=cmap[i], lw=1.0, ls="-.", alpha=0.9)
+                oracle = True
             lo = min(lo, float(np.percentile(v, 1)))
             hi = max(hi, float(np.percentile(v, 99)), float(np.percentile(base[mask], 90)))
         lo = lo if np.isfinite(lo) and lo > 0 else hi * 1e-3 if hi > 0 else 1e-3
@@ -94,8 +102,9 @@ def plot_error_cdf(table: pa.Table, dataset: str, scenes: Sequence[str], path: P
         ax.set_xlabel(label + " (log scale)")
         ax.set_ylabel("fraction of test images")
         ax.grid(alpha=0.3, which="both")
-        ax.legend(fontsize=8, loc="upper left", title="model (solid), baseline (dotted)",
-                  title_fontsize=8)
+        title = "model (solid), baseline (dotted)" + (
+            ",\nnearest training pose (dash-dot)" if oracle else "")
+        ax.legend(fontsize=8, loc="upper left", title=title, title_fontsize=8)
     fig.suptitle(f"{dataset}: cumulative error distribution per scene")
     return _save(fig, path)
 
