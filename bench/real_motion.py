@@ -221,10 +221,9 @@ def scene_nll(report_dir: Path) -> dict[str, float]:
     probs = column_array(t, "scene_probs").astype(np.float64)
     true = column_array(t, "scene_index").astype(np.int64)
     nll = -np.log(np.maximum(probs[np.arange(len(true)), true], 1e-12))
-    names = [f"{d}/{s}" for d, s in zip(column_array(t, "dataset"), column_array(t, "scene"),
-                                          strict=True)]
-    return {n: float(nll[[i for i, m in enumerate(names) if m == n]].mean())
-            for n in sorted(set(names))}
+    names = np.array([f"{d}/{s}" for d, s in zip(column_array(t, "dataset"),
+                                                 column_array(t, "scene"), strict=True)])
+    return {n: float(nll[names == n].mean()) for n in sorted(set(names.tolist()))}
 
 
 def scene_rows(report: dict, targets: tuple[float, float, float],

@@ -55,9 +55,13 @@ _U64 = 0xFFFFFFFFFFFFFFFF
 _SHARD_TAG, _BLOCK_TAG, _CROP_TAG = 0x5A4D, 0xB10C, 0xC409
 
 
+def _bits(*words: int) -> np.random.PCG64:
+    """The bit generator seeded with ``words`` (each taken mod 2**64)."""
+    return np.random.PCG64(np.random.SeedSequence([int(w) & _U64 for w in words]))
+
+
 def _rng(*words: int) -> np.random.Generator:
-    return np.random.Generator(np.random.PCG64(np.random.SeedSequence(
-        [int(w) & _U64 for w in words])))
+    return np.random.Generator(_bits(*words))
 
 
 @lru_cache(maxsize=4096)
@@ -153,8 +157,7 @@ class CropDraws:
     """
 
     def __init__(self, seed: int, consumer: int, batch_size: int):
-        self._bits = np.random.PCG64(np.random.SeedSequence(
-            [int(seed) & _U64, _CROP_TAG, int(consumer) & _U64]))
+        self._bits = _bits(seed, _CROP_TAG, consumer)
         self._gen = np.random.Generator(self._bits)
         self._per_batch = 2 * batch_size
         self._at = 0  # doubles drawn so far
