@@ -213,7 +213,7 @@ def main(argv=None) -> dict:
     # Inference first, in the fresh process an `msapr eval` is: after the training runs the
     # C allocator keeps large blocks mapped (glibc raises its mmap threshold when big blocks
     # are freed), which spares the reference's explicit attention weights (8 x 784 x 784
-    # floats per layer) their page faults and made its batch-1 time 25% shorter in one run.
+    # floats per layer) their page faults, which shortens its batch-1 time.
     infer = inference_configs(run_cfg, n, args.size, bf16)
     time_inference(infer, args.infer_iters)
     if args.infer_only:

@@ -16,8 +16,8 @@ from pathlib import Path
 import typer
 from msapr.config.errors import MsaprError
 
-# Sized so the whole demo finishes within about 15 minutes on 2 quiet CPU cores, most of it
-# training `tiny` for its 3000 steps (timings: README).
+# Sized so the whole demo runs on 2 CPU cores within half an hour, most of it training `tiny`
+# for its 3000 steps (its timings: bench/RESULTS.md, "`tiny` accuracy on rendered scenes").
 FULL = {
     "indoor": ["--layout", "7scenes", "--scenes", "3", "--train-seqs", "4", "--test-seqs", "1",
                "--frames", "120", "--size", "160x120"],

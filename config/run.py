@@ -525,9 +525,9 @@ def _preset_tiny() -> dict[str, Any]:
             "dropout": 0.0,
             "attn_dropout": 0.0,
             "head_hidden": 256,
-            # Each scene's positions standardised, the position loss in scene units: on real
-            # camera motion the small rooms' position errors 0.59x -> 0.52x the baseline,
-            # the courtyards far below the bar either way (bench/RESULTS.md).
+            # Each scene's positions standardised, the position loss in scene units: it
+            # helps the small rooms of real camera motion most (bench/RESULTS.md, "`tiny` on
+            # real camera motion").
             "position_frame": "scene",
         },
         # 96 px crops of images with a 108 px short side (cheaper than 112 px crops for the

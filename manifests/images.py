@@ -20,7 +20,7 @@ import numpy as np
 from msapr.config.errors import MsaprError
 from PIL import Image, UnidentifiedImageError
 
-try:  # kornia's libjpeg-turbo decoder, about 1.5x PIL's decode + copy on these images
+try:  # kornia's libjpeg-turbo decoder, faster than PIL's decode + copy (bench/RESULTS.md)
     from kornia_rs.io import ImageDecoder as _RsDecoder
 except ImportError:  # pragma: no cover - kornia_rs ships with kornia, but stay usable without
     _RsDecoder = None

@@ -1,10 +1,10 @@
 """Dropout whose random mask is cheap to draw on CPUs.
 
 ``F.dropout`` on a CPU tensor draws one float Bernoulli sample per element with the
-Mersenne-Twister generator, which costs several times the rest of a small layer (measured
-here: ~20 ns per element, versus ~1 ns to apply a mask). :func:`keep_mask` instead draws two
-15-bit uniform integers per 32-bit random number and compares them with a threshold: a weight
-is dropped with probability ``round(p * 32768) / 32768`` (0.1 becomes 0.100006), and the kept
+Mersenne-Twister generator, which costs several times the rest of a small layer
+(bench/RESULTS.md, "Figures behind the code's comments"). :func:`keep_mask` instead draws
+two 15-bit uniform integers per 32-bit random number and compares them with a threshold: a
+weight is dropped with probability ``round(p * 32768) / 32768`` (0.1 becomes 0.100006), and the kept
 ones are scaled by ``1 / (1 - p)`` as ``F.dropout`` does. The mask is a ``uint8`` tensor,
 because multiplying by it is vectorised where a ``bool`` mask is not. The numbers come from
 torch's default CPU generator, so ``torch.manual_seed`` and RNG-state checkpoints cover them.

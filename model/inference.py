@@ -12,7 +12,7 @@ same function in eval mode:
   ReLU6 in Lite0: the stem, every expand and depthwise convolution) runs as one oneDNN
   convolution with the activation as its post-op (``torch.ops.mkldnn._convolution_pointwise``,
   the kernel ``torch.compile`` itself emits for this pattern on CPUs), which saves a pass over
-  the largest feature maps (3% of a batch-1 inference, ``bench/RESULTS.md``). Where the op is
+  the largest feature maps (its gain: bench/RESULTS.md, "Model"). Where the op is
   missing (another device, a PyTorch built without oneDNN) the convolutions stay unfused;
 * ``dtype=torch.bfloat16`` also casts the backbone, the transformers and the scene
   classifier to bfloat16: on CPUs with bf16 units (AVX512-BF16, AMX) and on GPUs their

@@ -3,8 +3,8 @@
 PyTorch starts one compute (intra-op) thread per core of the *machine*. On a shared machine, in
 a container with a CPU quota, or beside the stream's loader workers that is too many: the
 threads of one parallel region wait for the slowest, and a thread that shares its core with
-another busy process makes the whole step wait (measured: one CPU-bound competitor on 2 cores
-cut `tiny` training from 27 to 3.2 images/s, bench/RESULTS.md "Threads"). So the count comes
+another busy process makes the whole step wait (one CPU-bound competitor slows training
+several times over: bench/RESULTS.md "Threads"). So the count comes
 from the CPUs this process may use (:func:`msapr.manifests.workers.usable_cpus`: affinity
 and cgroup quota), shared among the ranks on this node (``LOCAL_WORLD_SIZE``), minus the
 loader workers' share; ``train.threads`` / ``--threads`` set it outright and an

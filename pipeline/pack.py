@@ -89,7 +89,7 @@ class PackOptions:
     resize_short: int = 256  # the paper's training resize: shorter side 256; 0 keeps originals
     image_format: str = "jpg"  # jpg | png | webp
     quality: int = 95  # JPEG/WebP; high because every later crop and jitter starts from it
-    shard_samples: int = 500  # ~15-25 MB shards at 256 px: enough shards per scene to spread
+    shard_samples: int = 500  # shards of tens of MB at 256 px: enough shards per scene to spread
     shard_bytes: int | None = None  # also cap a shard's estimated size (bytes)
     workers: int | None = None  # encode processes; None: every core; 0: in this process
     on_error: OnError = "fail"  # fail: bad sample aborts; skip: left out, in rejects/

@@ -33,8 +33,8 @@ from PIL import Image
 
 CAMBRIDGE_HEADER = ("Visual Landmark Dataset V1", "ImageFile, Camera Position [X Y Z W P Q R]", "")
 MAX_SIDE = 4096
-# zlib level 1: about 2.5x faster than the default 6 for ~10% larger files; rendering is the
-# point here, not archival size.
+# zlib level 1: much faster than the default 6 for slightly larger files (bench/RESULTS.md,
+# "Figures behind the code's comments"); rendering is the point here, not archival size.
 PNG_LEVEL = 1
 
 

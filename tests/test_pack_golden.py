@@ -16,21 +16,7 @@ compared only where Pillow's version and LAPACK's answer to a fixed problem
 the absolute source folder, a temporary one here, so their rows are pinned, not their
 bytes.)
 
-History: recorded on 2026-12-16 before the layering refactor, then updated once by it: pose
-math moved from torch to numpy (readers and `synth` must not import torch), and numpy's
-float64 square root is correctly rounded where torch's vectorised one is not. Every key,
-order, shard cut, image and column stayed the same; 7 pose fields of 66 rows moved by 1 to
-3 ulp (at most 2.2e-16 in a quaternion component, 5.3e-15 m in a position). Then, for
-readers that fetch a sample at its place in the shard (schema version 2), manifest rows
-gained ``offset`` and ``size`` (where each image's bytes lie): ``content`` changed by those
-two columns alone (without them it is the previous digest, 660dbe00...cb30), ``files`` not
-at all (the shards are byte for byte the same). On 2026-12-17 (a session on an AMD EPYC
-VM, OpenBLAS's Haswell kernels, where the earlier digests were recorded on a Xeon) the
-comparison became machine-independent (numbers to 9 digits, the files digest tied to
-LAPACK's bits): both digests recorded again, nothing else changed (the files digest differed
-on this machine before, by the quaternions' last bits in the label members). Then manifest
-rows gained ``hfov_deg`` (each image's field of view where its dataset says it): ``content``
-changed by that column alone, ``files`` not at all.
+How the digests came to be what they are: bench/RESULTS.md, "Pack golden digests".
 """
 
 from __future__ import annotations
