@@ -67,7 +67,7 @@ SETS = {
          {"trajectory": {"OldHospital": 4, "StMarysChurch": 6}}),
     ]),
 }
-CONVENTION = {"7scenes": "c2w", "cambridge": "w2c"}  # the reference's CSVs (REFERENCE.md)
+CONVENTION = {"7scenes": "c2w", "cambridge": "w2c"}  # the reference's CSVs (docs/reference.md)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

@@ -1,7 +1,8 @@
 """The MS-Transformer built the way the public reference implementation builds it: the speed
 baseline of ``bench/model_speed.py`` and the source of reference-named state dicts in tests.
 
-What makes it "the reference's way" (REFERENCE sec. 2), all reproduced here:
+What makes it "the reference's way" (docs/reference.md "The reference
+implementation"), all reproduced here:
 
 * the backbone is a whole ``efficientnet_pytorch`` EfficientNet whose ``extract_endpoints``
   runs every block and the head even though only reduction levels 3 and 4 are used;

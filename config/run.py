@@ -404,8 +404,8 @@ def stage_configs(cfg: RunConfig) -> list[tuple[str, RunConfig]]:
 
 # ----------------------------------------------------------------------------- recipes
 #
-# Each recipe is a whole experiment. Sources: [P] the paper (sec. 4 and the supplementary's
-# training details as REFERENCE.md quotes them); [R7] the reference's 7Scenes_config.json,
+# Each recipe is a whole experiment. Sources (docs/reference.md): [P] the paper (sec. 4 and
+# the supplementary's training details); [R7] the reference's 7Scenes_config.json,
 # [RC] its CambridgeLandmarks_config.json, [RF] its CambridgeLandmarks_finetune_config.json,
 # [RA] the "ems-transposenet-all" entry of its example_configs.json (11 scenes: its
 # multi-dataset run); [RI] the reference's code where it differs from its configs

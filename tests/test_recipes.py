@@ -24,7 +24,7 @@ from msapr.train.dryrun import dry_run_plan
 from msapr.train.loop import train
 
 ROOT = Path(__file__).resolve().parents[1]
-# Training frames of the real datasets (REFERENCE.md sec. 2b).
+# Training frames of the real datasets (docs/reference.md "The reference's recipes").
 SEVEN = {"chess": 4000, "fire": 2000, "heads": 1000, "office": 6000, "pumpkin": 4000,
          "redkitchen": 7000, "stairs": 2000}
 CAMBRIDGE = {"KingsCollege": 1220, "OldHospital": 895, "ShopFacade": 231, "StMarysChurch": 1487}

@@ -1,7 +1,7 @@
 """msapr synth: layouts exactly as the datasets' own formats, exact poses, exact rendering.
 
-The readers here are written from the public format descriptions only (REFERENCE.md sec. 3),
-independently of msapr's own readers and writers.
+The readers here are written from the public format descriptions only (docs/reference.md
+"Dataset formats"), independently of msapr's own readers and writers.
 """
 
 from __future__ import annotations

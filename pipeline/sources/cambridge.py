@@ -1,6 +1,6 @@
 """Cambridge Landmarks, unpacked or as the official zip per scene.
 
-Layout (REFERENCE sec. 3)::
+Layout (docs/reference.md "Dataset formats")::
 
     <Scene>/dataset_train.txt, dataset_test.txt
         Visual Landmark Dataset V1

@@ -1,4 +1,5 @@
-"""The reference implementation's labels CSV (REFERENCE sec. 2).
+"""The reference implementation's labels CSV (docs/reference.md
+"The reference implementation", its labels).
 
 Header ``scene,split,seq,img_path,t1,t2,t3,q1,q2,q3,q4``; ``img_path`` relative to a
 dataset root (``--root``; default: the CSV's folder); ``t1..t3`` the camera centre;

@@ -1,6 +1,6 @@
 """Microsoft 7Scenes, unpacked or as the official zips.
 
-Layout (REFERENCE sec. 3)::
+Layout (docs/reference.md "Dataset formats")::
 
     <scene>/TrainSplit.txt, TestSplit.txt      lines "sequence1", "sequence2", ...
     <scene>/seq-01/frame-000000.color.png      640x480 RGB
