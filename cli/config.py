@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import typer
+from msapr.cli.choices import SettingsFormat
 from msapr.config.errors import MsaprError
 from msapr.config.run import PRESETS, resolve
 from msapr.config.structured import load_file, parse_overrides, to_dict
@@ -16,12 +17,10 @@ def command(
     config: list[Path] = typer.Option([], "--config", help="JSON, TOML or YAML settings "
                                       "file(s)."),
     set_: list[str] = typer.Option([], "--set", help="Override one setting: KEY=VALUE."),
-    fmt: str = typer.Option("json", "--format", help="json, or yaml (needs PyYAML: "
-                            "pip install \"msapr[yaml]\")."),
+    fmt: SettingsFormat = typer.Option(SettingsFormat("json"), "--format", help="json, or yaml "
+                                       "(needs PyYAML: pip install \"msapr[yaml]\")."),
 ) -> None:
     """Print the resolved settings of a preset (+ files, + --set) as JSON or YAML."""
-    if fmt not in ("json", "yaml"):
-        raise MsaprError(f"--format {fmt!r}: choose json or yaml")
     cfg = resolve(preset, [load_file(p) for p in config], parse_overrides(set_),
                   sources=[str(p) for p in config])
     if fmt == "json":

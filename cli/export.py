@@ -5,12 +5,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
+from msapr.cli.choices import ExportFormat
 from msapr.config.errors import MsaprError
 
 
 def command(
     checkpoint: Path = typer.Argument(..., help="Checkpoint written by `msapr train`."),
-    fmt: str = typer.Option(..., "--format", "-f", help="onnx (needs `pip install "
+    fmt: ExportFormat = typer.Option(..., "--format", "-f", help="onnx (needs `pip install "
                             "\"msapr[export]\"`) or pt2 (torch.export, loads with "
                             "torch.export.load)."),
     out: Path = typer.Option(..., "--out", "-o", help="File to write (.onnx or .pt2)."),
@@ -35,8 +36,7 @@ def command(
     from msapr.model.checkpoint import load_model
     from msapr.storage import atomic
 
-    if fmt not in ("onnx", "pt2"):
-        raise MsaprError(f"--format {fmt!r}: choose onnx or pt2")
+    fmt = fmt.value
     if out.suffix != f".{fmt}":
         raise MsaprError(f"--out {out}: name the file with the .{fmt} suffix for --format {fmt}")
     atomic.check_output_file(out, "--out", f"model.{fmt}")

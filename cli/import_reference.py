@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
+from msapr.cli.choices import Convention
 from msapr.config.errors import MsaprError
 
 
@@ -15,7 +16,7 @@ def command(
     dataset: str = typer.Option(
         ..., help="Dataset name the scenes belong to, as in your pack (e.g. 7scenes)."
     ),
-    frame: str = typer.Option(
+    frame: Convention = typer.Option(
         ..., help="Rotation frame of the quaternions the checkpoint was trained on: c2w or w2c "
         "(the reference's Cambridge labels are w2c; its 7Scenes labels do not say)."
     ),
@@ -29,8 +30,6 @@ def command(
     """Import an MS-Transformer checkpoint released with the reference implementation."""
     from msapr.model.reference_import import REFERENCE_SCENES, write_msapr_checkpoint
 
-    if frame not in ("c2w", "w2c"):
-        raise MsaprError(f"--frame {frame!r}: choose c2w or w2c")
     names = list(scenes)
     if not names:
         key = "cambridge" if "cambridge" in dataset.lower() else dataset.lower()
@@ -40,6 +39,6 @@ def command(
         names = REFERENCE_SCENES[key]
     preset = "reference-cambridge" if "cambridge" in dataset.lower() else "reference-7scenes"
     path = write_msapr_checkpoint(src, out, [{"dataset": dataset, "scene": s} for s in names],
-                                  frame, nhead=nhead, preset=preset)
+                                  frame.value, nhead=nhead, preset=preset)
     typer.echo(f"wrote {path}: {len(names)} scenes of {dataset} ({', '.join(names)}); "
                f"evaluate with: msapr eval {path} --data PACK --out REPORT")

@@ -3,27 +3,14 @@
 from __future__ import annotations
 
 import re
-from enum import StrEnum
 from pathlib import Path
 
 import typer
-from msapr.cli.choices import Convention, Position, QuatOrder
+from msapr.cli.choices import Convention, ImageFormat, OnError, Position, QuatOrder
 from msapr.cli.storage import parse_storage_options, storage_option
 from msapr.config.errors import MsaprError
 from msapr.pipeline.sources.options import SourceOptions
 from msapr.pipeline.sources.registry import FORMATS, formats_using
-
-
-class ImageFormat(StrEnum):
-    jpg = "jpg"
-    png = "png"
-    webp = "webp"
-
-
-class OnErrorChoice(StrEnum):
-    fail = "fail"
-    skip = "skip"
-
 
 _UNITS = {"": 1, "k": 1 << 10, "m": 1 << 20, "g": 1 << 30}
 
@@ -92,11 +79,11 @@ def command(
         "Required for csv."
     ),
     position: Position = typer.Option(
-        Position.centre, help=_for("position") + "x,y,z are the camera centre, or the w2c "
+        Position("centre"), help=_for("position") + "x,y,z are the camera centre, or the w2c "
         "translation t."
     ),
     quat_order: QuatOrder = typer.Option(
-        QuatOrder.wxyz, help=_for("quat_order") + "order of the quaternion columns."
+        QuatOrder("wxyz"), help=_for("quat_order") + "order of the quaternion columns."
     ),
     column: list[str] = typer.Option(
         [], "--column", metavar="LOGICAL=ACTUAL", help=_for("columns") + "read a logical "
@@ -123,7 +110,7 @@ def command(
         256, min=0, help="Shorter side of stored images in pixels (the paper's training "
         "resize); never upscales; 0 keeps the originals' size."
     ),
-    image_format: ImageFormat = typer.Option(ImageFormat.jpg, help="Stored image format."),
+    image_format: ImageFormat = typer.Option(ImageFormat("jpg"), help="Stored image format."),
     quality: int = typer.Option(95, min=1, max=100, help="JPEG/WebP quality (PNG ignores it)."),
     shard_samples: int = typer.Option(
         500, min=1, help="Most samples per shard; a scene's shards hold balanced counts."
@@ -135,8 +122,8 @@ def command(
     workers: int = typer.Option(
         None, min=0, help="Processes decoding/resizing/encoding (default: every core; 0: none)."
     ),
-    on_error: OnErrorChoice = typer.Option(
-        OnErrorChoice.fail, help="fail: a bad sample stops the pack and nothing of the dataset is "
+    on_error: OnError = typer.Option(
+        OnError("fail"), help="fail: a bad sample stops the pack and nothing of the dataset is "
         "committed; skip: leave bad samples out, listed in DIR/rejects/<dataset>.parquet."
     ),
     seed: int = typer.Option(0, help="Seed of the sample order within each scene."),

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
+from msapr.cli.choices import Precision
 
 
 def command(
@@ -23,9 +24,10 @@ def command(
                                          "preprocessing and skipped files as JSON."),
     batch_size: int = typer.Option(16, min=1, help="Images per forward pass."),
     device: str = typer.Option("auto", help="auto (CUDA when present), cpu, cuda, cuda:N."),
-    precision: str = typer.Option("fp32", help="fp32, or bf16: bfloat16 weights for the "
-                                  "backbone and transformers (faster on GPUs and on CPUs "
-                                  "with bf16 units; pose heads stay fp32)."),
+    precision: Precision = typer.Option(Precision("fp32"), help="fp32, or bf16: bfloat16 "
+                                        "weights for the backbone and transformers (faster on "
+                                        "GPUs and on CPUs with bf16 units; pose heads stay "
+                                        "fp32)."),
     threads: int = typer.Option(0, min=0, help="CPU compute threads (0: the usable CPUs, or "
                                 "OMP_NUM_THREADS)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="Do not print one line per image "
@@ -47,7 +49,7 @@ def command(
         typer.secho(f"skipped {reason}", fg=typer.colors.YELLOW, err=True)
 
     rows = predict(checkpoint, list(inputs), scene=scene, out_csv=out_csv, out_json=out_json,
-                   batch_size=batch_size, device=device, precision=precision,
+                   batch_size=batch_size, device=device, precision=precision.value,
                    on_skip=on_skip, threads=threads, progress=not quiet)
     if not quiet:
         for r in rows:

@@ -4,17 +4,11 @@ from __future__ import annotations
 
 import re
 import time
-from enum import StrEnum
 from pathlib import Path
 
 import typer
-from msapr.cli.choices import Convention, Position, QuatOrder
+from msapr.cli.choices import Convention, Layout, Position, QuatOrder
 from msapr.config.errors import MsaprError
-
-
-class Layout(StrEnum):
-    sevenscenes = "7scenes"
-    cambridge = "cambridge"
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -33,7 +27,7 @@ def command(
         ..., help="Dataset root to create (must not exist, or be empty); scene folders go inside."
     ),
     layout: Layout = typer.Option(
-        Layout.sevenscenes,
+        Layout("7scenes"),
         help="7scenes: indoor rooms as seq-XX/frame-NNNNNN.color.png + .pose.txt with "
         "TrainSplit.txt/TestSplit.txt; cambridge: outdoor plazas as seqN/frameNNNNN.png "
         "with dataset_train.txt/dataset_test.txt.",
@@ -62,10 +56,10 @@ def command(
         None, help="With --trajectory (csv, table): the quaternions are c2w (camera-to-world) "
         "or w2c. Required for csv."),
     position: Position = typer.Option(
-        Position.centre, help="With --trajectory (table): x,y,z are the camera centre, or the "
+        Position("centre"), help="With --trajectory (table): x,y,z are the camera centre, or the "
         "w2c translation t."),
     quat_order: QuatOrder = typer.Option(
-        QuatOrder.wxyz, help="With --trajectory (table): order of the quaternion columns."),
+        QuatOrder("wxyz"), help="With --trajectory (table): order of the quaternion columns."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress; only the result."),
 ) -> None:
     """Render N distinct textured scenes along smooth camera paths, in 7Scenes or Cambridge

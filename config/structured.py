@@ -14,6 +14,7 @@ import typing
 from pathlib import Path
 from typing import Any, TypeVar, get_args, get_origin, get_type_hints
 
+from msapr.config.choices import check
 from msapr.config.errors import MsaprError
 
 T = TypeVar("T")
@@ -51,10 +52,7 @@ def _convert(tp: Any, value: Any, path: str) -> Any:
                 pass
         raise ConfigError(f"{path}: {value!r} fits none of {tp}")
     if origin is typing.Literal:
-        if value not in get_args(tp):
-            choices = ", ".join(repr(a) for a in get_args(tp))
-            raise ConfigError(f"{path}: {value!r} is not one of {choices}")
-        return value
+        return check(tp, value, path, ConfigError)
     if dataclasses.is_dataclass(tp):
         if dataclasses.is_dataclass(value):
             return value

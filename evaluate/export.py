@@ -27,10 +27,11 @@ import os
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
+from msapr.config.choices import ExportFormat, check
 from msapr.config.errors import MsaprError
 from msapr.config.structured import to_dict
 from msapr.config.version import MSAPR_VERSION
@@ -144,15 +145,14 @@ def save_onnx(program: torch.export.ExportedProgram, meta: dict[str, Any], out: 
 
 
 def export_model(model: nn.Module, cfg: Any, scenes: Scenes,
-                 fmt: Literal["onnx", "pt2"], out: str | Path,
+                 fmt: ExportFormat, out: str | Path,
                  program: torch.export.ExportedProgram | None = None) -> Path:
     """Export a loaded, eval-mode model to ``out`` in format ``fmt``; returns ``out``.
 
     ``program``: this model's :func:`export_program`, to reuse when writing both formats
     (``torch.export`` is the slow part)."""
     out = Path(out)
-    if fmt not in ("onnx", "pt2"):
-        raise MsaprError(f"--format {fmt!r}: choose onnx or pt2")
+    check(ExportFormat, fmt, "--format")
     if fmt == "onnx":
         require_onnx()
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -168,7 +168,7 @@ def export_model(model: nn.Module, cfg: Any, scenes: Scenes,
 CHECK_TOLERANCE = 1e-3
 
 
-def export_checked(model: nn.Module, cfg: Any, scenes: Scenes, fmt: Literal["onnx", "pt2"],
+def export_checked(model: nn.Module, cfg: Any, scenes: Scenes, fmt: ExportFormat,
                    out: str | Path) -> float:
     """Export like :func:`export_model`, run the file once against ``model``
     (:func:`check_export`) and only then put it at ``out``; returns the largest difference.
@@ -190,7 +190,7 @@ def export_checked(model: nn.Module, cfg: Any, scenes: Scenes, fmt: Literal["onn
     return diff
 
 
-def export(checkpoint: str | Path, fmt: Literal["onnx", "pt2"], out: str | Path) -> Path:
+def export(checkpoint: str | Path, fmt: ExportFormat, out: str | Path) -> Path:
     """Export the model of a checkpoint (``msapr export``); returns the written path."""
     model, cfg, scenes = load_model(checkpoint, device="cpu")
     return export_model(model, cfg, scenes, fmt, out)

@@ -32,7 +32,7 @@ import copy
 
 import torch
 import torch.nn.functional as F
-from msapr.config.errors import MsaprError
+from msapr.config.choices import Precision, check
 from torch import nn
 
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
@@ -148,6 +148,5 @@ def for_inference(model: nn.Module, dtype: torch.dtype | str = torch.float32) ->
 def inference_model(model: torch.nn.Module, precision: str) -> torch.nn.Module:
     """The loaded ``model`` as inference commands run it (``--precision fp32|bf16``):
     BatchNorm folded, body in that precision (:func:`msapr.model.inference.for_inference`)."""
-    if precision not in DTYPES:
-        raise MsaprError(f"--precision {precision!r}: choose {' or '.join(DTYPES)}")
+    check(Precision, precision, "--precision")
     return for_inference(model, precision)

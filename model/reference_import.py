@@ -31,9 +31,10 @@ import dataclasses
 import os
 import re
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import torch
+from msapr.config.choices import Convention, check
 from msapr.config.errors import MsaprError
 from msapr.config.run import ModelConfig
 from msapr.config.run import preset as get_preset
@@ -110,13 +111,11 @@ def reference_model_config(sd: dict[str, torch.Tensor], nhead: int = 8,
     return cfg, int(n)
 
 
-def convert_state_dict(sd: dict[str, torch.Tensor], frame: Literal["c2w", "w2c"],
+def convert_state_dict(sd: dict[str, torch.Tensor], frame: Convention,
                        kept_blocks: int) -> dict[str, torch.Tensor]:
     """msapr-named tensors from a reference state dict (see the module docstring).
     ``kept_blocks``: how many backbone blocks the msapr model builds."""
-    if frame not in ("c2w", "w2c"):
-        raise MsaprError(f"frame must be 'c2w' or 'w2c' (the reference's quaternion frame), "
-                         f"not {frame!r}")
+    check(Convention, frame, "frame (the reference's quaternion frame)")
     out: dict[str, torch.Tensor] = {}
     unknown = []
     for key, value in sd.items():
@@ -166,7 +165,7 @@ def read_reference_checkpoint(path: str | Path) -> dict[str, torch.Tensor]:
     return {k.removeprefix("module."): v for k, v in sd.items()}
 
 
-def import_reference(sd: dict[str, torch.Tensor], frame: Literal["c2w", "w2c"],
+def import_reference(sd: dict[str, torch.Tensor], frame: Convention,
                      nhead: int = 8, base: ModelConfig | None = None):
     """``(model in eval mode, ModelConfig, num_scenes)`` from a reference state dict."""
     cfg, num_scenes = reference_model_config(sd, nhead=nhead, base=base)
@@ -188,7 +187,7 @@ REFERENCE_SCENES = {
 
 
 def write_msapr_checkpoint(src: str | Path, out: str | Path, scenes: list[dict[str, str]],
-                           frame: Literal["c2w", "w2c"], nhead: int = 8,
+                           frame: Convention, nhead: int = 8,
                            preset: str = "reference-7scenes") -> Path:
     """Convert the reference checkpoint ``src`` into an msapr checkpoint ``out`` that
     ``msapr eval`` / ``load_model`` read. ``scenes``: ``[{"dataset", "scene"}, ...]`` in the

@@ -13,6 +13,7 @@ import io
 from dataclasses import dataclass
 from pathlib import Path
 
+from msapr.config.choices import ImageFormat, check
 from msapr.config.errors import MsaprError
 from msapr.manifests.images import IMAGE_FORMATS, ImageFault, open_image, resized_size, to_rgb
 from msapr.pipeline.sources.archives import read_member
@@ -29,14 +30,11 @@ class EncodeSpec:
     """
 
     resize_short: int = 256
-    image_format: str = "jpg"
+    image_format: ImageFormat = "jpg"
     quality: int = 95
 
     def __post_init__(self) -> None:
-        if self.image_format not in IMAGE_FORMATS:
-            raise MsaprError(
-                f"--image-format {self.image_format!r}: use one of {', '.join(IMAGE_FORMATS)}"
-            )
+        check(ImageFormat, self.image_format, "--image-format")
         if self.resize_short < 0:
             raise MsaprError(f"--resize-short {self.resize_short}: use 0 (keep) or a size > 0")
         if not 1 <= self.quality <= 100:

@@ -32,6 +32,7 @@ from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
+from msapr.config.choices import ImageFormat, OnError, check
 from msapr.config.errors import MsaprError
 from msapr.geometry.checks import stored_pose_fault
 from msapr.manifests import sample
@@ -66,7 +67,7 @@ from msapr.manifests.workers import WorkerPool, default_workers
 from msapr.pipeline.encode import Encoded, EncodeSpec, encode_task
 from msapr.pipeline.sources import load_source
 from msapr.pipeline.sources.archives import display
-from msapr.pipeline.sources.base import OnError, Record, SourceResult
+from msapr.pipeline.sources.base import Record, SourceResult
 from msapr.pipeline.sources.detect import parse_spec
 from msapr.pipeline.sources.faults import Faults
 from msapr.storage import atomic
@@ -87,7 +88,7 @@ class PackOptions:
     """How `pack` stores a dataset (every field is a ``msapr pack`` option)."""
 
     resize_short: int = 256  # the paper's training resize: shorter side 256; 0 keeps originals
-    image_format: str = "jpg"  # jpg | png | webp
+    image_format: ImageFormat = "jpg"
     quality: int = 95  # JPEG/WebP; high because every later crop and jitter starts from it
     shard_samples: int = 500  # shards of tens of MB at 256 px: enough shards per scene to spread
     shard_bytes: int | None = None  # also cap a shard's estimated size (bytes)
@@ -100,8 +101,7 @@ class PackOptions:
             raise MsaprError(f"--shard-samples {self.shard_samples}: use a count >= 1")
         if self.shard_bytes is not None and self.shard_bytes < 1:
             raise MsaprError(f"--shard-bytes {self.shard_bytes}: use a size >= 1")
-        if self.on_error not in ("fail", "skip"):
-            raise MsaprError(f"--on-error {self.on_error!r}: use fail or skip")
+        check(OnError, self.on_error, "--on-error")
         if self.workers is not None and self.workers < 0:
             raise MsaprError(f"--workers {self.workers}: use 0 (no pool) or more")
 

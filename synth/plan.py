@@ -9,15 +9,14 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Literal
 
 import numpy as np
+from msapr.config.choices import Layout, Split
 from msapr.config.errors import MsaprError
 from msapr.geometry.pose import c2w_matrix
 from msapr.synth.scenes import Scene, WorldKind, build_scene
 from msapr.synth.trajectories import sequence_poses
 
-Layout = Literal["7scenes", "cambridge"]
 WORLD: dict[str, WorldKind] = {"7scenes": "indoor", "cambridge": "outdoor"}
 MAX_SCENES = 100
 MAX_SEQUENCES = 99  # 7Scenes numbers sequences with two digits (seq-01 .. seq-99)
@@ -37,7 +36,7 @@ class SequencePlan:
     """
 
     number: int
-    split: Literal["train", "test"]
+    split: Split
     folder: str
     frames: tuple[str, ...]
     position: np.ndarray
@@ -65,7 +64,7 @@ class PlannedFrame:
     """One image as a reader should report it; ``source`` is its path relative to the root."""
 
     scene: str
-    split: Literal["train", "test"]
+    split: Split
     seq: str
     frame: str
     source: str

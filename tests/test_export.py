@@ -114,7 +114,8 @@ def test_cli_export(tiny_checkpoint, exported, tmp_path, monkeypatch):
     res = runner.invoke(app, ["export", ckpt, "--format", "pt2", "--out", str(tmp_path / "m.pt2")])
     assert res.exit_code == 0, res.output
     assert "wrote" in res.output and "checked" in res.output
+    # An unknown format is refused by the option itself (a usage error naming its values).
     res = runner.invoke(app, ["export", ckpt, "--format", "tflite", "--out", str(tmp_path / "m")])
-    assert isinstance(res.exception, MsaprError) and "--format" in str(res.exception)
+    assert res.exit_code == 2 and "--format" in res.output and "pt2" in res.output
     res = runner.invoke(app, ["export", ckpt, "--format", "onnx", "--out", str(tmp_path / "m.pt2")])
     assert isinstance(res.exception, MsaprError) and ".onnx" in str(res.exception)

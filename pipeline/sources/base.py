@@ -9,11 +9,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
+from msapr.config.choices import Split
 from msapr.pipeline.sources.archives import read_member
-
-OnError = Literal["fail", "skip"]
 
 
 @dataclass(frozen=True)
@@ -42,7 +40,7 @@ class Record:
 
     dataset: str
     scene: str
-    split: Literal["train", "test"]
+    split: Split
     seq: str
     frame: str
     position: tuple[float, float, float]

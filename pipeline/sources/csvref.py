@@ -93,7 +93,7 @@ def _mapping(header: list[str], file: Path) -> dict[str, str]:
 
 def load(layout: Layout, options: SourceOptions) -> SourceResult:
     files = _files(layout.path)
-    if options.convention not in ("c2w", "w2c"):
+    if options.convention is None:  # SourceOptions checked any value given
         raise SourceError(
             f"{layout.path}: the reference CSV does not say which rotation its quaternions "
             "are; pass --convention c2w|w2c (c2w: camera-to-world; w2c: world-to-camera, as "

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from collections import Counter
 
-from msapr.pipeline.sources.base import OnError, Reject
+from msapr.config.choices import OnError, check
+from msapr.pipeline.sources.base import Reject
 from msapr.pipeline.sources.errors import SourceError
 
 SKIP_HINT = "fix the file, or pass --on-error skip to leave such samples out"
@@ -36,8 +37,7 @@ class Faults:
     """
 
     def __init__(self, dataset: str, on_error: OnError, hint: str = SKIP_HINT):
-        if on_error not in ("fail", "skip"):
-            raise SourceError(f"--on-error: {on_error!r} is not one of 'fail', 'skip'")
+        check(OnError, on_error, "--on-error", SourceError)
         self.dataset = dataset
         self.on_error = on_error
         self.hint = hint

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
+from msapr.config.choices import Convention, OnError, Position, QuatOrder, check
 from msapr.manifests.schema import is_field_of_view
 from msapr.pipeline.sources.errors import SourceError
 
@@ -19,11 +19,11 @@ class SourceOptions:
     root: Path | None = None  # csv/table: the folder img_path is relative to (default: its own)
     # csv/table: which rotation the quaternions are. csv: required (the reference
     # implementation's files do not say); table: default c2w, the project convention.
-    convention: Literal["c2w", "w2c"] | None = None
+    convention: Convention | None = None
     # table: the x, y, z columns are the camera centre, or the translation t of the
     # world-to-camera transform X_cam = R_w2c X_world + t (COLMAP's tvec).
-    position: Literal["centre", "translation"] = "centre"
-    quat_order: Literal["wxyz", "xyzw"] = "wxyz"  # table: order of the q1..q4 columns
+    position: Position = "centre"
+    quat_order: QuatOrder = "wxyz"  # table: order of the q1..q4 columns
     columns: dict[str, str] = field(default_factory=dict)  # table: logical -> actual name
     test_every: int = 0  # colmap: image i (0-based, sorted by name) is test when i % k == 0
     train_list: Path | None = None  # colmap: files listing image names per split
@@ -33,7 +33,7 @@ class SourceOptions:
     # 7scenes, cambridge, csv, table: read the poses alone; the images need not exist (what
     # `msapr synth --trajectory` renders along). Records then point at absent files.
     poses_only: bool = False
-    on_error: Literal["fail", "skip"] = "fail"
+    on_error: OnError = "fail"
     # Every reader keeps the images it packs inside its dataset's folder (resolved, symlinks
     # included): a label line naming ../x.png, /etc/x.png or a symlink that leads out is a
     # bad sample, so a label file cannot pull any image of the host into a pack. True: the
@@ -46,15 +46,11 @@ class SourceOptions:
     hfov_deg: float | None = None
 
     def __post_init__(self) -> None:
-        for name, value, choices in (
-            ("--convention", self.convention, (None, "c2w", "w2c")),
-            ("--position", self.position, ("centre", "translation")),
-            ("--quat-order", self.quat_order, ("wxyz", "xyzw")),
-            ("--on-error", self.on_error, ("fail", "skip")),
-        ):
-            if value not in choices:
-                shown = ", ".join(repr(c) for c in choices if c is not None)
-                raise SourceError(f"{name}: {value!r} is not one of {shown}")
+        if self.convention is not None:
+            check(Convention, self.convention, "--convention", SourceError)
+        check(Position, self.position, "--position", SourceError)
+        check(QuatOrder, self.quat_order, "--quat-order", SourceError)
+        check(OnError, self.on_error, "--on-error", SourceError)
         if self.hfov_deg is not None and not is_field_of_view(self.hfov_deg):
             raise SourceError(f"--hfov: {self.hfov_deg} must be a field of view in degrees, "
                               "in (0, 180): the image's width as an angle seen from the camera")

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
 import numpy as np
+from msapr.config.choices import Split, values
 from msapr.geometry.checks import check_finite, check_quaternions
 from msapr.geometry.pose import canonical_quat, pose_from_w2c, quat_c2w_from_w2c
 from msapr.manifests.schema import is_field_of_view
@@ -254,7 +255,7 @@ def _row_candidate(
         return None
     scenes.setdefault(scene, str(table.file))
     split = _text(cells, "split", i).lower()
-    if split not in ("train", "test"):
+    if split not in values(Split):
         reason = f"split {cells['split'][i]!r} is neither 'train' nor 'test'"
         faults.sample(location, reason, source, scene)
         return None
