@@ -84,7 +84,7 @@ def command(
                 f"sequences x {counts['frames']} frames")
     else:
         from msapr.pipeline.sources import SourceOptions
-        from msapr.synth.trajectory import plan_trajectory
+        from msapr.synth.along_poses import plan_trajectory
 
         given = [k for k, v in counts.items() if v is not None]
         if given:

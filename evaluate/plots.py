@@ -2,7 +2,7 @@
 
 Drawn with matplotlib's object API (``Figure`` rendered by Agg), never ``pyplot``: no global
 state, no display needed, safe in worker processes and tests. Inputs are the per-image table of
-:mod:`msapr.evaluate.predictions`.
+:mod:`msapr.evaluate.image_table`.
 """
 
 from __future__ import annotations

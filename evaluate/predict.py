@@ -66,8 +66,8 @@ def _sig(v: float) -> float:
 
 
 @torch.inference_mode()
-def run_model(model: torch.nn.Module, images: torch.Tensor,
-              scene: int | None = None) -> dict[str, torch.Tensor]:
+def forward_images(model: torch.nn.Module, images: torch.Tensor,
+                   scene: int | None = None) -> dict[str, torch.Tensor]:
     """The model on a uint8 batch ``(B, 3, S, S)``: its output dict, on the CPU.
 
     ``scene`` forces the model's scene selection (and so the regression heads' inputs) to
@@ -116,7 +116,7 @@ def predict_files(model: torch.nn.Module, scenes: Scenes, files: list[Path], *,
     pairs = scene_pairs(scenes)
     rows: list[dict] = []
     for paths, images in _batches(files, batch_size, crop, resize_short, on_skip):
-        out = run_model(model, images, scene)
+        out = forward_images(model, images, scene)
         probs = out["scene_log_probs"].exp()
         chosen = out["scene"].long()
         quats = canonical_quat(out["orientation"].double())  # the convention: unit, w >= 0

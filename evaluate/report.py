@@ -1,6 +1,6 @@
 """``report.json`` and ``report.md``: the per-scene, per-dataset and overall numbers.
 
-Every number is computed from the per-image table of :mod:`msapr.evaluate.predictions`
+Every number is computed from the per-image table of :mod:`msapr.evaluate.image_table`
 (the rows written as ``predictions.parquet``), so any value can be recomputed from that file.
 The markdown is rendered from the JSON report alone. The schema is documented in
 ``docs/eval.md``; :data:`SCHEMA_VERSION` changes whenever a key changes meaning or goes away.
@@ -54,7 +54,7 @@ def build_report(
 ) -> dict[str, Any]:
     """The report as plain JSON-safe data.
 
-    ``table``: the per-image table (:func:`msapr.evaluate.predictions.to_table`);
+    ``table``: the per-image table (:func:`msapr.evaluate.image_table.to_table`);
     ``model_scenes``: the checkpoint's scene list (index = ``scene_id``); ``baselines``: one per
     evaluated scene; ``meta`` (checkpoint, packs, split, ...) and ``runtime`` are copied in.
     Scenes appear in the model's scene order; only scenes with at least one image are listed.

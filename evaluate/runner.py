@@ -25,15 +25,15 @@ from msapr.config.errors import MsaprError
 from msapr.config.version import MSAPR_VERSION
 from msapr.console import Progress
 from msapr.evaluate import curves, plots
+from msapr.evaluate.image_table import Predictions, to_table, write_parquet
 from msapr.evaluate.metrics import confusion_matrix
-from msapr.evaluate.predictions import Predictions, to_table, write_parquet
 from msapr.evaluate.report import build_report, render_markdown
 from msapr.manifests.baseline import SceneBaseline, TrainingPoses, training_poses_from_packs
 from msapr.manifests.io import column_array, rows_of_scenes
 from msapr.model.checkpoint import load_model
 from msapr.model.device import resolve_device
+from msapr.model.eval_loop import run_model, sync
 from msapr.model.inference import inference_model
-from msapr.model.predict import run_model, sync
 from msapr.model.threads import set_threads
 from msapr.pipeline.augment import Augmenter
 from msapr.pipeline.decode import NO_SKIP_HINT
@@ -77,7 +77,7 @@ def predict_batches(
 ) -> tuple[Predictions, dict[str, Any], torch.Tensor | None]:
     """Run ``model`` over stream batches ``{image uint8 (B,3,H,W), position (B,3),
     orientation (B,4), scene (B,) = index into data_scenes, key [B]}``
-    (:func:`msapr.model.predict.run_model`, the loop validation uses too).
+    (:func:`msapr.model.eval_loop.run_model`, the loop validation uses too).
 
     ``prepare`` turns a stream batch into one whose ``image`` is the model's float ``[0, 1]``
     input on the model's device (the test-time centre crop). The model picks the scene itself

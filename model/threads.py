@@ -5,7 +5,7 @@ a container with a CPU quota, or beside the stream's loader workers that is too 
 threads of one parallel region wait for the slowest, and a thread that shares its core with
 another busy process makes the whole step wait (one CPU-bound competitor slows training
 several times over: bench/RESULTS.md "Threads"). So the count comes
-from the CPUs this process may use (:func:`msapr.manifests.workers.usable_cpus`: affinity
+from the CPUs this process may use (:func:`msapr.storage.processes.usable_cpus`: affinity
 and cgroup quota), shared among the ranks on this node (``LOCAL_WORLD_SIZE``), minus the
 loader workers' share; ``train.threads`` / ``--threads`` set it outright and an
 ``OMP_NUM_THREADS`` in the environment is respected. Waiting threads sleep instead of
@@ -19,7 +19,7 @@ import math
 import os
 from collections.abc import Mapping
 
-from msapr.manifests.workers import usable_cpus
+from msapr.storage.processes import usable_cpus
 
 # A loader worker's share of a core. The stream decodes a JPEG in well under a millisecond
 # (bench/RESULTS.md "Loader"), so even at the paper recipe's GPU speed a worker is busy a

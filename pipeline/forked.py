@@ -20,7 +20,7 @@ closes the pipes (a waiting worker then exits at once) and kills what is still r
 second later. A worker that dies (killed, out of memory) or raises is reported by
 :meth:`ForkedWorkers.get` as :class:`WorkerDied` or :class:`WorkerFailed` naming the worker,
 its PID and what happened; workers also end with their parent (``init`` is expected to call
-:func:`msapr.manifests.workers.die_with_parent`).
+:func:`msapr.storage.processes.die_with_parent`).
 """
 
 from __future__ import annotations

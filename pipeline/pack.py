@@ -135,7 +135,7 @@ class PackReport:
 
 
 Log = Callable[[str], None]
-Progress = Callable[[str, int, int], None]  # (dataset, done, total) images encoded
+EncodeProgress = Callable[[str, int, int], None]  # (dataset, done, total) images encoded
 
 
 def pack(
@@ -145,7 +145,7 @@ def pack(
     source_options: object | None = None,
     *,
     log: Log | None = None,
-    progress: Progress | None = None,
+    progress: EncodeProgress | None = None,
     stage: Path | None = None,
     storage_options: dict | None = None,
 ) -> PackReport:
@@ -195,7 +195,7 @@ def _remove_empty_folders(top: Path) -> None:
 
 
 def _pack(out: Path, sources, options: PackOptions, source_options, log: Log,
-          progress: Progress | None) -> PackReport:
+          progress: EncodeProgress | None) -> PackReport:
     report = PackReport(out)
     workers = default_workers() if options.workers is None else options.workers
     # The pool before the lock: forked workers must not inherit the lock's file descriptor
@@ -228,7 +228,7 @@ def _pack(out: Path, sources, options: PackOptions, source_options, log: Log,
 
 
 def _pack_to_url(url: str, sources: Iterable[str | SourceResult], options, source_options,
-                 *, log: Log | None, progress: Progress | None, stage: Path | None,
+                 *, log: Log | None, progress: EncodeProgress | None, stage: Path | None,
                  storage_options: dict | None) -> PackReport:
     log = log or (lambda _msg: None)
     remote = location(url, storage_options)
@@ -321,7 +321,7 @@ def _pack_dataset(
     opts: PackOptions,
     pool: WorkerPool,
     log: Log,
-    progress: Progress | None,
+    progress: EncodeProgress | None,
 ) -> DatasetReport:
     t0 = time.perf_counter()
     dataset = result.dataset
@@ -689,7 +689,7 @@ def _encode_shards(
     probed: dict[str, Encoded | str],
     faults: Faults,
     done: dict[str, _Done],
-    progress: Progress | None,
+    progress: EncodeProgress | None,
 ) -> int:
     """Encode and write the shards in ``todo`` into the staging area, in order; returns the
     number of images encoded."""

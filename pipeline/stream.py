@@ -41,7 +41,6 @@ from msapr.config.errors import MsaprError
 from msapr.config.run import DataConfig
 from msapr.geometry.pose import turn_to_ray
 from msapr.manifests.images import resized_size
-from msapr.manifests.workers import die_with_parent
 from msapr.pipeline.augment import centre_offset, crop_ray, focal_px, random_offset
 from msapr.pipeline.decode import (
     SKIP_HINT,
@@ -55,6 +54,7 @@ from msapr.pipeline.mixing import SceneDraws, epoch_samples, scene_probabilities
 from msapr.pipeline.schedule import MODES, OnceIndex, Schedule, make_schedule
 from msapr.pipeline.selection import Selection, select
 from msapr.storage.cache import ShardCache
+from msapr.storage.processes import die_with_parent
 from msapr.storage.remote import RemotePath, Retry
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 

@@ -27,7 +27,6 @@ after its retries) raises :class:`StorageError` naming the URL and what to check
 from __future__ import annotations
 
 import errno
-import hashlib
 import json
 import os
 import random
@@ -98,10 +97,6 @@ def location(text: str | os.PathLike | RemotePath, options: dict | None = None
     if is_url(s):
         return RemotePath(s, "", options or {})
     return Path(s)
-
-
-def is_remote(loc: object) -> bool:
-    return isinstance(loc, RemotePath)
 
 
 # --------------------------------------------------------------------------- retries
@@ -539,7 +534,3 @@ class PurePosix(str):
 
     def as_posix(self) -> str:
         return str(self)
-
-
-def sha256_of(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()

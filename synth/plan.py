@@ -14,8 +14,8 @@ import numpy as np
 from msapr.config.choices import Layout, Split
 from msapr.config.errors import MsaprError
 from msapr.geometry.pose import c2w_matrix
+from msapr.synth.camera_paths import sequence_poses
 from msapr.synth.scenes import Scene, WorldKind, build_scene
-from msapr.synth.trajectories import sequence_poses
 
 WORLD: dict[str, WorldKind] = {"7scenes": "indoor", "cambridge": "outdoor"}
 MAX_SCENES = 100

@@ -16,7 +16,7 @@ LONGEST_FIRST = ["test_train.py", "test_train_quality.py", "test_kill.py", "test
 
 def pytest_xdist_auto_num_workers(config) -> int:
     """``-n auto``: the CPUs this process may use (affinity, cgroup quota), not the machine's."""
-    from msapr.manifests.workers import usable_cpus
+    from msapr.storage.processes import usable_cpus
 
     return max(1, int(usable_cpus()))
 
@@ -27,7 +27,7 @@ def _share_the_cpus() -> None:
     wait: two workers with two spinning threads each on two cores take turns."""
     workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
     if workers > 1 and "OMP_NUM_THREADS" not in os.environ:
-        from msapr.manifests.workers import usable_cpus
+        from msapr.storage.processes import usable_cpus
 
         os.environ["OMP_NUM_THREADS"] = str(max(1, int(usable_cpus()) // workers))
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")

@@ -23,11 +23,14 @@ def test_quick_demo_beats_the_mean_pose_baseline(tmp_path):
         assert SCENE_KEYS <= set(s), SCENE_KEYS - set(s)
         assert s["n"] == 24
     # Trained for 60 steps only, the model must already place cameras better than the scene's
-    # mean training position, on average over scenes. (Orientation needs more steps: at 60 it
-    # is still near the baseline; the full demo's numbers are in the README.)
+    # mean training position, on average over scenes, and tell the scenes apart. Orientation
+    # needs more steps: at 60 it is still near the baseline, but not worse on average than
+    # it by a quarter (random rotations would be far worse: a broken frame or head shows).
     pos = sum(s["median_position_m"] / s["baseline_median_position_m"] for s in scenes)
     assert pos / len(scenes) < 1.0
-    assert all(s["median_orientation_deg"] < 180.0 for s in scenes)
+    rot = sum(s["median_orientation_deg"] / s["baseline_median_orientation_deg"] for s in scenes)
+    assert rot / len(scenes) < 1.25
+    assert sum(s["scene_accuracy"] for s in scenes) / len(scenes) > 0.9
     for name in ("report.md", "predictions.parquet"):
         assert (report_dir / name).is_file()
     assert list((report_dir / "plots").glob("*.png"))

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 from msapr.config.errors import MsaprError
-from msapr.evaluate.predict import predict, run_model, scene_index
+from msapr.evaluate.predict import forward_images, predict, scene_index
 from msapr.evaluate.preprocess import (
     ImageReadError,
     expand_inputs,
@@ -159,7 +159,7 @@ def test_predict_directory(tiny_checkpoint, images, tmp_path):
     # Same numbers as the model run on each preprocessed crop alone (batched == unbatched).
     for r in rows:
         x = preprocess_file(r["file"], cfg.augment.crop, cfg.augment.resize_short).image
-        out = run_model(model, x[None])
+        out = forward_images(model, x[None])
         assert np.allclose(r["position"], out["position"][0].numpy(), atol=1e-4)
         q = canonical_quat(out["orientation"][0])
         assert np.allclose(r["orientation"], q.numpy(), atol=1e-5)
@@ -181,7 +181,7 @@ def test_predict_forced_scene(tiny_checkpoint, images):
     rows = predict(path, [images / "a.jpg", images / "b.png"], scene=f"{dataset}/{name}",
                    device="cpu", on_skip=lambda p, r: None)
     x = preprocess_file(images / "a.jpg", cfg.augment.crop, cfg.augment.resize_short).image
-    out = run_model(model, x[None], scene=1)
+    out = forward_images(model, x[None], scene=1)
     assert all(r["scene_index"] == 1 and r["scene_forced"] for r in rows)
     assert np.allclose(rows[0]["position"], out["position"][0].numpy(), atol=1e-4)
     assert rows[0]["scene_prob"] == pytest.approx(float(out["scene_log_probs"][0, 1].exp()),

@@ -1,11 +1,11 @@
 """Compute threads from the CPUs a process may use (msapr.model.threads), and the CPU
-quota of a cgroup (msapr.manifests.workers)."""
+quota of a cgroup (msapr.storage.processes)."""
 
 from __future__ import annotations
 
 from msapr.cli.app import CPU_ENVIRONMENT, cpu_environment
-from msapr.manifests.workers import _cgroup_quota, usable_cpus
 from msapr.model.threads import WORKERS_PER_CORE, choose_threads
+from msapr.storage.processes import _cgroup_quota, usable_cpus
 
 
 def test_threads_come_from_the_usable_cpus_less_the_workers_share():

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 from msapr.geometry.pose import orientation_error_deg, position_error
-from msapr.model.predict import run_model
+from msapr.model.eval_loop import run_model
 
 Scene = tuple[str, str]
 
@@ -29,7 +29,7 @@ def collect(model: torch.nn.Module, batches: Iterable[dict[str, Any]],
             prepare: Callable[[dict[str, Any]], dict[str, Any]],
             lut: torch.Tensor, amp_dtype: torch.dtype | None) -> dict[str, np.ndarray]:
     """Predictions and ground truth over ``batches``, as arrays
-    (:func:`msapr.model.predict.run_model`, the loop ``msapr eval`` uses too).
+    (:func:`msapr.model.eval_loop.run_model`, the loop ``msapr eval`` uses too).
 
     ``prepare`` turns a uint8 stream batch into a float one on the model's device (the test
     crop); ``lut`` maps stream scene indices to the model's. Returns ``position (N, 3)``,

@@ -25,9 +25,9 @@ from msapr.geometry.pose import (
 )
 from msapr.pipeline.sources import SourceOptions, load_source
 from msapr.synth import plan_trajectory, write_plan
+from msapr.synth.along_poses import MIN_EYE, read_trajectory
+from msapr.synth.camera_paths import camera_rotations
 from msapr.synth.scenes import FIT_CLEARANCE
-from msapr.synth.trajectories import camera_rotations
-from msapr.synth.trajectory import MIN_EYE, read_trajectory
 
 SIZE = (32, 24)  # rendering is not what these tests check; small images keep them fast
 ROT_TOL = 2e-15  # float64 rounding of the readers' quaternion normalisation
