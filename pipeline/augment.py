@@ -9,10 +9,11 @@ Recipes (``AugmentConfig``, paper sec. 4 / the reference implementation):
   (:mod:`msapr.pipeline.color`; ``brightness``, ``contrast``, ``saturation``, ``hue``, per
   sample with probability ``color_p``; ``color_jitter="jiggle"`` takes kornia's ColorJiggle
   instead, as `tiny` does); optionally an in-plane rotation first;
-* test (validation, evaluation, predict): the centre window, :func:`centre_offset`.
+* test (validation, evaluation, predict): the centre window.
 
 The window is cut in the stream's loader workers when images differ in size
-(:func:`stream_crop` says which kind for a split); the same offsets otherwise here.
+(:func:`~msapr.pipeline.crops.stream_crop` says which kind for a split); the same offsets
+otherwise here, both from :mod:`msapr.pipeline.crops`.
 Normalisation is not part of either: the model normalises with its backbone's statistics.
 
 Poses. A crop is treated as pose-preserving, as the paper does (it moves the principal point
@@ -20,13 +21,13 @@ off centre, which an absolute-pose regressor is asked to ignore), unless
 ``augment.crop_turn_fov`` gives the images' horizontal field of view: a random training crop
 is then labelled as the view of the same camera turned to look at the crop's centre (a yaw
 and a pitch of ``atan(shift / focal)`` about the image centre, no roll, position unchanged;
-:func:`crop_ray`, :func:`msapr.geometry.pose.turn_to_ray`), which is what the window shows
-up to the small perspective difference between a shifted window and a turned camera. Flips
-and zoom/rescale have no correct label for an absolute pose (a mirrored image is no view of
-the scene; a zoom is a change of focal length, not of pose), so they are not offered
-(``AugmentConfig`` has no such setting; unknown settings are errors). An in-plane rotation
-by ``theta`` about the image centre (counter-clockwise as displayed) is the view of the same
-camera rolled about its optical axis: the camera-to-world orientation becomes
+:func:`msapr.pipeline.crops.crop_ray`, :func:`msapr.geometry.pose.turn_to_ray`), which is
+what the window shows up to the small perspective difference between a shifted window and a
+turned camera. Flips and zoom/rescale have no correct label for an absolute pose (a mirrored
+image is no view of the scene; a zoom is a change of focal length, not of pose), so they are
+not offered (``AugmentConfig`` has no such setting; unknown settings are errors). An in-plane
+rotation by ``theta`` about the image centre (counter-clockwise as displayed) is the view of
+the same camera rolled about its optical axis: the camera-to-world orientation becomes
 ``q * q_z(theta)`` (w-first, ``q_z = (cos theta/2, 0, 0, sin theta/2)``), the position is
 unchanged. It is exact for a camera whose principal point is the image centre; corners
 without data are black. A turn (``augment.turn_deg``, :func:`turn_view`) is the view of the
@@ -41,7 +42,7 @@ uninterrupted run did.
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
@@ -52,50 +53,11 @@ from msapr.config.run import AugmentConfig
 from msapr.geometry.pose import turn_to_ray
 from msapr.geometry.pose_torch import canonical_quat, quat_multiply
 from msapr.pipeline.color import color_jitter, sample_jitter
+from msapr.pipeline.crops import centre_offset, crop_ray, focal_px, random_offset, stream_crop
 
 
 class AugmentError(MsaprError):
     """An augmentation setting or input that cannot work; names the option."""
-
-
-def centre_offset(size: int, crop: int) -> int:
-    """Where a centred ``crop`` starts along a side of ``size`` pixels (the test view)."""
-    return (size - crop) // 2
-
-
-def random_offset(size: int, crop: int, u, shift: float = 1.0):
-    """Where a random ``crop`` starts along a side of ``size`` pixels, for ``u`` uniform in
-    ``[0, 1)`` (a float, or an array or tensor of them): every start equally likely, or with
-    ``shift < 1`` (``augment.crop_shift``) every start within ``shift`` of the half-room
-    either side of the centre crop's (0: the centre crop)."""
-    room = size - crop
-    if shift >= 1:
-        return u * (room + 1) // 1
-    reach = int(shift * room / 2)
-    return room // 2 - reach + u * (2 * reach + 1) // 1
-
-
-def focal_px(width, fov_deg: float) -> np.ndarray:
-    """The focal length in pixels of images ``width`` pixels wide (a number or an array)
-    whose horizontal field of view is ``fov_deg`` degrees."""
-    return np.asarray(width, np.float64) / 2 / np.tan(np.radians(fov_deg) / 2)
-
-
-def crop_ray(top, left, crop: int, height, width, focal) -> np.ndarray:
-    """The direction (..., 3) in the camera's frame (x right, y down, z forward) of the centre
-    of the ``crop x crop`` window at ``top``/``left`` of an image ``height x width`` whose
-    focal length is ``focal`` pixels (arrays or numbers; :func:`focal_px` from a field of
-    view), the principal point at the image centre: ``(dx, dy, focal)`` in pixels; the
-    centre crop's is ``(0, 0, focal)``."""
-    width = np.asarray(width, np.float64)
-    dx = np.asarray(left, np.float64) - (width - crop) / 2
-    dy = np.asarray(top, np.float64) - (np.asarray(height, np.float64) - crop) / 2
-    return np.stack(np.broadcast_arrays(dx, dy, focal), axis=-1)
-
-
-def stream_crop(cfg: AugmentConfig, train: bool) -> Literal["random", "centre"]:
-    """Where the stream's workers cut the crop of a training (``train``) or test batch."""
-    return cfg.train_crop if train else "centre"
 
 
 def has_jitter(cfg: AugmentConfig) -> bool:

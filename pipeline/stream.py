@@ -42,7 +42,7 @@ from msapr.config.run import DataConfig
 from msapr.geometry.pose import turn_to_ray
 from msapr.manifests.images import resized_size
 from msapr.manifests.workers import die_with_parent
-from msapr.pipeline.augment import centre_offset, crop_ray, focal_px, random_offset
+from msapr.pipeline.crops import centre_offset, crop_ray, focal_px, random_offset
 from msapr.pipeline.decode import (
     SKIP_HINT,
     RawSample,

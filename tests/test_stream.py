@@ -414,7 +414,7 @@ def test_different_sizes_need_an_image_size_and_get_cropped_in_the_worker(mixed_
 
 
 def test_crop_shift_moves_the_workers_random_crop_towards_the_centre(mixed_sizes):
-    from msapr.pipeline.augment import random_offset
+    from msapr.pipeline.crops import random_offset
 
     assert [random_offset(30, 16, u, 0.5) for u in (0.0, 0.49, 0.5, 0.9999)] == [4, 7, 7, 10]
     assert {random_offset(30, 16, u, 0.0) for u in (0.0, 0.5, 0.9999)} == {7}
