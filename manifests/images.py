@@ -166,12 +166,13 @@ def has_signature(data: bytes, ext: str) -> bool:
 
 
 def decode_image(data: bytes, ext: str, *, resize_short: int = 0,
-                 draft: bool = True) -> np.ndarray:
+                 decode_scale: bool = True) -> np.ndarray:
     """``(H, W, 3)`` uint8 RGB from stored image bytes of format ``ext`` (jpg, png, webp).
 
     ``resize_short > 0`` shrinks the short side to that size by :func:`resized_size`
-    (bilinear); for JPEGs, ``draft`` first lets the decoder skip DCT detail the resize would
-    discard. Raises :class:`ImageFault` for bytes that are not a decodable image of ``ext``.
+    (bilinear); for JPEGs, ``decode_scale`` first lets the decoder decode at a reduced DCT
+    scale, skipping detail the resize would discard (``data.decode_scale``). Raises
+    :class:`ImageFault` for bytes that are not a decodable image of ``ext``.
     """
     fmt = IMAGE_FORMATS[ext]
     if not has_signature(data, ext):
@@ -199,7 +200,7 @@ def decode_image(data: bytes, ext: str, *, resize_short: int = 0,
         try:
             im = _open_bounded(io.BytesIO(data), [fmt], limit)
             target = resized_size(*im.size, resize_short)
-            if ext == "jpg" and draft and target != im.size:
+            if ext == "jpg" and decode_scale and target != im.size:
                 im.draft("RGB", (min(target), min(target)))
             im = to_rgb(im)
             if im.size != target:

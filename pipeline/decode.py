@@ -170,7 +170,7 @@ class Decoded:
 
 
 def decode_sample(raw: RawSample, identity: tuple[str, str], *, resize_short: int = 0,
-                  draft: bool = True, verify: bool = False) -> Decoded:
+                  decode_scale: bool = True, verify: bool = False) -> Decoded:
     """Decode one checked sample of scene ``identity``, its label from the manifest row;
     raises :class:`ShardError` naming the shard and key when its content is malformed, or
     (``verify``: ``data.verify``) when its label member or image bytes are not the
@@ -189,7 +189,8 @@ def decode_sample(raw: RawSample, identity: tuple[str, str], *, resize_short: in
             if why:
                 raise ValueError(why)
         ext = sample.image_ext(raw.fields)
-        image = decode_image(raw.fields[ext], ext, resize_short=resize_short, draft=draft)
+        image = decode_image(raw.fields[ext], ext, resize_short=resize_short,
+                             decode_scale=decode_scale)
         if image.shape != (height, width, 3):  # resized, or not the manifest's image
             w, h = resized_size(width, height, resize_short)
             if image.shape != (h, w, 3):

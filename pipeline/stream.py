@@ -520,7 +520,7 @@ class _StreamDataset(IterableDataset):
     """The per-worker batch maker; plain data, so loader workers get a copy."""
 
     def __init__(self, selection: Selection, schedule: Schedule, start: int, end: int | None,
-                 image_size: int | None, crop: str, resize_short: int, draft: bool,
+                 image_size: int | None, crop: str, resize_short: int, decode_scale: bool,
                  on_error: str, cache: ShardCache | None = None, retry: Retry | None = None,
                  ring: _Ring | None = None, hw: tuple[int, int] = (0, 0),
                  hint: str = SKIP_HINT, verify: str = "never", crop_shift: float = 1.0,
@@ -533,7 +533,7 @@ class _StreamDataset(IterableDataset):
         self.sel, self.sched = selection, schedule
         self.start, self.end = start, end
         self.image_size, self.crop = image_size, crop
-        self.resize_short, self.draft, self.on_error = resize_short, draft, on_error
+        self.resize_short, self.decode_scale, self.on_error = resize_short, decode_scale, on_error
         self.cache, self.retry = cache, retry or Retry()
         self.hint, self.verify = hint, verify
         self.crop_shift = crop_shift
@@ -615,12 +615,12 @@ class _StreamDataset(IterableDataset):
         else:
             out = np.empty((len(samples), *self.hw, 3), np.uint8)
         n = 0
-        identities, resize_short, draft = self.identities, self.resize_short, self.draft
+        identities, resize_short, scale = self.identities, self.resize_short, self.decode_scale
         for (ux, uy), raw in zip(u, samples, strict=True):
             if raw.error is None:
                 try:
                     d = decode_sample(raw, identities[raw.scene], resize_short=resize_short,
-                                      draft=draft, verify=verify)
+                                      decode_scale=scale, verify=verify)
                 except ShardError as e:
                     if self.on_error == "fail":
                         raise ShardError(f"{e}; {self.hint}") from None

@@ -500,8 +500,8 @@ def test_resize_short_uses_reduced_decoding_and_matches_the_rule(tmp_path):
     batch = next(iter(s.loader()))
     assert batch["image"].shape == (3, 3, 32, 48)
     data = encode(image_of(0, 96, 64))
-    fast = decode_image(data, "jpg", resize_short=32, draft=True)
-    slow = decode_image(data, "jpg", resize_short=32, draft=False)
+    fast = decode_image(data, "jpg", resize_short=32, decode_scale=True)
+    slow = decode_image(data, "jpg", resize_short=32, decode_scale=False)
     assert fast.shape == slow.shape == (32, 48, 3)
     assert np.abs(fast.astype(int) - slow.astype(int)).mean() < 12  # DCT vs bilinear shrink
 
