@@ -186,15 +186,15 @@ def stream_rate(pack: Path | str, workers: int, batches: int, verify: str = "nev
     workers (of the main process when ``workers=0``), and the seconds to the first batch.
     ``verify``: ``data.verify`` (``always`` digests every sample against its manifest row);
     ``data``: more ``DataConfig`` settings (storage options, cache)."""
-    from msapr.config.run import DataConfig
-    from msapr.pipeline.stream import SceneStream
+    from msapr.config.run import AugmentConfig, DataConfig
+    from msapr.pipeline.stream import SceneStream, StreamSpec, StreamView
 
     cfg = DataConfig(workers=workers, val_fraction=0.0, shuffle_buffer=256, verify=verify,
                      **data)
-    # The recipe's resize (augment.resize_short, what `msapr train` passes): a no-op on
-    # these 341x256 images, as on a pack stored at the recipe's size.
-    stream = SceneStream([pack], cfg, batch_size=8, mode="infinite", image_size=224,
-                         resize_short=256)
+    # The recipe's training view (its crop, and its resize: a no-op on these 341x256
+    # images, as on a pack stored at the recipe's size), as `msapr train` streams it.
+    view = StreamView.from_augment(AugmentConfig(), train=True)
+    stream = SceneStream([pack], cfg, StreamSpec(batch_size=8, mode="infinite", view=view))
     t0 = time.perf_counter()
     it = iter(stream.loader())
     next(it)

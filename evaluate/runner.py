@@ -38,7 +38,7 @@ from msapr.model.threads import set_threads
 from msapr.pipeline.augment import Augmenter
 from msapr.pipeline.decode import NO_SKIP_HINT
 from msapr.pipeline.selection import select
-from msapr.pipeline.stream import SceneStream
+from msapr.pipeline.stream import SceneStream, StreamSpec, StreamView
 from msapr.storage import atomic
 from msapr.storage.remote import location
 
@@ -275,15 +275,16 @@ def evaluate(
     packs = [location(p, data_cfg.storage_options) for p in packs]
     set_threads(threads, workers=data_cfg.workers)
     # Scenes first: a model of other scenes is the real problem, whatever else may not fit.
-    data_scenes = [tuple(s) for s in select(packs, data_cfg, split, "all").identities]
+    selection = select(packs, data_cfg, split, "all")
+    data_scenes = [tuple(s) for s in selection.identities]
     to_model = match_scenes(data_scenes, model_scenes, checkpoint)
     # The centre crop is cut in the loader's workers, as for validation during training, so
     # packs whose images differ in size (indoor 4:3, outdoor 16:9) evaluate together.
     # One process reads every image (rank 0 of 1, also inside a torchrun job).
-    stream = SceneStream(packs, data_cfg, split=split, part="all", batch_size=batch_size,
-                         rank=0, world_size=1, mode="once", image_size=cfg.augment.crop,
-                         resize_short=cfg.augment.resize_short, hint=NO_SKIP_HINT)
-    assert [tuple(s) for s in stream.scenes] == data_scenes
+    spec = StreamSpec(split=split, part="all", mode="once", batch_size=batch_size,
+                      view=StreamView.from_augment(cfg.augment, train=False),
+                      selection=selection, hint=NO_SKIP_HINT)
+    stream = SceneStream(packs, data_cfg, spec, rank=0, world_size=1)
     augment = Augmenter(cfg.augment, train=False)
 
     expected = _manifest_rows(packs, split, data_scenes)

@@ -40,10 +40,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from msapr.config.errors import MsaprError
+from msapr.config.run import DataConfig
 from msapr.manifests import sample
 from msapr.manifests.images import ImageFault, decode_image, resized_size
 from msapr.manifests.shards import ShardReadError, ShardTruncated, read_image_at, read_sample_at
 from msapr.pipeline.selection import Shard
+from msapr.storage.cache import ShardCache
 from msapr.storage.reader import ByteSource, open_source
 from msapr.storage.remote import DEFAULT_RETRY, Retry
 
@@ -56,6 +58,29 @@ NO_SKIP_HINT = ("re-pack the data with `msapr pack` (or check it with `msapr ver
 
 class ShardError(MsaprError):
     """A shard that is not what ``msapr pack`` writes; names the shard and the sample key."""
+
+
+@dataclass(frozen=True)
+class ReadPolicy:
+    """How a stream's loader workers read and decode samples (plain data: each worker gets a
+    copy). ``on_error``, ``verify``, ``decode_scale``: the ``data`` settings of those names;
+    ``hint``: what an error about a malformed sample tells the user to do; ``cache``: where
+    remote shards are kept (``data.cache_dir``; None: read directly); ``retry``: how remote
+    reads are retried (``data.io_retries``)."""
+
+    on_error: str = "fail"
+    verify: str = "never"
+    decode_scale: bool = True
+    hint: str = SKIP_HINT
+    cache: ShardCache | None = None
+    retry: Retry = field(default_factory=Retry)
+
+    @classmethod
+    def from_data(cls, cfg: DataConfig, hint: str = SKIP_HINT) -> ReadPolicy:
+        cache = (ShardCache(cfg.cache_dir, int(cfg.cache_max_gb * 1e9)) if cfg.cache_dir
+                 else None)
+        return cls(on_error=cfg.on_error, verify=cfg.verify, decode_scale=cfg.decode_scale,
+                   hint=hint, cache=cache, retry=Retry(attempts=cfg.io_retries + 1))
 
 
 @dataclass(slots=True)

@@ -48,9 +48,10 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from msapr.pipeline.selection import key_hash
+from msapr.config.run import DataConfig
+from msapr.pipeline.selection import Selection, key_hash
+from msapr.pipeline.stream_spec import StreamSpec
 
-MODES = ("infinite", "epoch", "once")
 _U64 = 0xFFFFFFFFFFFFFFFF
 _SHARD_TAG, _BLOCK_TAG, _CROP_TAG = 0x5A4D, 0xB10C, 0xC409
 
@@ -196,19 +197,23 @@ def scene_tag(dataset: str, scene: str) -> int:
     return key_hash(f"{dataset}/{scene}") >> 1
 
 
-def make_schedule(*, mode: str, seed: int, batch_size: int, rank: int, world_size: int,
-                  workers: int, block: int, probs: Sequence[float],
-                  scenes: Sequence[tuple[str, str]], scene_shards: Sequence[Sequence[int]],
-                  shard_sizes: Sequence[int], epoch_samples: int) -> Schedule:
-    w = max(1, workers)
-    if mode == "once":
+def make_schedule(spec: StreamSpec, rank: int, world_size: int, data: DataConfig,
+                  selection: Selection, probs: Sequence[float], epoch_samples: int) -> Schedule:
+    """The schedule of rank ``rank`` of ``world_size`` streaming ``spec`` over ``selection``
+    (its scenes drawn with ``probs``, ``epoch_samples`` draws an epoch) with ``data.workers``
+    loader workers and blocks of ``data.shuffle_buffer``."""
+    scene_shards = [s.shards for s in selection.scenes]
+    shard_sizes = [sh.n for sh in selection.shards]
+    batch_size = spec.batch_size
+    if spec.mode == "once":
         n = sum(shard_sizes[i] for members in scene_shards for i in members)
         a, b = rank * n // world_size, (rank + 1) * n // world_size
         batches = math.ceil((b - a) / batch_size)
     else:
         batches = epoch_batches(epoch_samples, batch_size, world_size)
-    return Schedule(mode=mode, seed=int(seed), batch_size=batch_size, rank=rank,
-                    world_size=world_size, workers=w, block=max(1, block),
-                    probs=tuple(probs), scene_tags=tuple(scene_tag(d, s) for d, s in scenes),
+    return Schedule(mode=spec.mode, seed=int(spec.seed), batch_size=batch_size, rank=rank,
+                    world_size=world_size, workers=max(1, data.workers),
+                    block=max(1, data.shuffle_buffer), probs=tuple(probs),
+                    scene_tags=tuple(scene_tag(d, s) for d, s in selection.identities),
                     scene_shards=tuple(tuple(m) for m in scene_shards),
                     shard_sizes=tuple(shard_sizes), epoch_batches=batches)

@@ -23,8 +23,15 @@ from msapr.pipeline.augment import Augmenter
 from msapr.pipeline.decode import ShardError
 from msapr.pipeline.mixing import SceneDraws, epoch_samples, scene_probabilities
 from msapr.pipeline.schedule import make_schedule
-from msapr.pipeline.selection import SelectionError, key_hash, select
-from msapr.pipeline.stream import SceneStream, StreamError
+from msapr.pipeline.selection import (
+    SceneInfo,
+    Selection,
+    SelectionError,
+    Shard,
+    key_hash,
+    select,
+)
+from msapr.pipeline.stream import SceneStream, StreamError, StreamSpec
 from PIL import Image
 from stream_packs import encode, image_of, pose_of, write_pack
 
@@ -208,11 +215,12 @@ def test_observed_scene_proportions_in_the_stream(packs, mixing):
 
 
 def test_each_pass_hands_each_shard_to_exactly_one_consumer():
-    sched = make_schedule(mode="infinite", seed=5, batch_size=4, rank=0, world_size=2,
-                          workers=3, block=8, probs=[0.5, 0.5],
-                          scenes=[("d", "big"), ("d", "one")],
-                          scene_shards=[list(range(10)), [10]], shard_sizes=[5] * 11,
-                          epoch_samples=100)
+    shards = tuple(Shard(path=f"{i}.tar", scene=int(i == 10), n=5, n_all=5) for i in range(11))
+    scenes = tuple(SceneInfo("d", name, "pack", 5 * len(members), members, 0, ((24, 16),))
+                   for name, members in (("big", tuple(range(10))), ("one", (10,))))
+    sched = make_schedule(StreamSpec(batch_size=4, seed=5), 0, 2,
+                          DataConfig(workers=3, shuffle_buffer=8),
+                          Selection("train", "train", scenes, shards), [0.5, 0.5], 100)
     c = sched.consumers
     for scene, members in enumerate(sched.scene_shards):
         n = len(members)
@@ -652,16 +660,16 @@ def test_a_pack_made_by_msapr_pack_streams_as_its_manifest_says(packed):
 
 def test_batches_are_pinned_by_the_dataloaders_pin_thread(monkeypatch):
     # No CUDA here: stand in for pinning to check that every tensor of the batch is pinned.
-    from msapr.pipeline.stream import _Wire
+    from msapr.pipeline.transport import WireBatch
     from torch.utils.data._utils.pin_memory import pin_memory
 
     pinned = []
     monkeypatch.setattr(torch.Tensor, "pin_memory",
                         lambda self, *a: pinned.append(self) or self.clone())
-    wire = _Wire({"image": np.zeros((2, 4, 5, 3), np.uint8),
-                  "position": np.zeros((2, 3), np.float32),
-                  "orientation": np.zeros((2, 4), np.float32),
-                  "scene": np.zeros(2, np.int64)}, ["a", "b"])
+    wire = WireBatch({"image": np.zeros((2, 4, 5, 3), np.uint8),
+                      "position": np.zeros((2, 3), np.float32),
+                      "orientation": np.zeros((2, 4), np.float32),
+                      "scene": np.zeros(2, np.int64)}, ["a", "b"])
     batch = pin_memory(wire).tensors()
     assert len(pinned) == 4 and batch["key"] == ["a", "b"]
     assert batch["image"].shape == (2, 3, 4, 5) and batch["scene"].dtype == torch.int64
@@ -734,7 +742,7 @@ def test_a_killed_loader_worker_is_an_error_naming_it(packs):
 def test_torch_dataloader_workers_give_the_same_batches(packs, monkeypatch):
     """Where processes are spawned (no shared ring) the stream runs torch DataLoader workers;
     forced here by taking the ring away, the batches are the same as the forked workers'."""
-    from msapr.pipeline import stream as stream_module
+    from msapr.pipeline.transport import ImageRing
 
     a, b = packs
 
@@ -742,7 +750,7 @@ def test_torch_dataloader_workers_give_the_same_batches(packs, monkeypatch):
         return take(SceneStream([a, b], cfg(workers=2), batch_size=4, seed=5), 7)
 
     forked = batches()
-    monkeypatch.setattr(stream_module._Ring, "make", classmethod(lambda cls, *args: None))
+    monkeypatch.setattr(ImageRing, "make", classmethod(lambda cls, *args: None))
     loaded = batches()
     assert keys_of(loaded) == keys_of(forked)
     for x, y in zip(loaded, forked, strict=True):

@@ -56,8 +56,8 @@ from msapr.model.checkpoint import (
 )
 from msapr.model.device import resolve_device
 from msapr.model.threads import set_threads
-from msapr.pipeline.augment import Augmenter, stream_crop
-from msapr.pipeline.stream import SceneStream
+from msapr.pipeline.augment import Augmenter
+from msapr.pipeline.stream import SceneStream, StreamSpec, StreamView
 from msapr.storage import atomic
 from msapr.storage.remote import location
 from msapr.train import checkpoint, distributed, incremental, tracking
@@ -239,12 +239,10 @@ def train_stream(cfg: RunConfig, packs: Sequence[Path], env: distributed.DistEnv
                  ) -> SceneStream:
     """A stage's training stream: the crop cut in the loader's workers (random or central,
     as the recipe says), so packs whose images differ in size train together."""
-    tc, ac = cfg.train, cfg.augment
-    return SceneStream(packs, cfg.data, split="train", part="train", batch_size=tc.batch_size,
-                       seed=tc.seed, rank=env.rank, world_size=env.world_size,
-                       mode="infinite", image_size=ac.crop, crop=stream_crop(ac, train=True),
-                       resize_short=ac.resize_short, crop_shift=ac.crop_shift,
-                       crop_turn_fov=ac.crop_turn_fov)
+    spec = StreamSpec(split="train", part="train", mode="infinite",
+                      batch_size=cfg.train.batch_size, seed=cfg.train.seed,
+                      view=StreamView.from_augment(cfg.augment, train=True))
+    return SceneStream(packs, cfg.data, spec, rank=env.rank, world_size=env.world_size)
 
 
 def plan_run(run_cfg: RunConfig, packs: Sequence[Path], env: distributed.DistEnv
@@ -510,10 +508,10 @@ class _Run:
         val_stream = None
         validating = tc.val_every > 0 and cfg.data.val_fraction > 0
         if env.is_main and validating:
-            val_stream = SceneStream(self.packs, cfg.data, split="train", part="val",
-                                     batch_size=tc.batch_size, seed=tc.seed, rank=0,
-                                     world_size=1, mode="once", image_size=cfg.augment.crop,
-                                     crop="centre", resize_short=cfg.augment.resize_short)
+            val_spec = StreamSpec(split="train", part="val", mode="once",
+                                  batch_size=tc.batch_size, seed=tc.seed,
+                                  view=StreamView.from_augment(cfg.augment, train=False))
+            val_stream = SceneStream(self.packs, cfg.data, val_spec, rank=0, world_size=1)
         baselines = (baselines_from_packs(self.packs, data_scenes)
                      if val_stream is not None else {})
         amp = amp_dtype(tc)
