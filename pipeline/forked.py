@@ -1,12 +1,12 @@
 """Forked loader workers: processes that make a stream's batches ahead of the process that
 takes them, with one pipe each way and nothing else.
 
-Used by :mod:`msapr.pipeline.stream` on Linux (where processes fork) in place of torch's
-DataLoader workers. Measured here, the DataLoader's machinery costs a worker about 0.25 ms
-a batch (its index queue, the feeder thread that pickles each result, the hand-offs of the
-interpreter lock between the two): some 5% of decoding a batch of eight 341x256 JPEGs.
-These workers send each result from their own thread and receive no index at all:
-what worker ``w`` makes is the caller's iterator ``make(w)``, fixed in advance.
+Used by the stream's transport (:mod:`msapr.pipeline.transport`) on Linux (where processes
+fork) in place of torch's DataLoader workers, whose machinery (an index queue, a feeder
+thread that pickles each result, the interpreter lock passed between the two) costs a worker
+a share of its time (bench/RESULTS.md, "Loader": "Why the transport is as it is"). These
+workers send each result from their own thread and receive no index at all: what worker
+``w`` makes is the caller's iterator ``make(w)``, fixed in advance.
 
 Protocol, per worker: a data pipe (the worker writes messages: a kind, a length, the
 pickled result) and a token pipe (the parent writes one byte each time it is done with one

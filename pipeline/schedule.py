@@ -152,9 +152,8 @@ class CropDraws:
     Batch ``j``'s draws are doubles ``[2 B j, 2 B j + 2 n)`` of one PCG64 stream seeded with
     ``(seed, consumer)`` (``B`` the batch size, ``n`` the batch's samples). Each double is
     one 64-bit output, so the generator jumps to any batch (``PCG64.advance``) and a resumed
-    stream draws what an uninterrupted one does, without seeding a generator per batch (a
-    ``SeedSequence`` and its generator cost about 50 us a batch: some 2% of a loader
-    worker's time, bench/RESULTS.md).
+    stream draws what an uninterrupted one does, without seeding a generator per batch
+    (which costs a loader worker more; bench/RESULTS.md, "Loader").
     """
 
     def __init__(self, seed: int, consumer: int, batch_size: int):

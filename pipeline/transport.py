@@ -34,8 +34,9 @@ class WireBatch:
     """A batch on its way from a worker: numpy arrays, sent by value through the worker's
     pipe, which costs the worker less than torch's shared-memory tensors would (a new
     shared-memory file, its page faults and a file-descriptor transfer for every tensor of
-    every batch; bench/RESULTS.md). :meth:`tensors` makes the tensors in the main process,
-    :meth:`pin_memory` pinned ones (also called by a DataLoader's pin-memory thread)."""
+    every batch; bench/RESULTS.md, "Loader": "Why the transport is as it is").
+    :meth:`tensors` makes the tensors in the main process, :meth:`pin_memory` pinned ones
+    (also called by a DataLoader's pin-memory thread)."""
 
     def __init__(self, arrays: dict[str, Any] | None = None, keys: list[str] | None = None,
                  skipped: list[tuple[str, str]] | None = None, error: str | None = None,
@@ -96,7 +97,8 @@ class ImageRing:
     the batches the main process has copied out (:mod:`~msapr.pipeline.forked`'s tokens), so
     with ``slots = PREFETCH + 3`` a slot is never rewritten before it is read; each slot's
     header holds the batch number written into it, checked before and after the copy.
-    It saves the worker the pickling and the pipe transfer of the images (bench/RESULTS.md).
+    It saves the worker the pickling and the pipe transfer of the images (bench/RESULTS.md,
+    "Loader": "Why the transport is as it is").
     Only with forked workers (Linux' default), where the mapping is inherited."""
 
     def __init__(self, workers: int, slots: int, shape: tuple[int, ...]):
