@@ -40,10 +40,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from msapr.config.errors import MsaprError
+from msapr.config.run import DataConfig
 from msapr.manifests import sample
 from msapr.manifests.images import ImageFault, decode_image, resized_size
 from msapr.manifests.shards import ShardReadError, ShardTruncated, read_image_at, read_sample_at
 from msapr.pipeline.selection import Shard
+from msapr.storage.cache import ShardCache
 from msapr.storage.reader import ByteSource, open_source
 from msapr.storage.remote import DEFAULT_RETRY, Retry
 
@@ -56,6 +58,29 @@ NO_SKIP_HINT = ("re-pack the data with `msapr pack` (or check it with `msapr ver
 
 class ShardError(MsaprError):
     """A shard that is not what ``msapr pack`` writes; names the shard and the sample key."""
+
+
+@dataclass(frozen=True)
+class ReadPolicy:
+    """How a stream's loader workers read and decode samples (plain data: each worker gets a
+    copy). ``on_error``, ``verify``, ``decode_scale``: the ``data`` settings of those names;
+    ``hint``: what an error about a malformed sample tells the user to do; ``cache``: where
+    remote shards are kept (``data.cache_dir``; None: read directly); ``retry``: how remote
+    reads are retried (``data.io_retries``)."""
+
+    on_error: str = "fail"
+    verify: str = "never"
+    decode_scale: bool = True
+    hint: str = SKIP_HINT
+    cache: ShardCache | None = None
+    retry: Retry = field(default_factory=Retry)
+
+    @classmethod
+    def from_data(cls, cfg: DataConfig, hint: str = SKIP_HINT) -> ReadPolicy:
+        cache = (ShardCache(cfg.cache_dir, int(cfg.cache_max_gb * 1e9)) if cfg.cache_dir
+                 else None)
+        return cls(on_error=cfg.on_error, verify=cfg.verify, decode_scale=cfg.decode_scale,
+                   hint=hint, cache=cache, retry=Retry(attempts=cfg.io_retries + 1))
 
 
 @dataclass(slots=True)
@@ -170,7 +195,7 @@ class Decoded:
 
 
 def decode_sample(raw: RawSample, identity: tuple[str, str], *, resize_short: int = 0,
-                  draft: bool = True, verify: bool = False) -> Decoded:
+                  decode_scale: bool = True, verify: bool = False) -> Decoded:
     """Decode one checked sample of scene ``identity``, its label from the manifest row;
     raises :class:`ShardError` naming the shard and key when its content is malformed, or
     (``verify``: ``data.verify``) when its label member or image bytes are not the
@@ -189,7 +214,8 @@ def decode_sample(raw: RawSample, identity: tuple[str, str], *, resize_short: in
             if why:
                 raise ValueError(why)
         ext = sample.image_ext(raw.fields)
-        image = decode_image(raw.fields[ext], ext, resize_short=resize_short, draft=draft)
+        image = decode_image(raw.fields[ext], ext, resize_short=resize_short,
+                             decode_scale=decode_scale)
         if image.shape != (height, width, 3):  # resized, or not the manifest's image
             w, h = resized_size(width, height, resize_short)
             if image.shape != (h, w, 3):
