@@ -50,7 +50,7 @@ _API: dict[str, tuple[str, str]] = {
     "read_checkpoint": ("msapr.model.checkpoint", "read_checkpoint"),
     # training, evaluation, use
     "train_run": ("msapr.train.loop", "train"),
-    "read_metrics": ("msapr.train.progress", "read_metrics"),
+    "read_metrics": ("msapr.train.metrics_jsonl", "read_metrics"),
     "evaluate_checkpoint": ("msapr.evaluate.runner", "evaluate"),
     "predict": ("msapr.evaluate.predict", "predict"),
     "plot_runs": ("msapr.evaluate.curves", "plot_runs"),

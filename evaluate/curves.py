@@ -26,7 +26,7 @@ from typing import Any
 
 from msapr.config.errors import MsaprError
 from msapr.evaluate.plots import _colours, _figure, _save
-from msapr.train.progress import read_metrics
+from msapr.train.metrics_jsonl import read_metrics
 
 LOSS_PANELS = (("loss", "total loss"), ("pose", "pose loss L_p"),
                ("scene_nll", "scene NLL"), ("position", "position loss L_x [m]"),

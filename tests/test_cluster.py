@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from msapr.cli.train import resume_argv
 from msapr.model.checkpoint import read_checkpoint
-from msapr.train.progress import read_metrics
+from msapr.train.metrics_jsonl import read_metrics
 from msapr.train.signals import StopSignals
 from test_tracking import assert_same, metrics_scalars, tensorboard_scalars
 

@@ -308,7 +308,7 @@ def test_absurd_positions_are_refused_at_pack(cli, synth_cambridge, tmp_path):
 
 
 def test_metrics_stay_strict_json(tmp_path):
-    from msapr.train.progress import MetricsLog
+    from msapr.train.metrics_jsonl import MetricsLog
 
     log = MetricsLog(tmp_path / "metrics.jsonl")
     log.write({"kind": "train", "step": 1, "loss": math.inf, "x": [math.nan, 1.0]})
@@ -351,7 +351,7 @@ def test_skipped_samples_are_counted_per_shard_and_all_skipped_is_its_own_error(
 def test_training_reports_skipped_samples_in_log_metrics_and_checkpoint(cli, fault_pack,
                                                                        tmp_path):
     from msapr.model.checkpoint import read_checkpoint
-    from msapr.train.progress import read_metrics
+    from msapr.train.metrics_jsonl import read_metrics
 
     pack = tmp_path / "pack"
     shutil.copytree(fault_pack, pack)

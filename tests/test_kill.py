@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 import torch
 from msapr.model.checkpoint import read_checkpoint
-from msapr.train.progress import read_metrics
+from msapr.train.metrics_jsonl import read_metrics
 
 pytestmark = pytest.mark.slow
 

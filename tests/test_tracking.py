@@ -15,7 +15,7 @@ from msapr.config.errors import MsaprError
 from msapr.config.run import resolve
 from msapr.config.structured import parse_overrides
 from msapr.train import tracking
-from msapr.train.progress import read_metrics
+from msapr.train.metrics_jsonl import read_metrics
 
 VAL = {"kind": "val", "step": 10, "stage": "main", "n": 4, "score": 0.8,
        "scene_accuracy": 1.0, "median_position_m": 0.5, "median_orientation_deg": 9.0,

@@ -18,7 +18,7 @@ import torch
 from msapr.config.errors import MsaprError
 from msapr.model.checkpoint import read_checkpoint, save_checkpoint
 from msapr.train import checkpoint, incremental
-from msapr.train.progress import MetricsLog, read_metrics
+from msapr.train.metrics_jsonl import MetricsLog, read_metrics
 
 # ----------------------------------------------------------------------------- unit
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from msapr.model.checkpoint import checkpoint_scenes, read_checkpoint
-from msapr.train.progress import read_metrics
+from msapr.train.metrics_jsonl import read_metrics
 
 # Two rendered rooms, and a third one in another dataset that arrives later. 64x48 images,
 # trained on their full-height 48 px crops: small enough for CI, large enough to learn.

@@ -62,8 +62,8 @@ from msapr.storage import atomic
 from msapr.storage.remote import location
 from msapr.train import checkpoint, distributed, incremental, tracking
 from msapr.train.average import WeightAverage
+from msapr.train.display import TrainingDisplay
 from msapr.train.plan import StagePlan, plan_stage
-from msapr.train.progress import Progress
 from msapr.train.signals import StopSignals
 from msapr.train.validation import collect, summarize
 from torch import nn
@@ -417,7 +417,7 @@ class _Run:
         self.log = (tracking.open_loggers(
             self.out, self.run_cfg, resume_step=int(self.saved["step"]) if self.saved else None)
                     if env.is_main else None)
-        self.bar = Progress(step0 + sum(totals[start:]), int(self.saved["step"])
+        self.bar = TrainingDisplay(step0 + sum(totals[start:]), int(self.saved["step"])
                             if self.saved else 0, enabled=env.is_main and self.progress)
         if stale:
             self.bar.message(f"removed {len(stale)} temporary file(s) that interrupted writes "

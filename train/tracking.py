@@ -32,7 +32,7 @@ from msapr.config.errors import MsaprError
 from msapr.config.run import RunConfig
 from msapr.config.structured import to_dict
 from msapr.storage import atomic
-from msapr.train.progress import MetricsLog
+from msapr.train.metrics_jsonl import MetricsLog
 
 # What each tracker imports, and the extra that installs it.
 _PACKAGES = {"tensorboard": ("tensorboard", "track"), "mlflow": ("mlflow", "mlflow"),

@@ -1,6 +1,7 @@
-"""What a run reports while it trains: ``RUN/metrics.jsonl`` and a progress display.
+"""The ``RUN/metrics.jsonl`` format: writing it (:class:`MetricsLog`) and reading it
+(:func:`read_metrics`).
 
-``metrics.jsonl`` holds one JSON object per line, every value the loop logs: training records
+The file holds one JSON object per line, every value the loop logs: training records
 ``{"kind": "train", "step", "loss", <loss terms>, "s_x", "s_q", "lr", "position_error",
 "orientation_error", "images_per_s", "time"}`` and validation records ``{"kind": "val",
 "step", "score", "scene_accuracy", "scenes": {"dataset/scene": {...medians...}}}``. Each line
@@ -10,10 +11,6 @@ strict JSON: a value that is not finite is written as ``null``. Under
 ``data.on_error="skip"`` training records also hold ``skipped`` (samples skipped so far) and
 each step that skipped samples adds ``{"kind": "skipped", "step", "shards": {shard: n},
 "total", "last"}`` (rank 0's stream).
-
-The display is :class:`msapr.console.Progress`: a rich bar on a terminal, plain lines at log
-steps otherwise (log files, CI), both with step, loss, position/orientation error, images/s
-and the time left.
 """
 
 from __future__ import annotations
@@ -23,8 +20,6 @@ import math
 from pathlib import Path
 from typing import Any, TextIO
 
-from msapr.console.progress import INTERVAL
-from msapr.console.progress import Progress as ConsoleProgress
 from msapr.storage import atomic
 
 
@@ -80,41 +75,3 @@ def read_metrics(path: Path, kind: str | None = None) -> list[dict[str, Any]]:
             if kind is None or record.get("kind") == kind:
                 out.append(record)
     return out
-
-
-class Progress:
-    """The run's display (:class:`msapr.console.Progress`, counting steps); silent when
-    ``enabled`` is false (ranks > 0, ``--quiet``). On a terminal a rich bar with the newest
-    logging window's values; in a log a line at a log step at most every ``interval``
-    seconds (and at the end), each with the step, the window's values and the time left."""
-
-    def __init__(self, total: int, start: int = 0, *, enabled: bool = True,
-                 stream: TextIO | None = None, interval: float = INTERVAL):
-        self._p = ConsoleProgress("training", total, unit="steps", start=start,
-                                  enabled=enabled, stream=stream, interval=interval)
-        self.total, self.start, self.enabled = total, start, enabled
-
-    def elapsed(self) -> float:
-        return self._p.elapsed()
-
-    def update(self, step: int, summary: dict[str, Any] | None = None) -> None:
-        """Advance to ``step``; with ``summary`` (a log step) show its values."""
-        self._p.update(step, info=self._format(summary) if summary else None,
-                       due=summary is not None)
-
-    def message(self, text: str) -> None:
-        self._p.message(text)
-
-    def close(self) -> None:
-        self._p.close()
-
-    @staticmethod
-    def _format(s: dict[str, Any]) -> str:
-        parts = [f"loss {s['loss']:.4g}"]
-        if "position_error" in s:
-            parts.append(f"pos {s['position_error']:.3g} m")
-        if "orientation_error" in s:
-            parts.append(f"ori {s['orientation_error']:.3g} deg")
-        if "images_per_s" in s:
-            parts.append(f"{s['images_per_s']:.3g} img/s")
-        return " ".join(parts)
