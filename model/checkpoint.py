@@ -2,7 +2,9 @@
 safely, and the one way to rebuild a model from a file alone (:func:`load_model`).
 
 A checkpoint loads with ``torch.load(path, weights_only=True)``, so a file from elsewhere cannot
-run code. Keys:
+run code. :data:`CHECKPOINT_KEYS` are its keys, in the order written, and
+:func:`build_checkpoint` the one place that makes one; :func:`read_checkpoint`,
+:func:`check_weights` and :func:`check_resumable` check a loaded one. Keys:
 
 * ``step`` (int): optimiser steps done;
 * ``model``: state_dict of the MS-Transformer as trained; ``criterion``: state_dict of
@@ -13,13 +15,13 @@ run code. Keys:
 * ``optimizer``, ``scheduler``: their state_dicts (``scheduler`` is ``None`` without decays);
 * ``config``: ``to_dict(RunConfig)``, the resolved settings;
 * ``scenes``: ``[{"dataset": str, "scene": str}, ...]``; list position = the model's scene index;
+* ``stage``: ``{"index", "name", "step", "steps"}``, where in its recipe's stages the run is
+  (``step``: optimiser steps done in that stage; the top-level ``step`` counts the run's);
 * ``msapr_version`` (str); ``world_size`` (int): ranks of the run that wrote it;
 * ``rng``: one entry per rank, each ``{"torch": ByteTensor, "cuda": [ByteTensor] | None,
   "numpy": {...ints and an int64 tensor}, "python": {...}}``;
 * ``stream``: one entry per rank, the training stream's ``state_dict()``;
 * ``best_score`` (float | None): the best validation score so far (for ``RUN/best.pt``);
-* ``stage``: ``{"index", "name", "step", "steps"}``, where in its recipe's stages the run is
-  (``step``: optimiser steps done in that stage; the top-level ``step`` counts the run's);
 * ``window`` (dict | None): the logging window in progress (``names``, ``sum``: a float
   tensor, ``steps``, ``seconds``), so a resumed run logs the same first average;
 * ``skipped``: one entry per rank, ``{shard: samples skipped}`` under
@@ -36,13 +38,36 @@ from typing import Any
 
 import torch
 from msapr.config.errors import MsaprError
-from msapr.config.run import run_config_from_dict
+from msapr.config.run import RunConfig, run_config_from_dict
 from msapr.model.ms_transformer import build_model
 from msapr.storage import atomic
 
 
 class CheckpointError(MsaprError):
     """A checkpoint file that is missing, unreadable, or not an msapr checkpoint."""
+
+
+# Every key of a checkpoint, in the order written (DESIGN.md "Checkpoints" lists the same; a
+# test compares the two).
+CHECKPOINT_KEYS = (
+    "step", "model", "ema", "ema_updates", "criterion", "optimizer", "scheduler", "config",
+    "scenes", "stage", "msapr_version", "world_size", "rng", "stream", "best_score", "window",
+    "skipped",
+)
+# Present only when the run keeps a moving average of the weights.
+OPTIONAL_KEYS = ("ema", "ema_updates")
+
+
+def build_checkpoint(**fields: Any) -> dict[str, Any]:
+    """The checkpoint of a training step from one keyword per key of :data:`CHECKPOINT_KEYS`,
+    in that order; ``ema`` and ``ema_updates`` are left out when ``None`` (no moving
+    average). A missing or unknown key is a ``ValueError``: the format has one builder."""
+    unknown = sorted(set(fields) - set(CHECKPOINT_KEYS))
+    missing = [k for k in CHECKPOINT_KEYS if k not in fields and k not in OPTIONAL_KEYS]
+    if unknown or missing:
+        raise ValueError(f"build_checkpoint: unknown keys {unknown}, missing keys {missing}")
+    return {k: fields[k] for k in CHECKPOINT_KEYS
+            if k in fields and not (k in OPTIONAL_KEYS and fields[k] is None)}
 
 
 class _Recording:
@@ -159,7 +184,8 @@ def check_weights(ckpt: dict[str, Any], path: str | Path) -> None:
 
 def check_resumable(ckpt: dict[str, Any], path: str | Path) -> None:
     """The fields ``--resume`` reads besides the weights: optimiser, scheduler, stage,
-    ranks, RNG states and stream positions, each of the type the format says."""
+    ranks, RNG states, stream positions and the logging window, each of the type the
+    format says."""
     path = Path(path)
     if not isinstance(ckpt.get("optimizer"), dict) or not {"state", "param_groups"} <= set(
             ckpt["optimizer"]):
@@ -193,6 +219,22 @@ def check_resumable(ckpt: dict[str, Any], path: str | Path) -> None:
     for rank, state in enumerate(ckpt.get("stream") or []):
         if not isinstance(state, dict):
             raise _bad(path, f"stream[{rank}]", "is not a stream state (a dict)")
+    window = ckpt.get("window")
+    if window is not None and not (
+            isinstance(window, dict) and isinstance(window.get("names"), list)
+            and torch.is_tensor(window.get("sum"))
+            and window["sum"].numel() == len(window["names"])):
+        raise CheckpointError(f"checkpoint {path}: field 'window' is not a logging window "
+                              "(names, sum, steps); use another checkpoint of the run")
+
+
+def read_resumable(path: str | Path) -> dict[str, Any]:
+    """``RUN/last.pt`` checked for ``--resume``: every field it reads has its type
+    (:func:`check_resumable`) and the weights are finite (:func:`check_weights`)."""
+    ckpt = read_checkpoint(path)
+    check_resumable(ckpt, path)
+    check_weights(ckpt, path)
+    return ckpt
 
 
 def _rng_fault(state: Any) -> str | None:
@@ -244,8 +286,34 @@ def checkpoint_scenes(ckpt: dict[str, Any]) -> list[tuple[str, str]]:
     return [(s["dataset"], s["scene"]) for s in ckpt["scenes"]]
 
 
-def load_model(path: str | Path, device: str | torch.device = "cpu"):
-    """``(model, run_config, scenes)`` from a checkpoint alone, the model in eval mode.
+class LoadedModel(tuple):
+    """What :func:`load_model` returns: it unpacks as ``(model, run_config, scenes)``, and
+    ``step`` and ``msapr_version`` are the checkpoint's (what a report names), so a
+    command reads its checkpoint once."""
+
+    def __new__(cls, model: torch.nn.Module, config: RunConfig, scenes: list[tuple[str, str]],
+                *, step: int, msapr_version: str | None):
+        self = super().__new__(cls, (model, config, scenes))
+        self.step, self.msapr_version = step, msapr_version
+        return self
+
+    @property
+    def model(self) -> torch.nn.Module:
+        return self[0]
+
+    @property
+    def config(self) -> RunConfig:
+        return self[1]
+
+    @property
+    def scenes(self) -> list[tuple[str, str]]:
+        return self[2]
+
+
+def load_model(path: str | Path, device: str | torch.device = "cpu") -> LoadedModel:
+    """``(model, run_config, scenes)`` from a checkpoint alone, the model in eval mode
+    (a :class:`LoadedModel`, which also carries the checkpoint's ``step`` and
+    ``msapr_version``).
 
     ``scenes`` is a list of ``(dataset, scene)``; its position is the model's scene index. No
     backbone weights are read from anywhere else: the checkpoint holds them all. Every
@@ -258,4 +326,5 @@ def load_model(path: str | Path, device: str | torch.device = "cpu"):
     scenes = checkpoint_scenes(ckpt)
     model = build_model(cfg.model, num_scenes=len(scenes), load_backbone_weights=False)
     load_weights(model, ckpt, path)
-    return model.to(device).eval(), cfg, scenes
+    return LoadedModel(model.to(device).eval(), cfg, scenes, step=ckpt["step"],
+                       msapr_version=ckpt.get("msapr_version"))
