@@ -27,7 +27,8 @@ from msapr.pipeline.augment import Augmenter
 from msapr.pipeline.pack import PackOptions, pack
 from msapr.synth import write_dataset
 from msapr.train import distributed
-from msapr.train.loop import PoseTask, build_optimizer, to_device, train_one_step, train_stream
+from msapr.train.loop import train_stream
+from msapr.train.step import PoseTask, build_optimizer, to_device, train_one_step
 
 
 def run(packs: list[Path], amp: str, steps: int, warmup: int, workers: int) -> dict:

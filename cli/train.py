@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -10,7 +9,7 @@ from typing import Any
 import typer
 from msapr.cli.storage import check_data, parse_storage_options, storage_option
 from msapr.config.errors import MsaprError
-from msapr.config.run import PRESETS, resolve, run_config_from_dict
+from msapr.config.run import PRESETS, resolve
 from msapr.config.structured import ConfigError, load_file, merge, parse_overrides, to_dict
 
 
@@ -98,14 +97,16 @@ def command(
     Kubernetes send before a kill) finish the step, write last.pt and exit 0; rerun the same
     command with `--resume auto` to continue.
     """
-    from msapr.model.checkpoint import read_checkpoint
     from msapr.storage import atomic
-    from msapr.train.loop import train
+    from msapr.train.loop import run_training
+    from msapr.train.resume import resolve_start
 
     if steps is not None and epochs is not None:
         raise MsaprError("--steps and --epochs both given: pass one")
     if json_out and not dry_run:
         raise MsaprError("--json goes with --dry-run (a training run writes RUN/metrics.jsonl)")
+    if resume and resume_auto:
+        raise MsaprError("pass --resume or --resume auto, not both")
     check_data(data)
     atomic.check_output_dir(out, "--out")
     overrides = _overrides(
@@ -121,57 +122,49 @@ def command(
     length = {k: train_set.pop(k) for k in ("steps", "epochs")
               if isinstance(train_set, dict) and k in train_set
               and (steps is not None or epochs is not None)}
-    if resume and resume_auto:
-        raise MsaprError("pass --resume or --resume auto, not both")
-    if resume_auto:
-        # A requeued job reruns its first command line: resume what it wrote, if anything.
-        resume = (out / "last.pt").exists()
-    if resume and not resume_auto and preset is None and not config:
-        # The saved settings, extended by --set/--steps where a resumed run may change them.
-        saved = read_checkpoint(out / "last.pt")
-        cfg = merge(run_config_from_dict(saved["config"]), overrides)
-    elif init_from is not None and preset is None and not config:
-        # A new run from another's weights keeps that run's recipe unless told otherwise.
-        source = read_checkpoint(init_from)
-        cfg = merge(run_config_from_dict(source["config"]), overrides)
-    else:
-        cfg = resolve(preset or "tiny", [load_file(p) for p in config], overrides,
-                      sources=[str(p) for p in config])
-    if resume and init_from is not None:
-        if not resume_auto:
-            raise MsaprError("--resume continues a run, --init-from starts a new one: pass one")
-        # The run this command started from --init-from goes on from its own last.pt, with
-        # the architecture it took from the source (as a new run does).
-        source_model = run_config_from_dict(read_checkpoint(init_from)["config"]).model
-        cfg = dataclasses.replace(cfg, model=source_model)
-        init_from = None
-    cfg = with_length(cfg, length)
-    given = parse_storage_options(storage_option)
-    if given:  # over the settings' own storage options, key by key
-        cfg = merge(cfg, {"data": {"storage_options": {**cfg.data.storage_options, **given}}})
+    settings = _settings(preset, config, overrides, length,
+                         parse_storage_options(storage_option))
+    # With --resume (auto) the resolved settings are compared with the saved run's: only
+    # RESUMABLE_CHANGES may differ (msapr.train.resume names any other key).
+    start = resolve_start(out, settings, resume="auto" if resume_auto else resume,
+                          init_from=init_from)
     if dry_run:
         from msapr.train.dryrun import dry_run_plan, render_plan
 
-        plan = dry_run_plan(cfg, data, resume=resume, out=out, init_from=init_from)
+        plan = dry_run_plan(start.cfg, data, source=start.weights)
         typer.echo(json.dumps(plan, indent=2) if json_out else render_plan(plan))
         return
-    # With --resume (auto) the resolved settings are compared with the saved run's: only
-    # RESUMABLE_CHANGES may differ (train.loop names any other key).
-    last = train(cfg, data, out, resume=resume, init_from=init_from,
-                 progress=progress and not quiet)
-    if not last.is_file():  # a run must never claim a file it did not write
-        raise MsaprError(f"the run ended without writing {last}; please report this with "
-                         f"{out / 'config.json'}")
-    typer.echo(f"wrote {last}")
-    skipped: dict[str, int] = {}
-    for rank in read_checkpoint(last).get("skipped") or []:
-        for shard, n in (rank or {}).items():
-            skipped[shard] = skipped.get(shard, 0) + int(n)
-    if skipped:  # seen whatever the progress setting: the run trained on less than its data
-        typer.echo(f"skipped {sum(skipped.values())} malformed sample(s) in "
-                   f"{len(skipped)} shard(s) (data.on_error=skip; per shard in "
+    trained = run_training(start, data, out, progress=progress and not quiet)
+    if not trained.last.is_file():  # a run must never claim a file it did not write
+        raise MsaprError(f"the run ended without writing {trained.last}; please report this "
+                         f"with {out / 'config.json'}")
+    typer.echo(f"wrote {trained.last}")
+    if trained.skipped:  # seen whatever the progress setting: it trained on less than its data
+        typer.echo(f"skipped {sum(trained.skipped.values())} malformed sample(s) in "
+                   f"{len(trained.skipped)} shard(s) (data.on_error=skip; per shard in "
                    f"{out / 'metrics.jsonl'}, kind \"skipped\"): " + ", ".join(
-                       f"{sh} {n}" for sh, n in sorted(skipped.items())), err=True)
+                       f"{sh} {n}" for sh, n in sorted(trained.skipped.items())), err=True)
+
+
+def _settings(preset: str | None, config: list[Path], overrides: dict[str, Any],
+              length: dict[str, Any], storage: dict[str, Any]):
+    """The run's settings from their base (:data:`msapr.train.resume.Settings`): the base
+    (the resumed or source run's) with the options over it, or, with --preset or --config
+    or without a base, the preset (default tiny) with the files and options over it."""
+
+    def settings(base):
+        if base is not None and preset is None and not config:
+            cfg = merge(base, overrides)
+        else:
+            cfg = resolve(preset or "tiny", [load_file(p) for p in config], overrides,
+                          sources=[str(p) for p in config])
+        cfg = with_length(cfg, length)
+        if storage:  # over the settings' own storage options, key by key
+            cfg = merge(cfg, {"data": {"storage_options": {**cfg.data.storage_options,
+                                                           **storage}}})
+        return cfg
+
+    return settings
 
 
 def resume_argv(argv: list[str]) -> list[str]:

@@ -328,15 +328,15 @@ def test_a_resumed_run_may_read_its_packs_another_way():
     change."""
     from msapr.config.run import preset
     from msapr.config.structured import merge
-    from msapr.train.loop import _check_resume_config
+    from msapr.train.resume import check_resume_config
 
     saved = preset("tiny")
     moved = merge(saved, {"data": {"cache_dir": "/local/nvme", "cache_max_gb": 5.0,
                                    "io_retries": 2,
                                    "storage_options": {"endpoint_url": "http://h:9000"}}})
-    assert _check_resume_config(saved, moved) is moved
+    assert check_resume_config(saved, moved) is moved
     with pytest.raises(MsaprError, match=r"cannot change train\.lr"):
-        _check_resume_config(saved, merge(moved, {"train": {"lr": 0.5}}))
+        check_resume_config(saved, merge(moved, {"train": {"lr": 0.5}}))
 
 
 # ----------------------------------------------------------------------------- writing

@@ -4,8 +4,8 @@ their pruning. The file format (every key), reading and rebuilding a model are
 
 ``RUN/last.pt`` is always the newest checkpoint; ``RUN/step-NNNNNNN.pt`` are the periodic ones
 (the newest ``train.keep_checkpoints`` kept); ``RUN/best.pt`` the best by validation score. A
-recipe of several stages keeps these per stage in ``RUN/stage-<name>/``
-(:mod:`msapr.train.loop`).
+recipe of several stages keeps these per stage in ``RUN/stage-<name>/`` and ``RUN/last.pt``
+the newest of all (``RUN/best.pt`` the final stage's best): :class:`RunFolder`.
 
 ``RUN/.lock`` (:func:`run_lock`) is held by the one `train` writing the run; at its start it
 removes the temporary files (``.<name>.tmp-<pid>``) that killed writes of an earlier
@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from msapr.model.checkpoint import save_checkpoint
+from msapr.model.checkpoint import read_checkpoint, save_checkpoint
 from msapr.storage import atomic
 from msapr.storage.lock import FolderLock, FolderLockedError
 
@@ -128,3 +128,47 @@ def prune(run_dir: Path, keep: int) -> None:
                    if (m := PERIODIC.match(p.name)))
     for _, p in found[: max(len(found) - keep, 0)]:
         p.unlink(missing_ok=True)
+
+
+class RunFolder:
+    """Where a run of ``stages`` stages writes its checkpoints: ``out`` itself for one stage,
+    ``out/stage-<name>/`` for each of several, with ``out/last.pt`` always the newest."""
+
+    def __init__(self, out: Path, stages: int):
+        self.out, self.stages = Path(out), stages
+        self.last = self.out / "last.pt"
+
+    @property
+    def multi(self) -> bool:
+        return self.stages > 1
+
+    def stage_dir(self, name: str) -> Path:
+        return self.out / f"stage-{name}" if self.multi else self.out
+
+    def save(self, ckpt: dict[str, Any], *, stage: tuple[int, str], keep: int, periodic: bool,
+             best: bool) -> None:
+        """Write a stage's checkpoints (``stage``: its index and name): ``last.pt`` and a
+        periodic one when ``periodic``, ``best.pt`` when ``best``; a full disk names the
+        run's newest complete checkpoint."""
+        try:
+            self._write(ckpt, stage, keep=keep, periodic=periodic, best=best)
+        except atomic.DiskFullError as e:
+            kept = (f"{self.last} (step {read_checkpoint(self.last)['step']}) is the run's "
+                    "newest complete checkpoint: continue with --resume once there is room"
+                    if self.last.exists() else "no checkpoint of this run was written yet")
+            raise atomic.DiskFullError(f"{e}. {kept}") from None
+
+    def _write(self, ckpt: dict[str, Any], stage: tuple[int, str], *, keep: int,
+               periodic: bool, best: bool) -> None:
+        stage_dir = self.stage_dir(stage[1])
+        if periodic:
+            stage_last = write(stage_dir, ckpt, periodic=True, keep=keep)
+            if stage_last != self.last:
+                atomic.link(stage_last, self.last)
+        if best:
+            if periodic:
+                atomic.link(stage_dir / "last.pt", stage_dir / "best.pt")
+            else:
+                save_checkpoint(ckpt, stage_dir / "best.pt")
+            if self.multi and stage[0] == self.stages - 1:
+                atomic.link(stage_dir / "best.pt", self.out / "best.pt")

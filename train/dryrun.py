@@ -17,21 +17,20 @@ from pathlib import Path
 from typing import Any
 
 from msapr.config.run import RunConfig
-from msapr.model.checkpoint import checkpoint_scenes, read_checkpoint
+from msapr.model.checkpoint import checkpoint_scenes
 from msapr.storage.remote import location
 from msapr.train import distributed, incremental
 from msapr.train.loop import plan_run
 from msapr.train.plan import stage_model
 
 
-def dry_run_plan(cfg: RunConfig, packs: Sequence[Path | str], *, resume: bool = False,
-                 out: Path | None = None, init_from: Path | None = None) -> dict[str, Any]:
-    """The plan of every stage as plain data (see the module docstring)."""
+def dry_run_plan(cfg: RunConfig, packs: Sequence[Path | str], *,
+                 source: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The plan of every stage as plain data (see the module docstring); ``source``: the
+    checkpoint the run takes its weights from (``Start.weights``), whose scenes come first."""
     env = distributed.detect()
     plans, streams = plan_run(cfg, [location(p, cfg.data.storage_options) for p in packs], env)
     scenes = [tuple(s) for s in streams[0].scenes]
-    source = read_checkpoint(Path(out) / "last.pt") if resume and out is not None else (
-        read_checkpoint(init_from) if init_from is not None else None)
     if source is not None:
         scenes = incremental.merged_scenes(checkpoint_scenes(source), scenes)
     stages = [p.describe(stage_model(p.cfg, len(scenes))) for p in plans]
