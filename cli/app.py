@@ -24,6 +24,7 @@ from msapr.cli import (
     export,
     import_reference,
     inspect_cmd,
+    map_cmd,
     pack,
     plot,
     predict,
@@ -94,6 +95,7 @@ def _root(
 
 
 app.command("synth")(synth.command)
+app.command("map")(map_cmd.command)
 app.command("pack")(pack.command)
 app.command("inspect")(inspect_cmd.command)
 app.command("verify")(verify.command)

@@ -15,6 +15,7 @@ from msapr.config.errors import MsaprError
 class Layout(StrEnum):
     sevenscenes = "7scenes"
     cambridge = "cambridge"
+    capture = "capture"
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -36,7 +37,9 @@ def command(
         Layout.sevenscenes,
         help="7scenes: indoor rooms as seq-XX/frame-NNNNNN.color.png + .pose.txt with "
         "TrainSplit.txt/TestSplit.txt; cambridge: outdoor plazas as seqN/frameNNNNN.png "
-        "with dataset_train.txt/dataset_test.txt.",
+        "with dataset_train.txt/dataset_test.txt; capture: rooms as a user's walks for "
+        "msapr map, walk-NN/NNNNNN.png (or walk-NN.mp4 with --video) and no poses, the truth "
+        "in OUT/truth.csv.",
     ),
     scenes: int = typer.Option(None, help="Number of distinct scenes (1-100). [default: 3]"),
     train_seqs: int = typer.Option(None, help="Training sequences per scene. [default: 2]"),
@@ -66,6 +69,8 @@ def command(
         "w2c translation t."),
     quat_order: QuatOrder = typer.Option(
         QuatOrder.wxyz, help="With --trajectory (table): order of the quaternion columns."),
+    video: bool = typer.Option(False, "--video", help="With --layout capture: each walk as an "
+                               "H.264 mp4 (10 frames per second) instead of a folder."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress; only the result."),
 ) -> None:
     """Render N distinct textured scenes along smooth camera paths, in 7Scenes or Cambridge
@@ -84,7 +89,7 @@ def command(
                 raise MsaprError(f"{name} needs --trajectory FILE")
         counts = {k: DEFAULTS[k] if v is None else v for k, v in counts.items()}
         root = write_dataset(out, layout=layout.value, size=(width, height), seed=seed,
-                             look_alike=look_alike, progress=not quiet, **counts)
+                             look_alike=look_alike, progress=not quiet, video=video, **counts)
         n = counts["scenes"] * (counts["train_seqs"] + counts["test_seqs"]) * counts["frames"]
         what = (f"{counts['scenes']} scenes x {counts['train_seqs']}+{counts['test_seqs']} "
                 f"sequences x {counts['frames']} frames")
@@ -103,7 +108,7 @@ def command(
             scenes=[s for item in scene for s in item.split(",") if s])
         plan = plan_trajectory(trajectory, layout=layout.value, every=every, seed=seed,
                                look_alike=look_alike, options=options)
-        root = write_plan(out, plan, size=(width, height), progress=not quiet)
+        root = write_plan(out, plan, size=(width, height), progress=not quiet, video=video)
         n = plan.num_frames
         seqs = sum(len(sc.sequences) for sc in plan.scenes)
         k = len(plan.scenes)

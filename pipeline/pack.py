@@ -392,8 +392,11 @@ def _pack_dataset(
             "bytes": d.size,
             "rejects": d.rejects,
         }
-    outcome = _Outcome(dataset, plan, done, rows, index, rejects, scene_ids,
-                       {"format": result.format, "root": here}, result.renormalised)
+    source = {"format": result.format, "root": here}
+    if result.capture:
+        source["capture"] = result.capture
+    outcome = _Outcome(dataset, plan, done, rows, index, rejects, scene_ids, source,
+                       result.renormalised)
     _commit(root, staging, outcome, registry, opts)
     return DatasetReport(
         dataset=dataset,
@@ -754,7 +757,7 @@ class _Outcome:
     index: dict[str, dict[str, dict]]  # shard index per split
     rejects: list[list[str]]  # [source, reason]
     scene_ids: dict[str, int]
-    source: dict  # {"format", "root"}
+    source: dict  # {"format", "root"} (and "capture": a mapped capture's units and scale)
     renormalised: dict[tuple[str, str], int]
 
 

@@ -17,8 +17,8 @@ from msapr.geometry.pose import c2w_matrix
 from msapr.synth.scenes import Scene, WorldKind, build_scene
 from msapr.synth.trajectories import sequence_poses
 
-Layout = Literal["7scenes", "cambridge"]
-WORLD: dict[str, WorldKind] = {"7scenes": "indoor", "cambridge": "outdoor"}
+Layout = Literal["7scenes", "cambridge", "capture"]
+WORLD: dict[str, WorldKind] = {"7scenes": "indoor", "cambridge": "outdoor", "capture": "indoor"}
 MAX_SCENES = 100
 MAX_SEQUENCES = 99  # 7Scenes numbers sequences with two digits (seq-01 .. seq-99)
 MAX_FRAMES = 99_999  # Cambridge numbers frames with five digits from frame00001
@@ -84,7 +84,7 @@ class DatasetPlan:
         return sum(len(s.frames) for sc in self.scenes for s in sc.sequences)
 
     def image_name(self, stem: str) -> str:
-        return f"{stem}.color.png" if self.layout == "7scenes" else f"{stem}.png"
+        return f"{stem}.color.png" if self.layout == "7scenes" else f"{stem}.png"  # capture too
 
     def frames(self) -> Iterator[PlannedFrame]:
         """Every image in scene, sequence, frame order."""
@@ -104,16 +104,21 @@ class DatasetPlan:
 
 def scene_names(layout: Layout, count: int) -> list[str]:
     """``room00, room01, ...`` (7Scenes style, lower case) or ``Plaza00, ...`` (Cambridge)."""
-    stem = "room" if layout == "7scenes" else "Plaza"
+    stem = "Plaza" if layout == "cambridge" else "room"
     return [f"{stem}{i:02d}" for i in range(count)]
 
 
 def sequence_folder(layout: Layout, number: int) -> str:
+    if layout == "capture":
+        return f"walk-{number:02d}"
     return f"seq-{number:02d}" if layout == "7scenes" else f"seq{number}"
 
 
 def frame_stem(layout: Layout, index: int) -> str:
-    """7Scenes counts frames from frame-000000, Cambridge from frame00001."""
+    """7Scenes counts frames from frame-000000, Cambridge from frame00001, a capture from
+    000000 (a video's frame index)."""
+    if layout == "capture":
+        return f"{index:06d}"
     return f"frame-{index:06d}" if layout == "7scenes" else f"frame{index + 1:05d}"
 
 

@@ -14,6 +14,9 @@ Cambridge Landmarks (``layout="cambridge"``)::
         (scalar first)
     OUT/<Scene>/seq1/frame00001.png
 
+A user's capture (``layout="capture"``, walks of frames or videos and no poses, the truth
+aside): :mod:`msapr.synth.capture`.
+
 Numbers are written with 17 significant digits, so they parse back to the exact float64
 poses the images were rendered from. PNGs carry no timestamps: same arguments, same bytes.
 """
@@ -27,6 +30,7 @@ import numpy as np
 from msapr.console import Progress
 from msapr.geometry.pose import matrix_to_quat, quat_to_matrix
 from msapr.storage import atomic
+from msapr.synth.capture import write_capture, write_truth
 from msapr.synth.plan import DatasetPlan, Layout, ScenePlan, SynthError, plan_dataset
 from msapr.synth.render import Camera, Renderer
 from PIL import Image
@@ -103,13 +107,15 @@ def write_dataset(
     seed: int = 0,
     look_alike: bool = False,
     progress: bool = False,
+    video: bool = False,
 ) -> Path:
     """Render a dataset of ``scenes`` worlds into ``out`` in ``layout``; returns ``out``.
 
     ``out`` becomes the dataset root (scene folders directly inside it); it must not exist
     or be an empty folder. Everything is written to a hidden sibling folder first and
     renamed into place, so ``out`` never holds half a dataset. ``size`` is (width, height).
-    The poses used are ``plan_dataset(...)`` with the same arguments.
+    The poses used are ``plan_dataset(...)`` with the same arguments. ``video``: layout
+    ``capture`` writes each walk as an mp4 (:mod:`msapr.synth.capture`).
     """
     check_size(size)
     plan = plan_dataset(
@@ -121,7 +127,7 @@ def write_dataset(
         seed=seed,
         look_alike=look_alike,
     )
-    return write_plan(out, plan, size=size, progress=progress)
+    return write_plan(out, plan, size=size, progress=progress, video=video)
 
 
 def check_size(size) -> None:
@@ -139,11 +145,16 @@ def check_size(size) -> None:
 
 
 def write_plan(
-    out: Path, plan: DatasetPlan, *, size: tuple[int, int] = (160, 120), progress: bool = False
+    out: Path, plan: DatasetPlan, *, size: tuple[int, int] = (160, 120), progress: bool = False,
+    video: bool = False,
 ) -> Path:
     """Render ``plan`` (``plan_dataset`` or ``plan_trajectory``) into ``out``, as
     :func:`write_dataset` does; returns ``out``."""
     check_size(size)
+    if video and plan.layout != "capture":
+        raise SynthError("--video: only the capture layout writes walks as videos")
+    if video and (size[0] % 2 or size[1] % 2):
+        raise SynthError(f"--size {size[0]}x{size[1]}: videos need even sides (H.264)")
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise SynthError(
@@ -152,10 +163,18 @@ def write_plan(
         )
     camera = Camera.for_size(int(size[0]), int(size[1]))
     write = _write_7scenes if plan.layout == "7scenes" else _write_cambridge
+    truth: list[list[str]] = []
     with atomic.staged_dir(out) as tmp:
         with Progress(f"rendering {plan.layout}", plan.num_frames, unit="images",
                       enabled=progress) as bar:
             for sc in plan.scenes:
                 bar.info = sc.name
-                write(tmp, plan, sc, Renderer(sc.scene, camera), bar.advance)
+                renderer = Renderer(sc.scene, camera)
+                if plan.layout == "capture":
+                    write_capture(tmp, sc, lambda m, r=renderer, sc=sc: render(r, sc, m),
+                                  png_bytes, bar.advance, video, truth)
+                else:
+                    write(tmp, plan, sc, renderer, bar.advance)
+        if plan.layout == "capture":
+            write_truth(tmp, truth)
     return out

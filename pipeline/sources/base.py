@@ -78,3 +78,6 @@ class SourceResult:
     # Records whose label quaternion's norm was off 1 by more than print rounding (then
     # normalised), per (scene, split): shown by `pack` and `inspect`, kept in the manifests.
     renormalised: dict[tuple[str, str], int] = field(default_factory=dict)
+    # A mapped capture's account of its world, kept in the manifests (`msapr map`):
+    # {"units": "m" | "sfm", "scenes": {scene: {"scale_source": ..., ...}}}; empty otherwise.
+    capture: dict = field(default_factory=dict)

@@ -345,7 +345,7 @@ def load(layout: Layout, options: SourceOptions) -> SourceResult:
         fovs = read_fovs(model)
         entries = [(n, v, fovs.get(c), w) for n, v, c, w in entries]  # camera -> its fov
         known.update(prefix_of[scene] + e[0] for e in entries)
-        records += _scene_records(
+        records += scene_records(
             name, scene, root, images, entries, options, lists, prefix_of[scene], faults
         )
     if lists:
@@ -355,7 +355,10 @@ def load(layout: Layout, options: SourceOptions) -> SourceResult:
     return finish(name, "colmap", root, records, faults, where)
 
 
-def _scene_records(dataset, scene, root, images: Path, entries, options, lists, prefix, faults):
+def scene_records(dataset, scene, root, images: Path, entries, options, lists, prefix, faults,
+                   splits: dict[str, str | None] | None = None):
+    """The records of one model's images; ``splits`` (image name -> split, None: left
+    out) when the caller knows them, else from ``--test-every`` or the lists."""
     tree = DirTree(images, allow_outside=options.allow_outside)
     try:
         base = images.relative_to(root).as_posix() + "/"
@@ -371,7 +374,10 @@ def _scene_records(dataset, scene, root, images: Path, entries, options, lists, 
             continue
         seen[name] = where
         unique.append((name, numbers, fov, where))
-    splits = _splits([e[0] for e in unique], options, lists, prefix)
+    if splits is None:
+        splits = _splits([e[0] for e in unique], options, lists, prefix)
+    else:
+        splits = {e[0]: splits.get(e[0]) for e in unique}
     rows: list[Row] = []
     numbers: list[list[float]] = []
     fovs: list[float | None] = []

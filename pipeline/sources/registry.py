@@ -20,12 +20,13 @@ from __future__ import annotations
 
 from types import ModuleType
 
-from msapr.pipeline.sources import cambridge, colmap, csvref, sevenscenes, table
+from msapr.pipeline.sources import cambridge, colmap, csvref, mapped, sevenscenes, table
 from msapr.pipeline.sources.errors import SourceError
 
-# Detection order: the first reader that recognises a path reads it (so the reference CSV
-# is tried before the generic table, scene folders before COLMAP models).
-READERS: tuple[ModuleType, ...] = (sevenscenes, cambridge, colmap, csvref, table)
+# Detection order: the first reader that recognises a path reads it (so a mapped capture is
+# tried before the COLMAP models it holds, the reference CSV before the generic table, scene
+# folders before COLMAP models).
+READERS: tuple[ModuleType, ...] = (mapped, sevenscenes, cambridge, colmap, csvref, table)
 FORMATS: tuple[str, ...] = tuple(r.FORMAT for r in READERS)
 COMMON_OPTIONS = ("format", "name", "on_error", "allow_outside", "hfov_deg")
 
