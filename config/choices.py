@@ -32,7 +32,7 @@ Position = Literal["centre", "translation"]
 QuatOrder = Literal["wxyz", "xyzw"]
 # Packs, renders, splits.
 ImageFormat = Literal["jpg", "png", "webp"]
-Layout = Literal["7scenes", "cambridge"]
+Layout = Literal["7scenes", "cambridge", "capture"]
 Split = Literal["train", "test"]
 # Inference commands: the weights' precision; exported files; printed settings.
 Precision = Literal["fp32", "bf16"]
