@@ -70,8 +70,8 @@ class ScaleChoice:
 class MapOptions:
     split: SplitRule
     scale: ScaleChoice
-    sampling: FrameSampling = FrameSampling()
-    sfm: sfm.SfmSettings = sfm.SfmSettings()
+    sampling: FrameSampling = field(default_factory=FrameSampling)
+    sfm: sfm.SfmSettings = field(default_factory=sfm.SfmSettings)
     scenes: tuple[str, ...] = ()
 
 
