@@ -15,6 +15,10 @@ import numpy as np
 from msapr.geometry.pose import matrix_to_quat, quat_to_matrix
 
 
+class NoConsensusError(ValueError):
+    """No three point pairs agree on one similarity (the pairs contradict each other)."""
+
+
 @dataclass(frozen=True)
 class Similarity:
     """``p -> scale * rotation @ p + translation`` (``rotation`` (3, 3), ``translation`` (3,))."""
@@ -97,7 +101,7 @@ def fit_similarity_robust(src: np.ndarray, dst: np.ndarray, max_error: float, *,
             if best.all():
                 break
     if best.sum() < 3:
-        raise ValueError("no three point pairs agree on one similarity")
+        raise NoConsensusError("no three point pairs agree on one similarity")
     fit = fit_similarity(src[best], dst[best])
     # One refinement: the least-squares fit on the inliers can take in a few more.
     again = np.linalg.norm(fit.points(src) - dst, axis=1) <= max_error

@@ -266,6 +266,24 @@ def read_manifests(
     return pa.concat_tables(tables)
 
 
+def read_source(root: Location | str, dataset: str) -> dict | None:
+    """What ``dataset`` was packed from (``{"format", "root"}``, and ``capture`` for a
+    `msapr map` output: its ``units`` and per-scene scale sources), or None when the pack
+    does not say (or its train manifest is missing or damaged)."""
+    try:
+        meta = _file_metadata(location(root) / manifest_rel(dataset, "train"))
+        return json.loads(meta[SOURCE_KEY]) if meta and SOURCE_KEY in meta else None
+    except (OSError, ValueError, pa.ArrowException):  # damaged: it is being rebuilt
+        return None
+
+
+def position_units(root: Location | str, dataset: str) -> str:
+    """``"m"``, or ``"sfm"`` for a dataset mapped without a scale (``msapr map --units
+    sfm``): positions in the reconstruction's own units."""
+    source = read_source(root, dataset) or {}
+    return (source.get("capture") or {}).get("units", "m")
+
+
 def read_rejects(root: Location | str, dataset: str) -> pa.Table | None:
     """The samples that `pack --on-error skip` left out of ``dataset``, or None."""
     return read_optional(location(root) / rejects_rel(dataset), REJECTS_SCHEMA)

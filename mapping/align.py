@@ -28,6 +28,7 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 from msapr.geometry.pose import quat_to_matrix
 from msapr.geometry.similarity import (
+    NoConsensusError,
     Similarity,
     fit_similarity_robust,
     rotation_to_z_up,
@@ -239,8 +240,15 @@ def align_to_known(names: list[str], centres: np.ndarray, known: list[KnownPosit
     if len(used) < 3:
         raise CaptureError(f"--align-to: scene {scene} has {len(used)} registered frames with "
                            "known positions; give at least 3, not all on one line")
+    contradiction = CaptureError(
+            f"--align-to: scene {scene}: fewer than half of the {len(used)} known "
+            f"positions fit one similarity within {max_error} m; they contradict each other "
+            "or the reconstruction (check the table's frames and units, or raise "
+            "--align-max-error)")
     try:
         fit, inliers = fit_similarity_robust(np.array(src), np.array(dst), max_error)
+    except NoConsensusError:
+        raise contradiction from None
     except ValueError as e:
         raise CaptureError(f"--align-to: scene {scene}: the known positions cannot fix the "
                            f"frame ({e}); give at least 3 positions not on one line") from None

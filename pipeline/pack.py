@@ -47,6 +47,7 @@ from msapr.manifests.io import (
     manifest_rel,
     read_scenes,
     read_shard_index,
+    read_source,
     read_table,
     rejects_rel,
     shard_rel,
@@ -638,14 +639,7 @@ def _committed_shards(root: Path, dataset: str, log: Log) -> dict[str, tuple[dic
 
 def _previous_source(root: Path, dataset: str) -> dict | None:
     """``{"format", "root"}`` the dataset was last packed from, if it is in the pack."""
-    path = root / manifest_rel(dataset, "train")
-    if not path.is_file():
-        return None
-    try:
-        meta = pq.read_schema(path).metadata or {}
-        return json.loads(meta[SOURCE_KEY]) if SOURCE_KEY in meta else None
-    except (OSError, ValueError, pa.ArrowException):  # damaged: it is being rebuilt
-        return None
+    return read_source(root, dataset)
 
 
 def _intact(path: Path, sha256: str | None, size: int) -> bool:
