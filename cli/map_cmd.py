@@ -45,7 +45,7 @@ def _print_summary(result, console) -> None:
     cov = []
     for sc in result.scenes:
         unit = sc.summary["units"]
-        u = "m" if unit == "m" else " SfM"
+        u = " m" if unit == "m" else " SfM"
         for c in sc.coverage:
             cov.append([sc.name, c.seq, str(c.frames),
                         f"{_fmt(c.median_m, unit)}{u}", f"{_fmt(c.p90_m, unit)}{u}",

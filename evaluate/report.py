@@ -51,12 +51,15 @@ def build_report(
     *,
     meta: dict[str, Any] | None = None,
     runtime: dict[str, Any] | None = None,
+    units: dict[str, str] | None = None,
 ) -> dict[str, Any]:
     """The report as plain JSON-safe data.
 
     ``table``: the per-image table (:func:`msapr.evaluate.image_table.to_table`);
     ``model_scenes``: the checkpoint's scene list (index = ``scene_id``); ``baselines``: one per
-    evaluated scene; ``meta`` (checkpoint, packs, split, ...) and ``runtime`` are copied in.
+    evaluated scene; ``meta`` (checkpoint, packs, split, ...) and ``runtime`` are copied in;
+    ``units``: a dataset's position units where not metres (``"sfm"``: a capture mapped
+    without a scale), recorded per dataset and printed in its tables.
     Scenes appear in the model's scene order; only scenes with at least one image are listed.
     """
     dataset = np.asarray(column_array(table, "dataset"), dtype=object)
@@ -100,6 +103,8 @@ def build_report(
         _group(d, [e for e in scenes if e["dataset"] == d], dataset == d, pos, ori, correct)
         for d in sorted({e["dataset"] for e in scenes})
     ]
+    for d in datasets:
+        d["units"] = (units or {}).get(d["dataset"], "m")
     overall = _group(None, scenes, np.ones(len(pos), bool), pos, ori, correct)
     return {
         "schema_version": SCHEMA_VERSION,
@@ -163,11 +168,14 @@ def _group(name, entries, mask, pos, ori, correct) -> dict[str, Any]:
 # ----------------------------------------------------------------------------- markdown
 
 
-def fmt_m(v: float | None) -> str:
+def fmt_m(v: float | None, units: str = "m") -> str:
     """Metres as the paper prints them (two decimals; three below 0.1 m so that indoor
-    errors of a few centimetres stay readable)."""
+    errors of a few centimetres stay readable); ``units="sfm"``: three significant digits
+    and "SfM", never "m"."""
     if v is None or not math.isfinite(v):
         return "-"
+    if units != "m":
+        return f"{v:.3g} SfM"
     return f"{v:.2f}m" if v >= 0.095 else f"{v:.3f}m"
 
 
@@ -175,9 +183,9 @@ def fmt_deg(v: float | None) -> str:
     return "-" if v is None or not math.isfinite(v) else f"{v:.2f}°"
 
 
-def fmt_pose(p: float | None, o: float | None) -> str:
+def fmt_pose(p: float | None, o: float | None, units: str = "m") -> str:
     """A paper-style cell: ``0.11m/4.48°``."""
-    return f"{fmt_m(p)}/{fmt_deg(o)}"
+    return f"{fmt_m(p, units)}/{fmt_deg(o)}"
 
 
 def fmt_pct(v: float | None) -> str:
@@ -219,29 +227,31 @@ def dataset_tables(report: dict[str, Any]) -> list[ReportTable]:
     tables = []
     for ds in report["datasets"]:
         entries = [e for e in report["scenes"] if e["dataset"] == ds["dataset"]]
+        u = ds.get("units", "m")
         header = ["Method", *[e["scene"] for e in entries], "Average"]
         rows = [
-            [method, *[fmt_pose(e["median_position_m"], e["median_orientation_deg"])
+            [method, *[fmt_pose(e["median_position_m"], e["median_orientation_deg"], u)
                        for e in entries],
-             fmt_pose(ds["avg_median_position_m"], ds["avg_median_orientation_deg"])],
+             fmt_pose(ds["avg_median_position_m"], ds["avg_median_orientation_deg"], u)],
             ["Mean-pose baseline",
-             *[fmt_pose(e["baseline_median_position_m"], e["baseline_median_orientation_deg"])
+             *[fmt_pose(e["baseline_median_position_m"], e["baseline_median_orientation_deg"], u)
                for e in entries],
              fmt_pose(ds["avg_baseline_median_position_m"],
-                      ds["avg_baseline_median_orientation_deg"])],
+                      ds["avg_baseline_median_orientation_deg"], u)],
         ]
         if any(e.get("nearest_train_median_position_m") is not None for e in entries):
             rows.append(
                 ["Nearest training pose",
                  *[fmt_pose(e["nearest_train_median_position_m"],
-                            e["nearest_train_median_orientation_deg"]) for e in entries],
+                            e["nearest_train_median_orientation_deg"], u) for e in entries],
                  fmt_pose(ds.get("avg_nearest_train_median_position_m"),
-                          ds.get("avg_nearest_train_median_orientation_deg"))])
+                          ds.get("avg_nearest_train_median_orientation_deg"), u)])
         dim = tuple(range(1, len(rows)))
         rows.append(["Scene accuracy", *[fmt_pct(e["scene_accuracy"]) for e in entries],
                      fmt_pct(ds["scene_accuracy"])])
         tables.append(ReportTable(
-            f"{ds['dataset']}: median position/orientation error ({ds['n']} images)",
+            f"{ds['dataset']}: median position/orientation error ({ds['n']} images"
+            f"{'' if u == 'm' else '; positions in SfM units'})",
             header, rows, "l" + "r" * (len(header) - 1), dim=dim))
     return tables
 
@@ -251,15 +261,18 @@ def summary_table(report: dict[str, Any]) -> ReportTable | None:
     if len(report["datasets"]) < 2:
         return None
     ov = report["overall"]
+    ov_units = "m" if all(d.get("units", "m") == "m" for d in report["datasets"]) else "sfm"
     rows = [[d["dataset"], str(d["n_scenes"]),
-             fmt_pose(d["avg_median_position_m"], d["avg_median_orientation_deg"]),
+             fmt_pose(d["avg_median_position_m"], d["avg_median_orientation_deg"],
+                      d.get("units", "m")),
              fmt_pose(d["avg_baseline_median_position_m"],
-                      d["avg_baseline_median_orientation_deg"]),
+                      d["avg_baseline_median_orientation_deg"], d.get("units", "m")),
              fmt_pct(d["scene_accuracy"])] for d in report["datasets"]]
     rows.append(["all", str(ov["n_scenes"]),
-                 fmt_pose(ov["avg_median_position_m"], ov["avg_median_orientation_deg"]),
+                 fmt_pose(ov["avg_median_position_m"], ov["avg_median_orientation_deg"],
+                          ov_units),
                  fmt_pose(ov["avg_baseline_median_position_m"],
-                          ov["avg_baseline_median_orientation_deg"]),
+                          ov["avg_baseline_median_orientation_deg"], ov_units),
                  fmt_pct(ov["scene_accuracy"])])
     return ReportTable("All datasets", ["Dataset", "Scenes", method_name(report),
                                         "Mean-pose baseline", "Scene accuracy"], rows, "lrrrr")
@@ -270,16 +283,18 @@ def detail_table(report: dict[str, Any]) -> ReportTable:
     the recalls."""
     names = [t["name"] for t in report["recall_thresholds"]]
     header = ["Scene", "n", "Median", "Mean", "P90", "Right", "Wrong", *names]
+    units = {d["dataset"]: d.get("units", "m") for d in report["datasets"]}
     rows = []
     for e in report["scenes"]:
+        u = units.get(e["dataset"], "m")
         r, w = e["scene_right"], e["scene_wrong"]
         rows.append([
             f"{e['dataset']}/{e['scene']}", str(e["n"]),
-            fmt_pose(e["median_position_m"], e["median_orientation_deg"]),
-            fmt_pose(e["mean_position_m"], e["mean_orientation_deg"]),
-            fmt_pose(e["p90_position_m"], e["p90_orientation_deg"]),
-            f"{fmt_pose(r['median_position_m'], r['median_orientation_deg'])} ({r['n']})",
-            f"{fmt_pose(w['median_position_m'], w['median_orientation_deg'])} ({w['n']})"
+            fmt_pose(e["median_position_m"], e["median_orientation_deg"], u),
+            fmt_pose(e["mean_position_m"], e["mean_orientation_deg"], u),
+            fmt_pose(e["p90_position_m"], e["p90_orientation_deg"], u),
+            f"{fmt_pose(r['median_position_m'], r['median_orientation_deg'], u)} ({r['n']})",
+            f"{fmt_pose(w['median_position_m'], w['median_orientation_deg'], u)} ({w['n']})"
             if w["n"] else "- (0)",
             *[fmt_pct(e["recall"][n]) for n in names],
         ])

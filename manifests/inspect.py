@@ -12,10 +12,12 @@ from pathlib import Path
 import numpy as np
 from msapr.manifests.io import (
     manifest_rel,
+    position_units,
     read_optional,
     read_pack,
     read_rejects,
     read_renormalised,
+    read_source,
     shard_index,
 )
 from msapr.manifests.schema import MANIFEST_SCHEMA, SPLITS
@@ -26,7 +28,8 @@ def inspect_pack(root: Path | RemotePath | str, storage_options: dict | None = N
     """A JSON-ready summary of the pack at ``root``::
 
         {"root", "totals": {datasets, scenes, samples, shards, bytes},
-         "datasets": [{"dataset", "rejects", "scenes": [{"scene", "scene_id",
+         "datasets": [{"dataset", "rejects", "format", "units", "scale_sources",
+             "scenes": [{"scene", "scene_id",
              "splits": {"train"|"test": {"samples", "shards", "bytes",
                  "shard_samples": [min, max], "shard_bytes": [min, max],
                  "image_sizes": {"341x256": n}, "fields_of_view": {"57.36": n,
@@ -36,6 +39,9 @@ def inspect_pack(root: Path | RemotePath | str, storage_options: dict | None = N
     ``renormalised``: samples whose label quaternion's norm was off 1 by more than print
     rounding (the reader normalised it). ``fields_of_view``: the images' horizontal fields of
     view in degrees (the manifests' ``hfov_deg``, to 2 decimals; ``unknown`` where none).
+
+    ``units``: ``m``, or ``sfm`` for a dataset `msapr map` mapped without a scale;
+    ``scale_sources``: for a mapped dataset, how each scene got its scale (else empty).
 
     ``bytes`` are the shard files' sizes on disk (None for a missing file); for a pack at a
     URL (read with ``storage_options``), the sizes its manifests' shard index records (no
@@ -73,6 +79,11 @@ def inspect_pack(root: Path | RemotePath | str, storage_options: dict | None = N
         rejects = read_rejects(root, name)
         d["rejects"] = 0 if rejects is None else rejects.num_rows
         renorm = read_renormalised(root, name)
+        source = read_source(root, name) or {}
+        d["format"] = source.get("format")
+        d["units"] = position_units(root, name)
+        d["scale_sources"] = {sc: v.get("scale_source") for sc, v in sorted(
+            ((source.get("capture") or {}).get("scenes") or {}).items())}
         for sc in d["scenes"]:
             for split, summary in sc["splits"].items():
                 summary["renormalised"] = renorm.get((sc["scene"], split), 0)

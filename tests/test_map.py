@@ -160,6 +160,26 @@ def test_one_known_distance_gives_metres_and_gravity_up(mapped, capture, tmp_pat
     assert summary["scale_source"] == "1 known distance"
 
 
+def test_without_a_scale_every_report_says_sfm_units(mapped, capture, tmp_path):
+    from msapr.cli.app import app
+    from msapr.evaluate.report import fmt_pose
+    from msapr.mapping.run import map_capture
+    from typer.testing import CliRunner
+
+    out, _ = mapped
+    result = map_capture(capture / "room00", out, _options(scale={"units": "sfm"}),
+                         log=lambda m: None)
+    assert result.scenes[0].summary["units"] == "sfm"
+    r = CliRunner().invoke(app, ["pack", str(out), "--out", str(tmp_path / "pack")])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(app, ["inspect", str(tmp_path / "pack"), "--coverage"])
+    assert r.exit_code == 0, r.output
+    assert "positions in SfM units" in r.output and "scale from room00: none" in r.output
+    assert "walk-04" in r.output and " SfM" in r.output.split("test sequences")[1]
+    assert fmt_pose(0.5, 3.0, "sfm") == "0.5 SfM/3.00°"
+    assert fmt_pose(0.5, 3.0) == "0.50m/3.00°"
+
+
 def test_a_rerun_after_a_kill_finishes_the_map(mapped, capture):
     """A run killed after the frames were prepared (a walk left unfinished, no output yet)
     is finished by the same command; the finished walks' frames are not written again."""
