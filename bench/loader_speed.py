@@ -348,8 +348,8 @@ def main() -> None:
             # The bar's ratio: decode-only in the main process and in a loader worker, then
             # the one-worker stream, back to back, ``--pairs`` times; medians of the rates and
             # of each triple's ratios. The two vCPUs of a shared VM change speed from one
-            # second to the next (the same decode loop measured 0.8-1.5 ms per image within a
-            # minute); a triple sees one machine.
+            # second to the next (bench/RESULTS.md, "Figures behind the code's comments"); a
+            # triple sees one machine.
             triples = []
             for _ in range(args.pairs):
                 main_rate = rate(lambda b: decode_image(b, "jpg"), jpgs, args.batches * 8 / 1e3)
