@@ -34,6 +34,8 @@ from msapr.geometry.similarity import (
     rotation_to_z_up,
 )
 from msapr.mapping.capture import CaptureError
+from msapr.pipeline.sources.errors import SourceError
+from msapr.pipeline.sources.table import ALIASES, read_table
 
 SCALE_AGREEMENT = 0.1  # known distances whose scales differ more than this contradict
 
@@ -113,8 +115,6 @@ def read_distances(path: Path) -> list[Distance]:
 def read_known_positions(path: Path) -> list[KnownPosition]:
     """The rows of an ``--align-to`` table (CSV or Parquet; columns image, x, y, z and
     optionally scene, named as pack's tables name them)."""
-    from msapr.pipeline.sources.errors import SourceError
-    from msapr.pipeline.sources.table import ALIASES, read_table
 
     wanted = ("image", "x", "y", "z", "scene")
 

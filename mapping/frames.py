@@ -20,6 +20,7 @@ from pathlib import Path
 
 from msapr.manifests.images import ImageFault, open_image, to_rgb
 from msapr.mapping.capture import CaptureError, CaptureScene, Walk
+from msapr.mapping.video import sample_video
 from msapr.storage.atomic import write_bytes, write_text
 from PIL import Image, ImageOps
 
@@ -103,7 +104,6 @@ def prepare_walk(walk: Walk, images: Path, sampling: FrameSampling, log
                  ) -> tuple[list[Frame], list[tuple[str, str]]]:
     """The frames of one walk in ``images/<walk>/`` (reused when a complete earlier run made
     them with the same settings); frames that cannot be decoded come back with the reason."""
-    from msapr.mapping.video import sample_video
 
     folder = images / walk.name
     wanted = {"kind": walk.kind, "source": str(walk.path.resolve()),

@@ -21,6 +21,7 @@ from msapr.geometry.pose import (
 )
 from msapr.geometry.similarity import fit_similarity
 from msapr.mapping.align import frame_key
+from msapr.pipeline.sources import colmap
 
 
 def read_truth(file: Path) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray]]:
@@ -37,7 +38,6 @@ def read_truth(file: Path) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray
 
 def mapped_poses(scene_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """``walk/frame -> (centre, c2w quaternion)`` of a mapped scene's model."""
-    from msapr.pipeline.sources import colmap
 
     model = colmap.colmap_model(scene_dir)
     entries = colmap.read_images_bin(model / "images.bin")

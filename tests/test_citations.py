@@ -44,7 +44,7 @@ def test_citations_of_reference_name_its_sections():
                 if line.startswith("#")}
     bad = []
     for p in tracked_files():
-        # A citation may wrap: join lines so `docs/reference.md "Dataset\nformats"` is read whole.
+        # A citation may wrap over lines: they are joined before its section is read.
         text = re.sub(r"\s*\n\s*(?:#\s*)?", " ", _text(p))
         bad += [f"{p.relative_to(ROOT)}: {m.group(1)!r}" for m in CITATION.finditer(text)
                 if m.group(1) not in headings]

@@ -210,7 +210,7 @@ def test_videos_are_sampled_to_their_sharpest_frames(tmp_path):
     scene = read_scene(root / "room00")
     assert [(w.name, w.kind) for w in scene.walks] == [("walk-01", "video"),
                                                         ("walk-02", "video")]
-    # 20 frames at 10 fps = 2 s of video; 2 frames per second -> 4 windows of 5 frames.
+    # 20 frames at 10 per second, 2 kept per second: 4 windows of 5 frames.
     prepared = prepare_scene(scene, tmp_path / "images", FrameSampling(fps=2.0), lambda m: None)
     names = [f.name for f in prepared.frames]
     assert len(names) == 8 and all(n.endswith(".jpg") for n in names)

@@ -6,8 +6,8 @@ after ``--init-from``: there the model keeps every old scene at its old index (i
 untouched) and appends the data's new scenes at the end, so nothing old is renumbered. Batches
 are translated with :func:`scene_lut` before they reach the model.
 
-The decoders' self-attention mixes all scene queries (REFERENCE sec. 1); the new queries are
-added as a new generation that the old ones do not attend to
+The decoders' self-attention mixes all scene queries (docs/reference.md "The paper"); the new
+queries are added as a new generation that the old ones do not attend to
 (:meth:`MSTransformer.add_scenes`), so right after growing, every old scene's embeddings are
 exactly what they were. What a fine-tune on old and new scenes together then changes is the
 shared weights, and the scene classifier's softmax now also has the new scenes.
