@@ -52,7 +52,7 @@ def _print_summary(result, console) -> None:
                         f"{_fmt(c.max_m, unit)}{u}", f"{c.median_deg:.1f}°",
                         f"{c.p90_deg:.1f}°", f"{c.max_deg:.1f}°"])
     if cov:
-        print_table("test walks: distance / angle to the nearest training frame",
+        print_table("test walks: distance and angle to the nearest training pose",
                     ["scene", "test walk", "frames", "median", "p90", "max", "median", "p90",
                      "max"], cov, "llrrrrrrr", console=console)
 

@@ -18,9 +18,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 # Lowest first: a module may import from its own layer and the layers before it. `api` is
 # the folder of the top package `msapr` itself (the public API, above everything).
-LAYERS = ("config", "console", "storage", "geometry", "manifests", "pipeline", "synth", "mapping",
-          "model",
-          "train", "evaluate", "cli", "api")
+LAYERS = ("config", "console", "storage", "geometry", "manifests", "pipeline", "synth",
+          "mapping", "model", "train", "evaluate", "cli", "api")
 TOP = "api"  # installed as `msapr`, not `msapr.api`
 
 
