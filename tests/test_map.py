@@ -281,6 +281,20 @@ def test_split_and_scale_must_be_chosen(tmp_path):
         ScaleChoice(scale_from=tmp_path / "a.csv", units="sfm")
 
 
+def test_the_command_names_the_missing_choice(tmp_path):
+    from msapr.cli.app import app
+    from typer.testing import CliRunner
+
+    scene = _scene(tmp_path, {"walk-01": 3, "walk-02": 3})
+    r = CliRunner().invoke(app, ["map", str(scene), "--out", str(tmp_path / "o"),
+                                 "--units", "sfm"])
+    assert isinstance(r.exception, CaptureError) and "--test-walk" in str(r.exception)
+    r = CliRunner().invoke(app, ["map", str(scene), "--out", str(tmp_path / "o"),
+                                 "--test-walk", "walk-02"])
+    assert isinstance(r.exception, CaptureError) and "--scale-from" in str(r.exception)
+    assert not (tmp_path / "o").exists()
+
+
 def test_a_test_walk_that_is_not_there_is_named(tmp_path):
     from msapr.mapping.capture import read_scene
     from msapr.mapping.split import SplitRule
