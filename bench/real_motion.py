@@ -275,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
     a = parse_args(argv)
     from msapr.config.run import resolve
     from msapr.config.structured import parse_overrides
-    from msapr.evaluate.runner import evaluate
+    from msapr.evaluate.runner import EvalOptions, evaluate
     from msapr.train.loop import train
 
     a.work.mkdir(parents=True, exist_ok=True)
@@ -297,8 +297,8 @@ def main(argv: list[str] | None = None) -> int:
         if not ckpt.exists():
             continue
         out = a.work / f"report-{name}"
-        report = evaluate(ckpt, [pack_dir], out, make_plots=False, timing_images=0,
-                          scenes=trained)
+        report = evaluate(ckpt, [pack_dir], out, EvalOptions(
+            make_plots=False, timing_images=0, scenes=trained))
         results[name] = {"step": report["checkpoint"]["step"],
                          "scenes": scene_rows(report, targets, nearest, alike, scene_nll(out))}
         print_rows(f"{name}.pt (step {results[name]['step']})", results[name]["scenes"])

@@ -84,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     a = parse_args(argv)
     from msapr.config.run import resolve
     from msapr.config.structured import parse_overrides
-    from msapr.evaluate.runner import evaluate
+    from msapr.evaluate.runner import EvalOptions, evaluate
     from msapr.train.loop import train
 
     a.work.mkdir(parents=True, exist_ok=True)
@@ -98,7 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     last = train(cfg, [pack_dir], run)
     timings["train_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    report = evaluate(last, [pack_dir], a.work / "report", make_plots=False, timing_images=0)
+    report = evaluate(last, [pack_dir], a.work / "report",
+                      EvalOptions(make_plots=False, timing_images=0))
     timings["eval_s"] = time.perf_counter() - t0
 
     rows, ok = [], True

@@ -54,16 +54,17 @@ def command(
     Per dataset: the average of the per-scene medians. Writes OUT/report.json, OUT/report.md,
     OUT/predictions.parquet (one row per image) and OUT/plots/*.png.
     """
-    from msapr.evaluate.runner import evaluate
+    from msapr.evaluate.runner import EvalOptions, evaluate
 
     if split not in ("test", "train"):
         raise MsaprError(f"--split {split!r}: choose test or train")
     check_data(data)
-    report = evaluate(checkpoint, list(data), out, split=split, scenes=list(scene) or None,
-                      batch_size=batch_size, device=device, precision=precision,
-                      timing_images=timing_images, workers=workers, make_plots=plots,
-                      threads=threads, progress=not quiet, verify=verify,
-                      storage_options=parse_storage_options(storage_option))
+    options = EvalOptions(split=split, scenes=tuple(scene), batch_size=batch_size,
+                          device=device, precision=precision, timing_images=timing_images,
+                          workers=workers, make_plots=plots, threads=threads,
+                          progress=not quiet, verify=verify,
+                          storage_options=parse_storage_options(storage_option))
+    report = evaluate(checkpoint, list(data), out, options)
     _print(report, out)
 
 

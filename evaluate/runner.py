@@ -15,29 +15,32 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
 import torch
 from msapr.config.errors import MsaprError
+from msapr.config.run import AugmentConfig, DataConfig
 from msapr.config.version import MSAPR_VERSION
 from msapr.console import Progress
 from msapr.evaluate import curves, plots
 from msapr.evaluate.image_table import Predictions, to_table, write_parquet
 from msapr.evaluate.metrics import confusion_matrix
 from msapr.evaluate.report import build_report, render_markdown
-from msapr.manifests.baseline import SceneBaseline, TrainingPoses, training_poses_from_packs
-from msapr.manifests.io import column_array, rows_of_scenes
-from msapr.model.checkpoint import load_model
+from msapr.manifests.baseline import SceneBaseline, TrainingPoses, training_poses_of_rows
+from msapr.manifests.io import column_array, rows_of_scenes_by_split
+from msapr.model.checkpoint import LoadedModel, load_model
 from msapr.model.device import resolve_device
 from msapr.model.eval_loop import run_model, sync
 from msapr.model.inference import inference_model
 from msapr.model.threads import set_threads
 from msapr.pipeline.augment import Augmenter
 from msapr.pipeline.decode import NO_SKIP_HINT
-from msapr.pipeline.selection import select
+from msapr.pipeline.selection import Selection, select
 from msapr.pipeline.stream import SceneStream, StreamSpec, StreamView
 from msapr.storage import atomic
 from msapr.storage.remote import location
@@ -151,19 +154,17 @@ def write_outputs(
     *,
     meta: dict[str, Any],
     runtime: dict[str, Any],
-    train_positions: dict[tuple[str, str], np.ndarray] | None = None,
     training: dict[tuple[str, str], TrainingPoses] | None = None,
     make_plots: bool = True,
     run_dir: Path | None = None,
 ) -> dict[str, Any]:
     """Write the report directory ``out`` (replacing an earlier report there) and return the
     report. ``training`` (per scene) gives the nearest-training-pose reference and the
-    training cameras drawn behind the trajectories (``train_positions``, per scene (M, 3),
-    overrides the latter); ``run_dir``: the checkpoint's run folder, whose training curves join
-    the plots (``plots/training_*.png``, the checkpoint's step marked)."""
+    training cameras drawn behind the trajectories; ``run_dir``: the checkpoint's run folder,
+    whose training curves join the plots (``plots/training_*.png``, the checkpoint's step
+    marked)."""
     out = Path(out)
-    if train_positions is None:
-        train_positions = {s: t.position for s, t in (training or {}).items()}
+    train_positions = {s: t.position for s, t in (training or {}).items()}
     check_report_dir(out)
     with atomic.staged_dir(out, replace=True) as tmp:
         (tmp / "plots").mkdir()
@@ -221,110 +222,135 @@ def _write_plots(root: Path, table, report, model_scenes, train_positions) -> li
 # ----------------------------------------------------------------------------- evaluate
 
 
-def evaluate(
-    checkpoint: Path,
-    packs: list[Path | str],
-    out: Path,
-    *,
-    split: str = "test",
-    scenes: Sequence[str] | None = None,
-    batch_size: int = 32,
-    device: str = "auto",
-    precision: str = "fp32",
-    timing_images: int = 32,
-    workers: int | None = None,
-    make_plots: bool = True,
-    storage_options: dict | None = None,
-    threads: int = 0,
-    progress: bool = False,
-    verify: str = "always",
-) -> dict[str, Any]:
-    """Evaluate ``checkpoint`` on ``packs`` and write the report folder ``out``; returns the
-    report (the content of ``report.json``).
+@dataclass(frozen=True)
+class EvalOptions:
+    """How :func:`evaluate` runs (the options of ``msapr eval``).
 
     ``scenes``: ``DATASET/SCENE`` or ``SCENE`` names to evaluate (default: every scene in the
     packs, each of which the model must know). ``timing_images``: how many images to time at
-    batch 1 (0 skips it). ``workers``: stream workers (default: the checkpoint's setting).
+    batch 1 (0 skips it). ``workers``: stream workers (None: the checkpoint's setting).
     ``precision``: ``fp32`` or ``bf16`` (:func:`msapr.model.inference.for_inference`).
-    ``packs`` are folders or URLs; ``storage_options`` (over the checkpoint's
-    ``data.storage_options``) configure the file systems of URLs. Remote shards are streamed
-    (each test shard is read once), never cached.
-    ``threads``: CPU compute threads (0: :func:`msapr.model.threads.choose_threads`).
-    ``progress``: show the images done and the time left (stderr). The training curves of
-    the checkpoint's run join the plots when its ``metrics.jsonl`` lies beside it.
-    ``verify``: check every image's sha256 and pose against its manifest row as it is read
-    (``data.verify``; ``always`` by default: a report must not rest on tampered ground
-    truth).
+    ``storage_options`` (over the checkpoint's ``data.storage_options``) configure the file
+    systems of URLs. ``threads``: CPU compute threads (0:
+    :func:`msapr.model.threads.choose_threads`). ``progress``: show the images done and the
+    time left (stderr). ``make_plots``: the PNG plots, with the training curves of the
+    checkpoint's run when its ``metrics.jsonl`` lies beside it. ``verify``: check every
+    image's sha256 and pose against its manifest row as it is read (``data.verify``;
+    ``always`` by default: a report must not rest on tampered ground truth).
     """
-    checkpoint = Path(checkpoint)
-    if batch_size < 1:
-        raise MsaprError(f"--batch-size must be at least 1, got {batch_size}")
-    if verify not in ("always", "first-epoch", "never"):
-        raise MsaprError(f"--verify {verify!r}: choose always, first-epoch or never")
+
+    split: str = "test"
+    scenes: Sequence[str] = ()
+    batch_size: int = 32
+    device: str = "auto"
+    precision: str = "fp32"
+    timing_images: int = 32
+    workers: int | None = None
+    make_plots: bool = True
+    storage_options: dict | None = None
+    threads: int = 0
+    progress: bool = False
+    verify: str = "always"
+
+    def check(self) -> None:
+        """An error naming the option for a batch size or a ``verify`` that cannot be."""
+        if self.batch_size < 1:
+            raise MsaprError(f"--batch-size must be at least 1, got {self.batch_size}")
+        if self.verify not in ("always", "first-epoch", "never"):
+            raise MsaprError(f"--verify {self.verify!r}: choose always, first-epoch or never")
+
+
+def evaluate(checkpoint: Path | str, packs: Sequence[Path | str], out: Path,
+             options: EvalOptions | None = None) -> dict[str, Any]:
+    """Evaluate ``checkpoint`` on ``packs`` (folders or URLs; remote shards are streamed, each
+    test shard read once, never cached) and write the report folder ``out``; returns the
+    report (the content of ``report.json``). The checkpoint, the selection and the manifests
+    are each read once."""
+    checkpoint, opts = Path(checkpoint), options or EvalOptions()
+    opts.check()
     check_report_dir(Path(out))  # before the work, not after it
-    dev = resolve_device(device)
-    model, cfg, model_scenes = load_model(checkpoint, dev)
-    model = inference_model(model, precision)
-
-    # on_error="fail": a report must cover every test image; a malformed one is an error
-    # naming its shard, never a silently smaller test set.
-    data_cfg = replace(cfg.data, datasets=[], scenes=list(scenes or []), on_error="fail",
-                       workers=cfg.data.workers if workers is None else workers,
-                       storage_options={**cfg.data.storage_options, **(storage_options or {})},
-                       cache_dir="", verify=verify)
+    dev = resolve_device(opts.device)
+    loaded = load_model(checkpoint, dev)
+    model = inference_model(loaded.model, opts.precision)
+    data_cfg = _data_config(loaded.config.data, opts)
     packs = [location(p, data_cfg.storage_options) for p in packs]
-    set_threads(threads, workers=data_cfg.workers)
+    set_threads(opts.threads, workers=data_cfg.workers)
     # Scenes first: a model of other scenes is the real problem, whatever else may not fit.
-    selection = select(packs, data_cfg, split, "all")
+    selection = select(packs, data_cfg, opts.split, "all")
     data_scenes = [tuple(s) for s in selection.identities]
-    to_model = match_scenes(data_scenes, model_scenes, checkpoint)
-    # The centre crop is cut in the loader's workers, as for validation during training, so
-    # packs whose images differ in size (indoor 4:3, outdoor 16:9) evaluate together.
-    # One process reads every image (rank 0 of 1, also inside a torchrun job).
-    spec = StreamSpec(split=split, part="all", mode="once", batch_size=batch_size,
-                      view=StreamView.from_augment(cfg.augment, train=False),
-                      selection=selection, hint=NO_SKIP_HINT)
-    stream = SceneStream(packs, data_cfg, spec, rank=0, world_size=1)
-    augment = Augmenter(cfg.augment, train=False)
+    to_model = match_scenes(data_scenes, loaded.scenes, checkpoint)
+    stream = _test_stream(packs, data_cfg, loaded.config.augment, selection, opts.batch_size)
+    prepare = partial(_centre_crop, Augmenter(loaded.config.augment, train=False), device=dev)
+    expected, train_rows = _read_manifests(packs, opts.split, data_scenes)
 
-    expected = _manifest_rows(packs, split, data_scenes)
-    bar = Progress(f"evaluating {split}", len(expected), unit="images", enabled=progress)
+    bar = Progress(f"evaluating {opts.split}", len(expected), unit="images",
+                   enabled=opts.progress)
     t0 = time.perf_counter()
     with bar:
         pred, timing, kept = predict_batches(
-            model, _counted(stream.loader(), bar), model_scenes=model_scenes,
-            data_scenes=data_scenes, to_model_index=to_model,
-            prepare=lambda b: _centre_crop(augment, b, dev), keep_for_timing=timing_images)
+            model, _counted(stream.loader(), bar), model_scenes=loaded.scenes,
+            data_scenes=data_scenes, to_model_index=to_model, prepare=prepare,
+            keep_for_timing=opts.timing_images)
     wall = time.perf_counter() - t0
-    _check_complete(pred, expected, split)
-
-    runtime = {"device": str(dev), "device_name": device_description(dev),
-               "synchronized": dev.type == "cuda", "batch_size": batch_size,
-               "precision": precision,
-               "torch_version": torch.__version__, **timing,
-               "ms_per_image_batch1": None, "ms_per_image_batch1_median": None,
-               "n_timed_batch1": 0, "eval_seconds": wall,
-               "images_per_second": len(pred.key) / wall if wall > 0 else None}
-    if kept is not None and timing_images > 0:
-        bar.message(f"timing {min(len(kept), timing_images)} images one by one")
+    _check_complete(pred, expected, opts.split)
+    runtime = _runtime(dev, opts, timing, wall, len(pred.key))
+    if kept is not None and opts.timing_images > 0:
+        bar.message(f"timing {min(len(kept), opts.timing_images)} images one by one")
         runtime |= time_batch1(model, kept, dev)
 
-    training = training_poses_from_packs(packs, data_scenes)
+    training = training_poses_of_rows(train_rows, data_scenes, packs)
     baselines = {s: t.baseline() for s, t in training.items()}
-    step, ck_version = _checkpoint_info(checkpoint)
-    meta = {
-        "msapr_version": MSAPR_VERSION,
-        "checkpoint": {"path": str(checkpoint), "step": step, "msapr_version": ck_version},
-        "packs": [str(p) for p in packs],
-        "split": split,
-        "scenes_requested": list(scenes or []),
-        "crop": cfg.augment.crop,
-    }
-    if make_plots:
+    if opts.make_plots:
         bar.message("drawing the plots")
-    return write_outputs(out, pred, baselines, meta=meta, runtime=runtime,
-                         training=training, make_plots=make_plots,
+    return write_outputs(out, pred, baselines, meta=_meta(checkpoint, loaded, packs, opts),
+                         runtime=runtime, training=training, make_plots=opts.make_plots,
                          run_dir=curves.run_of_checkpoint(checkpoint))
+
+
+def _data_config(data: DataConfig, opts: EvalOptions) -> DataConfig:
+    """The checkpoint's data settings for reading the test images: ``on_error="fail"``, as a
+    report must cover every test image (a malformed one is an error naming its shard, never a
+    silently smaller test set), no cache, the requested scenes, workers and verification."""
+    return replace(data, datasets=[], scenes=list(opts.scenes or []), on_error="fail",
+                   workers=data.workers if opts.workers is None else opts.workers,
+                   storage_options={**data.storage_options, **(opts.storage_options or {})},
+                   cache_dir="", verify=opts.verify)
+
+
+def _test_stream(packs: Sequence[Path], data_cfg: DataConfig, augment: AugmentConfig,
+                 selection: Selection, batch_size: int) -> SceneStream:
+    """Every image of ``selection`` once, centre-cropped in the loader's workers as for
+    validation during training (so packs whose images differ in size, indoor 4:3 and outdoor
+    16:9, evaluate together), all read by one process (rank 0 of 1, also in a torchrun job)."""
+    spec = StreamSpec(split=selection.split, part="all", mode="once", batch_size=batch_size,
+                      view=StreamView.from_augment(augment, train=False),
+                      selection=selection, hint=NO_SKIP_HINT)
+    return SceneStream(packs, data_cfg, spec, rank=0, world_size=1)
+
+
+def _runtime(dev: torch.device, opts: EvalOptions, timing: dict[str, Any], wall: float,
+             n_images: int) -> dict[str, Any]:
+    """The report's ``runtime`` before the batch-1 timing (which fills its three fields)."""
+    return {"device": str(dev), "device_name": device_description(dev),
+            "synchronized": dev.type == "cuda", "batch_size": opts.batch_size,
+            "precision": opts.precision,
+            "torch_version": torch.__version__, **timing,
+            "ms_per_image_batch1": None, "ms_per_image_batch1_median": None,
+            "n_timed_batch1": 0, "eval_seconds": wall,
+            "images_per_second": n_images / wall if wall > 0 else None}
+
+
+def _meta(checkpoint: Path, loaded: LoadedModel, packs: Sequence[Path], opts: EvalOptions
+          ) -> dict[str, Any]:
+    return {
+        "msapr_version": MSAPR_VERSION,
+        "checkpoint": {"path": str(checkpoint), "step": int(loaded.step),
+                       "msapr_version": loaded.msapr_version},
+        "packs": [str(p) for p in packs],
+        "split": opts.split,
+        "scenes_requested": list(opts.scenes or []),
+        "crop": loaded.config.augment.crop,
+    }
 
 
 def _counted(batches: Iterable[dict[str, Any]], bar: Progress) -> Iterable[dict[str, Any]]:
@@ -341,20 +367,17 @@ def _centre_crop(augment, batch: dict[str, Any], device: torch.device) -> dict[s
     return augment(moved, step=0, seed=0)
 
 
-def _checkpoint_info(path: Path) -> tuple[int | None, str | None]:
-    # mmap: only the two small fields are read from the file, not the weights.
-    ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-    return int(ckpt.get("step", -1)), ckpt.get("msapr_version")
-
-
-def _manifest_rows(packs: Sequence[Path], split: str, scenes: Sequence[tuple[str, str]]
-                   ) -> dict[str, tuple[str, np.ndarray, np.ndarray]]:
-    """``key -> (seq, position (3,), orientation (4,))`` (float64, as packed) of every
-    manifest row of the selected scenes in ``split``."""
-    t = rows_of_scenes(packs, scenes, split)
+def _read_manifests(packs: Sequence[Path], split: str, scenes: Sequence[tuple[str, str]]
+                    ) -> tuple[dict[str, tuple[str, np.ndarray, np.ndarray]], pa.Table]:
+    """The selected scenes' manifest rows, each file read once: ``split``'s as ``key -> (seq,
+    position (3,), orientation (4,))`` (float64, as packed), what the stream must deliver,
+    and the train split's table, the baselines' training poses."""
+    rows = rows_of_scenes_by_split(packs, scenes, [split, "train"])
+    t = rows[split]
     pos, ori = column_array(t, "position"), column_array(t, "orientation")
-    return {k: (q, pos[i], ori[i]) for i, (k, q) in enumerate(
+    expected = {k: (q, pos[i], ori[i]) for i, (k, q) in enumerate(
         zip(t.column("key").to_pylist(), t.column("seq").to_pylist(), strict=True))}
+    return expected, rows["train"]
 
 
 def _check_complete(pred: Predictions, expected: dict[str, tuple[str, np.ndarray, np.ndarray]],

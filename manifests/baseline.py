@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 from msapr.config.errors import MsaprError
 from msapr.geometry.pose import chordal_mean_quat, orientation_error_deg, position_error
 from msapr.manifests.io import column_array, rows_of_scenes
@@ -117,7 +118,15 @@ def training_poses_from_packs(
     would mislead).
     """
     wanted = sorted(set(scenes))
-    rows = rows_of_scenes(packs, wanted, "train")
+    return training_poses_of_rows(rows_of_scenes(packs, wanted, "train"), wanted, packs)
+
+
+def training_poses_of_rows(
+    rows: pa.Table, scenes: Iterable[tuple[str, str]], packs: Sequence[Path]
+) -> dict[tuple[str, str], TrainingPoses]:
+    """:func:`training_poses_from_packs` from the train manifest rows ``rows`` of ``packs``
+    already read (:func:`msapr.manifests.io.rows_of_scenes`)."""
+    wanted = sorted(set(scenes))
     pos, ori = column_array(rows, "position"), column_array(rows, "orientation")
     keys = rows.column("key").to_pylist()
     ident = list(zip(rows.column("dataset").to_pylist(), rows.column("scene").to_pylist(),

@@ -301,15 +301,25 @@ def rows_of_scenes(packs: Sequence[Location | str], scenes: Iterable[tuple[str, 
                    split: str) -> pa.Table:
     """Every manifest row (MANIFEST_SCHEMA) of ``split`` whose ``(dataset, scene)`` is in
     ``scenes``, from every pack that has it, in pack then manifest order."""
+    return rows_of_scenes_by_split(packs, scenes, [split])[split]
+
+
+def rows_of_scenes_by_split(packs: Sequence[Location | str],
+                            scenes: Iterable[tuple[str, str]], splits: Iterable[str]
+                            ) -> dict[str, pa.Table]:
+    """:func:`rows_of_scenes` of each of ``splits`` (a split named twice is one entry), each
+    manifest file read once."""
     wanted = set(scenes)
-    tables = []
+    names = pa.array(sorted(f"{d}\x00{s}" for d, s in wanted))
+    tables: dict[str, list[pa.Table]] = {split: [] for split in splits}
     for pack in packs:
         in_pack = set(read_scenes(pack).column("dataset").to_pylist())
         datasets = sorted({d for d, _ in wanted} & in_pack)
         if not datasets:
             continue
-        t = read_manifests(pack, datasets=datasets, splits=[split])
-        names = {f"{d}\x00{s}" for d, s in wanted}
-        ident = pc.binary_join_element_wise(t["dataset"], t["scene"], "\x00")
-        tables.append(t.filter(pc.is_in(ident, pa.array(sorted(names)))))
-    return pa.concat_tables(tables) if tables else MANIFEST_SCHEMA.empty_table()
+        for split, parts in tables.items():
+            t = read_manifests(pack, datasets=datasets, splits=[split])
+            ident = pc.binary_join_element_wise(t["dataset"], t["scene"], "\x00")
+            parts.append(t.filter(pc.is_in(ident, names)))
+    return {split: pa.concat_tables(parts) if parts else MANIFEST_SCHEMA.empty_table()
+            for split, parts in tables.items()}

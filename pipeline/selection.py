@@ -180,6 +180,36 @@ def select(packs: Sequence[Path | RemotePath | str], cfg: DataConfig, split: str
     for a missing or unreadable pack file, an unknown dataset or scene in ``cfg``, a scene
     present in two packs, a missing shard or an empty selection.
     """
+    part = _checked_part(split, part)
+    if not packs:
+        raise SelectionError("no pack given: pass at least one --data DIR made by `msapr pack`")
+    packs = [location(p, cfg.storage_options) for p in packs]
+    owner = _owners(packs, cfg)
+    identities = sorted(owner)
+    if not identities:
+        raise SelectionError(f"no scenes selected from {', '.join(map(str, packs))}")
+
+    found: dict[Scene, dict] = {ident: {"shards": {}, "sizes": set()} for ident in identities}
+    for pack in dict.fromkeys(owner.values()):
+        for dataset in sorted({d for (d, _), p in owner.items() if p == pack}):
+            _collect(pack, dataset, split, owner, found)
+
+    shards: list[Shard] = []
+    scenes = [_select_scene(index, ident, owner[ident], found[ident], part, cfg, shards)
+              for index, ident in enumerate(identities)]
+    selection = Selection(split=split, part=part, scenes=tuple(scenes), shards=tuple(shards))
+    if selection.num_samples == 0:
+        raise SelectionError(
+            f"nothing to stream: the {part} part of the {split} split of "
+            f"{', '.join(map(str, packs))} is empty for data.datasets={cfg.datasets} "
+            f"data.scenes={cfg.scenes}"
+            + (" (data.val_fraction is 0)" if part == "val" and cfg.val_fraction == 0 else "")
+        )
+    return selection
+
+
+def _checked_part(split: str, part: str | None) -> str:
+    """``part``, defaulted for ``split``; an error for a split or part that does not exist."""
     if split not in SPLITS:
         raise SelectionError(f"split {split!r} is not one of {', '.join(SPLITS)}")
     part = part or ("train" if split == "train" else "all")
@@ -187,10 +217,13 @@ def select(packs: Sequence[Path | RemotePath | str], cfg: DataConfig, split: str
         raise SelectionError(f"part {part!r} is not one of {', '.join(PARTS)}")
     if split != "train" and part != "all":
         raise SelectionError(f"part {part!r} exists only in the train split; use part='all'")
-    if not packs:
-        raise SelectionError("no pack given: pass at least one --data DIR made by `msapr pack`")
+    return part
 
-    packs = [location(p, cfg.storage_options) for p in packs]
+
+def _owners(packs: Sequence[Path | RemotePath], cfg: DataConfig
+            ) -> dict[Scene, Path | RemotePath]:
+    """The pack of each scene ``cfg`` selects, from the packs' registries; an error for a
+    scene in two packs or a ``data.datasets`` / ``data.scenes`` entry in none."""
     owner: dict[Scene, Path | RemotePath] = {}
     seen_datasets: set[str] = set()
     seen_scenes: set[str] = set()
@@ -220,59 +253,45 @@ def select(packs: Sequence[Path | RemotePath | str], cfg: DataConfig, split: str
                 f"{option}: {', '.join(map(repr, unknown))} is in none of the packs "
                 f"({', '.join(map(str, packs))}); known: {', '.join(sorted(known)) or 'none'}"
             )
-    identities = sorted(owner)
-    if not identities:
-        raise SelectionError(f"no scenes selected from {', '.join(map(str, packs))}")
+    return owner
 
-    found: dict[Scene, dict] = {ident: {"shards": {}, "sizes": set()} for ident in identities}
-    for pack in dict.fromkeys(owner.values()):
-        for dataset in sorted({d for (d, _), p in owner.items() if p == pack}):
-            _collect(pack, dataset, split, owner, found)
 
-    scenes: list[SceneInfo] = []
-    shards: list[Shard] = []
-    for index, ident in enumerate(identities):
-        pack = owner[ident]
-        groups: dict[str, _Group] = found[ident]["shards"]
-        below = 0
-        if split == "train" and part != "all":
-            below = _val_threshold([k for g in groups.values() for k in g.keys],
-                                   cfg.val_fraction)
-        members: list[int] = []
-        for rel in sorted(groups):
-            g = groups[rel]
-            path = pack / rel
-            # A remote pack's shards are not checked one by one here (a request each): a
-            # missing one is an error naming it when it is read.
-            if not isinstance(path, RemotePath) and not path.is_file():
-                raise SelectionError(
-                    f"{path} is listed in {pack / 'manifests'} but does not exist; "
-                    f"check the pack with `msapr verify {pack}`"
-                )
-            if part == "all":
-                kept = np.ones(len(g.keys), bool)
-            else:
-                held_out = np.fromiter((key_hash(k) < below for k in g.keys), bool,
-                                       len(g.keys))
-                kept = held_out if part == "val" else ~held_out
-            n = int(kept.sum())
-            if n:  # a shard without samples of the part is never opened
-                members.append(len(shards))
-                shards.append(Shard(path=str(path), scene=index, n=n, n_all=len(g.keys),
-                                    rel=rel, loc=path, sha256=g.sha256, bytes=g.bytes,
-                                    samples=g.index(kept)))
-        scenes.append(SceneInfo(dataset=ident[0], scene=ident[1], pack=str(pack),
-                                n=sum(shards[i].n for i in members), shards=tuple(members),
-                                val_below=below, sizes=tuple(sorted(found[ident]["sizes"]))))
-    selection = Selection(split=split, part=part, scenes=tuple(scenes), shards=tuple(shards))
-    if selection.num_samples == 0:
-        raise SelectionError(
-            f"nothing to stream: the {part} part of the {split} split of "
-            f"{', '.join(map(str, packs))} is empty for data.datasets={cfg.datasets} "
-            f"data.scenes={cfg.scenes}"
-            + (" (data.val_fraction is 0)" if part == "val" and cfg.val_fraction == 0 else "")
-        )
-    return selection
+def _select_scene(index: int, ident: Scene, pack: Path | RemotePath, found: dict, part: str,
+                  cfg: DataConfig, shards: list[Shard]) -> SceneInfo:
+    """Scene ``index``'s info; appends its shards with samples of ``part`` to ``shards``."""
+    groups: dict[str, _Group] = found["shards"]
+    below = 0
+    if part != "all":  # the val and train parts exist only in the train split
+        below = _val_threshold([k for g in groups.values() for k in g.keys], cfg.val_fraction)
+    members: list[int] = []
+    for rel in sorted(groups):
+        g = groups[rel]
+        path = pack / rel
+        # A remote pack's shards are not checked one by one here (a request each): a
+        # missing one is an error naming it when it is read.
+        if not isinstance(path, RemotePath) and not path.is_file():
+            raise SelectionError(
+                f"{path} is listed in {pack / 'manifests'} but does not exist; "
+                f"check the pack with `msapr verify {pack}`"
+            )
+        kept = _kept(g.keys, part, below)
+        n = int(kept.sum())
+        if n:  # a shard without samples of the part is never opened
+            members.append(len(shards))
+            shards.append(Shard(path=str(path), scene=index, n=n, n_all=len(g.keys),
+                                rel=rel, loc=path, sha256=g.sha256, bytes=g.bytes,
+                                samples=g.index(kept)))
+    return SceneInfo(dataset=ident[0], scene=ident[1], pack=str(pack),
+                     n=sum(shards[i].n for i in members), shards=tuple(members),
+                     val_below=below, sizes=tuple(sorted(found["sizes"])))
+
+
+def _kept(keys: list[str], part: str, below: int) -> np.ndarray:
+    """Which of a shard's ``keys`` belong to ``part`` (keys hashing below ``below``: val)."""
+    if part == "all":
+        return np.ones(len(keys), bool)
+    held_out = np.fromiter((key_hash(k) < below for k in keys), bool, len(keys))
+    return held_out if part == "val" else ~held_out
 
 
 @dataclass

@@ -20,9 +20,9 @@ from typing import Any, Protocol
 
 import numpy as np
 import torch
-from msapr.storage.processes import die_with_parent
 from msapr.pipeline.forked import ForkedWorkers
 from msapr.pipeline.stream_spec import StreamError
+from msapr.storage.processes import die_with_parent
 from torch.utils.data import DataLoader
 
 PREFETCH = 2  # batches each loader worker makes ahead

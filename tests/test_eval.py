@@ -421,11 +421,11 @@ def trained(packed, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def e2e(trained, packed, tmp_path_factory):
-    from msapr.evaluate.runner import evaluate
+    from msapr.evaluate.runner import EvalOptions, evaluate
 
     out = tmp_path_factory.mktemp("evalreport") / "report"
-    report = evaluate(trained, [packed], out, batch_size=5, device="cpu", timing_images=2,
-                      workers=0)
+    report = evaluate(trained, [packed], out, EvalOptions(batch_size=5, device="cpu",
+                                                           timing_images=2, workers=0))
     return out, report
 
 
@@ -465,11 +465,12 @@ def test_e2e_report_lists_every_scene_of_the_data(e2e, packed):
 
 @pytest.mark.slow
 def test_e2e_subset_keeps_the_models_scene_index(e2e, trained, packed, tmp_path):
-    from msapr.evaluate.runner import evaluate
+    from msapr.evaluate.runner import EvalOptions, evaluate
 
     full = e2e[1]
-    one = evaluate(trained, [packed], tmp_path / "r", scenes=["cambridge/Plaza01"],
-                   batch_size=7, device="cpu", timing_images=0, workers=0, make_plots=False)
+    one = evaluate(trained, [packed], tmp_path / "r", EvalOptions(
+        scenes=["cambridge/Plaza01"], batch_size=7, device="cpu", timing_images=0, workers=0,
+        make_plots=False))
     (entry,) = one["scenes"]
     same = next(e for e in full["scenes"] if e["scene"] == "Plaza01")
     assert entry["scene_id"] == same["scene_id"] == 3
@@ -478,11 +479,11 @@ def test_e2e_subset_keeps_the_models_scene_index(e2e, trained, packed, tmp_path)
 
 
 def test_e2e_checkpoint_of_other_scenes_is_a_clear_error(tiny_checkpoint, packed, tmp_path):
-    from msapr.evaluate.runner import evaluate
+    from msapr.evaluate.runner import EvalOptions, evaluate
 
     path = tiny_checkpoint[0]
     with pytest.raises(MsaprError) as e:
-        evaluate(path, [packed], tmp_path / "r", device="cpu", workers=0)
+        evaluate(path, [packed], tmp_path / "r", EvalOptions(device="cpu", workers=0))
     msg = str(e.value)
     assert "7scenes/room00" in msg and "cambridge/Plaza01" in msg and "synth/room_a" in msg
     assert not (tmp_path / "r").exists()

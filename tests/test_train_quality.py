@@ -40,9 +40,10 @@ def rooms(tmp_path_factory):
 
 def _test_errors(ckpt: Path, packs: list[Path], out: Path) -> dict[str, dict]:
     """Per scene: test-split medians and the mean-pose baseline's (msapr eval's numbers)."""
-    from msapr.evaluate.runner import evaluate
+    from msapr.evaluate.runner import EvalOptions, evaluate
 
-    report = evaluate(ckpt, packs, out, make_plots=False, timing_images=0, workers=0)
+    report = evaluate(ckpt, packs, out,
+                      EvalOptions(make_plots=False, timing_images=0, workers=0))
     return {f"{s['dataset']}/{s['scene']}": s for s in report["scenes"]}
 
 
