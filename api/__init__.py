@@ -52,6 +52,7 @@ _API: dict[str, tuple[str, str]] = {
     "train_run": ("msapr.train.loop", "train"),
     "read_metrics": ("msapr.train.metrics_jsonl", "read_metrics"),
     "evaluate_checkpoint": ("msapr.evaluate.runner", "evaluate"),
+    "EvalOptions": ("msapr.evaluate.runner", "EvalOptions"),
     "predict": ("msapr.evaluate.predict", "predict"),
     "plot_runs": ("msapr.evaluate.curves", "plot_runs"),
 }
