@@ -32,7 +32,12 @@ from msapr.evaluate.image_table import Predictions, to_table, write_parquet
 from msapr.evaluate.metrics import confusion_matrix
 from msapr.evaluate.report import build_report, render_markdown
 from msapr.manifests.baseline import SceneBaseline, TrainingPoses, training_poses_of_rows
-from msapr.manifests.io import column_array, rows_of_scenes_by_split
+from msapr.manifests.io import (
+    column_array,
+    position_units,
+    read_scenes,
+    rows_of_scenes_by_split,
+)
 from msapr.model.checkpoint import LoadedModel, load_model
 from msapr.model.device import resolve_device
 from msapr.model.eval_loop import run_model, sync
@@ -170,7 +175,8 @@ def write_outputs(
         (tmp / "plots").mkdir()
         table = to_table(pred, baselines, training)
         write_parquet(table, tmp / "predictions.parquet")
-        report = build_report(table, pred.model_scenes, baselines, meta=meta, runtime=runtime)
+        report = build_report(table, pred.model_scenes, baselines, meta=meta, runtime=runtime,
+                              units=meta.get("position_units"))
         plot_files = (_write_plots(tmp, table, report, pred.model_scenes, train_positions or {})
                       if make_plots else [])
         curve_files = []
@@ -302,8 +308,9 @@ def evaluate(checkpoint: Path | str, packs: Sequence[Path | str], out: Path,
     baselines = {s: t.baseline() for s, t in training.items()}
     if opts.make_plots:
         bar.message("drawing the plots")
-    return write_outputs(out, pred, baselines, meta=_meta(checkpoint, loaded, packs, opts),
-                         runtime=runtime, training=training, make_plots=opts.make_plots,
+    meta = _meta(checkpoint, loaded, packs, opts, sorted({d for d, _ in data_scenes}))
+    return write_outputs(out, pred, baselines, meta=meta, runtime=runtime, training=training,
+                         make_plots=opts.make_plots,
                          run_dir=curves.run_of_checkpoint(checkpoint))
 
 
@@ -340,8 +347,12 @@ def _runtime(dev: torch.device, opts: EvalOptions, timing: dict[str, Any], wall:
             "images_per_second": n_images / wall if wall > 0 else None}
 
 
-def _meta(checkpoint: Path, loaded: LoadedModel, packs: Sequence[Path], opts: EvalOptions
-          ) -> dict[str, Any]:
+def _meta(checkpoint: Path, loaded: LoadedModel, packs: Sequence[Path], opts: EvalOptions,
+          datasets: Sequence[str]) -> dict[str, Any]:
+    units = {}
+    for pack in packs:
+        known = set(read_scenes(pack).column("dataset").to_pylist())
+        units |= {d: position_units(pack, d) for d in datasets if d in known and d not in units}
     return {
         "msapr_version": MSAPR_VERSION,
         "checkpoint": {"path": str(checkpoint), "step": int(loaded.step),
@@ -350,6 +361,7 @@ def _meta(checkpoint: Path, loaded: LoadedModel, packs: Sequence[Path], opts: Ev
         "split": opts.split,
         "scenes_requested": list(opts.scenes or []),
         "crop": loaded.config.augment.crop,
+        "position_units": units,
     }
 
 
