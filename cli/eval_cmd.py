@@ -7,8 +7,8 @@ from pathlib import Path
 from typing import Any
 
 import typer
+from msapr.cli.choices import Split
 from msapr.cli.storage import check_data, parse_storage_options, storage_option
-from msapr.config.errors import MsaprError
 
 
 def command(
@@ -20,7 +20,7 @@ def command(
                                    "for several packs."),
     out: Path = typer.Option(..., "--out", help="Report folder to create (or an earlier "
                              "report folder to replace)."),
-    split: str = typer.Option("test", help="Split to evaluate: test, or train."),
+    split: Split = typer.Option(Split("test"), help="Split to evaluate: test, or train."),
     scene: list[str] = typer.Option([], "--scene", metavar="DATASET/SCENE",
                                     help="Evaluate only this scene (a bare SCENE works when "
                                     "unique). Repeatable; default: every scene of the packs, "
@@ -56,10 +56,8 @@ def command(
     """
     from msapr.evaluate.runner import EvalOptions, evaluate
 
-    if split not in ("test", "train"):
-        raise MsaprError(f"--split {split!r}: choose test or train")
     check_data(data)
-    options = EvalOptions(split=split, scenes=tuple(scene), batch_size=batch_size,
+    options = EvalOptions(split=split.value, scenes=tuple(scene), batch_size=batch_size,
                           device=device, precision=precision, timing_images=timing_images,
                           workers=workers, make_plots=plots, threads=threads,
                           progress=not quiet, verify=verify,

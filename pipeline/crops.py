@@ -12,9 +12,8 @@ to look at the crop's centre (:func:`crop_ray`, :func:`turned_orientations`).
 
 from __future__ import annotations
 
-from typing import Literal
-
 import numpy as np
+from msapr.config.choices import Crop
 from msapr.config.run import AugmentConfig
 from msapr.geometry.pose import turn_to_ray
 
@@ -75,6 +74,6 @@ def turned_orientations(orientations, windows, crop: int, focal) -> np.ndarray:
                                                           focal))
 
 
-def stream_crop(cfg: AugmentConfig, train: bool) -> Literal["random", "centre"]:
+def stream_crop(cfg: AugmentConfig, train: bool) -> Crop:
     """Where the stream's workers cut the crop of a training (``train``) or test batch."""
     return cfg.train_crop if train else "centre"

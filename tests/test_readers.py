@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import json
 from pathlib import Path
 
 import numpy as np
@@ -122,8 +123,19 @@ def _as_table(root: Path, plan, tmp: Path) -> tuple[str, SourceOptions]:
                                     position="translation", quat_order="xyzw")
 
 
+def _as_map(root: Path, plan, tmp: Path) -> tuple[str, SourceOptions]:
+    """What `msapr map` writes: the COLMAP projects above, and msapr-map.json beside them
+    with every frame's split (as the capture's walks chose them) and the units."""
+    out, _ = _as_colmap(root, plan, tmp)
+    scenes = {sc.name: {"units": "m", "scale_source": "1 known distance", "splits": {
+        f"{seq.folder}/{plan.image_name(stem)}": seq.split
+        for seq in sc.sequences for stem in seq.frames}} for sc in plan.scenes}
+    (Path(out) / "msapr-map.json").write_text(json.dumps({"msapr_map": 1, "scenes": scenes}))
+    return out, SourceOptions()
+
+
 WRITERS = {"7scenes": _as_7scenes, "cambridge": _as_cambridge, "colmap": _as_colmap,
-           "csv": _as_csv, "table": _as_table}
+           "csv": _as_csv, "table": _as_table, "map": _as_map}
 
 
 def test_every_registered_format_has_a_round_trip_writer():
