@@ -32,13 +32,14 @@ from pathlib import Path
 import numpy as np
 
 
-def _options(scale: dict, threads: int):
+def _options(scale: dict, threads: int, every: int = 0):
+    from msapr.mapping.frames import FrameSampling
     from msapr.mapping.run import MapOptions, ScaleChoice
     from msapr.mapping.sfm import SfmSettings
     from msapr.mapping.split import SplitRule
 
     return MapOptions(split=SplitRule(test_walks=("walk-04",)), scale=ScaleChoice(**scale),
-                      sfm=SfmSettings(threads=threads))
+                      sfm=SfmSettings(threads=threads), sampling=FrameSampling(every=every))
 
 
 def _distance_errors(out: Path, truth: dict, scene: str, rng) -> dict:
@@ -92,12 +93,15 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=50)
     ap.add_argument("--size", default="640x480")
     ap.add_argument("--video", action="store_true")
+    ap.add_argument("--every", type=int, default=0, help="with --video: the sharpest of every "
+                    "K frames (1: every frame); 0: msapr map's default --fps")
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--keep", type=Path, default=None, help="Work here and keep the files.")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
 
     import pycolmap
+    from msapr.mapping.align import frame_key
     from msapr.mapping.run import map_capture
     from msapr.mapping.sfm import SfmSettings
     from msapr.mapping.truth import compare_with_truth, read_truth
@@ -116,24 +120,27 @@ def main() -> None:
     rng = np.random.default_rng(0)
     result = {"machine": f"{platform.processor() or platform.machine()}, {threads} threads",
               "pycolmap": pycolmap.__version__, "frames_per_walk": args.frames,
-              "size": args.size, "video": args.video, "render_s": render_s, "scenes": {}}
+              "size": args.size, "video": args.video, "every": args.every,
+              "render_s": render_s, "scenes": {}}
     for scene in sorted(p.name for p in capture.iterdir() if p.is_dir()):
         out = root / f"map-{scene}"
         shutil.rmtree(out, ignore_errors=True)
         t = time.perf_counter()
         mapped = map_capture(capture / scene, out,
-                             _options({"align_to": capture / "truth.csv"}, threads),
+                             _options({"align_to": capture / "truth.csv"}, threads, args.every),
                              log=lambda m: None)
         align_s = time.perf_counter() - t
         sm = mapped.scenes[0]
         errors = compare_with_truth(out, capture / "truth.csv")[scene]
-        names = sorted(k for (s, k) in truth if s == scene)
-        a, b = names[0], names[2 * len(names) // 4 - 1]
+        # A pair of mapped frames (a video's sampling keeps only some of its frames).
+        names = sorted(k for k in map(frame_key, sm.summary["splits"]) if (scene, k) in truth)
+        a, b = names[0], names[len(names) // 2 - 1]
         known = root / f"distance-{scene}.csv"
         metres = np.linalg.norm(truth[(scene, a)][0] - truth[(scene, b)][0])
         known.write_text(f"image_a,image_b,distance_m\n{a},{b},{metres:.4f}\n")
         t = time.perf_counter()
-        rescaled = map_capture(capture / scene, out, _options({"scale_from": known}, threads),
+        rescaled = map_capture(capture / scene, out,
+                               _options({"scale_from": known}, threads, args.every),
                                log=lambda m: None)
         scale_s = time.perf_counter() - t
         base = _exhaustive(out / "work" / scene, threads)
@@ -141,7 +148,7 @@ def main() -> None:
         result["scenes"][scene] = {
             "align": {"seconds": align_s, "phases_s": sm.seconds,
                       "registered": sm.summary["registered"], "frames": sm.summary["frames"],
-                      "pairs": sm.summary["matching"]["pairs"], **errors},
+                      "pairs": sm.summary["matching"]["pairs"], "truth": errors},
             "scale_from": {"seconds": scale_s, "phases_s": rescaled.scenes[0].seconds,
                            "distance_error": _distance_errors(out, truth, scene, rng)},
             "exhaustive": base,
@@ -151,12 +158,14 @@ def main() -> None:
         shutil.rmtree(root, ignore_errors=True)
     for scene, r in result["scenes"].items():
         al, sf, ex = r["align"], r["scale_from"], r["exhaustive"]
-        print(f"{scene}: {al['registered']}/{al['frames']} registered in {al['seconds']:.0f} s "
+        tr = al["truth"]
+        print(f"{scene}: {al['registered']}/{al['frames']} frames registered "
+              f"({tr['frames']} rendered) in {al['seconds']:.0f} s "
               f"({', '.join(f'{k} {v:.0f} s' for k, v in al['phases_s'].items())}); centre "
-              f"error {1000 * al['centre_error_median_m']:.1f} mm = "
-              f"{100 * al['centre_error_median_of_extent']:.2f}% of {al['extent_m']:.2f} m, "
-              f"rotation {al['rotation_error_median_deg']:.2f} deg (max "
-              f"{al['rotation_error_max_deg']:.2f})")
+              f"error {1000 * tr['centre_error_median_m']:.1f} mm = "
+              f"{100 * tr['centre_error_median_of_extent']:.2f}% of {tr['extent_m']:.2f} m, "
+              f"rotation {tr['rotation_error_median_deg']:.2f} deg (max "
+              f"{tr['rotation_error_max_deg']:.2f})")
         print(f"  one known distance: rerun {sf['seconds']:.0f} s, distances off by "
               f"{100 * sf['distance_error']['median']:.2f}% (p90 "
               f"{100 * sf['distance_error']['p90']:.2f}%)")

@@ -182,7 +182,7 @@ def gravity_frame(centres: np.ndarray, orientations: np.ndarray) -> Similarity:
     return Similarity(1.0, rot, -rot @ centres.mean(0))
 
 
-def _lookup(names: list[str], option: str, scene: str):
+def _lookup(names: list[str], option: str, scene: str, video_walks: frozenset[str]):
     index = {frame_key(n): i for i, n in enumerate(names)}
 
     def find(image: str, where: str, unregistered: dict[str, str]) -> int:
@@ -192,16 +192,24 @@ def _lookup(names: list[str], option: str, scene: str):
         if key in unregistered:
             raise CaptureError(f"{where}: {image} was not registered ({unregistered[key]}); "
                                f"name another frame in {option}")
+        if key.split("/", 1)[0] in video_walks:
+            raise NotSampled(f"{where}: {image} is not among the frames sampled from the "
+                             f"video (they are named by frame index, e.g. {names[0]}; "
+                             "--fps/--every choose them); name a sampled frame")
         raise CaptureError(f"{where}: {image} is not a frame of scene {scene} (frames are "
                            f"named <walk>/<frame>, e.g. {names[0]})")
 
     return find
 
 
+class NotSampled(CaptureError):
+    """A known frame of a video walk that sampling did not keep."""
+
+
 def scale_from_distances(names: list[str], centres: np.ndarray, orientations: np.ndarray,
-                         rows: list[Distance], scene: str, unregistered: dict[str, str]
-                         ) -> Alignment:
-    find = _lookup(names, "--scale-from", scene)
+                         rows: list[Distance], scene: str, unregistered: dict[str, str],
+                         video_walks: frozenset[str] = frozenset()) -> Alignment:
+    find = _lookup(names, "--scale-from", scene, video_walks)
     scales = []
     for r in rows:
         i, j = find(r.a, r.where, unregistered), find(r.b, r.where, unregistered)
@@ -226,14 +234,23 @@ def scale_from_distances(names: list[str], centres: np.ndarray, orientations: np
 
 
 def align_to_known(names: list[str], centres: np.ndarray, known: list[KnownPosition],
-                   scene: str, unregistered: dict[str, str], max_error: float) -> Alignment:
-    find = _lookup(names, "--align-to", scene)
+                   scene: str, unregistered: dict[str, str], max_error: float,
+                   video_walks: frozenset[str] = frozenset()) -> Alignment:
+    """A robust similarity onto ``known``; known frames that did not register, or that a
+    video walk's sampling did not keep (a position per video frame is common), are left
+    out and counted."""
+    find = _lookup(names, "--align-to", scene, video_walks)
     src, dst, used = [], [], []
+    not_sampled = 0
     for k in known:
         key = frame_key(k.image)
         if key in unregistered:
             continue  # a known frame that did not register is reported, not an error
-        i = find(k.image, k.where, unregistered)
+        try:
+            i = find(k.image, k.where, unregistered)
+        except NotSampled:
+            not_sampled += 1
+            continue
         src.append(centres[i])
         dst.append(k.position)
         used.append(k)
@@ -263,7 +280,8 @@ def align_to_known(names: list[str], centres: np.ndarray, known: list[KnownPosit
     outliers = [u.where for u, ok in zip(used, inliers, strict=True) if not ok]
     source = f"{int(inliers.sum())} known positions (rms {rms:.3f} m)"
     return Alignment(fit, "m", source, {"known": len(used), "inliers": int(inliers.sum()),
-                                         "rms_m": rms, "outliers": outliers})
+                                         "rms_m": rms, "outliers": outliers,
+                                         "not_sampled": not_sampled})
 
 
 def no_scale(centres: np.ndarray, orientations: np.ndarray) -> Alignment:

@@ -106,19 +106,22 @@ def _poses(model) -> tuple[list[str], np.ndarray, np.ndarray]:
 
 
 def _align(options: MapOptions, scene: str, several: bool, names, centres, orientations,
-           unregistered: dict[str, str]) -> alignment.Alignment:
+           unregistered: dict[str, str], walks) -> alignment.Alignment:
     keys = {alignment.frame_key(n): r for n, r in unregistered.items()}
+    videos = frozenset(w.name for w in walks if w.kind == "video")
     s = options.scale
     if s.scale_from is not None:
         rows = alignment.for_scene(alignment.read_distances(s.scale_from), scene, several,
                                    "--scale-from")
         if not rows:
             raise CaptureError(f"--scale-from {s.scale_from}: no distance for scene {scene}")
-        return alignment.scale_from_distances(names, centres, orientations, rows, scene, keys)
+        return alignment.scale_from_distances(names, centres, orientations, rows, scene, keys,
+                                              videos)
     if s.align_to is not None:
         rows = alignment.for_scene(alignment.read_known_positions(s.align_to), scene, several,
                                    "--align-to")
-        return alignment.align_to_known(names, centres, rows, scene, keys, s.max_error)
+        return alignment.align_to_known(names, centres, rows, scene, keys, s.max_error,
+                                        videos)
     return alignment.no_scale(centres, orientations)
 
 
@@ -191,7 +194,8 @@ def map_scene(scene: CaptureScene, out: Path, options: MapOptions, several: bool
     reasons |= {src: reason for src, reason in prepared.unusable}
     model = models[0]
     reg_names, centres, orientations = _poses(model)
-    al = _align(options, scene.name, several, reg_names, centres, orientations, reasons)
+    al = _align(options, scene.name, several, reg_names, centres, orientations, reasons,
+                scene.walks)
     t = time.perf_counter()
     stats = {"reprojection_error_px": float(model.compute_mean_reprojection_error()),
              "track_length": float(model.compute_mean_track_length()),

@@ -381,6 +381,12 @@ def test_alignment_leaves_out_wrong_known_positions_and_refuses_contradictions()
         align_to_known(names, centres, scrambled, "s", {}, max_error=0.1)
     with pytest.raises(CaptureError, match="at least 3"):
         align_to_known(names, centres, known[:2], "s", {}, max_error=0.1)
+    # A position for a video frame that sampling did not keep is left out and counted.
+    extra = [*known, KnownPosition(None, "walk-01/000999.jpg", (0.0, 0.0, 0.0), "k.csv:99")]
+    fit = align_to_known(names, centres, extra, "s", {}, 0.1, frozenset({"walk-01"}))
+    assert fit.details["not_sampled"] == 1
+    with pytest.raises(CaptureError, match=r"k.csv:99.*not a frame"):  # photos: a typo
+        align_to_known(names, centres, extra, "s", {}, 0.1, frozenset({"walk-02"}))
 
 
 def test_similarity_fit_recovers_a_known_transform():
