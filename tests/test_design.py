@@ -8,6 +8,7 @@ key``, ``batch key``, ``preset``); its first column holds the names in backticks
 
 from __future__ import annotations
 
+import ast
 import re
 from pathlib import Path
 
@@ -127,3 +128,32 @@ def test_lazy_imports_only_where_design_says():
                   for target, line, top in edges
                   if not top and not module.startswith("msapr.cli."))
     assert not lazy, f"lazy imports outside the CLI (DESIGN.md \"Layers\"): {lazy}"
+
+
+# The training loop, the stream's stages and the evaluation runner stay readable: no function
+# longer than a screen and a half, no constructor taking more than a handful of values.
+SIZED = ["train/*.py", "pipeline/stream.py", "pipeline/stream_spec.py", "pipeline/forked.py",
+         "pipeline/transport.py", "pipeline/assembly.py", "pipeline/cursors.py",
+         "pipeline/decode.py", "pipeline/schedule.py", "pipeline/crops.py",
+         "pipeline/selection.py", "pipeline/mixing.py", "evaluate/runner.py"]
+MAX_LINES, MAX_INIT_PARAMETERS = 80, 8
+
+
+def test_functions_are_short_and_constructors_small():
+    long, wide = [], []
+    for pattern in SIZED:
+        for path in sorted(ROOT.glob(pattern)):
+            rel = path.relative_to(ROOT).as_posix()
+            for node in ast.walk(ast.parse(path.read_text())):
+                if not isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                    continue
+                lines = node.end_lineno - node.lineno + 1
+                if lines > MAX_LINES:
+                    long.append(f"{rel}:{node.lineno} {node.name} ({lines} lines)")
+                a = node.args
+                params = [*a.posonlyargs, *a.args, *a.kwonlyargs]
+                params = [p for p in params if p.arg not in ("self", "cls")]
+                if node.name == "__init__" and len(params) > MAX_INIT_PARAMETERS:
+                    wide.append(f"{rel}:{node.lineno} ({len(params)} parameters)")
+    assert not long, f"functions over {MAX_LINES} lines: {long}"
+    assert not wide, f"constructors over {MAX_INIT_PARAMETERS} parameters: {wide}"
