@@ -19,6 +19,7 @@ detects (format ``map``, :mod:`msapr.pipeline.sources.mapped`).
 
 from __future__ import annotations
 
+import json
 import shutil
 import time
 from collections.abc import Callable
@@ -240,7 +241,7 @@ def map_capture(capture: Path, out: Path, options: MapOptions,
     quiet = sfm.pycolmap()
     quiet.logging.minloglevel = 2  # COLMAP's per-image info lines; errors still show
     out.mkdir(parents=True, exist_ok=True)
-    several = len(find_scenes(capture)) > 1
+    several = len(scenes) > 1 or len(find_scenes(capture)) > 1
     results = [map_scene(s, out, options, several, log) for s in scenes]
     write_map_file(out, capture, results, options)
     return MapResult(out, results)
@@ -250,8 +251,6 @@ def write_map_file(out: Path, capture: Path, results: list[SceneMap], options: M
                    ) -> None:
     """``OUT/msapr-map.json``: earlier scenes of the same output kept when only some were
     mapped again (``--scene``)."""
-    import json
-
     old: dict = {}
     try:
         old = json.loads((out / MAP_FILE).read_text()).get("scenes", {})
