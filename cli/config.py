@@ -8,6 +8,7 @@ from pathlib import Path
 import typer
 from msapr.cli.choices import SettingsFormat
 from msapr.config.errors import MsaprError
+from msapr.config.redact import redact
 from msapr.config.run import PRESETS, resolve
 from msapr.config.structured import load_file, parse_overrides, to_dict
 
@@ -20,14 +21,16 @@ def command(
     fmt: SettingsFormat = typer.Option(SettingsFormat("json"), "--format", help="json, or yaml "
                                        "(needs PyYAML: pip install \"msapr[yaml]\")."),
 ) -> None:
-    """Print the resolved settings of a preset (+ files, + --set) as JSON or YAML."""
+    """Print the resolved settings of a preset (+ files, + --set) as JSON or YAML, credentials
+    redacted."""
     cfg = resolve(preset, [load_file(p) for p in config], parse_overrides(set_),
                   sources=[str(p) for p in config])
     if fmt == "json":
-        typer.echo(json.dumps(to_dict(cfg), indent=2))
+        typer.echo(json.dumps(redact(to_dict(cfg)), indent=2))
         return
     try:
         import yaml
     except ImportError:
         raise MsaprError("--format yaml needs PyYAML: pip install \"msapr[yaml]\"") from None
-    typer.echo(yaml.safe_dump(to_dict(cfg), sort_keys=False, default_flow_style=False), nl=False)
+    typer.echo(yaml.safe_dump(redact(to_dict(cfg)), sort_keys=False,
+                              default_flow_style=False), nl=False)

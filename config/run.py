@@ -32,6 +32,7 @@ from msapr.config.choices import (
     PositionFrame,
     Verify,
 )
+from msapr.config.redact import is_secret_name
 from msapr.config.structured import ConfigError, from_dict, merge
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -42,12 +43,6 @@ def _require(ok: bool, setting: str, value: Any, what: str) -> None:
     """A ConfigError naming the setting and its value unless ``ok``."""
     if not ok:
         raise ConfigError(f"{setting}={value!r} {what}")
-
-
-# Storage option names that hold secrets (s3fs key/secret/token, adlfs account_key,
-# sas_token, connection_string, client_secret, password).
-_SECRET = re.compile(r"(^key$|secret|token|password|passwd|account_key|connection_string|"
-                     r"credential)", re.IGNORECASE)
 
 
 def _finite(v: float) -> bool:
@@ -242,8 +237,9 @@ class DataConfig:
     # malformed sample (data.on_error). `msapr eval` verifies always. Cost: bench/RESULTS.md.
     verify: Verify = "first-epoch"
     # Packs at URLs (s3://, gs://, az://, https://, pipe:): keyword arguments of the fsspec
-    # file system (endpoint_url, anon, profile, ...). Saved with the run, so credentials
-    # belong in the protocol's environment variables or config files instead.
+    # file system (endpoint_url, anon, profile, ...). Saved with the run redacted (every
+    # credential's value replaced, msapr.config.redact); top-level credentials are refused,
+    # as they belong in the protocol's environment variables or config files.
     storage_options: dict[str, Any] = field(default_factory=dict)
     # Node-local folder for remote shards, each downloaded once and checked against the
     # sha256 the pack records; "" streams them with range requests and keeps nothing.
@@ -257,7 +253,7 @@ class DataConfig:
                  self.cache_max_gb, "must be >= 0 (0: no cap)")
         _require(self.io_retries >= 0, "data.io_retries", self.io_retries, "must be >= 0")
         for key in self.storage_options:
-            _require(not _SECRET.search(key), f"data.storage_options.{key}", "...",
+            _require(not is_secret_name(key), f"data.storage_options.{key}", "...",
                      "looks like a credential, and settings are saved with the run: put it "
                      "in the protocol's environment variables or config file instead (e.g. "
                      "AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY, or a profile)")

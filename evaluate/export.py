@@ -33,6 +33,7 @@ import numpy as np
 import torch
 from msapr.config.choices import ExportFormat, check
 from msapr.config.errors import MsaprError
+from msapr.config.redact import redact
 from msapr.config.structured import to_dict
 from msapr.config.version import MSAPR_VERSION
 from msapr.evaluate.predict import Scenes, scene_names
@@ -80,7 +81,7 @@ def export_metadata(cfg: Any, scenes: Scenes) -> dict[str, Any]:
                     "crop if smaller than crop), then take the centre crop x crop square",
         },
         "pose_convention": POSE_CONVENTION,
-        "config": to_dict(cfg),
+        "config": redact(to_dict(cfg)),
     }
 
 

@@ -36,6 +36,7 @@ from typing import Any
 import torch
 from msapr.config.choices import Convention, check
 from msapr.config.errors import MsaprError
+from msapr.config.redact import redact
 from msapr.config.run import ModelConfig
 from msapr.config.run import preset as get_preset
 from msapr.config.structured import to_dict
@@ -206,7 +207,7 @@ def write_msapr_checkpoint(src: str | Path, out: str | Path, scenes: list[dict[s
         "criterion": PoseLoss(run.loss).state_dict(),
         "optimizer": None,
         "scheduler": None,
-        "config": to_dict(run),
+        "config": redact(to_dict(run)),
         "scenes": [{"dataset": s["dataset"], "scene": s["scene"]} for s in scenes],
         "msapr_version": MSAPR_VERSION,
         "world_size": 1,

@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from msapr.config.errors import MsaprError
+from msapr.config.redact import check_not_redacted
 
 T = TypeVar("T")
 _SCHEME = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*)://")
@@ -88,13 +89,15 @@ def is_url(text: str | os.PathLike) -> bool:
 def location(text: str | os.PathLike | RemotePath, options: dict | None = None
              ) -> Path | RemotePath:
     """A local :class:`~pathlib.Path` for a path or a ``file://`` URL, else a
-    :class:`RemotePath` with ``options`` (a ``RemotePath`` is returned as it is)."""
+    :class:`RemotePath` with ``options`` (a ``RemotePath`` is returned as it is); options
+    holding a saved run's redacted credential are an error asking for the real one."""
     if isinstance(text, (Path, RemotePath)):
         return text
     s = str(text)
     if s.startswith("file://"):
         return Path(s[len("file://"):])
     if is_url(s):
+        check_not_redacted(options or {}, "data.storage_options")  # a saved run's, not sent
         return RemotePath(s, "", options or {})
     return Path(s)
 

@@ -74,3 +74,26 @@ def test_default_is_paper():
     for key in ("lr", "beta1", "beta2", "eps", "batch_size"):
         assert getattr(paper.train, key) == getattr(defaults.train, key)
     assert (paper.augment.crop, paper.augment.resize_short) == (224, 256)
+
+
+def test_credentials_are_redacted_at_any_depth_and_nothing_else():
+    from msapr.config.redact import REDACTED, redact, redacted_keys
+
+    options = {"endpoint_url": "http://h", "anon": False, "key": "AKIA", "token": None,
+               "client_kwargs": {"region_name": "eu", "aws_secret_access_key": "s",
+                                 "aws_access_key_id": "id", "headers": {"X-Trace": "t"}},
+               "config_kwargs": {"signature_version": "s3v4"}, "sse_kms_key_id": "k1",
+               "account_key": "a", "sas_token": "t", "password": "p",
+               "gcs": {"token": {"private_key": "pk", "client_email": "e"}}}
+    out = redact(options)
+    assert out == {"endpoint_url": "http://h", "anon": False, "key": REDACTED, "token": None,
+                   "client_kwargs": {"region_name": "eu", "aws_secret_access_key": REDACTED,
+                                     "aws_access_key_id": REDACTED,
+                                     "headers": {"X-Trace": REDACTED}},
+                   "config_kwargs": {"signature_version": "s3v4"}, "sse_kms_key_id": "k1",
+                   "account_key": REDACTED, "sas_token": REDACTED, "password": REDACTED,
+                   "gcs": {"token": {"private_key": REDACTED, "client_email": REDACTED}}}
+    assert options["key"] == "AKIA"  # a copy: the run keeps the real values
+    assert len(redacted_keys(out)) == 9
+    for name in PRESETS:  # no setting of a recipe looks like a credential
+        assert redact(to_dict(preset(name))) == to_dict(preset(name))

@@ -351,3 +351,32 @@ def test_a_run_with_a_weight_average_resumes_exactly_and_hands_the_average_on(sm
     assert "ema" not in c
     for k, _ in model.named_parameters():
         assert torch.allclose(c["model"][k], a["ema"][k], atol=1e-8), k
+
+
+def test_a_run_saves_no_credential_of_its_storage_options(small_pack, tmp_path):
+    from msapr.config.redact import REDACTED
+    from msapr.train.loop import train
+    from msapr.train.resume import resolve_start
+
+    secret = "Bearer s3cr3t-abc123"
+    options = ('data.storage_options={"client_kwargs": {"headers": {"Authorization": "'
+               + secret + '"}, "aws_secret_access_key": "' + secret + '"}, "anon": false}')
+    cfg = _cfg("train.steps=2", "train.checkpoint_every=1", options)
+    run = tmp_path / "r"
+    last = train(cfg, [small_pack], run, progress=False)
+    written = [p for p in run.rglob("*") if p.is_file()]
+    assert last in written and run / "config.json" in written
+    for p in written:  # raw bytes, and each checkpoint as loaded (its pickled strings)
+        assert secret.encode() not in p.read_bytes(), p
+        if p.suffix == ".pt":
+            assert secret not in repr(torch.load(p, weights_only=True)), p
+    for saved in (json.loads((run / "config.json").read_text())["config"],
+                  read_checkpoint(last)["config"]):
+        opts = saved["data"]["storage_options"]
+        assert opts == {"client_kwargs": {"headers": {"Authorization": REDACTED},
+                                          "aws_secret_access_key": REDACTED}, "anon": False}
+    # A plain --resume on this local pack goes on (the options are never sent); the run's
+    # settings hold the redacted form, which no URL pack will take (test_remote).
+    start = resolve_start(run, lambda base: base, resume=True)
+    assert start.cfg.data.storage_options["client_kwargs"]["headers"] == {
+        "Authorization": REDACTED}

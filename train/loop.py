@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from msapr.config.redact import redact
 from msapr.config.run import RunConfig, stage_configs
 from msapr.config.structured import to_dict
 from msapr.config.version import MSAPR_VERSION
@@ -197,7 +198,7 @@ class _Run:
         self.out.mkdir(parents=True, exist_ok=True)
         init_from = self.start.init_from
         atomic.write_json(self.out / "config.json", indent=2, obj={
-            "config": to_dict(self.start.cfg), "scenes": scene_dicts(scenes),
+            "config": redact(to_dict(self.start.cfg)), "scenes": scene_dicts(scenes),
             "msapr_version": MSAPR_VERSION, "world_size": self.env.world_size,
             "packs": [str(p) for p in self.packs],
             "stages": [p.describe() for p in self.plans],

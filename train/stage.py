@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import torch
+from msapr.config.redact import redact
 from msapr.config.run import RunConfig
 from msapr.config.structured import to_dict
 from msapr.config.version import MSAPR_VERSION
@@ -217,7 +218,7 @@ class Stage:
             ema_updates=None if average is None else average.updates,
             criterion=self.task.criterion.state_dict(), optimizer=self.optimizer.state_dict(),
             scheduler=self.scheduler.state_dict() if self.scheduler is not None else None,
-            config=to_dict(run.cfg), scenes=scene_dicts(run.scenes),
+            config=redact(to_dict(run.cfg)), scenes=scene_dicts(run.scenes),
             stage={"index": plan.index, "name": plan.name, "step": self.done,
                    "steps": plan.steps},
             msapr_version=MSAPR_VERSION, world_size=run.env.world_size,

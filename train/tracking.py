@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from msapr.config.errors import MsaprError
+from msapr.config.redact import redact
 from msapr.config.run import RunConfig
 from msapr.config.structured import to_dict
 from msapr.storage import atomic
@@ -164,7 +165,7 @@ class MLflow:
         from mlflow.entities import Param
 
         params = [Param(_mlflow_key(k), json.dumps(v)[:6000])
-                  for k, v in _flat(to_dict(cfg)).items()]
+                  for k, v in _flat(redact(to_dict(cfg))).items()]
         for i in range(0, len(params), 100):  # MLflow takes at most 100 parameters a call
             self.client.log_batch(self.run_id, params=params[i:i + 100])
         atomic.write_json(marker, {"run_id": self.run_id})
@@ -196,7 +197,7 @@ class WandB:
                   if resume_step is not None and marker.exists() else wandb.util.generate_id())
         self.run = wandb.init(project="msapr", dir=str(out.resolve()), mode="offline",
                               id=run_id, resume="allow", name=out.resolve().name,
-                              config=to_dict(cfg))
+                              config=redact(to_dict(cfg)))
         atomic.write_json(marker, {"run_id": run_id})
 
     def write(self, record: dict[str, Any]) -> None:
