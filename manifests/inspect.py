@@ -10,6 +10,7 @@ from collections import Counter, defaultdict
 from pathlib import Path
 
 import numpy as np
+from msapr.manifests.confine import pack_member
 from msapr.manifests.io import (
     manifest_rel,
     position_units,
@@ -57,7 +58,7 @@ def inspect_pack(root: Path | RemotePath | str, storage_options: dict | None = N
                 if table is not None:
                     recorded.update({k: v.get("bytes") for k, v in shard_index(table).items()})
     groups: dict[tuple[str, str, str], list[dict]] = defaultdict(list)
-    for row in manifest.select(["dataset", "scene", "split", "shard", "position", "width",
+    for row in manifest.select(["dataset", "scene", "split", "shard", "key", "position", "width",
                                 "height", "hfov_deg"]).to_pylist():
         groups[(row["dataset"], row["scene"], row["split"])].append(row)
 
@@ -93,12 +94,17 @@ def inspect_pack(root: Path | RemotePath | str, storage_options: dict | None = N
 
 def _split_summary(root: Path | RemotePath, rows: list[dict], recorded: dict) -> dict:
     per_shard = Counter(r["shard"] for r in rows)
+    first = {}  # each shard's first row's key, to name it
+    for r in rows:
+        first.setdefault(r["shard"], r["key"])
     sizes = {}
     for shard in per_shard:
         if isinstance(root, RemotePath):
             sizes[shard] = recorded.get(shard)
             continue
-        p = root / shard
+        p = pack_member(root, shard, manifest=root / manifest_rel(rows[0]["dataset"],
+                                                                  rows[0]["split"]),
+                        key=first[shard])
         sizes[shard] = p.stat().st_size if p.is_file() else None
     known = [s for s in sizes.values() if s is not None]
     pos = np.asarray([r["position"] for r in rows], dtype=np.float64)

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from msapr.config.errors import MsaprError
+from msapr.manifests.confine import pack_member
 from msapr.manifests.io import (
     MANIFESTS_DIR,
     REJECTS_DIR,
@@ -133,7 +134,7 @@ def publish(stage: Path, remote: RemotePath, before: Pulled, log: Log) -> Publis
         if before.shards.get(shard) == sha:
             out.kept += 1
             continue
-        local = stage / shard
+        local = pack_member(stage, shard, manifest=stage)
         if not local.is_file():
             raise MsaprError(
                 f"{stage}: shard {shard} is neither staged here nor in {remote} with the same "

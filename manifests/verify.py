@@ -26,6 +26,7 @@ from pathlib import Path
 
 from msapr.config.errors import MsaprError
 from msapr.manifests import sample
+from msapr.manifests.confine import PackPathError, pack_member
 from msapr.manifests.images import ImageFault, decode_image
 from msapr.manifests.io import (
     SCENES_FILE,
@@ -146,6 +147,11 @@ def _check_tables(root: Path | RemotePath, report: VerifyReport
             counts[(row["dataset"], row["scene"], row["split"])] += 1
             by_shard[row["shard"]].append(row)
         for shard, shard_rows in by_shard.items():
+            try:  # a path out of the pack is never opened
+                pack_member(root, shard, manifest=path, key=shard_rows[0]["key"])
+            except PackPathError as e:
+                bad(Problem(rel, shard_rows[0]["key"], str(e)))
+                continue
             if shard in shards:
                 bad(Problem(rel, "", f"shard {shard} is also listed by another manifest"))
             shards[shard] = (shard_rows, index.get(shard, {}))

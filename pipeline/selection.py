@@ -34,6 +34,7 @@ from msapr.config.errors import MsaprError
 from msapr.config.run import DataConfig
 from msapr.geometry.checks import stored_pose_fault, stored_pose_faults
 from msapr.geometry.pose import POSE_CONVENTION
+from msapr.manifests.confine import pack_member
 from msapr.manifests.io import (
     SCENES_FILE,
     column_array,
@@ -350,6 +351,8 @@ def _collect(pack: Path | RemotePath, dataset: str, split: str,
                                               cols["width"], cols["height"], strict=True)):
         if owner.get((d, s)) != pack:
             continue  # a scene that was not selected
+        if ((d, s), rel) not in rows_of:  # inside the pack, before any shard is opened
+            pack_member(pack, rel, manifest=path, key=cols["key"][i])
         rows_of.setdefault(((d, s), rel), []).append(i)
         found[(d, s)]["sizes"].add((w, h))
     for (ident, rel), rows in rows_of.items():

@@ -700,3 +700,46 @@ def test_eval_verifies_by_default(cli, trained_run, fault_pack, tmp_path):
             "--no-plots", "--quiet")
     r.refused(rows[0]["key"])
     assert not (tmp_path / "rep").exists()
+
+
+# ----------------------------------------------------------------------------- pack paths
+
+
+def _shard_named(pack: Path, dest: Path, shard: str) -> tuple[Path, Path, str]:
+    """A copy of ``pack`` whose test manifest's first row names ``shard``; returns the copy,
+    the manifest and the row's key."""
+    from msapr.manifests.io import manifest_paths
+
+    shutil.copytree(pack, dest)
+    path = next(p for p in manifest_paths(dest) if p.name.endswith("-test.parquet"))
+    table = pq.read_table(path)
+    rows = table.to_pylist()
+    rows[0]["shard"] = shard
+    pq.write_table(type(table).from_pylist(rows, schema=table.schema), path)
+    return dest, path, rows[0]["key"]
+
+
+@pytest.mark.parametrize("shard", ["../other/shards/7scenes/room00/test-000000.tar",
+                                   "/etc/passwd", "shards/%2e%2e/%2e%2e/x.tar", "link"])
+def test_a_manifest_cannot_name_a_shard_outside_its_pack(fault_pack, tmp_path, shard):
+    from msapr.config.errors import MsaprError
+    from msapr.config.run import DataConfig
+    from msapr.manifests.inspect import inspect_pack
+    from msapr.manifests.verify import verify_pack
+    from msapr.pipeline.selection import select
+
+    other = shutil.copytree(fault_pack, tmp_path / "other")  # what a "../" path would read
+    link = shard == "link"
+    shard = "shards/out.tar" if link else shard
+    pack, manifest, key = _shard_named(fault_pack, tmp_path / "pack", shard)
+    if link:  # a link inside the pack to another pack's shard
+        (pack / shard).symlink_to(next((other / "shards").rglob("test-*.tar")))
+    words = (str(manifest), repr(key), repr(shard), "outside the pack", "tampered",
+             "msapr verify")
+    with pytest.raises(MsaprError) as e:  # at selection: before any shard is opened
+        select([pack], DataConfig(), "test", "all")
+    assert all(w in str(e.value) for w in words), str(e.value)
+    with pytest.raises(MsaprError, match="outside the pack"):
+        inspect_pack(pack)
+    report = verify_pack(pack, workers=0)
+    assert [p.key for p in report.problems if "outside the pack" in p.what] == [key]

@@ -14,6 +14,7 @@ import dataclasses
 import json
 import multiprocessing
 import os
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -321,6 +322,37 @@ def test_storage_options_with_secrets_are_refused():
     with pytest.raises(MsaprError, match=r"storage_options.secret.*environment"):
         DataConfig(storage_options={"secret": "x"}).validate()
     DataConfig(storage_options={"endpoint_url": "http://h", "anon": True}).validate()
+
+
+def test_a_saved_runs_redacted_credential_is_never_sent():
+    from msapr.config.redact import REDACTED
+
+    saved = {"endpoint_url": "http://h", "client_kwargs": {"headers": {"Authorization":
+                                                                       REDACTED}}}
+    with pytest.raises(MsaprError, match=r"data\.storage_options\.client_kwargs\.headers\."
+                       r"Authorization is '<redacted>'.*give it again"):
+        location("s3://bucket/pack", saved)
+    assert location("/local/pack", saved) == Path("/local/pack")  # options unused there
+
+
+def test_a_remote_manifest_cannot_name_a_shard_outside_its_url(packed, tmp_path):
+    """A ``../`` shard of a pack on a web server is refused before any request leaves the
+    pack's URL prefix."""
+    import pyarrow.parquet as pq
+    from msapr.manifests.io import manifest_paths
+    from msapr.pipeline.selection import select
+
+    web = tmp_path / "web"
+    shutil.copytree(packed, web / "pack")
+    shutil.copytree(packed, web / "other")
+    path = next(p for p in manifest_paths(web / "pack") if p.name.endswith("-test.parquet"))
+    table = pq.read_table(path)
+    rows = table.to_pylist()
+    rows[0]["shard"] = "../other/" + rows[0]["shard"]
+    pq.write_table(type(table).from_pylist(rows, schema=table.schema), path)
+    with http_server(str(web)) as (host, port):
+        with pytest.raises(MsaprError, match=r"outside the pack .*tampered"):
+            select([f"http://{host}:{port}/pack"], cfg(), "test", "all")
 
 
 def test_a_resumed_run_may_read_its_packs_another_way():
