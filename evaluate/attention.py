@@ -24,6 +24,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from msapr.config.errors import MsaprError
+from msapr.config.version import MSAPR_VERSION
 from msapr.evaluate.predict import Scenes, scene_names
 from msapr.evaluate.preprocess import Preprocessed, load_rgb, preprocess_pil
 from msapr.model.checkpoint import load_model
@@ -227,6 +228,7 @@ def render(img: Image.Image, pre: Preprocessed, maps: AttentionMaps,
         "predicted_scene": maps.scenes[maps.scene], "image_size": list(pre.size),
         "crop_box": [float(v) for v in pre.box],
         "files": {k: p.name for k, p in files.items()},
+        "msapr_version": MSAPR_VERSION,
     }
     files["summary"] = out_dir / "attention.json"
     atomic.write_json(files["summary"], summary, indent=2)

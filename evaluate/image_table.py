@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+from msapr.config.version import MSAPR_VERSION
 from msapr.geometry.pose import POSE_CONVENTION, orientation_error_deg, position_error
 from msapr.manifests.baseline import SceneBaseline, TrainingPoses
 from msapr.storage import atomic
@@ -147,6 +148,7 @@ def to_table(pred: Predictions, baselines: dict[tuple[str, str], SceneBaseline],
     meta = {
         b"msapr.model_scenes": json.dumps([list(s) for s in names]).encode(),
         b"msapr.pose_convention": POSE_CONVENTION.encode(),
+        b"msapr.version": MSAPR_VERSION.encode(),
     }
     return pa.table(columns).replace_schema_metadata(meta)
 

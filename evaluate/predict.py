@@ -19,6 +19,7 @@ from typing import Any
 
 import torch
 from msapr.config.errors import MsaprError
+from msapr.config.version import MSAPR_VERSION
 from msapr.console import Progress
 from msapr.evaluate.preprocess import ImageReadError, expand_inputs, preprocess_file
 from msapr.geometry.pose import POSE_CONVENTION
@@ -205,6 +206,7 @@ def predict(checkpoint: str | Path, inputs: list[str | Path], scene: str | None 
             "scenes": scene_names(scenes),
             "preprocess": {"resize_short": resize_short, "crop": crop},
             "pose_convention": POSE_CONVENTION,
+            "msapr_version": MSAPR_VERSION,
             "predictions": rows,
             "skipped": skipped,
         }

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from msapr.config.version import MSAPR_VERSION
 from msapr.evaluate.attention import normalise, overlay, write_attention
 from PIL import Image
 
@@ -35,6 +36,7 @@ def test_files_exist_at_image_size(figures, tiny_checkpoint):
     summary = json.loads(files["summary"].read_text())
     assert summary["scenes"] == [f"{d}/{s}" for d, s in scenes]
     assert summary["image_size"] == [200, 150]
+    assert summary["msapr_version"] == MSAPR_VERSION
 
 
 def test_maps_normalised(figures, tiny_checkpoint):

@@ -8,6 +8,7 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 from msapr.config.errors import MsaprError
+from msapr.config.version import MSAPR_VERSION
 from msapr.evaluate import metrics
 from msapr.evaluate.plots import horizontal_basis
 from msapr.evaluate.report import SCENE_KEYS, fmt_pose
@@ -284,6 +285,7 @@ def test_report_medians_recomputed_from_predictions_parquet(fake_report):
     t = pq.read_table(out / "predictions.parquet")
     names = json.loads(t.schema.metadata[b"msapr.model_scenes"])
     assert names == [list(s) for s in MODEL_SCENES]
+    assert t.schema.metadata[b"msapr.version"] == MSAPR_VERSION.encode()
     d = np.asarray(column_array(t, "dataset"), dtype=object)
     s = np.asarray(column_array(t, "scene"), dtype=object)
     probs = column_array(t, "scene_probs")

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 from msapr.config.errors import MsaprError
+from msapr.config.version import MSAPR_VERSION
 from msapr.evaluate.predict import forward_images, predict, scene_index
 from msapr.evaluate.preprocess import (
     ImageReadError,
@@ -170,6 +171,7 @@ def test_predict_directory(tiny_checkpoint, images, tmp_path):
     assert len(table) == 3 and float(table[0]["x"]) == pytest.approx(rows[0]["position"][0])
     doc = json.loads((tmp_path / "p.json").read_text())
     assert doc["scenes"] == names and doc["predictions"] == rows
+    assert doc["msapr_version"] == MSAPR_VERSION
     assert [s["file"] for s in doc["skipped"]] == [str(images / "d_broken.jpg")]
     assert doc["preprocess"] == {"resize_short": cfg.augment.resize_short,
                                  "crop": cfg.augment.crop}
