@@ -17,7 +17,8 @@ Its parameter names are the reference's (``backbone.0.body._conv_stem.weight``,
 ``backbone.1.row_embed.weight``, ``transformer_t.encoder.layers.0.self_attn.in_proj_weight``,
 ``query_embed_t.weight``, ``scene_embed.weight``, ``regressor_head_t.fc_h.weight`` ...), so its
 ``state_dict()`` has the layout of the authors' released checkpoints. Needs
-``efficientnet_pytorch`` (``pip install "msapr[bench]"``); msapr itself never imports it.
+``efficientnet_pytorch`` (the ``bench`` extra: ``pip install -e ".[bench]"``); msapr itself
+never imports it.
 """
 
 from __future__ import annotations

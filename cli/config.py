@@ -8,6 +8,7 @@ from pathlib import Path
 import typer
 from msapr.cli.choices import SettingsFormat
 from msapr.config.errors import MsaprError
+from msapr.config.extras import install_hint
 from msapr.config.run import PRESETS, resolve
 from msapr.config.structured import load_file, parse_overrides, to_dict
 
@@ -18,7 +19,7 @@ def command(
                                       "file(s)."),
     set_: list[str] = typer.Option([], "--set", help="Override one setting: KEY=VALUE."),
     fmt: SettingsFormat = typer.Option(SettingsFormat("json"), "--format", help="json, or yaml "
-                                       "(needs PyYAML: pip install \"msapr[yaml]\")."),
+                                       "(needs PyYAML: the yaml extra)."),
 ) -> None:
     """Print the resolved settings of a preset (+ files, + --set) as JSON or YAML."""
     cfg = resolve(preset, [load_file(p) for p in config], parse_overrides(set_),
@@ -29,5 +30,5 @@ def command(
     try:
         import yaml
     except ImportError:
-        raise MsaprError("--format yaml needs PyYAML: pip install \"msapr[yaml]\"") from None
+        raise MsaprError(f"--format yaml needs PyYAML: {install_hint('yaml')}") from None
     typer.echo(yaml.safe_dump(to_dict(cfg), sort_keys=False, default_flow_style=False), nl=False)

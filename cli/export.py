@@ -7,12 +7,13 @@ from pathlib import Path
 import typer
 from msapr.cli.choices import ExportFormat
 from msapr.config.errors import MsaprError
+from msapr.config.extras import install_hint
 
 
 def command(
     checkpoint: Path = typer.Argument(..., help="Checkpoint written by `msapr train`."),
-    fmt: ExportFormat = typer.Option(..., "--format", "-f", help="onnx (needs `pip install "
-                            "\"msapr[export]\"`) or pt2 (torch.export, loads with "
+    fmt: ExportFormat = typer.Option(..., "--format", "-f", help="onnx (needs the "
+                            "export extra) or pt2 (torch.export, loads with "
                             "torch.export.load)."),
     out: Path = typer.Option(..., "--out", "-o", help="File to write (.onnx or .pt2)."),
     check: bool = typer.Option(True, help="Run the written file once on random images and "
@@ -59,4 +60,4 @@ def command(
     if diff is not None:
         typer.echo(f"checked: max |difference| to PyTorch {diff:.2e}")
     elif check:
-        typer.echo("not checked: onnxruntime is not installed (pip install \"msapr[export]\")")
+        typer.echo(f"not checked: onnxruntime is not installed ({install_hint('export')})")

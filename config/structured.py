@@ -16,6 +16,7 @@ from typing import Any, TypeVar, get_args, get_origin, get_type_hints
 
 from msapr.config.choices import check
 from msapr.config.errors import MsaprError
+from msapr.config.extras import install_hint
 
 T = TypeVar("T")
 
@@ -209,8 +210,8 @@ def _load_yaml(text: str, path: Path) -> Any:
     try:
         import yaml
     except ImportError:
-        raise ConfigError(f"config file {path}: reading YAML needs PyYAML: pip install "
-                          "\"msapr[yaml]\" (or write the settings as JSON or TOML)") from None
+        raise ConfigError(f"config file {path}: reading YAML needs PyYAML (or write the "
+                          f"settings as JSON or TOML): {install_hint('yaml')}") from None
     loader = _strict_yaml_loader(yaml)(text)
     try:
         node = loader.get_single_node()

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 from msapr.config.choices import ExportFormat, check
 from msapr.config.errors import MsaprError
+from msapr.config.extras import install_hint
 from msapr.config.structured import to_dict
 from msapr.config.version import MSAPR_VERSION
 from msapr.evaluate.predict import Scenes, scene_names
@@ -45,7 +46,7 @@ from torch import nn
 OUTPUT_NAMES = ("scene_log_probs", "position", "orientation")
 METADATA_FILE = "msapr.json"  # the .pt2 extra file holding export_metadata()
 FORMAT_VERSION = 1
-INSTALL_HINT = 'pip install "msapr[export]"'
+INSTALL_HINT = install_hint("export")
 
 
 class UInt8Model(nn.Module):

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+from msapr.config.extras import install_hint
 from msapr.mapping.capture import CaptureError
 from msapr.mapping.pairs import frame_pairs
 from msapr.storage.atomic import write_text
@@ -27,8 +28,8 @@ def pycolmap():
     try:
         import pycolmap as module
     except ImportError as e:
-        raise CaptureError("msapr map needs pycolmap (COLMAP's Python bindings): pip install "
-                           "'msapr[map]' (or pip install pycolmap av)") from e
+        raise CaptureError("msapr map needs pycolmap (COLMAP's Python bindings), which the "
+                           f"map extra brings: {install_hint('map')}") from e
     return module
 
 

@@ -12,6 +12,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
+from msapr.config.extras import install_hint
 from msapr.mapping.capture import CaptureError
 from msapr.storage.atomic import write_bytes
 
@@ -29,8 +30,8 @@ def _open(path: Path):
     try:
         import av
     except ImportError as e:  # pragma: no cover - av comes with the map extra
-        raise CaptureError(f"{path}: reading videos needs PyAV; pip install "
-                           "'msapr[map]' (or pip install av)") from e
+        raise CaptureError(f"{path}: reading videos needs PyAV, which the map extra "
+                           f"brings: {install_hint('map')}") from e
     try:
         container = av.open(str(path))
         stream = container.streams.video[0]

@@ -8,7 +8,7 @@ which offers the few path operations a pack reader needs (``/``, ``name``, ``is_
 
 * any fsspec protocol: ``s3://``, ``gs://``, ``az://``/``abfs://``, ``http(s)://``, ... The
   protocol's package (s3fs, gcsfs, adlfs, aiohttp) is imported only when such a URL is used;
-  a missing one is an error naming msapr's extra (``pip install 'msapr[s3]'``).
+  a missing one is an error naming msapr's extra (``s3``, ...) and its install.
   Credentials and endpoints come the way the protocol's package finds them (its standard
   environment variables and config files, e.g. ``AWS_PROFILE``, ``AWS_ENDPOINT_URL``,
   ``GOOGLE_APPLICATION_CREDENTIALS``, ``AZURE_STORAGE_CONNECTION_STRING``), plus
@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from msapr.config.errors import MsaprError
+from msapr.config.extras import install_hint
 
 T = TypeVar("T")
 _SCHEME = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*)://")
@@ -236,7 +237,7 @@ def filesystem(url: str, options: dict) -> tuple[Any, str]:
                              f"installed ({e})") from None
         raise MsaprError(
             f"{url}: reading {protocol}:// needs {_PACKAGES[extra]}, which is not installed; "
-            f"install it with: pip install 'msapr[{extra}]'") from None
+            f"install it with: {install_hint(extra)}") from None
     except ValueError as e:  # fsspec: "Protocol not known"
         raise MsaprError(f"{url}: unknown protocol {protocol!r} ({e})") from None
     except TypeError as e:  # a storage option the file system does not take

@@ -49,8 +49,8 @@ def test_a_named_tracker_that_is_not_installed_is_an_error(monkeypatch):
     real = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec",
                         lambda name, *a: None if name == "mlflow" else real(name, *a))
-    with pytest.raises(MsaprError, match=r'mlflow, which is not installed: pip install '
-                                         r'"msapr\[mlflow\]"'):
+    with pytest.raises(MsaprError, match=r'mlflow, which is not installed: pip install -e '
+                                         r'"\.\[mlflow\]".*pip install "msapr\[mlflow\]"'):
         tracking.trackers(["jsonl", "mlflow"])
     assert tracking.trackers(["jsonl"]) == []
 

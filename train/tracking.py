@@ -3,7 +3,7 @@
 
 * ``tensorboard``: event files in ``RUN/tb/`` (``tensorboard --logdir RUN/tb``, or several
   runs' folders at once); ``auto`` (the default) uses it when ``tensorboard`` is installed
-  (``pip install "msapr[track]"``) and skips it quietly otherwise.
+  (the ``track`` extra) and skips it quietly otherwise.
 * ``mlflow``: a local ``file:`` store in ``RUN/mlruns/`` (``mlflow ui --backend-store-uri
   RUN/mlruns``), one MLflow run per msapr run, the settings as its parameters.
 * ``wandb``: Weights & Biases in offline mode, files in ``RUN/wandb/`` (``wandb sync``
@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from msapr.config.errors import MsaprError
+from msapr.config.extras import install_hint
 from msapr.config.run import RunConfig
 from msapr.config.structured import to_dict
 from msapr.storage import atomic
@@ -52,8 +53,8 @@ def trackers(names: list[str]) -> list[str]:
             module, extra = _PACKAGES[name]
             if importlib.util.find_spec(module) is None:
                 raise MsaprError(f"train.loggers names {name}, which is not installed: "
-                                 f"pip install \"msapr[{extra}]\" (or drop it from "
-                                 "train.loggers; RUN/metrics.jsonl is always written)")
+                                 f"{install_hint(extra)}, or drop it from train.loggers "
+                                 "(RUN/metrics.jsonl is always written)")
             out.append(name)
     return list(dict.fromkeys(out))
 
