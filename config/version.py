@@ -1,9 +1,7 @@
-"""msapr's version, as installed (``importlib.metadata``): written into every manifest,
-checkpoint, report and exported model."""
+"""msapr's version: written into every manifest, checkpoint, report and exported model.
 
-from importlib.metadata import PackageNotFoundError, version
+The one place it is set; pyproject.toml reads it from here (setuptools' ``attr:``, parsed
+without importing), so the installed metadata and this constant cannot disagree.
+"""
 
-try:
-    MSAPR_VERSION = version("msapr")
-except PackageNotFoundError:  # running from a source tree that is not installed
-    MSAPR_VERSION = "0+unknown"
+MSAPR_VERSION = "0.2.0"
