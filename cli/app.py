@@ -33,6 +33,7 @@ from msapr.cli import (
     verify,
 )
 from msapr.cli import config as config_cmd
+from msapr.cli.usage_errors import OneLineErrors
 from msapr.config.errors import MsaprError
 
 # What the msapr command sets before torch loads, unless the environment already says: OpenMP
@@ -51,6 +52,8 @@ def cpu_environment(env: MutableMapping[str, str]) -> dict[str, str]:
 
 app = typer.Typer(
     name="msapr",
+    # click's parser errors as one `error:` line, as main() prints msapr's own.
+    cls=OneLineErrors,
     help="Multi-scene absolute camera pose regression: pack datasets into shards, train one "
     "MS-Transformer for many scenes, evaluate it per scene.",
     no_args_is_help=True,

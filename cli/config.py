@@ -7,9 +7,10 @@ from pathlib import Path
 
 import typer
 from msapr.cli.choices import SettingsFormat
+from msapr.cli.shaping import option, shaping_overrides, with_length
 from msapr.config.errors import MsaprError
 from msapr.config.run import PRESETS, resolve
-from msapr.config.structured import load_file, parse_overrides, to_dict
+from msapr.config.structured import load_file, to_dict
 
 
 def command(
@@ -17,12 +18,28 @@ def command(
     config: list[Path] = typer.Option([], "--config", help="JSON, TOML or YAML settings "
                                       "file(s)."),
     set_: list[str] = typer.Option([], "--set", help="Override one setting: KEY=VALUE."),
+    steps: int = option("steps"),
+    epochs: float = option("epochs"),
+    batch_size: int = option("batch_size"),
+    seed: int = option("seed"),
+    checkpoint_every: int = option("checkpoint_every"),
+    device: str = option("device"),
+    dataset: list[str] = option("dataset"),
+    scene: list[str] = option("scene"),
+    mixing: str = option("mixing"),
+    threads: int = option("threads"),
+    logger: list[str] = option("logger"),
     fmt: SettingsFormat = typer.Option(SettingsFormat("json"), "--format", help="json, or yaml "
                                        "(needs PyYAML: pip install \"msapr[yaml]\")."),
 ) -> None:
-    """Print the resolved settings of a preset (+ files, + --set) as JSON or YAML."""
-    cfg = resolve(preset, [load_file(p) for p in config], parse_overrides(set_),
-                  sources=[str(p) for p in config])
+    """Print the resolved settings of a preset (+ files, + --set, + the options that shape a
+    run, as `msapr train` takes them) as JSON or YAML."""
+    overrides, length = shaping_overrides(
+        set_, steps=steps, epochs=epochs, batch_size=batch_size, seed=seed,
+        checkpoint_every=checkpoint_every, device=device, threads=threads, logger=logger,
+        dataset=dataset, scene=scene, mixing=mixing)
+    cfg = with_length(resolve(preset, [load_file(p) for p in config], overrides,
+                              sources=[str(p) for p in config]), length)
     if fmt == "json":
         typer.echo(json.dumps(to_dict(cfg), indent=2))
         return

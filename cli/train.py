@@ -7,25 +7,11 @@ from pathlib import Path
 from typing import Any
 
 import typer
+from msapr.cli.shaping import option, shaping_overrides, with_length
 from msapr.cli.storage import check_data, parse_storage_options, storage_option
 from msapr.config.errors import MsaprError
 from msapr.config.run import PRESETS, resolve
-from msapr.config.structured import ConfigError, load_file, merge, parse_overrides, to_dict
-
-
-def _overrides(set_: list[str], **options: Any) -> dict[str, Any]:
-    """``--set`` items, then the dedicated options (they win), as one nested dict."""
-    out = parse_overrides(set_)
-    for dotted, value in options.items():
-        if value is None or value == []:
-            continue
-        section, key = dotted.split(".")
-        if not isinstance(out.setdefault(section, {}), dict):
-            raise ConfigError(f"--set {section}={out[section]!r}: {section} is a table of "
-                              f"settings, not one value; set a key of it, e.g. --set "
-                              f"{dotted}=... (`msapr config --preset tiny` lists them)")
-        out[section][key] = value
-    return out
+from msapr.config.structured import load_file, merge
 
 
 def command(
@@ -42,22 +28,15 @@ def command(
                                       "prints)."),
     set_: list[str] = typer.Option([], "--set", help="Override one setting, KEY=VALUE, e.g. "
                                    "--set train.lr=3e-4. Repeatable."),
-    steps: int = typer.Option(None, help="Optimiser steps (train.steps; of every stage)."),
-    epochs: float = typer.Option(None, help="Passes over the training data instead of "
-                                 "--steps, at the global batch size (train.epochs; of every "
-                                 "stage)."),
-    batch_size: int = typer.Option(None, help="Images per step PER RANK (train.batch_size); "
-                                   "the global batch is this times the number of processes."),
-    seed: int = typer.Option(None, help="Seed of weights, data order and augmentation."),
-    checkpoint_every: int = typer.Option(None, help="Write RUN/last.pt and a periodic "
-                                         "checkpoint every N steps (train.checkpoint_every)."),
-    device: str = typer.Option(None, help="auto (CUDA when present), cpu, cuda or cuda:N."),
-    dataset: list[str] = typer.Option([], "--dataset", help="Train only on this dataset "
-                                      "(repeatable; default: every dataset in the packs)."),
-    scene: list[str] = typer.Option([], "--scene", help="Train only on this scene, "
-                                    "DATASET/SCENE or SCENE (repeatable; default: all)."),
-    mixing: str = typer.Option(None, help="How scenes share the batches: natural "
-                               "(by size), uniform, temperature or weights (data.mixing)."),
+    steps: int = option("steps"),
+    epochs: float = option("epochs"),
+    batch_size: int = option("batch_size"),
+    seed: int = option("seed"),
+    checkpoint_every: int = option("checkpoint_every"),
+    device: str = option("device"),
+    dataset: list[str] = option("dataset"),
+    scene: list[str] = option("scene"),
+    mixing: str = option("mixing"),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its "
                                 "last.pt exactly (same losses as if never stopped). "
                                 "`--resume auto`: continue when --out holds a last.pt, else "
@@ -69,11 +48,8 @@ def command(
     init_from: Path = typer.Option(None, "--init-from", help="Start a NEW run from this "
                                    "checkpoint's weights; scenes it does not know get new "
                                    "queries (incremental scenes)."),
-    threads: int = typer.Option(None, min=0, help="CPU compute threads (train.threads; "
-                                "default: the usable CPUs less one per 4 loader workers)."),
-    logger: list[str] = typer.Option([], "--logger", help="Also log to: tensorboard, mlflow, "
-                                     "wandb (repeatable; train.loggers, default auto: "
-                                     "TensorBoard when installed; metrics.jsonl always)."),
+    threads: int = option("threads"),
+    logger: list[str] = option("logger"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show progress, "
                                   "stage and validation lines (stderr)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="Print only the result and "
@@ -101,27 +77,16 @@ def command(
     from msapr.train.loop import run_training
     from msapr.train.resume import resolve_start
 
-    if steps is not None and epochs is not None:
-        raise MsaprError("--steps and --epochs both given: pass one")
     if json_out and not dry_run:
         raise MsaprError("--json goes with --dry-run (a training run writes RUN/metrics.jsonl)")
     if resume and resume_auto:
         raise MsaprError("pass --resume or --resume auto, not both")
     check_data(data)
     atomic.check_output_dir(out, "--out")
-    overrides = _overrides(
-        set_, **{
-            "train.steps": steps, "train.epochs": epochs if epochs is not None else (
-                0.0 if steps is not None else None),
-            "train.batch_size": batch_size, "train.seed": seed,
-            "train.checkpoint_every": checkpoint_every, "train.device": device,
-            "train.threads": threads, "train.loggers": logger,
-            "data.datasets": dataset, "data.scenes": scene, "data.mixing": mixing,
-        })
-    train_set = overrides.get("train")
-    length = {k: train_set.pop(k) for k in ("steps", "epochs")
-              if isinstance(train_set, dict) and k in train_set
-              and (steps is not None or epochs is not None)}
+    overrides, length = shaping_overrides(
+        set_, steps=steps, epochs=epochs, batch_size=batch_size, seed=seed,
+        checkpoint_every=checkpoint_every, device=device, threads=threads, logger=logger,
+        dataset=dataset, scene=scene, mixing=mixing)
     settings = _settings(preset, config, overrides, length,
                          parse_storage_options(storage_option))
     # With --resume (auto) the resolved settings are compared with the saved run's: only
@@ -185,18 +150,3 @@ def resume_argv(argv: list[str]) -> list[str]:
             out.append(argv[i])
         i += 1
     return out
-
-
-def with_length(cfg, length: dict[str, Any]):
-    """``--steps``/``--epochs`` are how long every stage trains: set them in the run's
-    settings and in each stage's overrides."""
-    if not length:
-        return cfg
-    cfg = merge(cfg, {"train": length})
-    if not cfg.stages:
-        return cfg
-    stages = []
-    for st in to_dict(cfg)["stages"]:
-        train = {**st["overrides"].get("train", {}), **length}
-        stages.append({**st, "overrides": {**st["overrides"], "train": train}})
-    return merge(cfg, {"stages": stages})
