@@ -217,6 +217,8 @@ def _pack(out: Path, sources, options: PackOptions, source_options, log: Log,
                 f"{result.format}, dataset {result.dataset!r}, {len(result.records)} records"
                 + (f", {len(result.rejects)} rejected" if result.rejects else "")
             )
+            for note in result.notes:
+                log(f"{result.dataset}: {note}")
             if result.dataset in packed:
                 raise MsaprError(
                     f"{src}: is dataset {result.dataset!r} like {packed[result.dataset]}, "

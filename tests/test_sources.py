@@ -681,6 +681,51 @@ def test_missing_split_file_fails_whatever_the_policy(tmp_path):
         load_source(str(root), SourceOptions(on_error="skip"))
 
 
+def _split_labels(root: Path) -> Path:
+    """The reference's label folder shape: ``labels.csv``'s rows again in per-split files
+    (every row twice across the folder), the all-rows file moved into the folder."""
+    write_csv(root, rows=4)
+    lines = (root / "labels.csv").read_text().splitlines()
+    folder = root / "labels"
+    folder.mkdir()
+    (root / "labels.csv").rename(folder / "all.csv")
+    for split in ("train", "test"):
+        rows = [line for line in lines[1:] if f",{split}," in line]
+        (folder / f"{split}.csv").write_text("\n".join([lines[0], *rows]) + "\n")
+    return folder
+
+
+def test_csv_folder_counts_rows_repeated_across_files_once(tmp_path, capsys):
+    folder = _split_labels(tmp_path)
+    opts = SourceOptions(convention="c2w", root=tmp_path)
+    res = load_source(f"csv:{folder}", opts)
+    assert len(res.records) == 4 and not res.rejects
+    assert sorted(r.split for r in res.records) == ["test", "test", "train", "train"]
+    assert res.notes == ["4 duplicate rows across files counted once"]
+    pack(tmp_path / "pack", [f"csv:{folder}"], PackOptions(workers=0), opts, log=print)
+    assert f"{res.dataset}: 4 duplicate rows across files counted once" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("edit, differs", [(("train,seq-01", "test,seq-01"), "split"),
+                                            ((",1,2,3,", ",1,2,4,"), "pose")])
+def test_csv_folder_names_both_rows_that_disagree(tmp_path, edit, differs):
+    folder = _split_labels(tmp_path)
+    train = folder / "train.csv"
+    rows = train.read_text().splitlines()
+    rows[2] = rows[2].replace(*edit)  # frame-000002's row, repeated from all.csv:4
+    train.write_text("\n".join(rows) + "\n")
+    opts = SourceOptions(convention="c2w", root=tmp_path)
+    where = re.escape(str(folder / "all.csv")) + ":4"
+    with pytest.raises(SourceError, match=(
+            rf"train.csv:3: chess/seq-01/frame-000002.color.png is listed again with a "
+            rf"different {differs} \(first at {where}\)")):
+        load_source(f"csv:{folder}", opts)
+    res = load_source(f"csv:{folder}", SourceOptions(convention="c2w", root=tmp_path,
+                                                     on_error="skip"))
+    assert len(res.records) == 4 and len(res.rejects) == 1
+    assert res.notes == ["3 duplicate rows across files counted once"]
+
+
 def test_csv_requires_a_convention(tmp_path):
     f = write_csv(tmp_path / "d")
     with pytest.raises(SourceError, match=r"labels.csv: .*pass --convention c2w\|w2c"):

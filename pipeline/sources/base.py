@@ -79,3 +79,5 @@ class SourceResult:
     # A mapped capture's account of its world, kept in the manifests (`msapr map`):
     # {"units": "m" | "sfm", "scenes": {scene: {"scale_source": ..., ...}}}; empty otherwise.
     capture: dict = field(default_factory=dict)
+    # What the reader noted of its input, for `pack` to show (e.g. repeated rows counted once).
+    notes: list[str] = field(default_factory=list)

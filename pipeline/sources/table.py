@@ -307,8 +307,9 @@ def load_tables(
     faults = Faults(dataset, options.on_error)
     images = DirTree(root, allow_outside=options.allow_outside)
     scenes: dict[str, str] = {}  # scene -> the first file naming it
-    seen: dict[str, str] = {}  # source -> location of its first row
+    seen: dict[str, tuple[Path, _Candidate]] = {}  # source -> its first row and file
     found: list[_Candidate] = []
+    repeated = 0  # rows that another file lists alike, counted once
     for file in files:
         table = read_table(file, mapping_for)
         for i in range(len(table.locations)):
@@ -319,11 +320,9 @@ def load_tables(
             if options.scenes and c.scene not in options.scenes:
                 continue
             if c.source in seen:
-                first = earlier(seen[c.source], c.location)
-                reason = f"{c.source} is listed again (first at {first})"
-                faults.sample(c.location, reason, c.source, c.scene)
+                repeated += _repeat(seen[c.source], file, c, faults)
                 continue
-            seen[c.source] = c.location
+            seen[c.source] = (file, c)
             found.append(c)
     chosen = select_scenes(list(scenes), options.scenes, ", ".join(map(str, files)))
     derived = frame_names([c.source for c in found], [(c.scene, c.seq) for c in found])
@@ -358,7 +357,33 @@ def load_tables(
             )
             records = to_records(dataset, kept, positions, orientations,
                                  hfov_deg=[v for v, k in zip(fovs, keep, strict=True) if k])
-    return finish(dataset, fmt, root, records, faults, {s: scenes[s] for s in chosen})
+    result = finish(dataset, fmt, root, records, faults, {s: scenes[s] for s in chosen})
+    if repeated:
+        result.notes.append(f"{repeated} duplicate row{'s' if repeated != 1 else ''} across "
+                            "files counted once")
+    return result
+
+
+def _differs(first: _Candidate, again: _Candidate) -> list[str]:
+    """What a second row of the same image says otherwise than its first."""
+    fields = [("scene", first.scene != again.scene), ("split", first.split != again.split),
+              ("seq", first.seq != again.seq), ("frame", first.frame != again.frame),
+              ("pose", first.numbers != again.numbers), ("hfov", first.hfov != again.hfov)]
+    return [name for name, differs in fields if differs]
+
+
+def _repeat(first: tuple[Path, _Candidate], file: Path, c: _Candidate, faults) -> int:
+    """1 when ``c`` repeats its image's first row from another file alike (label folders
+    such as the reference's list each scene's rows in its own file and again in one of
+    every scene); else 0 after reporting the repeat, naming both rows."""
+    first_file, prev = first
+    differs = _differs(prev, c)
+    if first_file != file and not differs:
+        return 1
+    other = f" with a different {' and '.join(differs)}" if differs else ""
+    reason = f"{c.source} is listed again{other} (first at {earlier(prev.location, c.location)})"
+    faults.sample(c.location, reason, c.source, c.scene)
+    return 0
 
 
 def detect(path: Path) -> Layout | None:
