@@ -266,10 +266,7 @@ def test_bad_training_settings_are_refused_before_the_run(cli, fault_pack, tmp_p
     run = tmp_path / "run"
     r = cli("train", "--data", fault_pack, "--out", run, "--preset", "tiny", "--no-progress",
             *args)
-    if r.code == 2 and "error: " not in r.err:  # refused by the option parser itself
-        assert option in r.err and "Traceback" not in r.err, r.err
-    else:
-        r.refused(option)
+    r.refused(option)  # by the option parser or the settings, one `error:` line either way
     assert not run.exists()
 
 
