@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
 import sys
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
@@ -35,7 +36,7 @@ class WorkerPool:
         if workers > 0:
             method = "fork" if sys.platform.startswith("linux") else "spawn"
             ctx = multiprocessing.get_context(method)
-            self._pool = ctx.Pool(workers, initializer=die_with_parent,
+            self._pool = ctx.Pool(workers, initializer=_start_worker,
                                   initargs=(os.getpid(),))
 
     def imap(self, fn: Callable[[Any], Any], items: Iterable[Any], n: int) -> Iterator[Any]:
@@ -57,3 +58,11 @@ class WorkerPool:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _start_worker(parent: int) -> None:
+    """A pool worker: it dies with its parent, and `close` ends it with SIGTERM quietly
+    (a handler a library installed in the parent, such as COLMAP's crash reporter that
+    prints a stack trace, is inherited through fork)."""
+    die_with_parent(parent)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
