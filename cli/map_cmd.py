@@ -29,6 +29,12 @@ def _fmt(v: float, unit: str) -> str:
     return f"{v:.2f}" if unit == "m" else f"{v:.3g}"
 
 
+def _others(summary: dict) -> str:
+    """The models beside the largest: merged ones by their frames, then the ones left out."""
+    merged = [f"{m['frames']} merged" for m in summary.get("merged_models", [])]
+    return ", ".join([*merged, *map(str, summary["other_models"])]) or "-"
+
+
 def _print_summary(result, console) -> None:
     from msapr.console import print_table
 
@@ -38,7 +44,7 @@ def _print_summary(result, console) -> None:
         rows.append([sc.name, f"{s['registered']}/{s['frames']}", str(len(s["walks"])),
                      f"{s['reprojection_error_px']:.2f}", f"{s['track_length']:.1f}",
                      str(s["points"]), s["scale_source"],
-                     ", ".join(map(str, s["other_models"])) or "-"])
+                     _others(s)])
     print_table("mapped scenes", ["scene", "registered", "walks", "reproj. px", "track",
                                   "points", "scale", "other models"], rows, "lrrrrrll",
                 console=console)
@@ -80,6 +86,9 @@ def command(
     align_to: Path = typer.Option(
         None, metavar="FILE", help="Known camera positions of some frames in metres (CSV or "
         "Parquet, columns image,x,y,z; scene too for several scenes): a robust similarity fit."),
+    merge: bool = typer.Option(
+        False, "--merge", help="With --align-to: models that matching could not join are "
+        "placed by their known positions (3 or more each) and kept with the largest."),
     align_max_error: float = typer.Option(
         0.5, metavar="M", help="With --align-to: a known position further than this from the "
         "fit is an outlier (metres)."),
@@ -101,7 +110,7 @@ def command(
                                 "of its walk."),
     cross_pairs: int = typer.Option(
         3000, help="The most frame pairs matched across walks (all pairs below it; above, "
-        "every walk subsampled evenly)."),
+        "every walk subsampled evenly; 0: none)."),
     vocab_tree: Path = typer.Option(
         None, metavar="FILE", help="A COLMAP vocabulary tree file: add retrieval pairs "
         "(not shipped: COLMAP's site has them)."),
@@ -132,7 +141,7 @@ def command(
         sampling=FrameSampling(max_size, fps, every),
         sfm=SfmSettings(camera_model.value, single_camera, mapper.value, overlap, cross_pairs,
                         vocab_tree, max_features, threads, seed),
-        scenes=tuple(scene))
+        scenes=tuple(scene), merge=merge)
     err = make_console(stderr=True)
     result = map_capture(capture, out, options,
                          log=(lambda _m: None) if quiet else (lambda m: err.print(m)))

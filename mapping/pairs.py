@@ -23,7 +23,11 @@ def _cross(walks: dict[str, list[str]], stride: int) -> set[tuple[str, str]]:
 
 
 def cross_stride(walks: dict[str, list[str]], cross_pairs: int) -> int:
-    """The smallest stride whose cross-walk pairs number at most ``cross_pairs`` (1: all)."""
+    """The smallest stride whose cross-walk pairs number at most ``cross_pairs`` (1: all);
+    0 for ``cross_pairs=0`` (no pairs across walks). A budget too small for even the first
+    frame of every walk keeps those first frames, so that the walks can still join."""
+    if cross_pairs == 0:
+        return 0
     longest = max((len(v) for v in walks.values()), default=1)
     for stride in range(1, longest + 1):
         counts = [len(v[::stride]) for v in walks.values()]
@@ -42,6 +46,6 @@ def frame_pairs(walks: dict[str, list[str]], overlap: int, cross_pairs: int
         for i, a in enumerate(names):
             pairs.update((a, b) for b in names[i + 1 : i + 1 + overlap])
     stride = cross_stride(walks, cross_pairs) if len(walks) > 1 else 1
-    if len(walks) > 1:
+    if len(walks) > 1 and stride > 0:
         pairs |= _cross(walks, stride)
     return sorted({(min(p), max(p)) for p in pairs}), stride

@@ -36,6 +36,7 @@ from msapr.mapping import sfm
 from msapr.mapping.capture import CaptureError, CaptureScene, find_scenes
 from msapr.mapping.frames import FrameSampling, prepare_scene
 from msapr.mapping.split import SplitRule
+from msapr.pipeline.sources.mapped import MERGED
 from msapr.storage.atomic import staged_dir, write_json
 
 MAP_FILE = "msapr-map.json"
@@ -69,11 +70,20 @@ class ScaleChoice:
 
 @dataclass(frozen=True)
 class MapOptions:
+    """``merge``: models that matching could not join are placed in the scene's frame by
+    their known positions (``--align-to``) and kept beside the largest."""
+
     split: SplitRule
     scale: ScaleChoice
     sampling: FrameSampling = field(default_factory=FrameSampling)
     sfm: sfm.SfmSettings = field(default_factory=sfm.SfmSettings)
     scenes: tuple[str, ...] = ()
+    merge: bool = False
+
+    def __post_init__(self) -> None:
+        if self.merge and self.scale.align_to is None:
+            raise CaptureError("--merge places the models that matching could not join by "
+                               "their known positions: give --align-to FILE too")
 
 
 @dataclass
@@ -95,7 +105,9 @@ class MapResult:
 
 def _poses(model) -> tuple[list[str], np.ndarray, np.ndarray]:
     """Registered frames' names, centres (N, 3) and c2w quaternions (N, 4), in name order."""
-    images = sorted(model.images.values(), key=lambda im: im.name)
+    registered = set(model.reg_image_ids())
+    images = sorted((im for i, im in model.images.items() if i in registered),
+                    key=lambda im: im.name)
     c2w = np.zeros((len(images), 4, 4))
     for i, im in enumerate(images):
         t = im.cam_from_world().inverse()
@@ -126,11 +138,11 @@ def _align(options: MapOptions, scene: str, several: bool, names, centres, orien
     return alignment.no_scale(centres, orientations)
 
 
-def _undistort(model, transform, work: Path, images: Path, target: Path, threads: int
+def _undistort(model, transform, aligned: Path, images: Path, target: Path, threads: int
                ) -> None:
-    """Apply ``transform`` to ``model`` and write the undistorted scene into ``target``."""
+    """Apply ``transform`` to ``model`` (written to ``aligned``) and write the undistorted
+    scene into ``target`` (``images/``, ``sparse/``)."""
     pc = sfm.pycolmap()
-    aligned = work / "aligned"
     shutil.rmtree(aligned, ignore_errors=True)
     aligned.mkdir(parents=True)
     model.transform(pc.Sim3d(transform.scale, pc.Rotation3d(transform.rotation),
@@ -144,6 +156,63 @@ def _undistort(model, transform, work: Path, images: Path, target: Path, threads
             shutil.rmtree(p)
         elif p.exists():
             p.unlink()
+
+
+MERGE_MIN_FRAMES = 5  # a smaller model's poses are too weakly constrained to keep
+MERGE_MIN_KNOWN = 4  # known positions of a placed model: one more than a similarity needs
+
+
+def _place_others(options: MapOptions, scene: CaptureScene, several: bool, others: list,
+                  frames: list[str], taken: list[str]) -> tuple[list, list]:
+    """With ``--merge``: each further model (largest first) placed by its known positions,
+    as ``(model, alignment, names, centres, orientations)``; and the models left out (fewer
+    than ``MERGE_MIN_FRAMES`` frames of their own, fewer than ``MERGE_MIN_KNOWN`` known
+    positions that fit, or ones that contradict it). A frame already in a kept model (the
+    mapper may register one frame in two models) stays there only."""
+    if not options.merge:
+        return [], list(others)
+    placed, unplaced = [], []
+    kept = set(taken)
+    for m in others:
+        for im in list(m.images.values()):
+            if im.name in kept and im.has_frame_id():
+                m.deregister_frame(im.frame_id)
+        names, centres, orientations = _poses(m)
+        if len(names) < MERGE_MIN_FRAMES:
+            if names:  # nothing left: every frame is in a kept model already
+                unplaced.append(m)
+            continue
+        mine = set(names)
+        elsewhere = {n: "in another model" for n in frames if n not in mine}
+        try:
+            m_al = _align(options, scene.name, several, names, centres, orientations,
+                          elsewhere, scene.walks)
+        except CaptureError:
+            unplaced.append(m)
+            continue
+        if m_al.details["inliers"] < MERGE_MIN_KNOWN:
+            unplaced.append(m)
+            continue
+        placed.append((m, m_al, names, centres, orientations))
+        kept |= mine
+    return placed, unplaced
+
+
+def _undistort_beside(model, transform, work: Path, images: Path, target: Path, k: int,
+                      threads: int) -> None:
+    """A placed model's undistorted frames into ``target/images`` and its model into
+    ``target/merged/<k>`` (what :func:`msapr.pipeline.sources.mapped.scene_models` reads)."""
+    part = work / f"undistorted-{k}"
+    shutil.rmtree(part, ignore_errors=True)
+    _undistort(model, transform, work / f"aligned-{k}", images, part, threads)
+    for src in sorted((part / "images").rglob("*")):
+        if src.is_file():
+            dst = target / "images" / src.relative_to(part / "images")
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            shutil.move(src, dst)
+    (target / MERGED).mkdir(exist_ok=True)
+    shutil.move(part / "sparse", target / MERGED / str(k))
+    shutil.rmtree(part, ignore_errors=True)
 
 
 def _split_of(options: MapOptions, scene: CaptureScene, names: list[str]) -> dict[str, str]:
@@ -201,17 +270,33 @@ def map_scene(scene: CaptureScene, out: Path, options: MapOptions, several: bool
     stats = {"reprojection_error_px": float(model.compute_mean_reprojection_error()),
              "track_length": float(model.compute_mean_track_length()),
              "points": int(model.num_points3D())}
+    placed, unplaced = _place_others(options, scene, several, models[1:], names, reg_names)
+    for _m, _al, m_names, _c, _o in placed:
+        for n in m_names:
+            reasons.pop(n, None)
+    threads = options.sfm.num_threads()
     with staged_dir(out / scene.name, replace=True) as target:
-        _undistort(model, al.transform, work, images, target, options.sfm.num_threads())
+        _undistort(model, al.transform, work / "aligned", images, target, threads)
+        for k, (m, m_al, *_rest) in enumerate(placed, 1):
+            _undistort_beside(m, m_al.transform, work, images, target, k, threads)
     seconds["undistortion"] = time.perf_counter() - t
-    splits = _split_of(options, scene, reg_names)
     pos, ori = al.transform.poses(centres, orientations)
+    for _m, m_al, m_names, m_c, m_o in placed:
+        m_pos, m_ori = m_al.transform.poses(m_c, m_o)
+        reg_names = [*reg_names, *m_names]
+        pos, ori = np.concatenate([pos, m_pos]), np.concatenate([ori, m_ori])
+    order = np.argsort(reg_names, kind="stable")
+    reg_names = [reg_names[i] for i in order]
+    pos, ori = pos[order], ori[order]
+    splits = _split_of(options, scene, reg_names)
     cov = _coverage(scene.name, reg_names, splits, pos, ori)
     summary = {
         "frames": len(names) + len(prepared.unusable), "registered": len(reg_names),
         "walks": {w.name: w.kind for w in scene.walks}, "units": al.units,
         "scale_source": al.source, "alignment": al.details, **stats,
-        "other_models": [m.num_reg_images() for m in models[1:]],
+        "other_models": [m.num_reg_images() for m in unplaced],
+        "merged_models": [{"frames": len(n), "scale_source": a.source, "alignment": a.details}
+                          for _m, a, n, _c, _o in placed],
         "matching": matched, "unregistered": dict(sorted(reasons.items())),
         "splits": splits, "coverage": [c.as_dict() for c in cov],
     }

@@ -22,6 +22,7 @@ from msapr.geometry.pose import (
 from msapr.geometry.similarity import fit_similarity
 from msapr.mapping.align import frame_key
 from msapr.pipeline.sources import colmap
+from msapr.pipeline.sources.mapped import scene_models
 
 
 def read_truth(file: Path) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray]]:
@@ -37,14 +38,12 @@ def read_truth(file: Path) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray
 
 
 def mapped_poses(scene_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """``walk/frame -> (centre, c2w quaternion)`` of a mapped scene's model."""
-
-    model = colmap.colmap_model(scene_dir)
-    entries = colmap.read_images_bin(model / "images.bin")
+    """``walk/frame -> (centre, c2w quaternion)`` of a mapped scene's models."""
     out = {}
-    for name, numbers, _camera, _where in entries:
-        c, q = pose_from_w2c(np.array(numbers[:4]), np.array(numbers[4:7]))
-        out[frame_key(name)] = (c, q)
+    for model in scene_models(scene_dir):
+        for name, numbers, _camera, _where in colmap.read_images_bin(model / "images.bin"):
+            c, q = pose_from_w2c(np.array(numbers[:4]), np.array(numbers[4:7]))
+            out[frame_key(name)] = (c, q)
     return out
 
 

@@ -200,6 +200,40 @@ def test_a_rerun_after_a_kill_finishes_the_map(mapped, capture):
     assert json.loads((out / "msapr-map.json").read_text())["scenes"]["room00"]
 
 
+def test_merge_places_the_models_matching_could_not_join(capture, tmp_path):
+    """With no pairs across walks, the walks map apart; --merge places the models of 5 frames
+    or more by their known positions, and the scene packs as one."""
+    from msapr.mapping.run import MapOptions, ScaleChoice, map_capture
+    from msapr.mapping.sfm import SfmSettings
+    from msapr.mapping.split import SplitRule
+    from msapr.mapping.truth import compare_with_truth
+    from msapr.pipeline.sources import SourceOptions, load_source
+
+    def run(out, merge):
+        options = MapOptions(split=SplitRule(test_walks=("walk-04",)),
+                             scale=ScaleChoice(align_to=capture / "truth.csv"),
+                             sfm=SfmSettings(threads=2, cross_pairs=0), merge=merge)
+        return map_capture(capture / "room00", out, options, log=lambda m: None).scenes[0]
+
+    alone = run(tmp_path / "alone", merge=False).summary
+    assert alone["registered"] < FRAMES * len(WALKS) and alone["other_models"]
+    merged = run(tmp_path / "merged", merge=True).summary
+    placed = [m["frames"] for m in merged["merged_models"]]
+    assert placed and all(n >= 5 for n in placed)
+    assert merged["registered"] - sum(placed) >= max(placed)  # the largest model, kept first
+    assert len(merged["unregistered"]) == FRAMES * len(WALKS) - merged["registered"]
+    report = compare_with_truth(tmp_path / "merged", capture / "truth.csv")["room00"]
+    assert report["registered"] == merged["registered"]  # no frame in two models
+    assert report["centre_error_median_of_extent"] < 0.02
+    records = load_source(str(tmp_path / "merged"), SourceOptions()).records
+    assert len(records) == merged["registered"]
+    assert sum(r.split == "test" for r in records) == sum(
+        s == "test" for s in merged["splits"].values())
+    with pytest.raises(CaptureError, match="--align-to"):
+        MapOptions(split=SplitRule(test_walks=("walk-04",)),
+                   scale=ScaleChoice(units="sfm"), merge=True)
+
+
 def test_videos_are_sampled_to_their_sharpest_frames(tmp_path):
     from msapr.mapping.capture import read_scene
     from msapr.mapping.frames import FrameSampling, prepare_scene
@@ -418,3 +452,5 @@ def test_frame_pairs_cover_each_walk_and_join_the_walks():
     few, stride = frame_pairs(walks, overlap=2, cross_pairs=40)
     assert stride > 1 and len(few) - len(within) <= 40
     assert {p[0].split("/")[0] + p[1].split("/")[0] for p in few} >= {"ab", "ac", "bc"}
+    none, stride = frame_pairs(walks, overlap=2, cross_pairs=0)
+    assert stride == 0 and set(none) == within

@@ -24,6 +24,16 @@ FORMAT = "map"
 OPTIONS = ("scenes",)
 DESCRIPTION = "a capture mapped by msapr map (msapr-map.json beside a COLMAP model per scene)"
 MAP_FILE = "msapr-map.json"
+MERGED = "merged"  # a scene's further models, placed in its frame by `msapr map --merge`
+
+
+def scene_models(project: Path) -> list[Path]:
+    """A mapped scene's COLMAP models: the main one (``sparse/``), then those ``--merge``
+    placed in the same frame by known positions (``merged/<k>/``)."""
+    main = colmap.colmap_model(project)
+    extra = sorted((project / MERGED).iterdir()) if (project / MERGED).is_dir() else []
+    found = [colmap.colmap_model(p) for p in extra if p.is_dir()]
+    return ([main] if main is not None else []) + [m for m in found if m is not None]
 
 
 def detect(path: Path) -> Layout | None:
@@ -73,13 +83,15 @@ def load(layout: Layout, options: SourceOptions) -> SourceResult:
     where = {}
     for scene in chosen:
         project = root / scene
-        model = colmap.colmap_model(project)
-        if model is None:
+        models = scene_models(project)
+        if not models:
             raise SourceError(f"{project}: no COLMAP model (sparse/images.bin); map the "
                               "scene again")
-        entries = colmap.read_model(model, faults, scene)
-        fovs = colmap.read_fovs(model)
-        entries = [(n, v, fovs.get(c), w) for n, v, c, w in entries]
+        entries = []
+        for model in models:  # camera ids are per model: each entry takes its own fov
+            fovs = colmap.read_fovs(model)
+            entries += [(n, v, fovs.get(c), w)
+                        for n, v, c, w in colmap.read_model(model, faults, scene)]
         images = project / "images"
         if not images.is_dir():
             raise SourceError(f"{project}: no images folder; map the scene again")
