@@ -209,10 +209,10 @@ def test_merge_places_the_models_matching_could_not_join(capture, tmp_path):
     from msapr.mapping.truth import compare_with_truth
     from msapr.pipeline.sources import SourceOptions, load_source
 
-    def run(out, merge):
+    def run(out, merge):  # one thread: COLMAP then makes the same models on every run
         options = MapOptions(split=SplitRule(test_walks=("walk-04",)),
                              scale=ScaleChoice(align_to=capture / "truth.csv"),
-                             sfm=SfmSettings(threads=2, cross_pairs=0), merge=merge)
+                             sfm=SfmSettings(threads=1, cross_pairs=0), merge=merge)
         return map_capture(capture / "room00", out, options, log=lambda m: None).scenes[0]
 
     alone = run(tmp_path / "alone", merge=False).summary
