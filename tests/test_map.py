@@ -23,13 +23,14 @@ WALKS = ("walk-01", "walk-02", "walk-03", "walk-04")
 
 
 def _options(**kw):
+    """Map options for the tests: one COLMAP thread, so a run makes the same model each time."""
     from msapr.mapping.run import MapOptions, ScaleChoice
     from msapr.mapping.sfm import SfmSettings
     from msapr.mapping.split import SplitRule
 
     scale = kw.pop("scale")
     return MapOptions(split=kw.pop("split", SplitRule(test_walks=("walk-04",))),
-                      scale=ScaleChoice(**scale), sfm=SfmSettings(threads=2), **kw)
+                      scale=ScaleChoice(**scale), sfm=SfmSettings(threads=1), **kw)
 
 
 @pytest.fixture(scope="module")
