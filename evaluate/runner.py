@@ -35,7 +35,6 @@ from msapr.manifests.baseline import SceneBaseline, TrainingPoses, training_pose
 from msapr.manifests.io import (
     column_array,
     position_units,
-    read_scenes,
     rows_of_scenes_by_split,
 )
 from msapr.model.checkpoint import LoadedModel, load_model
@@ -308,7 +307,7 @@ def evaluate(checkpoint: Path | str, packs: Sequence[Path | str], out: Path,
     baselines = {s: t.baseline() for s, t in training.items()}
     if opts.make_plots:
         bar.message("drawing the plots")
-    meta = _meta(checkpoint, loaded, packs, opts, sorted({d for d, _ in data_scenes}))
+    meta = _meta(checkpoint, loaded, packs, opts, selection)
     return write_outputs(out, pred, baselines, meta=meta, runtime=runtime, training=training,
                          make_plots=opts.make_plots,
                          run_dir=curves.run_of_checkpoint(checkpoint))
@@ -348,11 +347,12 @@ def _runtime(dev: torch.device, opts: EvalOptions, timing: dict[str, Any], wall:
 
 
 def _meta(checkpoint: Path, loaded: LoadedModel, packs: Sequence[Path], opts: EvalOptions,
-          datasets: Sequence[str]) -> dict[str, Any]:
-    units = {}
-    for pack in packs:
-        known = set(read_scenes(pack).column("dataset").to_pylist())
-        units |= {d: position_units(pack, d) for d in datasets if d in known and d not in units}
+          selection: Selection) -> dict[str, Any]:
+    by_name = {str(p): p for p in packs}
+    units: dict[str, str] = {}
+    for sc in selection.scenes:  # the selection knows which pack holds each dataset
+        if sc.dataset not in units:
+            units[sc.dataset] = position_units(by_name.get(sc.pack, sc.pack), sc.dataset)
     return {
         "msapr_version": MSAPR_VERSION,
         "checkpoint": {"path": str(checkpoint), "step": int(loaded.step),
