@@ -119,11 +119,17 @@ def find_scenes(capture: Path, only: list[str] | None = None) -> list[CaptureSce
             raise CaptureError(
                 f"{capture}: no walks found; a scene folder holds one sub-folder of photos or "
                 "one video file per walk (walk-01/, walk-02.mp4, ...)")
-    if only:
-        known = {s.name for s in scenes}
-        missing = [n for n in only if n not in known]
-        if missing:
-            raise CaptureError(f"--scene {missing[0]}: not a scene of {capture} (it has: "
-                               f"{', '.join(sorted(known))})")
-        scenes = [s for s in scenes if s.name in only]
-    return scenes
+    return pick_scenes(scenes, only, capture)
+
+
+def pick_scenes(scenes: list[CaptureScene], only: list[str] | None, capture: Path
+                ) -> list[CaptureScene]:
+    """``only`` the named scenes of ``scenes`` (all without names; each must exist)."""
+    if not only:
+        return scenes
+    known = {s.name for s in scenes}
+    missing = [n for n in only if n not in known]
+    if missing:
+        raise CaptureError(f"--scene {missing[0]}: not a scene of {capture} (it has: "
+                           f"{', '.join(sorted(known))})")
+    return [s for s in scenes if s.name in only]

@@ -33,7 +33,7 @@ from msapr.manifests.baseline import TrainingPoses
 from msapr.manifests.coverage import WalkCoverage, walk_coverage
 from msapr.mapping import align as alignment
 from msapr.mapping import sfm
-from msapr.mapping.capture import CaptureError, CaptureScene, find_scenes
+from msapr.mapping.capture import CaptureError, CaptureScene, find_scenes, pick_scenes
 from msapr.mapping.frames import FrameSampling, prepare_scene
 from msapr.mapping.split import SplitRule
 from msapr.pipeline.sources.mapped import MERGED
@@ -319,14 +319,15 @@ def map_capture(capture: Path, out: Path, options: MapOptions,
                 log: Callable[[str], None] = print) -> MapResult:
     """Map every scene of ``capture`` into ``out`` (see the module's docstring)."""
     capture, out = Path(capture), Path(out)
-    scenes = find_scenes(capture, list(options.scenes))
+    every = find_scenes(capture)
+    scenes = pick_scenes(every, list(options.scenes), capture)
     if out.resolve() == capture.resolve() or capture.resolve() in out.resolve().parents:
         raise CaptureError(f"--out {out}: inside the capture {capture}; map into another "
                            "folder (the capture is only read)")
     quiet = sfm.pycolmap()
     quiet.logging.minloglevel = 2  # COLMAP's per-image info lines; errors still show
     out.mkdir(parents=True, exist_ok=True)
-    several = len(scenes) > 1 or len(find_scenes(capture)) > 1
+    several = len(every) > 1
     results = [map_scene(s, out, options, several, log) for s in scenes]
     write_map_file(out, capture, results, options)
     return MapResult(out, results)
