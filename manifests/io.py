@@ -128,6 +128,10 @@ def read_table(path: Location | str, schema: pa.Schema) -> pa.Table:
                 f"{path}: column {field.name!r} has type {table.schema.field(field.name).type}, "
                 f"expected {field.type}; repack the dataset"
             )
+        if not field.nullable and table.column(field.name).null_count:
+            raise MsaprError(f"{path}: column {field.name!r} has "
+                             f"{table.column(field.name).null_count} empty value(s), where every "
+                             "row needs one; repack the dataset")
     return table.select(schema.names).cast(schema).replace_schema_metadata(meta)
 
 
