@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
+from msapr.cli.choices import DEVICE_HELP, complete_device
 
 
 def command(
@@ -13,7 +14,7 @@ def command(
                                  "preprocessing is applied)."),
     out: Path = typer.Option(..., "--out", "-o", help="Directory for the PNG files "
                              "(created; files of the same names are replaced)."),
-    device: str = typer.Option("auto", help="auto (CUDA when present), cpu, cuda, cuda:N."),
+    device: str = typer.Option("auto", help=DEVICE_HELP, autocompletion=complete_device),
 ) -> None:
     """Draw what the model attends to in IMAGE, as in the paper's figures 3 and 4.
 

@@ -1,7 +1,8 @@
 """The commands' enumerated options, one ``StrEnum`` per choice of :mod:`msapr.config.choices`
 (built from its values, so an option, a config file and ``--set`` accept the same strings);
 typer lists them in ``--help`` and shell completion offers them. Commands pass
-``option.value`` on to the library."""
+``option.value`` on to the library. Options whose values are open (``--device cuda:N``, a
+source ``--format``) keep plain strings and offer their usual values to completion."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from enum import StrEnum
 from typing import Any
 
 from msapr.config import choices
+from msapr.config.run import PRESETS
 
 
 def _options(name: str, choice: Any) -> type[StrEnum]:
@@ -27,3 +29,23 @@ Split = _options("Split", choices.Split)
 Precision = _options("Precision", choices.Precision)
 ExportFormat = _options("ExportFormat", choices.ExportFormat)
 SettingsFormat = _options("SettingsFormat", choices.SettingsFormat)
+Logger = _options("Logger", choices.Logger)
+Preset = StrEnum("Preset", [(name, name) for name in PRESETS])
+
+DEVICES = ("auto", "cpu", "cuda", "cuda:0", "cuda:1")
+DEVICE_HELP = "auto (CUDA when present), cpu, cuda, cuda:N."
+
+
+def completer(values):
+    """A typer ``autocompletion`` offering ``values`` that start with what was typed."""
+    return lambda incomplete: [v for v in values if v.startswith(incomplete)]
+
+
+complete_device = completer(DEVICES)
+
+
+def plain(value: Any) -> Any:
+    """An option's value as the library takes it: a choice's string, lists element-wise."""
+    if isinstance(value, list):
+        return [plain(v) for v in value]
+    return value.value if isinstance(value, StrEnum) else value

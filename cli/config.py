@@ -6,17 +6,17 @@ import json
 from pathlib import Path
 
 import typer
-from msapr.cli.choices import SettingsFormat
+from msapr.cli.choices import Logger, Mixing, Preset, SettingsFormat, plain
 from msapr.cli.shaping import option, shaping_overrides, with_length
 from msapr.config.errors import MsaprError
 from msapr.config.extras import install_hint
 from msapr.config.redact import redact
-from msapr.config.run import PRESETS, resolve
+from msapr.config.run import resolve
 from msapr.config.structured import load_file, to_dict
 
 
 def command(
-    preset: str = typer.Option("tiny", help=f"Preset to start from: {', '.join(PRESETS)}."),
+    preset: Preset = typer.Option(Preset("tiny"), help="Preset to start from."),
     config: list[Path] = typer.Option([], "--config", help="JSON, TOML or YAML settings "
                                       "file(s)."),
     set_: list[str] = typer.Option([], "--set", help="Override one setting: KEY=VALUE."),
@@ -28,9 +28,9 @@ def command(
     device: str = option("device"),
     dataset: list[str] = option("dataset"),
     scene: list[str] = option("scene"),
-    mixing: str = option("mixing"),
+    mixing: Mixing = option("mixing"),
     threads: int = option("threads"),
-    logger: list[str] = option("logger"),
+    logger: list[Logger] = option("logger"),
     fmt: SettingsFormat = typer.Option(SettingsFormat("json"), "--format", help="json, or yaml "
                                        "(needs PyYAML: the yaml extra)."),
 ) -> None:
@@ -40,7 +40,7 @@ def command(
         set_, steps=steps, epochs=epochs, batch_size=batch_size, seed=seed,
         checkpoint_every=checkpoint_every, device=device, threads=threads, logger=logger,
         dataset=dataset, scene=scene, mixing=mixing)
-    cfg = with_length(resolve(preset, [load_file(p) for p in config], overrides,
+    cfg = with_length(resolve(plain(preset), [load_file(p) for p in config], overrides,
                               sources=[str(p) for p in config]), length)
     if fmt == "json":
         typer.echo(json.dumps(redact(to_dict(cfg)), indent=2))

@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import typer
-from msapr.cli.choices import Split
+from msapr.cli.choices import DEVICE_HELP, Precision, Split, Verify, complete_device
 from msapr.cli.storage import check_data, parse_storage_options, storage_option
 
 
@@ -26,10 +26,11 @@ def command(
                                     "unique). Repeatable; default: every scene of the packs, "
                                     "each of which the model must know."),
     batch_size: int = typer.Option(32, min=1, help="Images per forward pass."),
-    device: str = typer.Option("auto", help="auto (CUDA when present), cpu, cuda, cuda:N."),
-    precision: str = typer.Option("fp32", help="fp32, or bf16: bfloat16 weights for the "
-                                  "backbone and transformers (faster on GPUs and on CPUs "
-                                  "with bf16 units; pose heads stay fp32)."),
+    device: str = typer.Option("auto", help=DEVICE_HELP, autocompletion=complete_device),
+    precision: Precision = typer.Option(Precision("fp32"), help="fp32, or bf16: bfloat16 "
+                                        "weights for the backbone and transformers (faster "
+                                        "on GPUs and on CPUs with bf16 units; pose heads stay "
+                                        "fp32)."),
     timing_images: int = typer.Option(32, min=0, help="Images timed one by one for the "
                                       "batch-1 inference time (0 skips it)."),
     workers: int = typer.Option(None, min=0, help="Stream worker processes (default: the "
@@ -41,8 +42,8 @@ def command(
                                 "one per 4 loader workers, or OMP_NUM_THREADS)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress; only the tables "
                                "and the files written."),
-    verify: str = typer.Option("always", help="Check each image's sha256 and pose against "
-                               "its manifest row as it is read (data.verify): always (a "
+    verify: Verify = typer.Option(Verify("always"), help="Check each image's sha256 and pose "
+                                  "against its manifest row as it is read (data.verify): always (a "
                                "report must not rest on tampered ground truth), or never."),
     storage_option: list[str] = storage_option(),
 ) -> None:
@@ -58,9 +59,9 @@ def command(
 
     check_data(data)
     options = EvalOptions(split=split.value, scenes=tuple(scene), batch_size=batch_size,
-                          device=device, precision=precision, timing_images=timing_images,
+                          device=device, precision=precision.value, timing_images=timing_images,
                           workers=workers, make_plots=plots, threads=threads,
-                          progress=not quiet, verify=verify,
+                          progress=not quiet, verify=verify.value,
                           storage_options=parse_storage_options(storage_option))
     report = evaluate(checkpoint, list(data), out, options)
     _print(report, out)

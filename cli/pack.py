@@ -6,7 +6,7 @@ import re
 from pathlib import Path
 
 import typer
-from msapr.cli.choices import Convention, ImageFormat, OnError, Position, QuatOrder
+from msapr.cli.choices import Convention, ImageFormat, OnError, Position, QuatOrder, completer
 from msapr.cli.storage import parse_storage_options, storage_option
 from msapr.config.errors import MsaprError
 from msapr.pipeline.sources.options import SourceOptions
@@ -71,7 +71,8 @@ def command(
         None, help="Dataset name (default: the root folder's name). One SOURCE only."
     ),
     fmt: str = typer.Option(
-        None, "--format", help=f"Force the format of every SOURCE: {', '.join(FORMATS)}."),
+        None, "--format", autocompletion=completer(FORMATS),
+        help=f"Force the format of every SOURCE: {', '.join(FORMATS)}."),
     root: Path = typer.Option(
         None, help=_for("root") + "the folder image paths are relative to."),
     convention: Convention = typer.Option(

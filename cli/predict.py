@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-from msapr.cli.choices import Precision
+from msapr.cli.choices import DEVICE_HELP, Precision, complete_device
 
 
 def command(
@@ -23,7 +23,7 @@ def command(
     out_json: Path | None = typer.Option(None, "--json", help="Write predictions, scenes, "
                                          "preprocessing and skipped files as JSON."),
     batch_size: int = typer.Option(16, min=1, help="Images per forward pass."),
-    device: str = typer.Option("auto", help="auto (CUDA when present), cpu, cuda, cuda:N."),
+    device: str = typer.Option("auto", help=DEVICE_HELP, autocompletion=complete_device),
     precision: Precision = typer.Option(Precision("fp32"), help="fp32, or bf16: bfloat16 "
                                         "weights for the backbone and transformers (faster on "
                                         "GPUs and on CPUs with bf16 units; pose heads stay "

@@ -7,6 +7,7 @@ from __future__ import annotations
 from typing import Any
 
 import typer
+from msapr.cli.choices import DEVICE_HELP, complete_device, plain
 from msapr.config.errors import MsaprError
 from msapr.config.structured import ConfigError, merge, parse_overrides, to_dict
 
@@ -22,7 +23,7 @@ OPTIONS: dict[str, tuple[str, dict[str, Any]]] = {
     "checkpoint_every": ("train.checkpoint_every", {
         "help": "Write RUN/last.pt and a periodic checkpoint every N steps "
         "(train.checkpoint_every)."}),
-    "device": ("train.device", {"help": "auto (CUDA when present), cpu, cuda or cuda:N."}),
+    "device": ("train.device", {"help": DEVICE_HELP, "autocompletion": complete_device}),
     "threads": ("train.threads", {"min": 0, "help": "CPU compute threads (train.threads; "
                                   "default: the usable CPUs less one per 4 loader workers)."}),
     "logger": ("train.loggers", {"decls": ["--logger"], "help": "Also log to: tensorboard, "
@@ -59,6 +60,7 @@ def shaping_overrides(set_: list[str], **values: Any) -> tuple[dict[str, Any], d
     for name, value in values.items():
         if value is None or value == []:
             continue
+        value = plain(value)
         dotted = OPTIONS[name][0]
         section, key = dotted.split(".")
         if not isinstance(out.setdefault(section, {}), dict):

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import typer
+from msapr.cli.choices import Logger, Mixing, Preset, plain
 from msapr.cli.shaping import option, shaping_overrides, with_length
 from msapr.cli.storage import check_data, parse_storage_options, storage_option
 from msapr.config.errors import MsaprError
@@ -20,7 +21,7 @@ def command(
                                    "for several packs. Scenes from all packs train together."),
     out: Path = typer.Option(..., "--out", help="Run directory: last.pt, best.pt, step-*.pt, "
                              "config.json, metrics.jsonl."),
-    preset: str = typer.Option(None, help="The recipe to start from: " + ", ".join(PRESETS)
+    preset: Preset = typer.Option(None, help="The recipe to start from: " + ", ".join(PRESETS)
                                + " (default: tiny; with --init-from: the source run's). Not "
                                "with --resume."),
     config: list[Path] = typer.Option([], "--config", help="JSON, TOML or YAML settings "
@@ -36,7 +37,7 @@ def command(
     device: str = option("device"),
     dataset: list[str] = option("dataset"),
     scene: list[str] = option("scene"),
-    mixing: str = option("mixing"),
+    mixing: Mixing = option("mixing"),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its "
                                 "last.pt exactly (same losses as if never stopped). "
                                 "`--resume auto`: continue when --out holds a last.pt, else "
@@ -49,7 +50,7 @@ def command(
                                    "checkpoint's weights; scenes it does not know get new "
                                    "queries (incremental scenes)."),
     threads: int = option("threads"),
-    logger: list[str] = option("logger"),
+    logger: list[Logger] = option("logger"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show progress, "
                                   "stage and validation lines (stderr)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="Print only the result and "
@@ -87,7 +88,7 @@ def command(
         set_, steps=steps, epochs=epochs, batch_size=batch_size, seed=seed,
         checkpoint_every=checkpoint_every, device=device, threads=threads, logger=logger,
         dataset=dataset, scene=scene, mixing=mixing)
-    settings = _settings(preset, config, overrides, length,
+    settings = _settings(plain(preset), config, overrides, length,
                          parse_storage_options(storage_option))
     # With --resume (auto) the resolved settings are compared with the saved run's: only
     # RESUMABLE_CHANGES may differ (msapr.train.resume names any other key).

@@ -27,7 +27,17 @@ OPTIONS = [
     ("pack", "quat_order", "QuatOrder"), ("synth", "layout", "Layout"),
     ("synth", "convention", "Convention"), ("config", "fmt", "SettingsFormat"),
     ("export", "fmt", "ExportFormat"), ("import-reference", "frame", "Convention"),
-    ("predict", "precision", "Precision"),
+    ("predict", "precision", "Precision"), ("eval", "precision", "Precision"),
+    ("eval", "verify", "Verify"), ("eval", "split", "Split"), ("train", "mixing", "Mixing"),
+    ("config", "mixing", "Mixing"), ("train", "logger", "Logger"), ("config", "logger", "Logger"),
+]
+# Options whose values are open or not a settings choice, and what completion offers.
+OPEN_OPTIONS = [
+    ("train", "preset", "paper", ["paper-7scenes", "paper-cambridge", "paper-multi", "paper"]),
+    ("config", "preset", "t", ["tiny"]), ("train", "device", "cu", ["cuda", "cuda:0", "cuda:1"]),
+    ("eval", "device", "", ["auto", "cpu", "cuda", "cuda:0", "cuda:1"]),
+    ("predict", "device", "c", ["cpu", "cuda", "cuda:0", "cuda:1"]),
+    ("attention", "device", "a", ["auto"]), ("pack", "fmt", "c", ["cambridge", "colmap", "csv"]),
 ]
 
 
@@ -110,6 +120,17 @@ def test_command_options_offer_the_values():
     for alias, enum in vars(cli_choices).items():
         if isinstance(enum, type) and issubclass(enum, str) and alias in ALIASES:
             assert [e.value for e in enum] == list(choices.values(ALIASES[alias]))
+
+
+@pytest.mark.parametrize("command, param, typed, offered", OPEN_OPTIONS)
+def test_open_options_offer_their_usual_values(command, param, typed, offered):
+    import typer.main
+    from msapr.cli.app import app
+
+    cmd = typer.main.get_command(app).commands[command]
+    ctx = cmd.make_context(command, [], resilient_parsing=True)
+    (option,) = [p for p in cmd.params if p.name == param]
+    assert [item.value for item in option.shell_complete(ctx, typed)] == offered
 
 
 def test_tables_keyed_by_a_choice_cover_it():
