@@ -21,6 +21,7 @@ import torch
 from msapr.config.errors import MsaprError
 from msapr.config.run import ModelConfig
 from msapr.model.efficientnet import EfficientNetTrunk
+from msapr.model.safe_load import load_tensors
 from torch import nn
 
 B0_URL = ("https://github.com/lukemelas/EfficientNet-PyTorch/releases/download/1.0/"
@@ -112,7 +113,7 @@ def read_state_dict(path: Path, option: str = "model.backbone_weights") -> dict:
     """An ``efficientnet_pytorch`` state dict from ``path`` (tensors only, never pickled code).
     A ``{"state_dict": ...}`` or ``{"model": ...}`` wrapper is unwrapped."""
     try:
-        sd = torch.load(path, map_location="cpu", weights_only=True)
+        sd = load_tensors(path)
     except Exception as e:
         raise MsaprError(
             f"{option}={path}: cannot read it as a state dict ({type(e).__name__}: "

@@ -46,6 +46,7 @@ from msapr.model.checkpoint import save_checkpoint
 from msapr.model.efficientnet import _beyond_cut
 from msapr.model.loss import PoseLoss
 from msapr.model.ms_transformer import build_model
+from msapr.model.safe_load import load_tensors
 
 _PREFIXES = (
     ("transformer_t.", "position.transformer."),
@@ -155,7 +156,7 @@ def read_reference_checkpoint(path: str | Path) -> dict[str, torch.Tensor]:
     if not path.is_file():
         raise MsaprError(f"{path}: no such reference checkpoint")
     try:
-        sd = torch.load(path, map_location="cpu", weights_only=True)
+        sd = load_tensors(path)
     except Exception as e:
         raise MsaprError(f"{path}: cannot read it as a state dict ({type(e).__name__})") from None
     if isinstance(sd, dict) and isinstance(sd.get("model_state_dict"), dict):
