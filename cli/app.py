@@ -118,7 +118,7 @@ def main() -> None:
     if "torch" not in sys.modules:
         cpu_environment(os.environ)
     try:
-        app(args=train.resume_argv(sys.argv[1:]))
+        app(args=train.resume_argv(sys.argv[1:]), obj={"process": True})
     except MsaprError as e:
         typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)
         sys.exit(2)

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import typer
 from msapr.cli.shaping import option, shaping_overrides, with_length
@@ -13,8 +14,12 @@ from msapr.config.errors import MsaprError
 from msapr.config.run import PRESETS, resolve
 from msapr.config.structured import load_file, merge
 
+if TYPE_CHECKING:
+    from msapr.train.loop import Trained
+
 
 def command(
+    ctx: typer.Context,
     data: list[str] = typer.Option(..., "--data", help="Pack (msapr pack): a folder or a URL "
                                    "(s3://bucket/pack, gs://, az://, https://, pipe:); repeat "
                                    "for several packs. Scenes from all packs train together."),
@@ -74,9 +79,12 @@ def command(
     command with `--resume auto` to continue.
     """
     from msapr.storage import atomic
+    from msapr.train import signals
     from msapr.train.loop import run_training
     from msapr.train.resume import resolve_start
 
+    if (ctx.obj or {}).get("process"):  # msapr's own process never dies of a stop signal
+        signals.hold()
     if json_out and not dry_run:
         raise MsaprError("--json goes with --dry-run (a training run writes RUN/metrics.jsonl)")
     if resume and resume_auto:
@@ -99,10 +107,22 @@ def command(
         plan = dry_run_plan(start.cfg, data, source=start.weights)
         typer.echo(json.dumps(plan, indent=2) if json_out else render_plan(plan))
         return
-    trained = run_training(start, data, out, progress=progress and not quiet)
+    with signals.StopSignals() as stop:
+        trained = run_training(start, data, out, progress=progress and not quiet, stop=stop)
+        _report(dataclasses.replace(trained, stopped=stop.received), out)
+
+
+def _report(trained: Trained, out: Path) -> None:
+    """The run's last lines: a stop (a signal after the last step is one too, and the log
+    says so whatever the progress setting), the checkpoint, skipped samples."""
+    from msapr.train.distributed import detect
+
     if not trained.last.is_file():  # a run must never claim a file it did not write
         raise MsaprError(f"the run ended without writing {trained.last}; please report this "
                          f"with {out / 'config.json'}")
+    line = trained.stop_line()
+    if line is not None and detect().is_main:
+        typer.echo(line, err=True)
     typer.echo(f"wrote {trained.last}")
     if trained.skipped:  # seen whatever the progress setting: it trained on less than its data
         typer.echo(f"skipped {sum(trained.skipped.values())} malformed sample(s) in "

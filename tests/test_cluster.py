@@ -97,7 +97,7 @@ def test_sigterm_then_the_same_command_with_resume_auto_gives_the_losses_of_one_
     stopped = read_checkpoint(cut / "last.pt")["step"]
     assert 4 <= stopped < STEPS
     text = (tmp_path / "cut.log").read_text()
-    assert f"stopped by SIGTERM after step {stopped}" in text and "--resume auto" in text
+    assert f"stopped by SIGTERM at step {stopped}" in text and "--resume auto" in text
 
     changed = subprocess.run(_command(packed, cut, "--set", "train.lr=0.1"),
                              capture_output=True, text=True, env=ENV)
@@ -122,3 +122,48 @@ def test_sigterm_then_the_same_command_with_resume_auto_gives_the_losses_of_one_
     assert done.returncode == 0, done.stderr
     assert _losses(cut) == b
     assert json.loads((cut / "config.json").read_text())["total_steps"] == STEPS
+
+
+# Runs `msapr train` in a process that signals itself at a known moment: while the command
+# resolves its settings (before the run), or as soon as the run has returned, and once more
+# while the interpreter exits.
+_SIGNAL_AT = """
+import atexit, os, signal, sys
+import msapr.train.loop as loop
+import msapr.train.resume as resume
+from msapr.cli.app import main
+
+def later(f):
+    def call(*a, **k):
+        out = f(*a, **k)
+        os.kill(os.getpid(), signal.SIGTERM)
+        return out
+    return call
+
+moment = sys.argv.pop(1)
+if moment == "before":
+    resume.resolve_start = later(resume.resolve_start)
+else:
+    loop.run_training = later(loop.run_training)
+atexit.register(lambda: os.kill(os.getpid(), signal.SIGTERM))
+sys.argv[0] = "msapr"
+main()
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("moment, step, then", [
+    ("before", 1, "run the same command with --resume auto to continue"),
+    ("after", 3, "the run is complete")])
+def test_sigterm_at_any_moment_exits_0_and_says_so_without_progress(packed, tmp_path, moment,
+                                                                   step, then):
+    run = tmp_path / "run"
+    cmd = _command(packed, run, "--no-progress")
+    cmd[cmd.index("--steps") + 1] = "3"
+    proc = subprocess.run([sys.executable, "-c", _SIGNAL_AT, moment, *cmd[3:]],
+                          capture_output=True, text=True, env=ENV, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    assert f"stopped by SIGTERM at step {step}: wrote {run / 'last.pt'}; {then}" in (
+        proc.stderr)
+    assert proc.stdout.strip().endswith(f"wrote {run / 'last.pt'}")
+    assert read_checkpoint(run / "last.pt")["step"] == step

@@ -20,6 +20,7 @@ write each stage's into ``RUN/stage-<name>/`` and keep ``RUN/last.pt`` the newes
 from __future__ import annotations
 
 import contextlib
+import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,7 +43,7 @@ from msapr.train.checkpoint import RunFolder
 from msapr.train.display import TrainingDisplay
 from msapr.train.plan import StagePlan, plan_stage
 from msapr.train.resume import Start, resolve_start
-from msapr.train.signals import StopSignals
+from msapr.train.signals import StopSignals, stop_line
 from msapr.train.stage import RunContext, Stage, scene_dicts
 from msapr.train.step import NonFiniteLoss, PoseTask, seed_everything
 from torch import nn
@@ -56,11 +57,22 @@ OnBatch = Callable[[int, dict[str, Any]], None]
 
 @dataclass(frozen=True)
 class Trained:
-    """A finished (or stopped) run: ``last``, its newest checkpoint, and ``skipped``, the
-    samples skipped per shard under ``data.on_error="skip"`` (all ranks together)."""
+    """A finished (or stopped) run: ``last``, its newest checkpoint; ``skipped``, the
+    samples skipped per shard under ``data.on_error="skip"`` (all ranks together); ``step``,
+    the run's step at the end; ``finished``: every step is done; ``stopped``: the stop
+    signal received (its name), if any."""
 
     last: Path
     skipped: dict[str, int]
+    step: int
+    finished: bool
+    stopped: str | None = None
+
+    def stop_line(self) -> str | None:
+        """The line a stopped run prints (``None``: no stop signal came)."""
+        if self.stopped is None:
+            return None
+        return stop_line(self.stopped, self.step, self.last, finished=self.finished)
 
 
 def train_stream(cfg: RunConfig, packs: Sequence[Path], env: distributed.DistEnv
@@ -97,15 +109,22 @@ def train(run_cfg: RunConfig | None, packs: Sequence[Path], out: Path, *, resume
     :class:`PoseTask` (model and loss) on every rank: hooks for tests and tools.
     """
     start = resolve_start(Path(out), lambda _base: run_cfg, resume=resume, init_from=init_from)
-    return run_training(start, packs, out, progress=progress, on_batch=on_batch,
-                        on_finish=on_finish).last
+    trained = run_training(start, packs, out, progress=progress, on_batch=on_batch,
+                           on_finish=on_finish)
+    line = trained.stop_line()
+    if line is not None and progress and distributed.detect().is_main:
+        print(line, file=sys.stderr)
+    return trained.last
 
 
 def run_training(start: Start, packs: Sequence[Path], out: Path, *, progress: bool = True,
                  on_batch: OnBatch | None = None,
-                 on_finish: Callable[[PoseTask], None] | None = None) -> Trained:
+                 on_finish: Callable[[PoseTask], None] | None = None,
+                 stop: StopSignals | None = None) -> Trained:
     """Run a resolved start (:func:`msapr.train.resume.resolve_start`) in ``out``; as
-    :func:`train` otherwise."""
+    :func:`train` otherwise. ``stop``: the stop signals to watch, entered by the caller
+    (else the run enters its own); one received after the last step still shows in
+    :attr:`Trained.stopped`."""
     env, cfg = distributed.detect(), start.cfg
     # Rank 0 alone writes the run, so it alone holds the run's lock: a second `msapr train`
     # into the same folder is refused before it writes anything there.
@@ -117,14 +136,15 @@ def run_training(start: Start, packs: Sequence[Path], out: Path, *, progress: bo
         owns_group = env.distributed and not torch.distributed.is_initialized()
         distributed.init(env, device)
         try:
-            with StopSignals() as stop:
-                run = _Run(start, list(packs), Path(out), env, device, stop=stop)
+            with StopSignals() if stop is None else contextlib.nullcontext(stop) as watched:
+                run = _Run(start, list(packs), Path(out), env, device, stop=watched)
                 task = run.run(progress=progress, on_batch=on_batch)
-            distributed.broadcast_buffers(task)
-            if on_finish is not None:
-                on_finish(task)
-            distributed.barrier()
-            return Trained(run.folder.last, run.skipped)
+                distributed.broadcast_buffers(task)
+                if on_finish is not None:
+                    on_finish(task)
+                distributed.barrier()
+            return Trained(run.folder.last, run.skipped, step=run.step,
+                           finished=run.step >= run.total, stopped=watched.received)
         finally:
             if owns_group:
                 distributed.shutdown()
@@ -147,6 +167,16 @@ class _Run:
         self.plans, self.streams = plan_run(cfg, self.packs, env)
         self.folder = RunFolder(out, len(self.plans))
         self.skips = (start.saved or {}).get("skipped") or []  # each rank's, as in last.pt
+        self.stopped_at: int | None = None  # the step a stop signal ended the run after
+
+    @property
+    def total(self) -> int:
+        return sum(p.steps for p in self.plans)
+
+    @property
+    def step(self) -> int:
+        """The run's step once it has run: where a stop signal ended it, else its last."""
+        return self.total if self.stopped_at is None else self.stopped_at
 
     @property
     def skipped(self) -> dict[str, int]:
@@ -202,7 +232,7 @@ class _Run:
             "msapr_version": MSAPR_VERSION, "world_size": self.env.world_size,
             "packs": [str(p) for p in self.packs],
             "stages": [p.describe() for p in self.plans],
-            "total_steps": sum(p.steps for p in self.plans),
+            "total_steps": self.total,
             "init_from": str(init_from) if init_from else None,
         })
 
@@ -238,10 +268,7 @@ class _Run:
             ctx.display.close()
             if ctx.log is not None:
                 ctx.log.close()
-        if stopped_at is not None:
-            ctx.display.message(f"stopped by {self.stop.received} after step {stopped_at}: "
-                                f"wrote {self.folder.last}; run the same command with "
-                                "--resume auto to continue")
+        self.stopped_at = stopped_at
         return task
 
     def _stages(self, ctx: RunContext, model: nn.Module, first: int, step0: int,

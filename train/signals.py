@@ -9,6 +9,10 @@ the checkpoint a requeued ``msapr train ... --resume auto`` continues from. Repe
 change nothing; Ctrl-C (SIGINT) still interrupts at once. The stream's loader workers ignore
 both signals (:mod:`msapr.pipeline.stream`: a scheduler signals every process of the job;
 the trainer ends its workers).
+
+``msapr train`` holds the two signals for its whole process (:func:`hold`): one that arrives
+before the run starts stops it after its first step, one after its last step changes
+nothing, so a stop signal never ends the process with its default status.
 """
 
 from __future__ import annotations
@@ -18,6 +22,36 @@ import threading
 from types import FrameType
 
 NAMES = ("SIGTERM", "SIGUSR1")
+
+_held: list[str] = []  # the first stop signal :func:`hold` recorded
+
+
+def _record(signum: int, frame: FrameType | None) -> None:
+    if not _held:
+        _held.append(signal.Signals(signum).name)
+
+
+def hold() -> None:
+    """From now on SIGTERM/SIGUSR1 are recorded, never fatal (the process's entry point;
+    :class:`StopSignals` takes a signal recorded before it over)."""
+    if threading.current_thread() is threading.main_thread():
+        for name in NAMES:
+            sig = getattr(signal, name, None)
+            if sig is not None:
+                signal.signal(sig, _record)
+
+
+def held() -> str | None:
+    """The stop signal :func:`hold` recorded, if any."""
+    return _held[0] if _held else None
+
+
+def stop_line(name: str, step: int, last: object, *, finished: bool) -> str:
+    """What a run stopped by ``name`` after ``step`` prints (also with --no-progress: the
+    log must tell a stop from a completed run)."""
+    then = ("the run is complete" if finished
+            else "run the same command with --resume auto to continue")
+    return f"stopped by {name} at step {step}: wrote {last}; {then}"
 
 
 class StopSignals:
@@ -34,6 +68,7 @@ class StopSignals:
                 sig = getattr(signal, name, None)
                 if sig is not None:
                     self._previous[sig] = signal.signal(sig, self._handle)
+            self.received = self.received or held()
         return self
 
     def _handle(self, signum: int, frame: FrameType | None) -> None:
