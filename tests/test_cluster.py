@@ -167,3 +167,83 @@ def test_sigterm_at_any_moment_exits_0_and_says_so_without_progress(packed, tmp_
         proc.stderr)
     assert proc.stdout.strip().endswith(f"wrote {run / 'last.pt'}")
     assert read_checkpoint(run / "last.pt")["step"] == step
+
+
+@pytest.mark.parametrize("nodelist, host", [
+    ("node07", "node07"), ("node[01-04,07]", "node01"), ("a1,b[2-3]", "a1"),
+    ("gpu[3,5-6],cpu1", "gpu3"), ("r[1-2]-n[08-09]", "r1-n08"), ("x-[2-3]-ib", "x-2-ib"),
+    (" n[0009] ", "n0009")])
+def test_the_first_host_of_a_slurm_node_list(nodelist, host):
+    from msapr.train.slurm import first_host
+
+    assert first_host(nodelist) == host
+
+
+@pytest.mark.parametrize("nodelist", ["", "node[1-2", "node]1[", "a[b[1]]", ",a"])
+def test_a_node_list_that_is_not_one_is_an_error(nodelist):
+    from msapr.config.errors import MsaprError
+    from msapr.train.slurm import first_host
+
+    with pytest.raises(MsaprError, match="first host of the SLURM node list"):
+        first_host(nodelist)
+
+
+def _slurm(rank: int, **extra: str) -> dict[str, str]:
+    return {"SLURM_STEP_ID": "0", "SLURM_PROCID": str(rank), "SLURM_STEP_NUM_TASKS": "2",
+            "SLURM_NTASKS": "2", "SLURM_LOCALID": str(rank), "SLURM_JOB_ID": "4711",
+            "SLURM_JOB_NODELIST": "gpu[12-13]", **extra}
+
+
+def test_a_slurm_job_step_gives_rank_world_size_and_where_the_ranks_meet(monkeypatch):
+    from msapr.train import distributed
+
+    for name in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
+        monkeypatch.delenv(name, raising=False)
+    for k, v in _slurm(1, SLURM_LOCALID="0").items():
+        monkeypatch.setenv(k, v)
+    env = distributed.detect()
+    assert (env.rank, env.world_size, env.local_rank) == (1, 2, 0)
+    assert env.init_method == f"tcp://gpu12:{10000 + 4711 % 20000}"
+    monkeypatch.setenv("MASTER_ADDR", "10.0.0.5")
+    monkeypatch.setenv("MASTER_PORT", "29511")
+    assert distributed.detect().init_method == "tcp://10.0.0.5:29511"
+    # torchrun's variables win (torchrun started by srun, one task per node).
+    monkeypatch.setenv("RANK", "3")
+    monkeypatch.setenv("WORLD_SIZE", "8")
+    env = distributed.detect()
+    assert (env.rank, env.world_size, env.init_method) == (3, 8, "")
+    # The batch script itself (no job step) is one process, whatever the allocation.
+    for name in ("RANK", "WORLD_SIZE", "SLURM_STEP_ID"):
+        monkeypatch.delenv(name)
+    assert distributed.detect().world_size == 1
+
+
+def _rank_env(**extra: str) -> dict[str, str]:
+    env = {k: v for k, v in ENV.items() if not k.startswith(("SLURM_", "TORCHELASTIC_"))
+           and k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "LOCAL_WORLD_SIZE",
+                         "MASTER_ADDR", "MASTER_PORT")}
+    return {**env, **extra}
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_two_processes_with_slurm_variables_train_one_run_of_two_ranks(packed, tmp_path):
+    run, port = tmp_path / "run", str(_free_port())
+    cmd = _command(packed, run, "--no-progress")
+    cmd[cmd.index("--steps") + 1] = "4"
+    procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                              env=_rank_env(**_slurm(r, SLURM_JOB_NODELIST="localhost",
+                                                     MASTER_PORT=port)))
+             for r in (0, 1)]
+    outs = [p.communicate(timeout=600)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    assert json.loads((run / "config.json").read_text())["world_size"] == 2
+    saved = read_checkpoint(run / "last.pt")
+    assert saved["step"] == 4 and saved["world_size"] == 2 and len(saved["stream"]) == 2

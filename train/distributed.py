@@ -1,7 +1,9 @@
-"""Data-parallel training across processes: torchrun's environment, the process group, helpers.
+"""Data-parallel training across processes: the job's layout, the process group, helpers.
 
 ``torchrun --nproc-per-node N --no-python msapr train ...`` starts N processes and sets
-``RANK``, ``WORLD_SIZE`` and ``LOCAL_RANK`` in each; without them the run is a single process.
+``RANK``, ``WORLD_SIZE`` and ``LOCAL_RANK`` in each; without them a SLURM job step (``srun
+msapr train ...``, one task per GPU: :mod:`msapr.train.slurm`) gives the layout, and outside
+both the run is a single process.
 The backend is NCCL when the run uses CUDA and gloo on the CPU. Every rank runs the same number
 of optimiser steps on its own part of the stream; only rank 0 writes files.
 """
@@ -16,6 +18,7 @@ from typing import Any
 import torch
 import torch.distributed as dist
 from msapr.config.errors import MsaprError
+from msapr.train import slurm
 
 # Validation runs on rank 0 while the other ranks wait in the next collective, so the group's
 # timeout must outlast a validation pass on a large dataset.
@@ -29,6 +32,7 @@ class DistEnv:
     rank: int = 0
     world_size: int = 1
     local_rank: int = 0
+    init_method: str = ""  # where the ranks meet ("": torchrun's MASTER_ADDR and MASTER_PORT)
 
     @property
     def is_main(self) -> bool:
@@ -50,13 +54,21 @@ def _env_int(name: str, default: int) -> int:
 
 
 def detect() -> DistEnv:
-    """The job layout from torchrun's environment variables (a single process without them)."""
-    world = _env_int("WORLD_SIZE", 1)
-    rank = _env_int("RANK", 0)
-    local = _env_int("LOCAL_RANK", rank)
+    """The job layout from torchrun's environment variables, else from a SLURM job step's
+    (a single process without either)."""
+    step = None
+    if not {"WORLD_SIZE", "RANK"} & os.environ.keys():
+        step = slurm.step_layout(os.environ)
+    if step is not None:
+        rank, world, local, method = step
+        source = "SLURM_PROCID and SLURM_STEP_NUM_TASKS"
+    else:
+        world, rank, method = _env_int("WORLD_SIZE", 1), _env_int("RANK", 0), ""
+        local = _env_int("LOCAL_RANK", rank)
+        source = "RANK and WORLD_SIZE"
     if world < 1 or not 0 <= rank < world:
-        raise MsaprError(f"RANK={rank} and WORLD_SIZE={world} from the environment do not fit")
-    return DistEnv(rank=rank, world_size=world, local_rank=local)
+        raise MsaprError(f"{source} from the environment do not fit: rank {rank} of {world}")
+    return DistEnv(rank=rank, world_size=world, local_rank=local, init_method=method)
 
 
 def init(env: DistEnv, device: torch.device) -> None:
@@ -66,8 +78,8 @@ def init(env: DistEnv, device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.set_device(device)
     backend = "nccl" if device.type == "cuda" else "gloo"
-    dist.init_process_group(backend=backend, rank=env.rank, world_size=env.world_size,
-                            timeout=_TIMEOUT)
+    dist.init_process_group(backend=backend, init_method=env.init_method or None,
+                            rank=env.rank, world_size=env.world_size, timeout=_TIMEOUT)
 
 
 def shutdown() -> None:
