@@ -29,6 +29,7 @@ from msapr.cli import (
     plot,
     predict,
     synth,
+    torchrun,
     train,
     verify,
 )
@@ -103,6 +104,7 @@ app.command("pack")(pack.command)
 app.command("inspect")(inspect_cmd.command)
 app.command("verify")(verify.command)
 app.command("train")(train.command)
+app.command("torchrun", context_settings=torchrun.CONTEXT)(torchrun.command)
 app.command("eval")(eval_cmd.command)
 app.command("plot")(plot.command)
 app.command("predict")(predict.command)

@@ -247,3 +247,65 @@ def test_two_processes_with_slurm_variables_train_one_run_of_two_ranks(packed, t
     assert json.loads((run / "config.json").read_text())["world_size"] == 2
     saved = read_checkpoint(run / "last.pt")
     assert saved["step"] == 4 and saved["world_size"] == 2 and len(saved["stream"]) == 2
+
+
+def test_msapr_torchrun_takes_the_stop_signals_off_the_agents_list():
+    from msapr.train.launch import torchrun_argv
+
+    tail = ["-m", "msapr", "train", "--out", "r"]
+    assert torchrun_argv(["--nproc-per-node", "2"], ["--out", "r"], env={}) == [
+        "--nproc-per-node", "2", "--signals-to-handle", "SIGINT,SIGHUP,SIGQUIT", *tail]
+    assert torchrun_argv(["--signals_to_handle", "SIGUSR1,SIGTERM,SIGUSR2"], ["--out", "r"],
+                         env={}) == ["--signals-to-handle", "SIGUSR2", *tail]
+    assert torchrun_argv(["--signals-to-handle=SIGTERM"], ["--out", "r"], env={}) == [
+        "--signals-to-handle", "SIGINT", *tail]
+    assert torchrun_argv([], ["--out", "r"], env={"PET_SIGNALS_TO_HANDLE": "SIGHUP"}) == [
+        "--signals-to-handle", "SIGHUP", *tail]
+
+
+def _torchrun(pack: Path, out: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "msapr", "torchrun", "--standalone", "--nproc-per-node", "2",
+            *_command(pack, out, "--no-progress", *extra)[3:]]
+
+
+def _signal_at(cmd: list[str], run: Path, step: int, sig: signal.Signals, log: Path) -> int:
+    """Start ``cmd``, send ``sig`` to it (torchrun's agent) once the run has logged ``step``;
+    its exit status."""
+    with log.open("w") as out:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=_rank_env())
+        deadline = time.monotonic() + 300
+        while not (run / "metrics.jsonl").exists() or not any(
+                r["step"] >= step for r in read_metrics(run / "metrics.jsonl", "train")):
+            assert proc.poll() is None, log.read_text()
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        proc.send_signal(sig)
+        return proc.wait(timeout=300)
+
+
+@pytest.mark.slow
+def test_two_torchrun_ranks_stop_on_sigterm_and_sigusr1_and_resume_exactly(packed, tmp_path):
+    whole = subprocess.run(_torchrun(packed, tmp_path / "whole"), capture_output=True,
+                           text=True, env=_rank_env(), timeout=600)
+    assert whole.returncode == 0, whole.stdout + whole.stderr
+
+    run, stops = tmp_path / "cut", []
+    for sig, after in ((signal.SIGTERM, 3), (signal.SIGUSR1, 3)):
+        log = tmp_path / f"{sig.name}.log"
+        at = (stops[-1] if stops else 0) + after
+        assert _signal_at(_torchrun(packed, run), run, at, sig, log) == 0, log.read_text()
+        stops.append(read_checkpoint(run / "last.pt")["step"])
+        text = log.read_text()
+        # Both ranks stopped after one step, rank 0 wrote last.pt and said so, once.
+        assert text.count("stopped by") == 1, text
+        assert f"stopped by {sig.name} at step {stops[-1]}: wrote {run / 'last.pt'}" in text
+    assert 3 <= stops[0] < stops[1] < STEPS
+
+    again = subprocess.run(_torchrun(packed, run), capture_output=True, text=True,
+                           env=_rank_env(), timeout=600)
+    assert again.returncode == 0, again.stdout + again.stderr
+    a, b = _losses(tmp_path / "whole"), _losses(run)
+    assert [s for s, _ in a] == [s for s, _ in b] == list(range(1, STEPS + 1))
+    assert np.allclose([v for _, v in a], [v for _, v in b], rtol=0, atol=1e-6)
+    saved = read_checkpoint(run / "last.pt")
+    assert saved["step"] == STEPS and saved["world_size"] == 2
