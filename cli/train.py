@@ -73,6 +73,9 @@ def command(
 
         torchrun --nproc-per-node N --no-python msapr train --data DIR --out RUN
 
+    (`msapr torchrun --nproc-per-node N train ...`: a stopped job exits 0; on SLURM
+    `srun msapr train ...` with one task per GPU needs no launcher.)
+
     Each rank reads its own part of the stream with --batch-size images per step; only rank 0
     writes. Interrupted runs continue with --resume. SIGTERM or SIGUSR1 (what SLURM and
     Kubernetes send before a kill) finish the step, write last.pt and exit 0; rerun the same

@@ -7,9 +7,10 @@ exits 1 even when every rank stopped cleanly. SIGUSR1, not in that list by defau
 the agent at once, and its workers (each in a session of its own) go on without it.
 
 :func:`launch` runs the same agent in this process with the two stop signals taken off its
-list: each is sent to the workers (:mod:`msapr.train.signals`: every rank finishes the same
-step and rank 0 writes ``last.pt``) while the agent goes on watching them, so the job ends
-with their status, 0 once they have stopped. The workers are found in ``/proc`` (Linux).
+list: each is sent to every worker once that worker handles it (a rank still starting gets
+it then; :mod:`msapr.train.signals`: every rank finishes the same step and rank 0 writes
+``last.pt``) while the agent goes on watching them, so the job ends with their status, 0
+once they have stopped. The workers and their handlers are read from ``/proc`` (Linux).
 """
 
 from __future__ import annotations
