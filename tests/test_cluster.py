@@ -234,19 +234,28 @@ def _free_port() -> int:
 
 
 @pytest.mark.slow
-def test_two_processes_with_slurm_variables_train_one_run_of_two_ranks(packed, tmp_path):
+def test_two_processes_with_slurm_variables_train_one_run_and_stop_together(packed, tmp_path):
     run, port = tmp_path / "run", str(_free_port())
     cmd = _command(packed, run, "--no-progress")
-    cmd[cmd.index("--steps") + 1] = "4"
     procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                               env=_rank_env(**_slurm(r, SLURM_JOB_NODELIST="localhost",
                                                      MASTER_PORT=port)))
              for r in (0, 1)]
+    deadline = time.monotonic() + 300
+    while not (run / "metrics.jsonl").exists() or not any(
+            r["step"] >= 3 for r in read_metrics(run / "metrics.jsonl", "train")):
+        assert all(p.poll() is None for p in procs), "a rank ended before it was signalled"
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    procs[1].send_signal(signal.SIGTERM)  # one rank's signal stops both after the same step
     outs = [p.communicate(timeout=600)[0] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outs
     assert json.loads((run / "config.json").read_text())["world_size"] == 2
     saved = read_checkpoint(run / "last.pt")
-    assert saved["step"] == 4 and saved["world_size"] == 2 and len(saved["stream"]) == 2
+    assert 3 <= saved["step"] < STEPS and saved["world_size"] == 2
+    assert len(saved["stream"]) == 2
+    assert f"stopped by SIGTERM at step {saved['step']}: wrote {run / 'last.pt'}" in outs[0]
+    assert "stopped by" not in outs[1]  # rank 0 alone reports, as it alone writes
 
 
 def test_msapr_torchrun_takes_the_stop_signals_off_the_agents_list():

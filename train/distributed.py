@@ -101,14 +101,14 @@ def all_mean(values: torch.Tensor) -> torch.Tensor:
     return values
 
 
-def any_rank(flag: bool, device: torch.device) -> bool:
-    """Whether ``flag`` is true on any rank (``flag`` itself in a single process): one small
-    all-reduce, so every rank must call it at the same step."""
+def max_rank(value: int, device: torch.device) -> int:
+    """The largest of the ranks' small ``value`` (``value`` itself in a single process): one
+    small all-reduce, so every rank must call it at the same step."""
     if dist.is_available() and dist.is_initialized():
-        t = torch.tensor([1.0 if flag else 0.0], device=device)
+        t = torch.tensor([float(value)], device=device)
         dist.all_reduce(t, op=dist.ReduceOp.MAX)
-        return bool(t.item() > 0)
-    return flag
+        return int(t.item())
+    return value
 
 
 def gather_objects(obj: Any) -> list[Any]:

@@ -34,7 +34,7 @@ from msapr.train.average import WeightAverage
 from msapr.train.checkpoint import RunFolder, capture_rng, restore_rng
 from msapr.train.display import TrainingDisplay
 from msapr.train.plan import StagePlan
-from msapr.train.signals import StopSignals
+from msapr.train.signals import NAMES, StopSignals
 from msapr.train.step import (
     PoseTask,
     amp_dtype,
@@ -329,12 +329,18 @@ class Stage:
 
     def _stop_requested(self, sync: bool) -> bool:
         """Whether a stop signal arrived. Under DDP the ranks decide together (any rank's
-        signal stops all), at the steps they synchronise anyway (``sync``)."""
-        run = self.run
-        received = self.stop is not None and self.stop.received is not None
-        if not run.env.distributed:
-            return received
-        return sync and distributed.any_rank(received, run.device)
+        signal stops all, and each takes its name), at the steps they synchronise anyway
+        (``sync``)."""
+        run, stop = self.run, self.stop
+        received = stop.received if stop is not None else None
+        if not run.env.distributed or stop is None:
+            return received is not None
+        if not sync:
+            return False
+        code = distributed.max_rank(NAMES.index(received) + 1 if received else 0, run.device)
+        if code and received is None:
+            stop.received = NAMES[code - 1]
+        return code > 0
 
     def _next_batch(self) -> dict[str, Any]:
         """The next batch holding samples (one whose every sample was skipped is passed
