@@ -20,7 +20,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from types import FrameType
 
 from msapr.config.errors import MsaprError
@@ -37,7 +37,7 @@ def _without_stop_signals(value: str) -> str:
 
 
 def torchrun_argv(launcher: Sequence[str], train: Sequence[str],
-                  env: dict[str, str] | None = None) -> list[str]:
+                  env: Mapping[str, str] | None = None) -> list[str]:
     """torchrun's arguments: the ``launcher`` options with SIGTERM and SIGUSR1 taken off
     ``--signals-to-handle`` (given there, in ``PET_SIGNALS_TO_HANDLE`` or torchrun's
     default), then ``python -m msapr train`` with the ``train`` arguments."""
@@ -49,7 +49,7 @@ def torchrun_argv(launcher: Sequence[str], train: Sequence[str],
             handled, i = launcher[i + 1], i + 2
             continue
         if arg.startswith(_OPTION + "="):
-            handled = arg.split("=", 1)[1]
+            handled = launcher[i].split("=", 1)[1]
         else:
             out.append(launcher[i])
         i += 1
