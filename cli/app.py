@@ -29,6 +29,7 @@ from msapr.cli import (
     plot,
     predict,
     synth,
+    torchrun,
     train,
     verify,
 )
@@ -103,6 +104,7 @@ app.command("pack")(pack.command)
 app.command("inspect")(inspect_cmd.command)
 app.command("verify")(verify.command)
 app.command("train")(train.command)
+app.command("torchrun", context_settings=torchrun.CONTEXT)(torchrun.command)
 app.command("eval")(eval_cmd.command)
 app.command("plot")(plot.command)
 app.command("predict")(predict.command)
@@ -118,7 +120,7 @@ def main() -> None:
     if "torch" not in sys.modules:
         cpu_environment(os.environ)
     try:
-        app(args=train.resume_argv(sys.argv[1:]))
+        app(args=train.resume_argv(sys.argv[1:]), obj={"process": True})
     except MsaprError as e:
         typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)
         sys.exit(2)
