@@ -33,6 +33,7 @@ Run folders (``RUN/last.pt``, the periodic and best checkpoints) are
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -113,11 +114,14 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
     try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as e:
+        with warnings.catch_warnings():  # torch's notes on an unknown pickle protocol
+            warnings.simplefilter("ignore")
+            ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception:  # torch's message advises loading with code execution: not repeated
         raise CheckpointError(
-            f"checkpoint {path} cannot be loaded safely (weights_only=True): {e}. msapr reads "
-            "only its own checkpoints, which hold tensors and plain data"
+            f"{path} is not an msapr checkpoint: it does not load as tensors and plain data "
+            "alone (a pickle of other objects, or a damaged file); msapr reads only the "
+            "checkpoints `msapr train` writes and never runs code from a file"
         ) from None
     if not isinstance(ckpt, dict):
         raise CheckpointError(f"{path} is not an msapr checkpoint (not a dict)")

@@ -98,9 +98,20 @@ def location(text: str | os.PathLike | RemotePath, options: dict | None = None
     if s.startswith("file://"):
         return Path(s[len("file://"):])
     if is_url(s):
+        _check_has_path(s)
         check_not_redacted(options or {}, "data.storage_options")  # a saved run's, not sent
         return RemotePath(s, "", options or {})
     return Path(s)
+
+
+def _check_has_path(url: str) -> None:
+    """An error for a URL with nothing after its ``scheme://`` (no bucket, host or path)."""
+    m = _SCHEME.match(url)
+    if m is not None and not url[m.end():].strip("/"):
+        scheme = m.group(1).lower()
+        where = "HOST" if scheme in ("http", "https") else "BUCKET"
+        raise MsaprError(f"{url}: the URL has no path; give the pack's location as "
+                         f"{scheme}://{where}/PATH")
 
 
 # --------------------------------------------------------------------------- retries

@@ -740,3 +740,24 @@ def test_a_manifest_cannot_name_a_shard_outside_its_pack(fault_pack, tmp_path, s
         inspect_pack(pack)
     report = verify_pack(pack, workers=0)
     assert [p.key for p in report.problems if "outside the pack" in p.what] == [key]
+
+
+# ----------------------------------------------------------------------------- 35 messages
+
+
+@pytest.mark.parametrize("url", ["http://", "s3://", "s3:///"])
+def test_a_url_with_no_path_says_so(cli, url):
+    scheme = url.split(":")[0]
+    line = cli("inspect", url).refused(url, "has no path", f"{scheme}://")
+    assert "NoneType" not in line, line
+
+
+def test_a_pickle_given_as_a_checkpoint_is_one_short_line(cli, tmp_path):
+    import pickle
+
+    path = tmp_path / "model.pt"
+    path.write_bytes(pickle.dumps({"step": 1, "model": Path("x")}))
+    image = tmp_path / "img.png"
+    Image.new("RGB", (64, 48)).save(image)
+    line = cli("predict", path, image).refused(str(path), "not an msapr checkpoint")
+    assert "weights_only" not in line, line

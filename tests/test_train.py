@@ -52,7 +52,7 @@ def test_reading_a_file_that_is_not_a_checkpoint_says_so(tmp_path):
     with pytest.raises(MsaprError, match="does not exist"):
         read_checkpoint(tmp_path / "missing.pt")
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(MsaprError, match="cannot be loaded safely"):
+    with pytest.raises(MsaprError, match="is not an msapr checkpoint"):
         read_checkpoint(tmp_path / "junk.pt")
     torch.save({"step": 1}, tmp_path / "partial.pt")
     with pytest.raises(MsaprError, match="missing model, config, scenes"):
@@ -65,8 +65,9 @@ def test_a_checkpoint_that_would_run_code_is_refused(tmp_path):
             return (os.system, ("echo pwned",))
 
     torch.save({"step": 0, "model": Evil(), "config": {}, "scenes": []}, tmp_path / "evil.pt")
-    with pytest.raises(MsaprError, match="weights_only"):
+    with pytest.raises(MsaprError, match="is not an msapr checkpoint") as e:
         read_checkpoint(tmp_path / "evil.pt")
+    assert "weights_only" not in str(e.value) and "\n" not in str(e.value), str(e.value)
 
 
 def test_metrics_log_drops_records_after_the_resume_step(tmp_path):
