@@ -217,7 +217,7 @@ def _load_yaml(text: str, path: Path) -> Any:
         node = loader.get_single_node()
         if node is None:
             return None
-        _no_repeated_keys(yaml, node, "", path)
+        _no_repeated_keys(yaml, node, path)
         return loader.construct_document(node)
     except yaml.MarkedYAMLError as e:
         mark = e.problem_mark or e.context_mark
@@ -227,20 +227,43 @@ def _load_yaml(text: str, path: Path) -> Any:
         loader.dispose()
 
 
-def _no_repeated_keys(yaml, node, where: str, path: Path) -> None:
-    """A key given twice in one table is an error, as in TOML (PyYAML keeps the last)."""
-    if isinstance(node, yaml.MappingNode):
-        seen: set[str] = set()
-        for key_node, value_node in node.value:
-            key = f"{where}.{key_node.value}" if where else str(key_node.value)
-            if key in seen:
-                raise ConfigError(f"config file {path} line {key_node.start_mark.line + 1}: "
-                                  f"setting {key} is given twice")
-            seen.add(key)
-            _no_repeated_keys(yaml, value_node, key, path)
-    elif isinstance(node, yaml.SequenceNode):
-        for i, item in enumerate(node.value):
-            _no_repeated_keys(yaml, item, f"{where}[{i}]", path)
+# Values a YAML settings file may hold with its aliases expanded: far more than any run's
+# settings, far fewer than a document of nested aliases ("billion laughs") expands to.
+MAX_YAML_VALUES = 10_000
+
+
+def _no_repeated_keys(yaml, root, path: Path) -> None:
+    """A key given twice in one table is an error, as in TOML (PyYAML keeps the last); so
+    is an alias inside its own anchor, or more than :data:`MAX_YAML_VALUES` values once the
+    aliases are expanded (the walk, and everything after it, stays bounded)."""
+    count = 0
+
+    def walk(node, where: str, ancestors: frozenset[int]) -> None:
+        nonlocal count
+        count += 1
+        if count > MAX_YAML_VALUES:
+            raise ConfigError(
+                f"config file {path} holds more than {MAX_YAML_VALUES} values once its "
+                "aliases are expanded (a YAML alias repeats all its anchor holds): no "
+                "settings need that many; write the settings out without nested aliases")
+        if id(node) in ancestors:
+            raise ConfigError(f"config file {path} line {node.start_mark.line + 1}: an alias "
+                              f"inside its own anchor (at {where or 'the top'}) never ends")
+        inner = ancestors | {id(node)}
+        if isinstance(node, yaml.MappingNode):
+            seen: set[str] = set()
+            for key_node, value_node in node.value:
+                key = f"{where}.{key_node.value}" if where else str(key_node.value)
+                if key in seen:
+                    raise ConfigError(f"config file {path} line {key_node.start_mark.line + 1}"
+                                      f": setting {key} is given twice")
+                seen.add(key)
+                walk(value_node, key, inner)
+        elif isinstance(node, yaml.SequenceNode):
+            for i, item in enumerate(node.value):
+                walk(item, f"{where}[{i}]", inner)
+
+    walk(root, "", frozenset())
 
 
 _YAML_LOADER = None

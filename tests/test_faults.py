@@ -761,3 +761,34 @@ def test_a_pickle_given_as_a_checkpoint_is_one_short_line(cli, tmp_path):
     Image.new("RGB", (64, 48)).save(image)
     line = cli("predict", path, image).refused(str(path), "not an msapr checkpoint")
     assert "weights_only" not in line, line
+
+
+# ----------------------------------------------------------------------------- 35 limits
+
+
+def _laughs(levels: int = 9) -> str:
+    """A YAML document of nested aliases: ten of the level below on each level."""
+    lines = ["a0: &a0 [x, x, x, x, x, x, x, x, x, x]"]
+    lines += [f"a{i}: &a{i} [" + ", ".join([f"*a{i - 1}"] * 10) + "]" for i in range(1, levels)]
+    return "\n".join([*lines, "train: {steps: 2}", ""])
+
+
+@pytest.mark.parametrize("text, words", [
+    (_laughs(), ("more than", "values once its aliases are expanded")),
+    ("train: &t\n  x: *t\n", ("alias inside its own anchor", "train.x")),
+])
+def test_yaml_aliases_are_expanded_within_a_budget(cli, fault_pack, tmp_path, text, words):
+    config = tmp_path / "run.yaml"
+    config.write_text(text)
+    r = cli("train", "--config", config, "--data", fault_pack, "--out", tmp_path / "run",
+            "--dry-run")
+    r.refused(f"config file {config}", *words)
+
+
+def test_yaml_aliases_within_the_budget_are_read(tmp_path):
+    from msapr.config.structured import load_file
+
+    config = tmp_path / "run.yaml"
+    config.write_text("train: &t {steps: 5}\nstages: [{name: a, train: *t}]\n")
+    assert load_file(config) == {"train": {"steps": 5}, "stages": [{"name": "a",
+                                                                    "train": {"steps": 5}}]}
