@@ -792,3 +792,17 @@ def test_yaml_aliases_within_the_budget_are_read(tmp_path):
     config.write_text("train: &t {steps: 5}\nstages: [{name: a, train: *t}]\n")
     assert load_file(config) == {"train": {"steps": 5}, "stages": [{"name": "a",
                                                                     "train": {"steps": 5}}]}
+
+
+@pytest.mark.parametrize("setting, words", [
+    ("train.steps=1e12", ("train.steps=1000000000000 is more than", "steps a stage may plan")),
+    ("train.epochs=1e12", ("train.epochs=1e+12 makes", "steps a stage may plan")),
+    ("train.steps=" + "1" * 23, ("train.steps=" + "1" * 23, "steps a stage may plan")),
+    ("train.lr_step=1", ("train.lr_step=1 decays the learning rate", "decays a stage may plan")),
+])
+def test_a_plan_past_its_limits_is_refused_not_listed(cli, fault_pack, tmp_path, setting,
+                                                      words):
+    extra = ["train.steps=100000"] if setting.startswith("train.lr_step") else []
+    r = cli("train", "--data", fault_pack, "--out", tmp_path / "run", "--dry-run",
+            *[f"--set={s}" for s in [*FAST, *extra, setting]])
+    r.refused(*words)

@@ -18,6 +18,7 @@ from typing import Any
 
 import torch
 from msapr.config.run import RunConfig
+from msapr.config.structured import ConfigError
 from msapr.model import build_model
 from msapr.pipeline.augment import has_jitter
 from torch import nn
@@ -79,14 +80,24 @@ class StagePlan:
         return out
 
 
-def milestones(cfg: RunConfig, steps: int, steps_per_epoch: int) -> list[int]:
-    """Stage steps after which the learning rate decays (those before the stage's end)."""
+# What one stage may plan: more steps than any run takes, and more decays than leave a
+# learning rate; a plan past them is an error, never a list that fills the memory.
+MAX_STAGE_STEPS = 10**9
+MAX_DECAYS = 10_000
+
+
+def _decay_period(cfg: RunConfig, steps_per_epoch: int) -> float | None:
+    """Stage steps between decays (None: no decays)."""
     tc = cfg.train
     if tc.lr_step_epochs > 0:
-        period = tc.lr_step_epochs * steps_per_epoch
-    elif tc.lr_step > 0:
-        period = tc.lr_step
-    else:
+        return tc.lr_step_epochs * steps_per_epoch
+    return float(tc.lr_step) if tc.lr_step > 0 else None
+
+
+def milestones(cfg: RunConfig, steps: int, steps_per_epoch: int) -> list[int]:
+    """Stage steps after which the learning rate decays (those before the stage's end)."""
+    period = _decay_period(cfg, steps_per_epoch)
+    if period is None:
         return []
     out, k = [], 1
     while round(k * period) < steps:
@@ -95,12 +106,43 @@ def milestones(cfg: RunConfig, steps: int, steps_per_epoch: int) -> list[int]:
     return out
 
 
+def _stage_steps(name: str, cfg: RunConfig, spe: int) -> int:
+    """The stage's steps (from ``train.epochs`` when set), refused past
+    :data:`MAX_STAGE_STEPS` (epochs before they are rounded, so no size overflows)."""
+    tc = cfg.train
+    planned = tc.epochs * spe if tc.epochs > 0 else tc.steps
+    if planned > MAX_STAGE_STEPS:
+        given = (f"train.epochs={tc.epochs:g} makes {planned:.6g} steps ({spe} per epoch), "
+                 "which is" if tc.epochs > 0 else f"train.steps={tc.steps} is")
+        raise ConfigError(f"{_stage(name)}{given} more than the {MAX_STAGE_STEPS} steps a "
+                          "stage may plan; give fewer (--steps, --epochs or --set)")
+    return max(1, math.ceil(planned - 1e-9)) if tc.epochs > 0 else tc.steps
+
+
+def _check_decays(name: str, cfg: RunConfig, steps: int, spe: int) -> None:
+    """An error when the stage would decay its learning rate more than :data:`MAX_DECAYS`
+    times (checked before the milestones are listed)."""
+    period = _decay_period(cfg, spe)
+    if period is not None and steps / period > MAX_DECAYS:
+        tc = cfg.train
+        every = (f"train.lr_step_epochs={tc.lr_step_epochs:g}" if tc.lr_step_epochs > 0
+                 else f"train.lr_step={tc.lr_step}")
+        raise ConfigError(
+            f"{_stage(name)}{every} decays the learning rate about {int(steps / period)} "
+            f"times in {steps} steps, more than the {MAX_DECAYS} decays a stage may plan; "
+            "decay less often, or train fewer steps")
+
+
+def _stage(name: str) -> str:
+    return "" if name == "main" else f"stage {name!r}: "
+
+
 def plan_stage(index: int, name: str, cfg: RunConfig, stream, world_size: int) -> StagePlan:
     """The plan of one stage from its settings and its training stream (whose selection,
-    mixing and epoch define the counts)."""
+    mixing and epoch define the counts); a :class:`ConfigError` past the limits of a plan."""
     spe = stream.batches_per_epoch
-    tc = cfg.train
-    steps = max(1, math.ceil(tc.epochs * spe - 1e-9)) if tc.epochs > 0 else tc.steps
+    steps = _stage_steps(name, cfg, spe)
+    _check_decays(name, cfg, steps, spe)
     n = [s.n for s in stream.selection.scenes]
     scenes = [{"dataset": d, "scene": s, "n_train": k, "p": round(p, 12),
                "draws_per_epoch": round(p * stream.epoch_samples, 3)}
