@@ -189,6 +189,7 @@ def iter_samples(src: str | Path | BinaryIO) -> Iterator[TarSample]:
 
 class _Source(Protocol):
     where: str
+    size: int | None
 
     def read(self, start: int, n: int) -> bytes: ...
 
@@ -261,11 +262,19 @@ def _image_ext(image: bytes, key: str, offset: int, size: int, base: str, ext: s
     return ext.lower() if base == key else _sniff(image)
 
 
-def _first_member_at(key: str, offset: int) -> int:
+def _first_member_at(src: _Source, key: str, offset: int, size: int) -> int:
+    """Where sample ``key``'s image header lies, refused before anything is read when the
+    manifest's ``offset`` and ``size`` do not fit in the shard."""
     start = offset - _BLOCK
     if start < 0:
         raise ShardReadError(f"the manifest places sample {key!r} at byte {offset}, before "
                              "any tar member")
+    if src.size is not None and offset + size > src.size:
+        where = "before" if offset > src.size else "inside"
+        raise ShardTruncated(
+            f"the file ends {where} sample {key!r} (at byte {src.size}, short of the {size} "
+            f"bytes the manifest places at byte {offset}: truncated, or the manifest was "
+            "edited?)")
     return start
 
 
@@ -273,7 +282,7 @@ def read_image_at(src: _Source, key: str, offset: int, size: int) -> TarSample:
     """Only the image of sample ``key`` (``size`` bytes at ``offset``, the manifest's), in one
     read: its tar header is checked as :func:`read_sample_at` checks it, the members after it
     are not read (a stream that has checked them already: ``data.verify``)."""
-    start = _first_member_at(key, offset)
+    start = _first_member_at(src, key, offset, size)
     buf = src.read(start, _BLOCK + size)
     base, ext = _image_header(buf[:_BLOCK], key, offset, size)
     image = buf[_BLOCK:]
@@ -291,7 +300,7 @@ def read_sample_at(src: _Source, key: str, offset: int, size: int) -> TarSample:
     names another member or size (the manifest and the shard disagree), or a shard that
     ends before the sample does (truncated).
     """
-    start = _first_member_at(key, offset)
+    start = _first_member_at(src, key, offset, size)
     win = _Window(src, start, _BLOCK + _padded(size) + 4 * _BLOCK)
     base, ext = _image_header(win.get(start, _BLOCK), key, offset, size)
     image = win.get(offset, size)

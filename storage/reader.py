@@ -22,10 +22,12 @@ CHUNK = 16 << 20  # bytes per range request when streaming without a cache
 class ByteSource(Protocol):
     """``read(start, n)``: up to ``n`` bytes at ``start`` (fewer only at the end of the
     file); ``where``: the file's path or URL for messages; ``remote``: whether reads go
-    over the network uncached (the caller then checks what it reads against its digests)."""
+    over the network uncached (the caller then checks what it reads against its digests);
+    ``size``: the file's size in bytes, None when unknown."""
 
     where: str
     remote: bool
+    size: int | None
 
     def read(self, start: int, n: int) -> bytes: ...
 
@@ -33,16 +35,19 @@ class ByteSource(Protocol):
 
 
 class LocalSource:
-    """A local file (or an already open descriptor of one), read with ``pread``."""
+    """A local file (or an already open descriptor of one), read with ``pread``; a read
+    never asks for more than the file holds (a size from a damaged manifest or header
+    allocates nothing)."""
 
     remote = False
 
     def __init__(self, path: Path | str, fd: int | None = None, where: str | None = None):
         self.where = where or str(path)
         self._fd = os.open(path, os.O_RDONLY) if fd is None else fd
+        self.size = os.fstat(self._fd).st_size
 
     def read(self, start: int, n: int) -> bytes:
-        return os.pread(self._fd, n, start)
+        return os.pread(self._fd, max(0, min(n, self.size - start)), start)
 
     def close(self) -> None:
         if self._fd >= 0:
@@ -62,7 +67,7 @@ class RangeSource:
 
     def __init__(self, remote: RemotePath, size: int | None = None, *, chunk: int = CHUNK,
                  retry: Retry = DEFAULT_RETRY):
-        self.where = remote.url
+        self.where, self.size = remote.url, size
         self._remote, self._size, self._chunk, self._retry = remote, size, chunk, retry
         self._start, self._buf = 0, b""
         self.requests = 0

@@ -806,3 +806,25 @@ def test_a_plan_past_its_limits_is_refused_not_listed(cli, fault_pack, tmp_path,
     r = cli("train", "--data", fault_pack, "--out", tmp_path / "run", "--dry-run",
             *[f"--set={s}" for s in [*FAST, *extra, setting]])
     r.refused(*words)
+
+
+@pytest.mark.parametrize("verify", ["always", "never"])
+def test_a_manifest_size_past_the_shard_is_refused_before_it_is_read(fault_pack, tmp_path,
+                                                                     verify):
+    from msapr.config.errors import MsaprError
+    from msapr.config.run import DataConfig
+    from msapr.manifests.io import manifest_paths
+    from msapr.pipeline.stream import SceneStream
+
+    pack = shutil.copytree(fault_pack, tmp_path / "pack")
+    path = next(p for p in manifest_paths(pack) if p.name.endswith("-train.parquet"))
+    table = pq.read_table(path)
+    rows = table.to_pylist()
+    rows[0]["size"] = 10**12
+    pq.write_table(type(table).from_pylist(rows, schema=table.schema), path)
+    s = SceneStream([pack], DataConfig(val_fraction=0, verify=verify), batch_size=4,
+                    mode="once")
+    with pytest.raises(MsaprError) as e:
+        list(s.loader())
+    for w in (rows[0]["shard"], repr(rows[0]["key"]), f"{10**12} bytes", "manifest"):
+        assert w in str(e.value), (w, str(e.value))
