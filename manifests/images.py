@@ -18,6 +18,7 @@ from typing import BinaryIO
 
 import numpy as np
 from msapr.config.errors import MsaprError
+from msapr.storage.regular import NotARegularFile, open_regular_file
 from PIL import Image, UnidentifiedImageError
 
 try:  # kornia's libjpeg-turbo decoder, faster than PIL's decode + copy (bench/RESULTS.md)
@@ -136,6 +137,9 @@ def open_image(src: bytes | str | Path | BinaryIO, formats: list[str] | None = N
     file's (see :func:`to_rgb`). ``img.info["full_size"]`` keeps the ``(width, height)``
     before a reduced-scale decode.
     """
+    if isinstance(src, (str, os.PathLike)):
+        with _image_file(src) as f:
+            return open_image(f, formats, draft_short)
     fp = io.BytesIO(src) if isinstance(src, bytes) else src
     limit = max_pixels()
     try:
@@ -149,15 +153,24 @@ def open_image(src: bytes | str | Path | BinaryIO, formats: list[str] | None = N
             img.info["full_size"] = (w, h)
     except ImageFault:
         raise
-    except FileNotFoundError:
-        raise ImageFault("no such file") from None
-    except IsADirectoryError:
-        raise ImageFault("is a directory, not an image") from None
     except UnidentifiedImageError:
         raise ImageFault("cannot decode image (not an image Pillow can read)") from None
     except Exception as e:  # Pillow raises OSError, SyntaxError, ValueError, zlib.error, ...
         raise ImageFault(f"cannot decode image ({type(e).__name__}: {e})") from None
     return img
+
+
+def _image_file(path: str | os.PathLike) -> BinaryIO:
+    """The image file ``path`` opened for reading, only when it is a regular file (a FIFO
+    or a device named as an image would block or never end)."""
+    try:
+        return open_regular_file(path)
+    except NotARegularFile as e:
+        raise ImageFault(f"is {e.what}, not an image file") from None
+    except FileNotFoundError:
+        raise ImageFault("no such file") from None
+    except OSError as e:
+        raise ImageFault(f"cannot be read ({e.strerror})") from None
 
 
 def has_signature(data: bytes, ext: str) -> bool:

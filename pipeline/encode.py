@@ -17,6 +17,7 @@ from msapr.config.choices import ImageFormat, check
 from msapr.config.errors import MsaprError
 from msapr.manifests.images import IMAGE_FORMATS, ImageFault, open_image, resized_size, to_rgb
 from msapr.pipeline.sources.archives import read_member
+from msapr.storage.regular import NotARegularFile, read_regular
 from PIL import Image
 
 
@@ -85,8 +86,7 @@ def read_source(path: str, member: str | None) -> bytes:
     """The bytes of a record's image: the file ``path``, or the entry ``member`` of the zip
     ``path`` (as :meth:`Record.read_bytes`, from plain values a worker can unpickle)."""
     if member is None:
-        with open(path, "rb") as f:
-            return f.read()
+        return read_regular(path)
     return read_member(Path(path), member)
 
 
@@ -96,6 +96,8 @@ def encode_file(path: str, member: str | None, spec: EncodeSpec) -> Encoded | st
         data = read_source(path, member)
     except FileNotFoundError:
         return "missing image file"
+    except NotARegularFile as e:
+        return f"the image is {e.what}, not a file"
     except Exception as e:  # OSError, a missing zip entry, a broken archive
         return f"cannot read image ({type(e).__name__}: {e})"
     if not data:

@@ -271,8 +271,9 @@ def _select_scene(index: int, ident: Scene, pack: Path | RemotePath, found: dict
         # A remote pack's shards are not checked one by one here (a request each): a
         # missing one is an error naming it when it is read.
         if not isinstance(path, RemotePath) and not path.is_file():
+            what = "is not a regular file" if path.exists() else "does not exist"
             raise SelectionError(
-                f"{path} is listed in {pack / 'manifests'} but does not exist; "
+                f"{path} is listed in {pack / 'manifests'} but {what}; "
                 f"check the pack with `msapr verify {pack}`"
             )
         kept = _kept(g.keys, part, below)

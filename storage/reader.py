@@ -14,6 +14,7 @@ import os
 from pathlib import Path
 from typing import Protocol
 
+from msapr.storage.regular import open_regular
 from msapr.storage.remote import DEFAULT_RETRY, RemotePath, Retry
 
 CHUNK = 16 << 20  # bytes per range request when streaming without a cache
@@ -42,8 +43,8 @@ class LocalSource:
     remote = False
 
     def __init__(self, path: Path | str, fd: int | None = None, where: str | None = None):
-        self.where = where or str(path)
-        self._fd = os.open(path, os.O_RDONLY) if fd is None else fd
+        self.where, self._fd = where or str(path), -1  # nothing to close if the open fails
+        self._fd = open_regular(path) if fd is None else fd
         self.size = os.fstat(self._fd).st_size
 
     def read(self, start: int, n: int) -> bytes:

@@ -828,3 +828,87 @@ def test_a_manifest_size_past_the_shard_is_refused_before_it_is_read(fault_pack,
         list(s.loader())
     for w in (rows[0]["shard"], repr(rows[0]["key"]), f"{10**12} bytes", "manifest"):
         assert w in str(e.value), (w, str(e.value))
+
+
+def _special(kind: str, tmp_path: Path) -> Path:
+    """A path named like an image that is no regular file: a FIFO, a folder, a device."""
+    if kind == "device":
+        return Path("/dev/zero")  # reads without end
+    path = tmp_path / "image.png"
+    os.mkfifo(path) if kind == "fifo" else path.mkdir()
+    return path
+
+
+@pytest.mark.parametrize("kind, what", [("fifo", "a FIFO"), ("folder", "a folder"),
+                                        ("device", "a character device")])
+def test_only_regular_files_are_opened_as_images(tiny_checkpoint, tmp_path, kind, what):
+    image = _special(kind, tmp_path)
+
+    def msapr(*args) -> subprocess.CompletedProcess:  # a blocking open fails, never hangs
+        return subprocess.run([sys.executable, "-m", "msapr", *map(str, args)], text=True,
+                              capture_output=True, timeout=120)
+
+    r = msapr("attention", tiny_checkpoint[0], image, "--out", tmp_path / "att")
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("error: ")]
+    assert r.returncode == 2 and "Traceback" not in r.stderr and len(lines) == 1, r.stderr
+    assert f"{image}: is {what}" in lines[0] and "not an image file" in lines[0], lines
+    if kind != "fifo":  # predict reads the images in a folder (here none)
+        return
+    # predict names each file it cannot use and goes on (exit 1: no image was read)
+    r = msapr("predict", tiny_checkpoint[0], image)
+    assert r.returncode == 1 and f"{image}: is {what}" in r.stderr, r.stderr
+
+
+def _unblocked(fn, fifo: Path, seconds: float = 60):
+    """``fn()`` in a thread, its result or error; an open of ``fifo`` that blocks is let go
+    (a writer opens it) and fails the test, so a regression fails rather than hangs."""
+    import threading
+
+    out: dict = {}
+
+    def run() -> None:
+        try:
+            out["value"] = fn()
+        except BaseException as e:  # handed to the test's thread
+            out["error"] = e
+
+    worker = threading.Thread(target=run, daemon=True)
+    worker.start()
+    worker.join(seconds)
+    if worker.is_alive():
+        with open(fifo, "wb"):
+            pass
+        worker.join(seconds)
+        pytest.fail(f"opening the FIFO {fifo} blocked")
+    if "error" in out:
+        raise out["error"]
+    return out.get("value")
+
+
+def test_a_shard_that_is_a_fifo_is_refused_not_waited_on(fault_pack, tmp_path):
+    from msapr.config.errors import MsaprError
+    from msapr.config.run import DataConfig
+    from msapr.pipeline.stream import SceneStream
+    from msapr.storage.reader import LocalSource
+
+    pack = shutil.copytree(fault_pack, tmp_path / "pack")
+    shard = next((pack / "shards").rglob("train-*.tar"))
+    shard.unlink()
+    os.mkfifo(shard)
+    for attempt in (lambda: list(SceneStream([pack], DataConfig(val_fraction=0), batch_size=4,
+                                             mode="once").loader()),
+                    lambda: LocalSource(shard)):  # what the stream's workers open
+        with pytest.raises(MsaprError, match="not a regular file") as e:
+            _unblocked(attempt, shard)
+        assert str(shard) in str(e.value), str(e.value)
+
+
+@pytest.mark.parametrize("member", ["color.png", "pose.txt"])
+def test_pack_refuses_a_fifo_in_a_source_tree(cli, synth_7scenes, tmp_path, member):
+    src = shutil.copytree(synth_7scenes, tmp_path / "src", symlinks=True)
+    fifo = sorted(src.rglob(f"frame-*.{member}"))[0]
+    fifo.unlink()
+    os.mkfifo(fifo)
+    r = _unblocked(lambda: cli("pack", src, "--out", tmp_path / "pack", "--workers", "0",
+                               "--quiet"), fifo)
+    r.refused(fifo.name, "a FIFO", "not a file")

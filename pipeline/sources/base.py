@@ -12,6 +12,7 @@ from pathlib import Path
 
 from msapr.config.choices import Split
 from msapr.pipeline.sources.archives import read_member
+from msapr.storage.regular import read_regular
 
 
 @dataclass(frozen=True)
@@ -52,7 +53,7 @@ class Record:
 
     def read_bytes(self) -> bytes:
         if self.member is None:
-            return self.path.read_bytes()
+            return read_regular(self.path)
         # Archives stay open per process: reopening one per record re-parses its directory.
         return read_member(self.path, self.member)
 

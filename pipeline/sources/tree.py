@@ -19,6 +19,7 @@ from pathlib import Path
 
 from msapr.pipeline.sources import archives
 from msapr.pipeline.sources.errors import SourceError
+from msapr.storage.regular import NotARegularFile, read_regular
 
 
 class Tree:
@@ -115,8 +116,9 @@ class DirTree(Tree):
 
     def read(self, rel: str) -> bytes:
         try:
-            with open(self._join(rel), "rb") as f:
-                return f.read()
+            return read_regular(self._join(rel))
+        except NotARegularFile as e:
+            raise SourceError(f"{self._join(rel)}: cannot read ({e.what}, not a file)") from None
         except OSError as e:
             raise SourceError(f"{self._join(rel)}: cannot read ({e.strerror})") from None
 
