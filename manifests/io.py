@@ -34,6 +34,7 @@ from msapr.manifests.schema import (
     SCENES_SCHEMA,
     SCHEMA_VERSION,
     SPLITS,
+    registry_problems,
 )
 from msapr.manifests.staging import pending_commits
 from msapr.storage import atomic
@@ -214,9 +215,17 @@ def _registry(root: Location) -> pa.Table:
 
 
 def read_scenes(root: Location | str) -> pa.Table:
-    """The scene registry (SCENES_SCHEMA), sorted by ``scene_id``."""
+    """The scene registry (SCENES_SCHEMA), sorted by ``scene_id``; a registry that
+    :func:`~msapr.manifests.schema.registry_problems` finds unusable is an error."""
     root = _require_pack(root)
-    return _registry(root).sort_by("scene_id")
+    table = _registry(root)
+    problems = registry_problems(table.to_pylist())
+    if problems:
+        raise MsaprError(
+            f"{root / SCENES_FILE}: {'; '.join(problems)}: the scene registry is damaged; "
+            f"any `msapr pack SOURCE --out {root}` rebuilds it from the manifests (`msapr "
+            f"verify {root}` checks the pack)")
+    return table.sort_by("scene_id")
 
 
 def manifest_paths(root: Location | str) -> list[Location]:

@@ -13,6 +13,8 @@ Every file's schema metadata carries the pose convention and the msapr version.
 
 from __future__ import annotations
 
+from collections import Counter
+
 import pyarrow as pa
 from msapr.config.version import MSAPR_VERSION
 from msapr.geometry.pose import POSE_CONVENTION
@@ -87,3 +89,13 @@ REJECTS_SCHEMA = pa.schema(
     ],
     metadata=metadata(),
 )
+
+
+def registry_problems(rows: list[dict]) -> list[str]:
+    """What makes a scene registry's rows (SCENES_SCHEMA) unusable, empty when nothing: a
+    ``scene_id`` used by more than one scene, a ``(dataset, scene)`` registered twice."""
+    out = [f"scene_id {i} is used by {n} scenes"
+           for i, n in Counter(r["scene_id"] for r in rows).items() if n > 1]
+    if len({(r["dataset"], r["scene"]) for r in rows}) != len(rows):
+        out.append("a (dataset, scene) is registered twice")
+    return out

@@ -37,7 +37,7 @@ from msapr.manifests.io import (
     read_table,
     shard_index,
 )
-from msapr.manifests.schema import MANIFEST_SCHEMA, SCENES_SCHEMA, SPLITS
+from msapr.manifests.schema import MANIFEST_SCHEMA, SCENES_SCHEMA, SPLITS, registry_problems
 from msapr.manifests.shards import ShardReadError, iter_samples
 from msapr.manifests.staging import pending_commits
 from msapr.manifests.workers import WorkerPool, default_workers
@@ -107,13 +107,9 @@ def _check_tables(root: Path | RemotePath, report: VerifyReport
     except MsaprError as e:
         bad(Problem(SCENES_FILE, "", str(e)))
         registry = []
-    ids = Counter(r["scene_id"] for r in registry)
-    for i, n in ids.items():
-        if n > 1:
-            bad(Problem(SCENES_FILE, "", f"scene_id {i} is used by {n} scenes"))
+    for what in registry_problems(registry):
+        bad(Problem(SCENES_FILE, "", what))
     scenes = {(r["dataset"], r["scene"]): r for r in registry}
-    if len(scenes) != len(registry):
-        bad(Problem(SCENES_FILE, "", "a (dataset, scene) is registered twice"))
 
     shards: dict[str, tuple[list[dict], dict]] = {}
     counts: Counter = Counter()

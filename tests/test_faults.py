@@ -912,3 +912,22 @@ def test_pack_refuses_a_fifo_in_a_source_tree(cli, synth_7scenes, tmp_path, memb
     r = _unblocked(lambda: cli("pack", src, "--out", tmp_path / "pack", "--workers", "0",
                                "--quiet"), fifo)
     r.refused(fifo.name, "a FIFO", "not a file")
+
+
+def test_a_registry_with_a_scene_id_twice_is_refused_wherever_it_is_read(cli, trained_run,
+                                                                         fault_pack, tmp_path):
+    from msapr.manifests.verify import verify_pack
+
+    pack = shutil.copytree(fault_pack, tmp_path / "pack")
+    table = pq.read_table(pack / "scenes.parquet")
+    rows = table.to_pylist()
+    rows[1]["scene_id"] = rows[0]["scene_id"]
+    pq.write_table(type(table).from_pylist(rows, schema=table.schema), pack / "scenes.parquet")
+    words = (str(pack / "scenes.parquet"), f"scene_id {rows[0]['scene_id']} is used by 2 scenes",
+             "msapr pack")
+    cli("eval", trained_run / "last.pt", "--data", pack, "--out", tmp_path / "rep",
+        "--no-plots", "--quiet").refused(*words)
+    assert not (tmp_path / "rep").exists()
+    cli("train", "--data", pack, "--out", tmp_path / "run", "--dry-run").refused(*words)
+    problems = [p.what for p in verify_pack(pack, workers=0).problems]
+    assert f"scene_id {rows[0]['scene_id']} is used by 2 scenes" in problems, problems
