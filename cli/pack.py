@@ -199,6 +199,7 @@ def command(
 
 def _summary(report) -> None:
     from msapr.console import make_console, print_table
+    from msapr.pipeline.sources.faults import renormalised_note
 
     header = ["dataset", "format", "train", "test", "rejects", "shards", "encoded",
               "scene ids", "time", "images/s"]
@@ -212,9 +213,6 @@ def _summary(report) -> None:
     console = make_console()
     print_table(f"packed into {report.root}", header, rows, "ll" + "r" * 8, console=console)
     for d in report.datasets:
-        if d.renormalised:
-            counts = ", ".join(f"{scene}/{split} {n}" for (scene, split), n
-                               in sorted(d.renormalised.items()))
-            console.print(f"{d.dataset}: {sum(d.renormalised.values())} label quaternions "
-                          f"were not of unit norm (off by more than 1e-3) and were "
-                          f"normalised: {counts}", markup=False, highlight=False)
+        note = renormalised_note(d.dataset, d.renormalised)
+        if note is not None:
+            console.print(note, markup=False, highlight=False)

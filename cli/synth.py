@@ -101,6 +101,8 @@ def command(
             scenes=[s for item in scene for s in item.split(",") if s])
         plan = plan_trajectory(trajectory, layout=layout.value, every=every, seed=seed,
                                look_alike=look_alike, options=options)
+        for note in plan.notes:
+            typer.echo(note)
         root = write_plan(out, plan, size=(width, height), progress=not quiet, video=video)
         n = plan.num_frames
         seqs = sum(len(sc.sequences) for sc in plan.scenes)

@@ -33,7 +33,8 @@ from pathlib import Path
 import numpy as np
 from msapr.geometry.pose import quat_to_matrix
 from msapr.pipeline.sources import SourceError, SourceOptions, load_source
-from msapr.pipeline.sources.base import Record
+from msapr.pipeline.sources.base import Record, SourceResult
+from msapr.pipeline.sources.faults import renormalised_note
 from msapr.synth.plan import (
     MAX_SEQUENCES,
     WORLD,
@@ -50,6 +51,9 @@ FORMATS = ("7scenes", "cambridge", "csv", "table")  # readers that can skip the 
 EYE_HEIGHT: dict[WorldKind, float] = {"indoor": 1.6, "outdoor": 1.65}
 MIN_EYE = 0.3  # no camera closer to the floor than this (metres)
 MAX_FRAME = {"7scenes": 999_999, "cambridge": 99_999}  # frame-NNNNNN, frameNNNNN
+# Rows a trajectory table may hold: each pose is an image to render, and the rows are held
+# in memory before the first is written.
+MAX_TRAJECTORY_ROWS = 100_000
 _TRAILING = re.compile(r"(\d+)$")
 _BAD_NAME = re.compile(r"[\\/:*?\"<>|\x00-\x1f]")
 
@@ -111,10 +115,11 @@ def world_frame(position: np.ndarray, orientation: np.ndarray,
     return to_render, (p - centre) @ rot.T
 
 
-def read_trajectory(spec: str | Path, options: SourceOptions | None = None) -> list[Record]:
-    """The poses of ``spec`` (``FORMAT:PATH`` or a path, as ``msapr pack`` takes it), read by
-    its format's reader without looking for images."""
-    options = dataclasses.replace(options or SourceOptions(), poses_only=True)
+def _load_trajectory(spec: str | Path, options: SourceOptions | None) -> SourceResult:
+    """``spec`` read by its format's reader without looking for images, a table of at most
+    :data:`MAX_TRAJECTORY_ROWS` rows."""
+    options = dataclasses.replace(options or SourceOptions(), poses_only=True,
+                                  max_rows=MAX_TRAJECTORY_ROWS)
     try:
         result = load_source(str(spec), options)
     except SourceError as e:
@@ -123,7 +128,13 @@ def read_trajectory(spec: str | Path, options: SourceOptions | None = None) -> l
         raise SynthError(
             f"--trajectory {spec}: a {result.format} source; trajectories are read from "
             f"{', '.join(FORMATS)} files (export the poses as a table, table:FILE)")
-    return result.records
+    return result
+
+
+def read_trajectory(spec: str | Path, options: SourceOptions | None = None) -> list[Record]:
+    """The poses of ``spec`` (``FORMAT:PATH`` or a path, as ``msapr pack`` takes it), read by
+    its format's reader without looking for images."""
+    return _load_trajectory(spec, options).records
 
 
 def plan_trajectory(
@@ -155,7 +166,8 @@ def plan_trajectory(
         raise SynthError(f"--seed {seed}: use a non-negative integer")
     kind = WORLD[layout]
     by_scene: dict[str, dict[tuple[str, str], list[Record]]] = {}
-    for rec in read_trajectory(spec, options):
+    result = _load_trajectory(spec, options)
+    for rec in result.records:
         by_scene.setdefault(rec.scene, {}).setdefault((rec.split, rec.seq), []).append(rec)
     if isinstance(every, Mapping) and set(steps) != set(by_scene):
         raise SynthError(f"every: give a step for each scene read ({', '.join(sorted(by_scene))})"
@@ -195,4 +207,5 @@ def plan_trajectory(
                 np.array([recs[i].position for i in kept], np.float64),
                 np.array([recs[i].orientation for i in kept], np.float64)))
         scenes.append(ScenePlan(name, world, tuple(sequences), to_render))
-    return DatasetPlan(layout, seed, tuple(scenes))
+    note = renormalised_note(result.dataset, result.renormalised)
+    return DatasetPlan(layout, seed, tuple(scenes), () if note is None else (note,))

@@ -77,6 +77,7 @@ class DatasetPlan:
     layout: Layout
     seed: int
     scenes: tuple[ScenePlan, ...]
+    notes: tuple[str, ...] = ()  # what reading the poses changed, for the user to see
 
     @property
     def num_frames(self) -> int:

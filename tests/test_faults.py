@@ -931,3 +931,47 @@ def test_a_registry_with_a_scene_id_twice_is_refused_wherever_it_is_read(cli, tr
     cli("train", "--data", pack, "--out", tmp_path / "run", "--dry-run").refused(*words)
     problems = [p.what for p in verify_pack(pack, workers=0).problems]
     assert f"scene_id {rows[0]['scene_id']} is used by 2 scenes" in problems, problems
+
+
+def _trajectory(pack: Path, path: Path, scale_first: float = 1.0) -> Path:
+    """A pose table (c2w, centres, w first) of ``pack``'s test rows; the first row's
+    quaternion times ``scale_first``."""
+    from msapr.manifests.io import read_pack
+
+    rows = [r for r in read_pack(pack).manifest.to_pylist() if r["split"] == "test"]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as f:
+        f.write("image,scene,split,seq,x,y,z,qw,qx,qy,qz\n")
+        for i, r in enumerate(rows):
+            q = [v * (scale_first if i == 0 else 1.0) for v in r["orientation"]]
+            f.write(",".join(map(str, [r["key"] + ".png", r["scene"], "test", r["seq"],
+                                       *r["position"], *q])) + "\n")
+    return path
+
+
+def test_synth_along_a_trajectory_notes_the_quaternions_it_normalised(cli, fault_pack,
+                                                                      tmp_path):
+    table = _trajectory(fault_pack, tmp_path / "capture" / "poses.csv", scale_first=2.0)
+    r = cli("synth", tmp_path / "out", "--trajectory", f"table:{table}", "--size", "32x24",
+            "--quiet")
+    assert r.code == 0, r.err
+    note = next(ln for ln in r.out.splitlines() if "label quaternions" in ln)
+    assert note.startswith("capture: 1 label quaternions were not of unit norm"), note
+    assert note.endswith("and were normalised: room00/test 1"), note
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".parquet"])
+def test_a_trajectory_table_past_the_row_limit_is_refused(cli, fault_pack, tmp_path,
+                                                           monkeypatch, suffix):
+    from msapr.synth import along_poses
+
+    table = _trajectory(fault_pack, tmp_path / "capture" / "poses.csv")
+    if suffix == ".parquet":
+        import pyarrow.csv as pacsv
+
+        pq.write_table(pacsv.read_csv(table), table.with_suffix(suffix))
+        table = table.with_suffix(suffix)
+    monkeypatch.setattr(along_poses, "MAX_TRAJECTORY_ROWS", 3)
+    r = cli("synth", tmp_path / "out", "--trajectory", f"table:{table}", "--quiet")
+    r.refused(f"--trajectory table:{table}", "more than 3 rows")
+    assert not (tmp_path / "out").exists()

@@ -39,7 +39,7 @@ def test_pack_command_offers_every_source_option():
 
     params = set(inspect.signature(cli_pack.command).parameters)
     renamed = {"format": "fmt", "columns": "column", "hfov_deg": "hfov"}  # --format, --column
-    not_packing = {"poses_only"}  # msapr synth --trajectory's: a pack needs the images
+    not_packing = {"poses_only", "max_rows"}  # msapr synth --trajectory's, not pack's
     missing = {f.name for f in dataclasses.fields(SourceOptions)
                if renamed.get(f.name, f.name) not in params and f.name not in not_packing}
     assert not missing, f"msapr pack has no option for {missing}"

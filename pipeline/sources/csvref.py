@@ -24,7 +24,7 @@ from msapr.pipeline.sources.records import dataset_name
 from msapr.pipeline.sources.table import load_tables
 
 FORMAT = "csv"
-OPTIONS = ("root", "convention", "scenes", "poses_only")  # SourceOptions fields this reader uses
+OPTIONS = ("root", "convention", "scenes", "poses_only", "max_rows")  # SourceOptions fields it uses
 DESCRIPTION = ("the reference implementation's labels CSV (scene,split,seq,img_path,t1..t3,"
                "q1..q4), or a folder of them")
 REFERENCE_COLUMNS = ("scene", "split", "seq", "img_path", "t1", "t2", "t3", "q1", "q2", "q3", "q4")

@@ -11,6 +11,18 @@ from msapr.pipeline.sources.errors import SourceError
 SKIP_HINT = "fix the file, or pass --on-error skip to leave such samples out"
 
 
+def renormalised_note(dataset: str, renormalised: dict[tuple[str, str], int]) -> str | None:
+    """The line that says which label quaternions a reader normalised (``renormalised``:
+    counts per ``(scene, split)``, a result's), None when it normalised none: `pack` and
+    `synth --trajectory` print the same."""
+    if not renormalised:
+        return None
+    counts = ", ".join(f"{scene}/{split} {n}" for (scene, split), n
+                       in sorted(renormalised.items()))
+    return (f"{dataset}: {sum(renormalised.values())} label quaternions were not of unit "
+            "norm (off by more than 1e-3) and were normalised: " + counts)
+
+
 def at(where: str, line: int | None = None) -> str:
     """``file:line`` (the form editors and terminals link to), or just ``file``."""
     return where if line is None else f"{where}:{line}"

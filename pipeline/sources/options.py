@@ -33,6 +33,9 @@ class SourceOptions:
     # 7scenes, cambridge, csv, table: read the poses alone; the images need not exist (what
     # `msapr synth --trajectory` renders along). Records then point at absent files.
     poses_only: bool = False
+    # csv, table: refuse a file of more rows than this before holding them (0: no limit;
+    # `msapr synth --trajectory` sets one, since each pose becomes an image to render).
+    max_rows: int = 0
     on_error: OnError = "fail"
     # Every reader keeps the images it packs inside its dataset's folder (resolved, symlinks
     # included): a label line naming ../x.png, /etc/x.png or a symlink that leads out is a

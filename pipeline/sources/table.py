@@ -53,7 +53,7 @@ from msapr.pipeline.sources.tree import DirTree, outside_reason
 FORMAT = "table"
 # SourceOptions fields this reader uses (besides name, on_error).
 OPTIONS = ("root", "convention", "position", "quat_order", "columns", "scenes",
-           "poses_only")
+           "poses_only", "max_rows")
 DESCRIPTION = "a table of images and poses (.csv, .parquet or .pq)"
 SUFFIXES = (".csv", ".parquet", ".pq")
 LOGICAL = ("image", "scene", "split", "seq", "frame", "x", "y", "z", "q1", "q2", "q3", "q4",
@@ -119,8 +119,14 @@ def default_mapping(header: list[str], quat_order: str, overrides: dict[str, str
     return mapping
 
 
-def read_csv(file: Path, mapping_for) -> Table:
-    """A CSV table; ``mapping_for(header, file)`` picks the columns. Locations: ``file:line``."""
+def _too_many(file: Path, max_rows: int) -> SourceError:
+    return SourceError(f"{file}: more than {max_rows} rows, the most read here; keep the "
+                       "rows wanted (every K-th pose, the scenes wanted) in a smaller file")
+
+
+def read_csv(file: Path, mapping_for, max_rows: int = 0) -> Table:
+    """A CSV table; ``mapping_for(header, file)`` picks the columns. Locations: ``file:line``.
+    ``max_rows > 0``: an error past that many rows, raised as the row is reached."""
     try:
         f = open(file, newline="", encoding="utf-8-sig")
     except OSError as e:
@@ -141,6 +147,8 @@ def read_csv(file: Path, mapping_for) -> Table:
             for fields in reader:
                 if not fields or (len(fields) == 1 and not fields[0].strip()):
                     continue
+                if len(locations) == max_rows > 0:
+                    raise _too_many(file, max_rows)
                 locations.append(f"{file}:{reader.line_num}")
                 widths.append(len(fields))
                 # A short or long line keeps its place (as Nones) and is reported later.
@@ -152,12 +160,15 @@ def read_csv(file: Path, mapping_for) -> Table:
     return Table(file, cells, locations, widths, width)
 
 
-def read_parquet(file: Path, mapping_for) -> Table:
-    """A Parquet table. Locations are ``file, row N`` (1-based)."""
+def read_parquet(file: Path, mapping_for, max_rows: int = 0) -> Table:
+    """A Parquet table. Locations are ``file, row N`` (1-based). ``max_rows > 0``: an error
+    past that many rows, from the file's metadata before any row is read."""
     import pyarrow.parquet as pq
 
     try:
         schema = pq.read_schema(file)
+        if 0 < max_rows < pq.read_metadata(file).num_rows:
+            raise _too_many(file, max_rows)
         mapping = mapping_for(list(schema.names), file)
         table = pq.read_table(file, columns=sorted(set(mapping.values())))
     except (OSError, ValueError) as e:  # pyarrow's errors derive from these
@@ -167,10 +178,10 @@ def read_parquet(file: Path, mapping_for) -> Table:
     return Table(file, cells, [f"{file}, row {i}" for i in range(1, n + 1)])
 
 
-def read_table(file: Path, mapping_for) -> Table:
+def read_table(file: Path, mapping_for, max_rows: int = 0) -> Table:
     if file.suffix.lower() == ".csv":
-        return read_csv(file, mapping_for)
-    return read_parquet(file, mapping_for)
+        return read_csv(file, mapping_for, max_rows)
+    return read_parquet(file, mapping_for, max_rows)
 
 
 def _number(value) -> float | None:
@@ -311,7 +322,7 @@ def load_tables(
     found: list[_Candidate] = []
     repeated = 0  # rows that another file lists alike, counted once
     for file in files:
-        table = read_table(file, mapping_for)
+        table = read_table(file, mapping_for, options.max_rows)
         for i in range(len(table.locations)):
             c = _row_candidate(table, i, dataset, root, images, faults, scenes,
                                options.poses_only)
