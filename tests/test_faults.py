@@ -839,7 +839,7 @@ def _special(kind: str, tmp_path: Path) -> Path:
     return path
 
 
-@pytest.mark.parametrize("kind, what", [("fifo", "a FIFO"), ("folder", "a folder"),
+@pytest.mark.parametrize("kind, what", [("fifo", "a FIFO"), ("folder", "a directory"),
                                         ("device", "a character device")])
 def test_only_regular_files_are_opened_as_images(tiny_checkpoint, tmp_path, kind, what):
     image = _special(kind, tmp_path)
