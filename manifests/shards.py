@@ -21,6 +21,7 @@ from typing import BinaryIO, Protocol
 from msapr.manifests.images import IMAGE_FORMATS, has_signature
 from msapr.manifests.sample import LABEL_EXT
 from msapr.storage import atomic
+from msapr.storage.regular import open_regular_file
 
 _BLOCK = tarfile.BLOCKSIZE  # 512
 _RECORD = tarfile.RECORDSIZE  # 10240: tar files are padded to a whole record
@@ -150,7 +151,7 @@ def iter_samples(src: str | Path | BinaryIO) -> Iterator[TarSample]:
     samples before it are yielded first); ``FileNotFoundError`` for a missing file.
     """
     own = not hasattr(src, "read")
-    f = open(src, "rb") if own else src
+    f = open_regular_file(src) if own else src
     try:
         key: str | None = None
         fields: dict[str, bytes] = {}
@@ -376,7 +377,7 @@ def _pax_records(data: bytes) -> dict[str, str]:
 def file_sha256(path: Path) -> str:
     """The sha256 (hex) of a file's bytes, read in 1 MiB blocks."""
     h = hashlib.sha256()
-    with open(path, "rb") as f:
+    with open_regular_file(path) as f:
         while block := f.read(1 << 20):
             h.update(block)
     return h.hexdigest()

@@ -41,6 +41,7 @@ from msapr.manifests.schema import MANIFEST_SCHEMA, SCENES_SCHEMA, SPLITS, regis
 from msapr.manifests.shards import ShardReadError, iter_samples
 from msapr.manifests.staging import pending_commits
 from msapr.manifests.workers import WorkerPool, default_workers
+from msapr.storage.regular import NotARegularFile, read_regular
 from msapr.storage.remote import RemotePath, location
 
 
@@ -186,9 +187,11 @@ def check_shard(task: tuple[Path | RemotePath | str, str, list[dict], dict]
     problems: list[Problem] = []
     bad = problems.append
     try:
-        data = path.read_bytes()
+        data = path.read_bytes() if isinstance(path, RemotePath) else read_regular(path)
     except FileNotFoundError:
         return [Problem(rel, "", f"shard file is missing ({len(rows)} samples)")], 0
+    except NotARegularFile as e:
+        return [Problem(rel, "", f"shard file is {e.what}, not a regular file")], 0
     except MsaprError as e:  # a remote file (after retries)
         return [Problem(rel, "", f"shard file cannot be read ({e})")], 0
     if entry.get("sha256") and hashlib.sha256(data).hexdigest() != entry["sha256"]:

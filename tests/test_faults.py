@@ -888,6 +888,7 @@ def _unblocked(fn, fifo: Path, seconds: float = 60):
 def test_a_shard_that_is_a_fifo_is_refused_not_waited_on(fault_pack, tmp_path):
     from msapr.config.errors import MsaprError
     from msapr.config.run import DataConfig
+    from msapr.manifests.verify import verify_pack
     from msapr.pipeline.stream import SceneStream
     from msapr.storage.reader import LocalSource
 
@@ -901,6 +902,10 @@ def test_a_shard_that_is_a_fifo_is_refused_not_waited_on(fault_pack, tmp_path):
         with pytest.raises(MsaprError, match="not a regular file") as e:
             _unblocked(attempt, shard)
         assert str(shard) in str(e.value), str(e.value)
+    report = _unblocked(lambda: verify_pack(pack, workers=0), shard)
+    rel = shard.relative_to(pack).as_posix()
+    assert [(p.where, p.what) for p in report.problems] == [
+        (rel, "shard file is a FIFO (named pipe), not a regular file")], report.problems
 
 
 @pytest.mark.parametrize("member", ["color.png", "pose.txt"])
