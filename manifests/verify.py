@@ -37,10 +37,11 @@ from msapr.manifests.io import (
     read_table,
     shard_index,
 )
-from msapr.manifests.schema import MANIFEST_SCHEMA, SCENES_SCHEMA, SPLITS
+from msapr.manifests.schema import MANIFEST_SCHEMA, SCENES_SCHEMA, SPLITS, registry_problems
 from msapr.manifests.shards import ShardReadError, iter_samples
 from msapr.manifests.staging import pending_commits
 from msapr.manifests.workers import WorkerPool, default_workers
+from msapr.storage.regular import NotARegularFile, read_regular
 from msapr.storage.remote import RemotePath, location
 
 
@@ -107,13 +108,9 @@ def _check_tables(root: Path | RemotePath, report: VerifyReport
     except MsaprError as e:
         bad(Problem(SCENES_FILE, "", str(e)))
         registry = []
-    ids = Counter(r["scene_id"] for r in registry)
-    for i, n in ids.items():
-        if n > 1:
-            bad(Problem(SCENES_FILE, "", f"scene_id {i} is used by {n} scenes"))
+    for what in registry_problems(registry):
+        bad(Problem(SCENES_FILE, "", what))
     scenes = {(r["dataset"], r["scene"]): r for r in registry}
-    if len(scenes) != len(registry):
-        bad(Problem(SCENES_FILE, "", "a (dataset, scene) is registered twice"))
 
     shards: dict[str, tuple[list[dict], dict]] = {}
     counts: Counter = Counter()
@@ -190,9 +187,11 @@ def check_shard(task: tuple[Path | RemotePath | str, str, list[dict], dict]
     problems: list[Problem] = []
     bad = problems.append
     try:
-        data = path.read_bytes()
+        data = path.read_bytes() if isinstance(path, RemotePath) else read_regular(path)
     except FileNotFoundError:
         return [Problem(rel, "", f"shard file is missing ({len(rows)} samples)")], 0
+    except NotARegularFile as e:
+        return [Problem(rel, "", f"shard file is {e.what}, not a regular file")], 0
     except MsaprError as e:  # a remote file (after retries)
         return [Problem(rel, "", f"shard file cannot be read ({e})")], 0
     if entry.get("sha256") and hashlib.sha256(data).hexdigest() != entry["sha256"]:
