@@ -23,8 +23,9 @@ Mixing = Literal["natural", "uniform", "temperature", "weights"]
 OnError = Literal["fail", "skip"]
 Verify = Literal["first-epoch", "always", "never"]
 # Training (TrainConfig).
-Amp = Literal["none", "bf16"]
+Amp = Literal["none", "bf16", "fp16"]
 Logger = Literal["auto", "jsonl", "tensorboard", "mlflow", "wandb"]
+WandbMode = Literal["offline", "online", "disabled"]  # train.logger_options.wandb_mode
 # Pose files (pipeline.sources.options, synth --trajectory, import-reference): the rotation's
 # frame, what the translation columns hold, the order of the quaternion's columns.
 Convention = Literal["c2w", "w2c"]

@@ -31,6 +31,7 @@ from msapr.config.choices import (
     OnError,
     PositionFrame,
     Verify,
+    WandbMode,
 )
 from msapr.config.redact import is_secret_name
 from msapr.config.structured import ConfigError, from_dict, merge
@@ -271,6 +272,21 @@ class DataConfig:
 
 
 @dataclass
+class LoggerOptions:
+    """Where the trackers of ``train.loggers`` send a run; ``None``: the tracker's standard
+    environment variable when set, else the default (docs/train.md "Tracking")."""
+
+    run_name: str | None = None  # MLflow's and W&B's run name; default: RUN's folder name
+    # MLFLOW_TRACKING_URI; default: a local file: store in RUN/mlruns/. One holding a
+    # password (scheme://user:password@host) is saved redacted and must be given again.
+    mlflow_tracking_uri: str | None = None
+    mlflow_experiment: str | None = None  # MLFLOW_EXPERIMENT_NAME; default "msapr"
+    wandb_project: str | None = None  # WANDB_PROJECT; default "msapr"
+    wandb_entity: str | None = None  # WANDB_ENTITY; default: the account's own
+    wandb_mode: WandbMode | None = None  # WANDB_MODE; default offline (nothing is sent)
+
+
+@dataclass
 class TrainConfig:
     """The optimisation (paper: Adam, beta 0.9/0.999, eps 1e-10, lr 1e-4, batch 8)."""
 
@@ -295,7 +311,11 @@ class TrainConfig:
     # each step it keeps min(ema_decay, (1 + n) / (10 + n)) of itself after n updates (a
     # memory of about the last n / 9 steps, at most 1 / (1 - ema_decay)). 0: off (the paper).
     ema_decay: float = 0.0
+    # Autocast: "bf16", or "fp16" with a gradient scaler (GPUs without bf16; a step whose
+    # gradients overflow is skipped, metrics.jsonl's skipped_steps counts them).
     amp: Amp = "none"
+    # torch.compile of the model and loss for the training steps (validation runs eager).
+    compile: bool = False
     # NHWC activations for the backbone's convolutions: faster CPU steps (oneDNN; timings in
     # bench/RESULTS.md) and the layout GPU convolutions prefer; the same math.
     channels_last: bool = True
@@ -317,6 +337,7 @@ class TrainConfig:
     # (RUN/tb/), "mlflow" (a local file: store in RUN/mlruns/), "wandb" (offline, RUN/wandb/);
     # "auto": TensorBoard when it is installed. "jsonl" alone: nothing else.
     loggers: list[Logger] = field(default_factory=lambda: ["auto"])
+    logger_options: LoggerOptions = field(default_factory=LoggerOptions)
 
     def validate(self) -> None:
         for name in ("batch_size", "log_every"):

@@ -13,6 +13,8 @@ run code. :data:`CHECKPOINT_KEYS` are its keys, in the order written, and
   ``ema_updates``: how many steps it has followed), the model the run hands on: what
   :func:`load_model` and ``--init-from`` load when it is there (``--resume`` reads both);
 * ``optimizer``, ``scheduler``: their state_dicts (``scheduler`` is ``None`` without decays);
+* ``scaler`` (optional): the state_dict of fp16's gradient scaler (``train.amp="fp16"``: its
+  scale and growth count), so a resumed run scales and skips as an uninterrupted one;
 * ``config``: ``to_dict(RunConfig)``, the resolved settings;
 * ``scenes``: ``[{"dataset": str, "scene": str}, ...]``; list position = the model's scene index;
 * ``stage``: ``{"index", "name", "step", "steps"}``, where in its recipe's stages the run is
@@ -33,6 +35,7 @@ Run folders (``RUN/last.pt``, the periodic and best checkpoints) are
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -50,18 +53,20 @@ class CheckpointError(MsaprError):
 # Every key of a checkpoint, in the order written (DESIGN.md "Checkpoints" lists the same; a
 # test compares the two).
 CHECKPOINT_KEYS = (
-    "step", "model", "ema", "ema_updates", "criterion", "optimizer", "scheduler", "config",
-    "scenes", "stage", "msapr_version", "world_size", "rng", "stream", "best_score", "window",
-    "skipped",
+    "step", "model", "ema", "ema_updates", "criterion", "optimizer", "scheduler", "scaler",
+    "config", "scenes", "stage", "msapr_version", "world_size", "rng", "stream", "best_score",
+    "window", "skipped",
 )
-# Present only when the run keeps a moving average of the weights.
-OPTIONAL_KEYS = ("ema", "ema_updates")
+# Present only when the run keeps a moving average of the weights (ema, ema_updates) or
+# scales fp16 gradients (scaler); a checkpoint written before a key existed lacks it too.
+OPTIONAL_KEYS = ("ema", "ema_updates", "scaler")
 
 
 def build_checkpoint(**fields: Any) -> dict[str, Any]:
     """The checkpoint of a training step from one keyword per key of :data:`CHECKPOINT_KEYS`,
-    in that order; ``ema`` and ``ema_updates`` are left out when ``None`` (no moving
-    average). A missing or unknown key is a ``ValueError``: the format has one builder."""
+    in that order; the :data:`OPTIONAL_KEYS` are left out when ``None`` (no moving average,
+    no gradient scaler). A missing or unknown key is a ``ValueError``: the format has one
+    builder."""
     unknown = sorted(set(fields) - set(CHECKPOINT_KEYS))
     missing = [k for k in CHECKPOINT_KEYS if k not in fields and k not in OPTIONAL_KEYS]
     if unknown or missing:
@@ -183,7 +188,7 @@ def check_weights(ckpt: dict[str, Any], path: str | Path) -> None:
 
 
 def check_resumable(ckpt: dict[str, Any], path: str | Path) -> None:
-    """The fields ``--resume`` reads besides the weights: optimiser, scheduler, stage,
+    """The fields ``--resume`` reads besides the weights: optimiser, scheduler, scaler, stage,
     ranks, RNG states, stream positions and the logging window, each of the type the
     format says."""
     path = Path(path)
@@ -194,6 +199,9 @@ def check_resumable(ckpt: dict[str, Any], path: str | Path) -> None:
         raise _bad(path, "criterion", "is missing (the loss weights s_x, s_q)")
     if ckpt.get("scheduler") is not None and not isinstance(ckpt["scheduler"], dict):
         raise _bad(path, "scheduler", "is neither None nor a scheduler state_dict")
+    why = _scaler_fault(ckpt.get("scaler"))
+    if why:
+        raise _bad(path, "scaler", why)
     world = ckpt.get("world_size", 1)
     if not _is_int(world) or world < 1:
         raise _bad(path, "world_size", f"is {world!r}, not a number of ranks")
@@ -226,6 +234,21 @@ def check_resumable(ckpt: dict[str, Any], path: str | Path) -> None:
             and window["sum"].numel() == len(window["names"])):
         raise CheckpointError(f"checkpoint {path}: field 'window' is not a logging window "
                               "(names, sum, steps); use another checkpoint of the run")
+
+
+def _scaler_fault(state: Any) -> str | None:
+    """Why ``state`` is not what ``torch.amp.GradScaler.state_dict`` writes (absent: fine)."""
+    if state is None:
+        return None
+    if not isinstance(state, dict) or not {"scale", "_growth_tracker"} <= set(state):
+        return "is not a gradient scaler's state_dict (scale, growth tracker)"
+    scale = state["scale"]
+    if not (isinstance(scale, (int, float)) and not isinstance(scale, bool)
+            and math.isfinite(scale) and scale > 0):
+        return f"holds scale {scale!r}, not a finite number > 0"
+    if not _is_int(state["_growth_tracker"]) or state["_growth_tracker"] < 0:
+        return f"holds growth tracker {state['_growth_tracker']!r}, not a count"
+    return None
 
 
 def read_resumable(path: str | Path) -> dict[str, Any]:

@@ -4,6 +4,7 @@ runs: test_train_quality.py)."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import random
 import signal
@@ -380,3 +381,94 @@ def test_a_run_saves_no_credential_of_its_storage_options(small_pack, tmp_path):
     start = resolve_start(run, lambda base: base, resume=True)
     assert start.cfg.data.storage_options["client_kwargs"]["headers"] == {
         "Authorization": REDACTED}
+
+
+def _fp16_run(steps: int = 6, **train: object) -> dict:
+    from msapr.config.run import merge, preset
+
+    return merge(preset("tiny"), {
+        "augment": {"crop": 32, "resize_short": 48},
+        "data": {"workers": 0, "val_fraction": 0.0},
+        "train": {"batch_size": 4, "steps": steps, "log_every": 1, "checkpoint_every": 3,
+                  "amp": "fp16", "grad_clip": 1.0, "lr_step": 4, **train}})
+
+
+def _eager_scaler(monkeypatch) -> None:
+    """A scaler that starts far too high and grows every other step, so a short run skips
+    steps and changes its scale: what a resume must carry over."""
+    from msapr.train import stage
+
+    monkeypatch.setattr(stage, "build_scaler", lambda cfg, device: torch.amp.GradScaler(
+        device.type, init_scale=2.0 ** 10, growth_interval=2))
+
+
+def test_an_fp16_run_skips_overflowing_steps_and_resumes_exactly(small_pack, tmp_path,
+                                                                monkeypatch):
+    from msapr.model.checkpoint import OPTIONAL_KEYS, check_resumable
+    from msapr.train.loop import train
+
+    class Stop(Exception):
+        pass
+
+    def stop(step, _batch):
+        if step == 5:
+            raise Stop
+
+    _eager_scaler(monkeypatch)
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    train(_fp16_run(), [small_pack], whole, progress=False)
+    with pytest.raises(Stop):
+        train(_fp16_run(), [small_pack], cut, progress=False, on_batch=stop)
+    assert read_checkpoint(cut / "last.pt")["step"] == 3
+    train(None, [small_pack], cut, resume=True, progress=False)
+    a, b = read_checkpoint(whole / "last.pt"), read_checkpoint(cut / "last.pt")
+    assert a["scaler"] == b["scaler"]
+    for k, v in a["model"].items():
+        assert torch.equal(v, b["model"][k]), k
+    assert a["scheduler"] == b["scheduler"]
+
+    def records(run):
+        return [(r["step"], r["loss"], r["skipped_steps"], r["lr"])
+                for r in read_metrics(run / "metrics.jsonl", "train")]
+
+    assert records(whole) == records(cut)
+    skipped = [r[2] for r in records(whole)]
+    assert set(skipped) == {0, 1} and isinstance(skipped[0], int)
+    # The schedule's decay falls on its step whether or not updates were skipped.
+    assert [r[3] for r in records(whole)] == pytest.approx([5e-4] * 3 + [5e-5] * 3)
+    # A checkpoint written before the scaler existed resumes (the scaler starts afresh).
+    assert "scaler" in OPTIONAL_KEYS
+    old = {k: v for k, v in a.items() if k != "scaler"}
+    check_resumable(old, whole / "last.pt")
+    with pytest.raises(MsaprError, match="field 'scaler'"):
+        check_resumable({**a, "scaler": {"scale": float("inf"), "_growth_tracker": 0}},
+                        whole / "last.pt")
+
+
+def test_a_compiled_run_trains_and_saves_plain_weights(small_pack, tmp_path, monkeypatch):
+    from msapr.train import step
+    from msapr.train.loop import train
+
+    # Dynamo's graphs run by the eager backend: no C++ compiler and no code generation, so
+    # the test stays quick; the wrapper and the checkpoint are what it checks.
+    monkeypatch.setattr(step, "COMPILE_BACKEND", "eager")
+    cfg = _fp16_run(steps=2, amp="none", compile=True, grad_clip=0.0, lr_step=0)
+    run = tmp_path / "run"
+    train(cfg, [small_pack], run, progress=False)
+    ckpt = read_checkpoint(run / "last.pt")
+    assert ckpt["step"] == 2 and ckpt["config"]["train"]["compile"] is True
+    assert not [k for k in ckpt["model"] if "_orig_mod" in k]
+    assert not [k for k in ckpt["optimizer"]["state"] if not isinstance(k, int)]
+    assert all(math.isfinite(r["loss"]) for r in read_metrics(run / "metrics.jsonl", "train"))
+
+
+def test_only_fp16_scales_gradients():
+    from msapr.config.run import TrainConfig
+    from msapr.train.step import amp_dtype, build_scaler
+
+    cpu = torch.device("cpu")
+    assert isinstance(build_scaler(TrainConfig(amp="fp16"), cpu), torch.amp.GradScaler)
+    assert amp_dtype(TrainConfig(amp="fp16")) == torch.float16
+    for amp, dtype in (("none", None), ("bf16", torch.bfloat16)):
+        assert build_scaler(TrainConfig(amp=amp), cpu) is None
+        assert amp_dtype(TrainConfig(amp=amp)) == dtype

@@ -5,11 +5,11 @@ them.
 
 Each step takes one batch per rank, augments it on the device, runs the model with the
 ground-truth scene selected (paper sec. 3.4) and optimises ``PoseLoss`` with Adam. A stage
-resumed from a checkpoint restores its optimiser, schedule, moving average, every rank's RNG
-states and stream position and the open logging window, so it reproduces the losses of an
-uninterrupted run. The statistics stay on the device and reach the host at the steps that
-synchronise anyway (log, validation, checkpoint); a CPU checks every step, so a non-finite
-loss stops the run before its update.
+resumed from a checkpoint restores its optimiser, schedule, fp16's gradient scaler, moving
+average, every rank's RNG states and stream position and the open logging window, so it
+reproduces the losses of an uninterrupted run. The statistics stay on the device and reach
+the host at the steps that synchronise anyway (log, validation, checkpoint); a CPU checks
+every step, so a non-finite loss stops the run before its update.
 """
 
 from __future__ import annotations
@@ -39,8 +39,11 @@ from msapr.train.step import (
     PoseTask,
     amp_dtype,
     build_optimizer,
+    build_scaler,
     build_scheduler,
+    compile_task,
     seed_everything,
+    step_scheduler,
     to_device,
     train_one_step,
 )
@@ -115,6 +118,7 @@ class Stage:
         self.task = self._task(model, loss_state)
         self.optimizer = build_optimizer(self._trainable(model), tc)
         self.scheduler = build_scheduler(self.optimizer, self.plan)
+        self.scaler = build_scaler(tc, run.device)
         self.average = WeightAverage(self.task.model, tc.ema_decay) if tc.ema_decay > 0 else None
         self.window = LogWindow(run.display.elapsed())
         rng = self.load_state(saved) if saved is not None else None
@@ -123,6 +127,8 @@ class Stage:
         if run.env.distributed:
             self.net = nn.parallel.DistributedDataParallel(
                 self.task, device_ids=[run.device.index] if run.device.type == "cuda" else None)
+        if tc.compile:
+            self.net = compile_task(self.net)
         # Per-rank, per-stage randomness (dropout) from here on; a resume restores it instead.
         seed_everything(tc.seed + 1_000_003 * run.env.rank + 7_919 * self.plan.index + self.done)
         self.batches = iter(self.stream.loader())
@@ -188,13 +194,15 @@ class Stage:
             self.optimizer.load_state_dict(saved["optimizer"])
             if self.scheduler is not None and saved.get("scheduler") is not None:
                 self.scheduler.load_state_dict(saved["scheduler"])
+            if self.scaler is not None and saved.get("scaler") is not None:
+                self.scaler.load_state_dict(saved["scaler"])
             if self.average is not None:
                 self.average.load_state_dict(saved["ema"], saved["ema_updates"])
         except (ValueError, KeyError, TypeError, RuntimeError, IndexError) as e:
             raise CheckpointError(
-                f"checkpoint {run.folder.last}: field 'optimizer' (or 'scheduler', 'ema') does "
-                f"not fit this stage's parameters ({type(e).__name__}: {e}); the file is "
-                "damaged: use another checkpoint of the run") from None
+                f"checkpoint {run.folder.last}: field 'optimizer' (or 'scheduler', 'scaler', "
+                f"'ema') does not fit this stage's parameters ({type(e).__name__}: {e}); the "
+                "file is damaged: use another checkpoint of the run") from None
         self.window.load_state(saved.get("window"), run.device)
         if saved.get("world_size", 1) == env.world_size and saved.get("stream"):
             self.stream.load_state_dict(saved["stream"][env.rank])
@@ -218,6 +226,7 @@ class Stage:
             ema_updates=None if average is None else average.updates,
             criterion=self.task.criterion.state_dict(), optimizer=self.optimizer.state_dict(),
             scheduler=self.scheduler.state_dict() if self.scheduler is not None else None,
+            scaler=self.scaler.state_dict() if self.scaler is not None else None,
             config=redact(to_dict(run.cfg)), scenes=scene_dicts(run.scenes),
             stage={"index": plan.index, "name": plan.name, "step": self.done,
                    "steps": plan.steps},
@@ -260,9 +269,10 @@ class Stage:
         if check and not self.per_step_check:
             self.window.check(self.gstep - 1)
         names, values = train_one_step(self.net, self.optimizer, batch, step=self.gstep,
-                                       amp=self.amp, grad_clip=tc.grad_clip, check=check)
+                                       amp=self.amp, grad_clip=tc.grad_clip, check=check,
+                                       scaler=self.scaler)
         if self.scheduler is not None:
-            self.scheduler.step()
+            step_scheduler(self.scheduler)
         if self.average is not None:
             self.average.update(self.task.model)
         self.window.add(names, values)
@@ -273,6 +283,8 @@ class Stage:
         run = self.run
         now = run.display.elapsed()
         summary, steps, seconds = self.window.close(now)
+        if "skipped_steps" in summary:  # fp16: the window's updates the scaler skipped
+            summary["skipped_steps"] = round(summary["skipped_steps"] * steps)
         summary["lr"] = self.optimizer.param_groups[0]["lr"]
         summary["images_per_s"] = (steps * self.tc.batch_size * run.env.world_size
                                    / max(seconds, 1e-9))
