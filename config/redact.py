@@ -3,7 +3,9 @@
 A run keeps its settings in memory as given; ``config.json``, checkpoints, trackers' params
 and exports store :func:`redact` of them: every key name kept, the value of a credential
 replaced by :data:`REDACTED`. A credential is a key whose name says so (:func:`is_secret_name`)
-at any depth, or any value under ``headers`` (an HTTP header may carry any token). A redacted
+at any depth, any value under ``headers`` (an HTTP header may carry any token), or a URL
+holding a password (``scheme://user:password@host``, such as a tracking server's or a
+database's URI: :func:`holds_password`). A redacted
 value read back is never sent: :func:`redacted_keys` finds them so the file system's caller
 can ask for the real one (:func:`check_not_redacted`).
 """
@@ -25,11 +27,18 @@ REDACTED = "<redacted>"
 _SECRET = re.compile(r"(^|_)key$|secret|token|passw|authori[sz]ation|credential|"
                      r"connection_string|cookie|access_key|api_?key", re.IGNORECASE)
 _ALL_SECRET = re.compile(r"headers", re.IGNORECASE)  # every value under it
+# A URL whose user part carries a password.
+_PASSWORD_URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://[^/?#@\s]*:[^/?#@\s]*@")
 
 
 def is_secret_name(name: str) -> bool:
     """Whether a setting named ``name`` (one key, any depth) holds a credential."""
     return bool(_SECRET.search(str(name)))
+
+
+def holds_password(value: Any) -> bool:
+    """Whether ``value`` is a URL with a password in it (``https://user:pw@host/...``)."""
+    return isinstance(value, str) and bool(_PASSWORD_URL.match(value))
 
 
 def redact(value: Any, *, secret: bool = False) -> Any:
@@ -40,7 +49,7 @@ def redact(value: Any, *, secret: bool = False) -> Any:
             str(k)))) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
         return [redact(v, secret=secret) for v in value]
-    return REDACTED if secret and value is not None else value
+    return REDACTED if (secret or holds_password(value)) and value is not None else value
 
 
 def redacted_keys(value: Any, prefix: str = "") -> list[str]:

@@ -4,10 +4,18 @@
 * ``tensorboard``: event files in ``RUN/tb/`` (``tensorboard --logdir RUN/tb``, or several
   runs' folders at once); ``auto`` (the default) uses it when ``tensorboard`` is installed
   (the ``track`` extra) and skips it quietly otherwise.
-* ``mlflow``: a local ``file:`` store in ``RUN/mlruns/`` (``mlflow ui --backend-store-uri
-  RUN/mlruns``), one MLflow run per msapr run, the settings as its parameters.
-* ``wandb``: Weights & Biases in offline mode, files in ``RUN/wandb/`` (``wandb sync``
-  uploads them later, from a machine that may reach the service).
+* ``mlflow``: one MLflow run per msapr run, the settings as its parameters, in the tracking
+  server or store of ``train.logger_options.mlflow_tracking_uri`` (else
+  ``MLFLOW_TRACKING_URI``, else a local ``file:`` store in ``RUN/mlruns/``: ``mlflow ui
+  --backend-store-uri RUN/mlruns``), experiment ``mlflow_experiment`` (else
+  ``MLFLOW_EXPERIMENT_NAME``, else ``msapr``): :func:`mlflow_target`.
+* ``wandb``: Weights & Biases, files in ``RUN/wandb/``, in the mode, project and entity of
+  ``train.logger_options`` (else ``WANDB_MODE``, ``WANDB_PROJECT``, ``WANDB_ENTITY``); the
+  mode is offline unless one says otherwise, so nothing is sent by default (``wandb sync``
+  uploads an offline run later): :func:`wandb_init_kwargs`.
+
+A setting given in ``train.logger_options`` wins over the environment variable, which wins
+over the default; the run name is ``logger_options.run_name``, else the run folder's name.
 
 Every tracker gets every value of every ``metrics.jsonl`` record, with the record's global
 ``step`` as x: a training record's loss terms, ``s_x``/``s_q``, ``lr``, the batch medians,
@@ -23,14 +31,16 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
+import os
 import re
 import time
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 from msapr.config.errors import MsaprError
 from msapr.config.extras import install_hint
-from msapr.config.redact import redact
+from msapr.config.redact import REDACTED, redact
 from msapr.config.run import RunConfig
 from msapr.config.structured import to_dict
 from msapr.storage import atomic
@@ -145,23 +155,52 @@ def _mlflow_key(tag: str) -> str:
     return re.sub(r"[^A-Za-z0-9_\-. :/]", "_", tag)
 
 
+def _chosen(given: str | None, variable: str, default: str | None,
+            env: Mapping[str, str]) -> str | None:
+    """A tracker's setting: ``given`` (the run's setting), else the environment ``variable``
+    when set and not empty, else ``default``. A setting saved redacted (a URL holding a
+    password) must be given again: it is never sent."""
+    if given == REDACTED:
+        raise MsaprError(f"a tracker setting is {REDACTED!r}: a saved run keeps no password, "
+                         "so give it again (msapr train's --set train.logger_options.KEY=...) "
+                         f"or set {variable}")
+    return given if given is not None else (env.get(variable) or default)
+
+
+def mlflow_target(out: Path, cfg: RunConfig, env: Mapping[str, str] = os.environ
+                  ) -> dict[str, str]:
+    """The MLflow ``tracking_uri``, ``experiment`` and ``run_name`` of a run in ``out``
+    (setting, else environment variable, else default: ``RUN/mlruns/``, ``msapr``, the
+    folder's name)."""
+    opts = cfg.train.logger_options
+    default_store = (out / "mlruns").resolve().as_uri()
+    return {
+        "tracking_uri": _chosen(opts.mlflow_tracking_uri, "MLFLOW_TRACKING_URI",
+                                default_store, env),
+        "experiment": _chosen(opts.mlflow_experiment, "MLFLOW_EXPERIMENT_NAME", "msapr", env),
+        "run_name": opts.run_name or out.resolve().name,
+    }
+
+
 class MLflow:
-    """One MLflow run in a local ``file:`` store (``RUN/mlruns/``; no server), continued by a
-    resumed msapr run (its id in ``RUN/mlruns/msapr-run.json``)."""
+    """One MLflow run in the store of :func:`mlflow_target`, continued by a resumed msapr run
+    (its id in ``RUN/mlruns/msapr-run.json``; a resumed run keeps the same store)."""
 
     def __init__(self, out: Path, cfg: RunConfig, resume_step: int | None):
         from mlflow.tracking import MlflowClient
 
-        store = (out / "mlruns").resolve()
-        store.mkdir(parents=True, exist_ok=True)
-        self.client = MlflowClient(tracking_uri=store.as_uri())
-        marker = store / "msapr-run.json"
+        target = mlflow_target(out, cfg)
+        marker_dir = (out / "mlruns").resolve()
+        marker_dir.mkdir(parents=True, exist_ok=True)
+        self.client = MlflowClient(tracking_uri=target["tracking_uri"])
+        marker = marker_dir / "msapr-run.json"
         if resume_step is not None and marker.exists():
             self.run_id = json.loads(marker.read_text())["run_id"]
             return
-        exp = self.client.get_experiment_by_name("msapr")
-        exp_id = exp.experiment_id if exp is not None else self.client.create_experiment("msapr")
-        run = self.client.create_run(exp_id, run_name=out.resolve().name)
+        name = target["experiment"]
+        exp = self.client.get_experiment_by_name(name)
+        exp_id = exp.experiment_id if exp is not None else self.client.create_experiment(name)
+        run = self.client.create_run(exp_id, run_name=target["run_name"])
         self.run_id = run.info.run_id
         from mlflow.entities import Param
 
@@ -184,9 +223,24 @@ class MLflow:
         self.client.set_terminated(self.run_id)
 
 
+def wandb_init_kwargs(out: Path, cfg: RunConfig, run_id: str,
+                      env: Mapping[str, str] = os.environ) -> dict[str, Any]:
+    """The arguments of ``wandb.init`` for a run in ``out``: mode, project and entity from
+    the setting, else ``WANDB_MODE``, ``WANDB_PROJECT``, ``WANDB_ENTITY``, else offline,
+    ``msapr`` and the account's own entity (``None``); files in ``RUN/wandb/``."""
+    opts = cfg.train.logger_options
+    return {
+        "project": _chosen(opts.wandb_project, "WANDB_PROJECT", "msapr", env),
+        "entity": _chosen(opts.wandb_entity, "WANDB_ENTITY", None, env),
+        "mode": _chosen(opts.wandb_mode, "WANDB_MODE", "offline", env),
+        "dir": str(out.resolve()), "id": run_id, "resume": "allow",
+        "name": opts.run_name or out.resolve().name, "config": redact(to_dict(cfg)),
+    }
+
+
 class WandB:
-    """A Weights & Biases run in offline mode (``RUN/wandb/``), continued by a resumed msapr
-    run (its id in ``RUN/wandb/msapr-run.json``)."""
+    """A Weights & Biases run (:func:`wandb_init_kwargs`; offline unless set otherwise),
+    continued by a resumed msapr run (its id in ``RUN/wandb/msapr-run.json``)."""
 
     def __init__(self, out: Path, cfg: RunConfig, resume_step: int | None):
         import wandb
@@ -196,9 +250,7 @@ class WandB:
         marker = root / "msapr-run.json"
         run_id = (json.loads(marker.read_text())["run_id"]
                   if resume_step is not None and marker.exists() else wandb.util.generate_id())
-        self.run = wandb.init(project="msapr", dir=str(out.resolve()), mode="offline",
-                              id=run_id, resume="allow", name=out.resolve().name,
-                              config=redact(to_dict(cfg)))
+        self.run = wandb.init(**wandb_init_kwargs(out, cfg, run_id))
         atomic.write_json(marker, {"run_id": run_id})
 
     def write(self, record: dict[str, Any]) -> None:
