@@ -174,7 +174,13 @@ def _fake_modules(monkeypatch) -> _Recorder:
     return rec
 
 
+def _no_tracker_variables(monkeypatch) -> None:
+    for name in TRACKER_VARIABLES:
+        monkeypatch.delenv(name, raising=False)
+
+
 def test_mlflow_and_wandb_get_every_value_with_the_step(monkeypatch, tmp_path):
+    _no_tracker_variables(monkeypatch)
     rec = _fake_modules(monkeypatch)
     cfg = resolve("tiny", overrides={"train": {"loggers": ["jsonl", "mlflow", "wandb"]}})
     train_record = {"kind": "train", "step": 5, "stage": "main", "loss": 1.5, "s_x": 0.0,
@@ -205,6 +211,98 @@ def test_mlflow_and_wandb_get_every_value_with_the_step(monkeypatch, tmp_path):
     tracking.open_loggers(tmp_path, cfg, resume_step=5).close()
     assert not [c for c in rec.calls if c[0] == "run"]
     assert next(c[1] for c in rec.calls if c[0] == "wandb-init")["id"] == "w1"
+
+
+TRACKER_VARIABLES = ("WANDB_MODE", "WANDB_PROJECT", "WANDB_ENTITY", "MLFLOW_TRACKING_URI",
+                     "MLFLOW_EXPERIMENT_NAME")
+
+
+def _logger_cfg(**options):
+    return resolve("tiny", overrides={"train": {"logger_options": options}})
+
+
+def test_wandb_takes_a_setting_over_its_variable_over_offline(tmp_path):
+    run = tmp_path / "run-7"
+    plain = tracking.wandb_init_kwargs(run, _logger_cfg(), "id1", env={})
+    assert {k: plain[k] for k in ("mode", "project", "entity", "name", "id", "dir")} == {
+        "mode": "offline", "project": "msapr", "entity": None, "name": "run-7", "id": "id1",
+        "dir": str(run.resolve())}
+    env = {"WANDB_MODE": "online", "WANDB_PROJECT": "poses", "WANDB_ENTITY": "lab"}
+    from_env = tracking.wandb_init_kwargs(run, _logger_cfg(), "id1", env=env)
+    assert (from_env["mode"], from_env["project"], from_env["entity"]) == ("online", "poses",
+                                                                           "lab")
+    cfg = _logger_cfg(wandb_mode="disabled", wandb_project="p2", wandb_entity="team",
+                      run_name="first")
+    given = tracking.wandb_init_kwargs(run, cfg, "id1", env=env)
+    assert (given["mode"], given["project"], given["entity"], given["name"]) == (
+        "disabled", "p2", "team", "first")
+    assert given["config"]["train"]["logger_options"]["wandb_project"] == "p2"
+    with pytest.raises(MsaprError, match=r"train\.logger_options\.wandb_mode 'cloud': choose "
+                                         r"offline, online or disabled"):
+        _logger_cfg(wandb_mode="cloud")
+
+
+def test_mlflow_takes_a_setting_over_its_variable_over_the_run_folder(tmp_path):
+    run = tmp_path / "run"
+    assert tracking.mlflow_target(run, _logger_cfg(), env={}) == {
+        "tracking_uri": (run / "mlruns").resolve().as_uri(), "experiment": "msapr",
+        "run_name": "run"}
+    env = {"MLFLOW_TRACKING_URI": "http://mlflow.lab:5000", "MLFLOW_EXPERIMENT_NAME": "poses"}
+    assert tracking.mlflow_target(run, _logger_cfg(), env=env) == {
+        "tracking_uri": "http://mlflow.lab:5000", "experiment": "poses", "run_name": "run"}
+    cfg = _logger_cfg(mlflow_tracking_uri="sqlite:///x.db", mlflow_experiment="e",
+                      run_name="r1")
+    assert tracking.mlflow_target(run, cfg, env=env) == {
+        "tracking_uri": "sqlite:///x.db", "experiment": "e", "run_name": "r1"}
+
+
+def test_a_tracking_uri_holding_a_password_is_saved_redacted_and_asked_again(tmp_path):
+    from msapr.config.redact import REDACTED, redact
+    from msapr.config.run import run_config_from_dict
+    from msapr.config.structured import to_dict
+
+    uri = "postgresql://msapr:s3cr3t@db.lab/mlflow"
+    saved = redact(to_dict(_logger_cfg(mlflow_tracking_uri=uri)))
+    assert saved["train"]["logger_options"]["mlflow_tracking_uri"] == REDACTED
+    assert "s3cr3t" not in json.dumps(saved)
+    kept = redact(to_dict(_logger_cfg(mlflow_tracking_uri="file:///srv/mlruns")))
+    assert kept["train"]["logger_options"]["mlflow_tracking_uri"] == "file:///srv/mlruns"
+    resumed = run_config_from_dict(saved)
+    with pytest.raises(MsaprError, match=r"give it again .*MLFLOW_TRACKING_URI"):
+        tracking.mlflow_target(tmp_path, resumed, env={"MLFLOW_TRACKING_URI": uri})
+
+
+@pytest.mark.parametrize("by", ["setting", "variable"])
+def test_mlflow_logs_to_the_tracking_uri_it_is_given(monkeypatch, tmp_path, by):
+    pytest.importorskip("mlflow")
+    from mlflow.tracking import MlflowClient
+
+    _no_tracker_variables(monkeypatch)
+    # MLflow 3 refuses a file: store unless this is set (a database needs sqlalchemy).
+    monkeypatch.setenv("MLFLOW_ALLOW_FILE_STORE", "true")
+    store = (tmp_path / "elsewhere" / "store").as_uri()
+    if by == "setting":
+        cfg = _logger_cfg(mlflow_tracking_uri=store, mlflow_experiment="poses",
+                          run_name="trial")
+    else:
+        monkeypatch.setenv("MLFLOW_TRACKING_URI", store)
+        monkeypatch.setenv("MLFLOW_EXPERIMENT_NAME", "poses")
+        cfg = _logger_cfg(run_name="trial")
+    cfg.train.loggers = ["mlflow"]
+    run = tmp_path / "run"
+    logs = tracking.open_loggers(run, cfg, resume_step=None)
+    for step in (1, 2):
+        logs.write({"kind": "train", "step": step, "stage": "main", "loss": 1.0 / step})
+    logs.close()
+    client = MlflowClient(tracking_uri=store)
+    exp = client.get_experiment_by_name("poses")
+    (found,) = client.search_runs([exp.experiment_id])
+    assert found.info.run_name == "trial" and found.info.status == "FINISHED"
+    assert [(m.step, m.value) for m in client.get_metric_history(found.info.run_id,
+                                                                  "train/loss")] == [
+        (1, 1.0), (2, 0.5)]
+    assert json.loads(found.data.params["train.loggers"]) == ["mlflow"]
+    assert not list((run / "mlruns").glob("*/meta.yaml"))  # nothing in the default store
 
 
 def _write_run(path: Path, lr: float, stages=("main",), val=True) -> Path:
