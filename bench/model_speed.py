@@ -15,6 +15,10 @@ that comes and goes on a shared machine cancels out as far as it can; report the
 * ``exact``: msapr with every setting as the reference (attention dropout 0.1, fp32);
 * fast variants: attention dropout 0, bf16 autocast (where the CPU has bf16 units); the
   fastest is reported as ``train_step_fast_s`` (msapr's backbone is channels-last in all);
+* ``--fp16``, ``--compile`` add rows timed in the same rounds (never chosen as the fast
+  variant): ``attn0_fp16``, fp16 autocast with a ``torch.amp.GradScaler`` as
+  ``train.amp=fp16`` runs; ``attn0_compile``, the model under ``torch.compile`` as
+  ``train.compile=true`` (the warmup rounds take the compilation);
 * scenes: the fast configuration with 4 and with 64 scenes;
 * inference (timed first, in the fresh process; see ``main``): eval mode, one image,
   ``torch.inference_mode``: ``infer_b1_s`` as ``msapr eval`` and ``msapr predict`` run by
@@ -106,22 +110,32 @@ def reference_train(num_scenes, mcfg, batch):
     return model, step
 
 
-def msapr_train(run_cfg, num_scenes, batch, *, amp=False, **model_kw):
+def msapr_train(run_cfg, num_scenes, batch, *, amp=None, compiled=False, **model_kw):
+    """msapr's training step; ``amp``: the autocast dtype (``None``: fp32), float16 stepping
+    through a gradient scaler as ``train.amp=fp16``; ``compiled``: the model under
+    ``torch.compile`` as ``train.compile=true``."""
     torch.manual_seed(0)
     mcfg = dataclasses.replace(run_cfg.model, backbone_weights="none", **model_kw)
     model = build_model(mcfg, num_scenes, load_backbone_weights=False).train()
     crit = PoseLoss(run_cfg.loss)
     opt = _adam([*model.parameters(), *crit.parameters()])
     images = batch["image"]  # NCHW as the stream delivers; the backbone is channels-last
+    scaler = torch.amp.GradScaler("cpu") if amp == torch.float16 else None
+    net = torch.compile(model) if compiled else model
 
     def step():
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp):
-            out = model(images, scene=batch["scene"])
+        with torch.autocast("cpu", dtype=amp or torch.float32, enabled=amp is not None):
+            out = net(images, scene=batch["scene"])
         out = {k: v.float() if v.is_floating_point() else v for k, v in out.items()}
         loss = crit(out, batch["position"], batch["orientation"], batch["scene"])["loss"]
         opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+        if scaler is None:
+            loss.backward()
+            opt.step()
+        else:
+            scaler.scale(loss).backward()
+            scaler.step(opt)
+            scaler.update()
 
     return model, step
 
@@ -201,6 +215,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--infer-iters", type=int, default=20)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     ap.add_argument("--infer-only", action="store_true", help="time single-image inference only")
+    ap.add_argument("--fp16", action="store_true",
+                    help="also time fp16 autocast with a gradient scaler (train.amp=fp16)")
+    ap.add_argument("--compile", action="store_true",
+                    help="also time the model under torch.compile (train.compile=true)")
     ap.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
     args = ap.parse_args(argv)
     if args.threads:
@@ -233,11 +251,21 @@ def main(argv=None) -> dict:
     ]
     if bf16:
         train += [
-            Config("attn0_bf16", *msapr_train(run_cfg, n, batch, amp=True, attn_dropout=0.0),
+            Config("attn0_bf16", *msapr_train(run_cfg, n, batch, amp=torch.bfloat16,
+                                              attn_dropout=0.0),
                    {"attn_dropout": 0.0, "dtype": "bf16 autocast"}),
-            Config("exact_bf16", *msapr_train(run_cfg, n, batch, amp=True),
+            Config("exact_bf16", *msapr_train(run_cfg, n, batch, amp=torch.bfloat16),
                    {"attn_dropout": run_cfg.model.attn_dropout, "dtype": "bf16 autocast"}),
         ]
+    candidates = list(train[2:])  # the variants the fast configuration is chosen from
+    if args.fp16:
+        train.append(Config("attn0_fp16", *msapr_train(run_cfg, n, batch, amp=torch.float16,
+                                                       attn_dropout=0.0),
+                            {"attn_dropout": 0.0, "dtype": "fp16 autocast + GradScaler"}))
+    if args.compile:
+        train.append(Config("attn0_compile", *msapr_train(run_cfg, n, batch, compiled=True,
+                                                          attn_dropout=0.0),
+                            {"attn_dropout": 0.0, "dtype": "fp32", "as": "torch.compile"}))
     # Every other round in reverse order, so neither end of a round is favoured.
     for r in range(args.warmup + args.rounds):
         for c in (train if r % 2 == 0 else train[::-1]):
@@ -248,9 +276,9 @@ def main(argv=None) -> dict:
               + ", ".join(f"{c.name} {c.times[-1]:.2f}s" if c.times else c.name for c in train),
               flush=True)
     ref = train[0].median
-    fast = min(train[2:], key=lambda c: c.ratio(train[0]))
+    fast = min(candidates, key=lambda c: c.ratio(train[0]))
     fast_kw = {"attn_dropout": fast.settings["attn_dropout"]}
-    amp = fast.settings["dtype"] != "fp32"
+    amp = torch.bfloat16 if fast.settings["dtype"] != "fp32" else None
     for c in train[2:]:
         if c is not fast:
             c.model = c.step = None  # free memory for the scene runs
