@@ -334,8 +334,9 @@ class TrainConfig:
     # less one per 4 loader workers, or OMP_NUM_THREADS when set (msapr.model.threads).
     threads: int = 0
     # Where the logged values go besides RUN/metrics.jsonl (always written): "tensorboard"
-    # (RUN/tb/), "mlflow" (a local file: store in RUN/mlruns/), "wandb" (offline, RUN/wandb/);
-    # "auto": TensorBoard when it is installed. "jsonl" alone: nothing else.
+    # (RUN/tb/), "mlflow" (by default a local file: store in RUN/mlruns/), "wandb" (by default
+    # offline, RUN/wandb/); "auto": TensorBoard when it is installed. "jsonl" alone: nothing
+    # else. Where MLflow and W&B send the run: logger_options.
     loggers: list[Logger] = field(default_factory=lambda: ["auto"])
     logger_options: LoggerOptions = field(default_factory=LoggerOptions)
 
