@@ -272,16 +272,23 @@ def test_a_tracking_uri_holding_a_password_is_saved_redacted_and_asked_again(tmp
         tracking.mlflow_target(tmp_path, resumed, env={"MLFLOW_TRACKING_URI": uri})
 
 
-@pytest.mark.parametrize("by", ["setting", "variable"])
+@pytest.mark.parametrize("by", ["setting", "variable", "default"])
 def test_mlflow_logs_to_the_tracking_uri_it_is_given(monkeypatch, tmp_path, by):
     pytest.importorskip("mlflow")
     from mlflow.tracking import MlflowClient
 
     _no_tracker_variables(monkeypatch)
-    # MLflow 3 refuses a file: store unless this is set (a database needs sqlalchemy).
-    monkeypatch.setenv("MLFLOW_ALLOW_FILE_STORE", "true")
+    # MLflow 3 refuses a file: store unless this is set (a database needs sqlalchemy); msapr
+    # sets it for its own default store only.
+    monkeypatch.delenv("MLFLOW_ALLOW_FILE_STORE", raising=False)
+    if by != "default":
+        monkeypatch.setenv("MLFLOW_ALLOW_FILE_STORE", "true")
     store = (tmp_path / "elsewhere" / "store").as_uri()
-    if by == "setting":
+    run = tmp_path / "run"
+    if by == "default":
+        store = (run / "mlruns").resolve().as_uri()
+        cfg = _logger_cfg(mlflow_experiment="poses", run_name="trial")
+    elif by == "setting":
         cfg = _logger_cfg(mlflow_tracking_uri=store, mlflow_experiment="poses",
                           run_name="trial")
     else:
@@ -289,7 +296,6 @@ def test_mlflow_logs_to_the_tracking_uri_it_is_given(monkeypatch, tmp_path, by):
         monkeypatch.setenv("MLFLOW_EXPERIMENT_NAME", "poses")
         cfg = _logger_cfg(run_name="trial")
     cfg.train.loggers = ["mlflow"]
-    run = tmp_path / "run"
     logs = tracking.open_loggers(run, cfg, resume_step=None)
     for step in (1, 2):
         logs.write({"kind": "train", "step": step, "stage": "main", "loss": 1.0 / step})
@@ -302,7 +308,8 @@ def test_mlflow_logs_to_the_tracking_uri_it_is_given(monkeypatch, tmp_path, by):
                                                                   "train/loss")] == [
         (1, 1.0), (2, 0.5)]
     assert json.loads(found.data.params["train.loggers"]) == ["mlflow"]
-    assert not list((run / "mlruns").glob("*/meta.yaml"))  # nothing in the default store
+    if by != "default":
+        assert not list((run / "mlruns").glob("*/meta.yaml"))  # nothing in the default store
 
 
 def _write_run(path: Path, lr: float, stages=("main",), val=True) -> Path:

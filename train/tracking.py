@@ -192,6 +192,9 @@ class MLflow:
         target = mlflow_target(out, cfg)
         marker_dir = (out / "mlruns").resolve()
         marker_dir.mkdir(parents=True, exist_ok=True)
+        if target["tracking_uri"] == marker_dir.as_uri():
+            # MLflow 3 refuses a file: store unless asked for one; this default is msapr's.
+            os.environ.setdefault("MLFLOW_ALLOW_FILE_STORE", "true")
         self.client = MlflowClient(tracking_uri=target["tracking_uri"])
         marker = marker_dir / "msapr-run.json"
         if resume_step is not None and marker.exists():
