@@ -449,15 +449,21 @@ def test_a_compiled_run_trains_and_saves_plain_weights(small_pack, tmp_path, mon
     from msapr.train import step
     from msapr.train.loop import train
 
-    # Dynamo's graphs run by the eager backend: no C++ compiler and no code generation, so
-    # the test stays quick; the wrapper and the checkpoint are what it checks.
-    monkeypatch.setattr(step, "COMPILE_BACKEND", "eager")
+    # Dynamo's graphs run as captured: no C++ compiler and no code generation, so the test
+    # stays quick; that the steps went through torch.compile and the checkpoint are checked.
+    graphs = []
+
+    def backend(graph, example_inputs):
+        graphs.append(graph)
+        return graph.forward
+
+    monkeypatch.setattr(step, "COMPILE_BACKEND", backend)
     cfg = _fp16_run(steps=2, amp="none", compile=True, grad_clip=0.0, lr_step=0)
     run = tmp_path / "run"
     train(cfg, [small_pack], run, progress=False)
     ckpt = read_checkpoint(run / "last.pt")
     assert ckpt["step"] == 2 and ckpt["config"]["train"]["compile"] is True
-    assert not [k for k in ckpt["model"] if "_orig_mod" in k]
+    assert graphs and not [k for k in ckpt["model"] if "_orig_mod" in k]
     assert not [k for k in ckpt["optimizer"]["state"] if not isinstance(k, int)]
     assert all(math.isfinite(r["loss"]) for r in read_metrics(run / "metrics.jsonl", "train"))
 
