@@ -268,7 +268,8 @@ def test_a_tracking_uri_holding_a_password_is_saved_redacted_and_asked_again(tmp
     kept = redact(to_dict(_logger_cfg(mlflow_tracking_uri="file:///srv/mlruns")))
     assert kept["train"]["logger_options"]["mlflow_tracking_uri"] == "file:///srv/mlruns"
     resumed = run_config_from_dict(saved)
-    with pytest.raises(MsaprError, match=r"give it again .*MLFLOW_TRACKING_URI"):
+    with pytest.raises(MsaprError, match=r"train\.logger_options\.mlflow_tracking_uri is "
+                                         r"'<redacted>'.*give it again .*MLFLOW_TRACKING_URI"):
         tracking.mlflow_target(tmp_path, resumed, env={"MLFLOW_TRACKING_URI": uri})
 
 

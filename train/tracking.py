@@ -155,15 +155,16 @@ def _mlflow_key(tag: str) -> str:
     return re.sub(r"[^A-Za-z0-9_\-. :/]", "_", tag)
 
 
-def _chosen(given: str | None, variable: str, default: str | None,
+def _chosen(cfg: RunConfig, name: str, variable: str, default: str | None,
             env: Mapping[str, str]) -> str | None:
-    """A tracker's setting: ``given`` (the run's setting), else the environment ``variable``
-    when set and not empty, else ``default``. A setting saved redacted (a URL holding a
-    password) must be given again: it is never sent."""
+    """The tracker setting ``train.logger_options.<name>`` when given, else the environment
+    ``variable`` when set and not empty, else ``default``. A setting saved redacted (a URL
+    holding a password) must be given again: it is never sent."""
+    given = getattr(cfg.train.logger_options, name)
     if given == REDACTED:
-        raise MsaprError(f"a tracker setting is {REDACTED!r}: a saved run keeps no password, "
-                         "so give it again (msapr train's --set train.logger_options.KEY=...) "
-                         f"or set {variable}")
+        raise MsaprError(f"train.logger_options.{name} is {REDACTED!r}: a saved run keeps no "
+                         f"password, so give it again (msapr train's --set "
+                         f"train.logger_options.{name}=...) or set {variable}")
     return given if given is not None else (env.get(variable) or default)
 
 
@@ -172,13 +173,12 @@ def mlflow_target(out: Path, cfg: RunConfig, env: Mapping[str, str] = os.environ
     """The MLflow ``tracking_uri``, ``experiment`` and ``run_name`` of a run in ``out``
     (setting, else environment variable, else default: ``RUN/mlruns/``, ``msapr``, the
     folder's name)."""
-    opts = cfg.train.logger_options
     default_store = (out / "mlruns").resolve().as_uri()
     return {
-        "tracking_uri": _chosen(opts.mlflow_tracking_uri, "MLFLOW_TRACKING_URI",
+        "tracking_uri": _chosen(cfg, "mlflow_tracking_uri", "MLFLOW_TRACKING_URI",
                                 default_store, env),
-        "experiment": _chosen(opts.mlflow_experiment, "MLFLOW_EXPERIMENT_NAME", "msapr", env),
-        "run_name": opts.run_name or out.resolve().name,
+        "experiment": _chosen(cfg, "mlflow_experiment", "MLFLOW_EXPERIMENT_NAME", "msapr", env),
+        "run_name": cfg.train.logger_options.run_name or out.resolve().name,
     }
 
 
@@ -231,13 +231,13 @@ def wandb_init_kwargs(out: Path, cfg: RunConfig, run_id: str,
     """The arguments of ``wandb.init`` for a run in ``out``: mode, project and entity from
     the setting, else ``WANDB_MODE``, ``WANDB_PROJECT``, ``WANDB_ENTITY``, else offline,
     ``msapr`` and the account's own entity (``None``); files in ``RUN/wandb/``."""
-    opts = cfg.train.logger_options
     return {
-        "project": _chosen(opts.wandb_project, "WANDB_PROJECT", "msapr", env),
-        "entity": _chosen(opts.wandb_entity, "WANDB_ENTITY", None, env),
-        "mode": _chosen(opts.wandb_mode, "WANDB_MODE", "offline", env),
+        "project": _chosen(cfg, "wandb_project", "WANDB_PROJECT", "msapr", env),
+        "entity": _chosen(cfg, "wandb_entity", "WANDB_ENTITY", None, env),
+        "mode": _chosen(cfg, "wandb_mode", "WANDB_MODE", "offline", env),
         "dir": str(out.resolve()), "id": run_id, "resume": "allow",
-        "name": opts.run_name or out.resolve().name, "config": redact(to_dict(cfg)),
+        "name": cfg.train.logger_options.run_name or out.resolve().name,
+        "config": redact(to_dict(cfg)),
     }
 
 
