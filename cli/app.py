@@ -33,6 +33,7 @@ from msapr.cli import (
     verify,
 )
 from msapr.cli import config as config_cmd
+from msapr.cli.os_errors import os_error_line
 from msapr.cli.usage_errors import OneLineErrors
 from msapr.config.errors import MsaprError
 
@@ -121,6 +122,12 @@ def main() -> None:
         app(args=train.resume_argv(sys.argv[1:]))
     except MsaprError as e:
         typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)
+        sys.exit(2)
+    except OSError as e:  # a path that cannot be written, named without a traceback
+        line = os_error_line(e)
+        if line is None:
+            raise
+        typer.secho(f"error: {line}", fg=typer.colors.RED, err=True)
         sys.exit(2)
     except KeyboardInterrupt:
         typer.secho("interrupted", err=True)

@@ -181,9 +181,11 @@ def replacing(path: Path, *, keep_suffix: bool = False) -> Iterator[Path]:
         commit(tmp, path)
     except OSError as e:
         full = disk_full(e, path)
-        if full is None:
+        if full is not None:
+            raise full from None
+        if e.filename != str(tmp):
             raise
-        raise full from None
+        raise OSError(e.errno, e.strerror, str(path)) from None  # the name the user gave
     finally:
         tmp.unlink(missing_ok=True)
 

@@ -1,0 +1,26 @@
+"""A file-system error that reaches the command line (a folder that cannot be written, a path
+below a file, a read-only file system) as one ``error:`` line naming the path and what to do,
+instead of a traceback: :func:`os_error_line`, called by :func:`msapr.cli.app.main`."""
+
+from __future__ import annotations
+
+import errno
+
+# What each errno means for the user and what to do about it.
+_HINTS = {
+    errno.EACCES: "permission denied; make it writable or choose another place",
+    errno.EPERM: "not permitted (an immutable or protected file?); choose another place",
+    errno.EROFS: "on a read-only file system; choose a place on a writable one",
+    errno.ENOTDIR: "a part of this path is a file, not a folder; choose another place",
+    errno.EEXIST: "a file is in the way of a folder of this name; choose another place",
+    errno.EISDIR: "is a folder where a file is needed; give a file name",
+}
+
+
+def os_error_line(e: OSError) -> str | None:
+    """The message for ``e`` if it names a path and is one of the errors above, else None
+    (anything else is a bug and keeps its traceback)."""
+    hint = _HINTS.get(e.errno)
+    if hint is None or not e.filename:
+        return None
+    return f"{e.filename}: {hint} ({e.strerror})"
