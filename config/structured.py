@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any, TypeVar, get_args, get_origin, get_type_hints
 
 from msapr.config.choices import check
-from msapr.config.errors import MsaprError
+from msapr.config.errors import MsaprError, not_utf8
 from msapr.config.extras import install_hint
 
 T = TypeVar("T")
@@ -178,7 +178,10 @@ def load_file(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"config file {path} does not exist")
-    text = path.read_text()
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(not_utf8(path, e)) from None
     suffix = path.suffix.lower()
     try:
         if suffix == ".toml":

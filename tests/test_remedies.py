@@ -82,3 +82,34 @@ def test_a_cache_dir_that_is_a_file_names_it(cli, fault_pack, tmp_path):
                 f"--set=data.cache_dir={f}")
     r.refused(str(f))
     assert f.read_text() == "keep"
+
+
+# ----------------------------------------------------------------------------- encodings
+
+LATIN1 = "é".encode("latin-1")
+
+
+@pytest.mark.parametrize("suffix, text", [
+    (".json", b'{"train": {"lr": "' + LATIN1 + b'"}}'),
+    (".toml", b'[train]\nname = "' + LATIN1 + b'"\n'),
+    (".yaml", b"train:\n  name: " + LATIN1 + b"\n"),
+])
+def test_a_settings_file_that_is_not_utf8_is_named(cli, tmp_path, suffix, text):
+    f = tmp_path / f"settings{suffix}"
+    f.write_bytes(text)
+    cli("config", "--config", f).refused(str(f), "UTF-8", "0xe9")
+
+
+@pytest.mark.parametrize("where", ["header", "row"])
+def test_a_table_that_is_not_utf8_is_named(cli, tmp_path, where):
+    header = b"scene,image,x,y,z,qw,qx,qy,qz\n"
+    row = b"s,a.png,1,2,3,1,0,0,0\n"
+    if where == "header":
+        header = header.replace(b"scene", b"sc" + LATIN1 + b"ne")
+    else:
+        row = row.replace(b"a.png", LATIN1 + b".png")
+    f = tmp_path / "poses.csv"
+    f.write_bytes(header + row)
+    cli("pack", f, "--name", "d", "--out", tmp_path / "pack", "--quiet").refused(str(f),
+                                                                                 "UTF-8")
+    cli("synth", "--trajectory", f, tmp_path / "out").refused(str(f), "UTF-8")

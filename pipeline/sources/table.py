@@ -31,6 +31,7 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 from msapr.config.choices import Split, values
+from msapr.config.errors import not_utf8
 from msapr.geometry.checks import check_finite, check_quaternions
 from msapr.geometry.pose import canonical_quat, pose_from_w2c, quat_c2w_from_w2c
 from msapr.manifests.schema import is_field_of_view
@@ -125,30 +126,38 @@ def read_csv(file: Path, mapping_for) -> Table:
         f = open(file, newline="", encoding="utf-8-sig")
     except OSError as e:
         raise SourceError(f"{file}: cannot read ({e})") from e
-    with f:
-        reader = csv.reader(f)
-        header = next(reader, None)
-        if header is None:
-            raise SourceError(f"{file}: empty file; expected a header line")
-        mapping = mapping_for([h.strip() for h in header], file)
-        index = {h.strip(): i for i, h in enumerate(header)}
-        cols = {logical: index[actual] for logical, actual in mapping.items()}
-        cells: dict[str, list] = {logical: [] for logical in cols}
-        locations: list[str] = []
-        widths: list[int] = []
-        width = len(header)
-        try:
-            for fields in reader:
-                if not fields or (len(fields) == 1 and not fields[0].strip()):
-                    continue
-                locations.append(f"{file}:{reader.line_num}")
-                widths.append(len(fields))
-                # A short or long line keeps its place (as Nones) and is reported later.
-                ok = len(fields) == width
-                for logical, i in cols.items():
-                    cells[logical].append(fields[i].strip() if ok else None)
-        except (csv.Error, UnicodeDecodeError) as e:
-            raise SourceError(f"{file}:{reader.line_num}: not readable as CSV ({e})") from e
+    try:
+        with f:
+            return _csv_table(file, f, mapping_for)
+    except UnicodeDecodeError as e:  # decoded a block at a time: no line to name
+        raise SourceError(not_utf8(file, e)) from None
+
+
+def _csv_table(file: Path, f, mapping_for) -> Table:
+    """The rows of the open CSV ``f`` (see :func:`read_csv`)."""
+    reader = csv.reader(f)
+    header = next(reader, None)
+    if header is None:
+        raise SourceError(f"{file}: empty file; expected a header line")
+    mapping = mapping_for([h.strip() for h in header], file)
+    index = {h.strip(): i for i, h in enumerate(header)}
+    cols = {logical: index[actual] for logical, actual in mapping.items()}
+    cells: dict[str, list] = {logical: [] for logical in cols}
+    locations: list[str] = []
+    widths: list[int] = []
+    width = len(header)
+    try:
+        for fields in reader:
+            if not fields or (len(fields) == 1 and not fields[0].strip()):
+                continue
+            locations.append(f"{file}:{reader.line_num}")
+            widths.append(len(fields))
+            # A short or long line keeps its place (as Nones) and is reported later.
+            ok = len(fields) == width
+            for logical, i in cols.items():
+                cells[logical].append(fields[i].strip() if ok else None)
+    except csv.Error as e:
+        raise SourceError(f"{file}:{reader.line_num}: not readable as CSV ({e})") from e
     return Table(file, cells, locations, widths, width)
 
 
