@@ -140,6 +140,13 @@ def _near(lo, hi, cameras: np.ndarray | None, clearance: float) -> bool:
     return bool((np.linalg.norm(gap, axis=1) < clearance).any())
 
 
+def _along(geo: np.random.Generator, lo: float, hi: float) -> float:
+    """Where an object's near edge goes in ``[lo, hi]``; a walkable area narrower than the
+    object (compact cameras) gives ``lo``, with the same draw, and the cameras' clearance
+    then decides whether it stands there."""
+    return geo.uniform(lo, max(lo, hi))
+
+
 def scene_rng(seed: int, kind: WorldKind, index: int, stream: int) -> np.random.Generator:
     """The generator for one purpose (``stream``) of one scene: independent of everything else."""
     return np.random.default_rng(np.random.SeedSequence([seed, WORLD_CODE[kind], index, stream]))
@@ -362,8 +369,8 @@ def _indoor(geo: np.random.Generator, tex: np.random.Generator, index: int, hue:
     for _ in range(int(geo.integers(1, 4))):
         drop = geo.uniform(0.15, min(0.45, h - 2.3))
         size = geo.uniform(0.3, 0.9, 2)
-        cx = geo.uniform(walk_lo[0], walk_hi[0] - size[0])
-        cz = geo.uniform(walk_lo[1], walk_hi[1] - size[1])
+        cx = _along(geo, walk_lo[0], walk_hi[0] - size[0])
+        cz = _along(geo, walk_lo[1], walk_hi[1] - size[1])
         lo, hi = np.array([cx, -h, cz]), np.array([cx + size[0], -h + drop, cz + size[1]])
         if _overlaps(lo, hi, placed, 0.1) or _near(lo, hi, cameras, clearance):
             continue
@@ -376,8 +383,8 @@ def _indoor(geo: np.random.Generator, tex: np.random.Generator, index: int, hue:
     for _ in range(int(geo.integers(2, 5))):
         size = geo.uniform(0.4, 1.2, 2)
         height = geo.uniform(0.25, 0.85)
-        cx = geo.uniform(walk_lo[0], walk_hi[0] - size[0])
-        cz = geo.uniform(walk_lo[1], walk_hi[1] - size[1])
+        cx = _along(geo, walk_lo[0], walk_hi[0] - size[0])
+        cz = _along(geo, walk_lo[1], walk_hi[1] - size[1])
         lo, hi = np.array([cx, -height, cz]), np.array([cx + size[0], 0.0, cz + size[1]])
         if _overlaps(lo, hi, placed, 0.3) or _near(lo, hi, cameras, clearance):
             continue
