@@ -54,9 +54,11 @@ def inspect_pack(root: Path | RemotePath | str, storage_options: dict | None = N
     if isinstance(root, RemotePath):
         for dataset in sorted(set(scenes.column("dataset").to_pylist())):
             for split in SPLITS:
-                table = read_optional(root / manifest_rel(dataset, split), MANIFEST_SCHEMA)
+                path = root / manifest_rel(dataset, split)
+                table = read_optional(path, MANIFEST_SCHEMA)
                 if table is not None:
-                    recorded.update({k: v.get("bytes") for k, v in shard_index(table).items()})
+                    recorded.update({k: v.get("bytes") for k, v in
+                                     shard_index(table, path).items()})
     groups: dict[tuple[str, str, str], list[dict]] = defaultdict(list)
     for row in manifest.select(["dataset", "scene", "split", "shard", "key", "position", "width",
                                 "height", "hfov_deg"]).to_pylist():

@@ -131,11 +131,29 @@ def read_table(path: Location | str, schema: pa.Schema) -> pa.Table:
     return table.select(schema.names).cast(schema).replace_schema_metadata(meta)
 
 
-def shard_index(table: pa.Table) -> dict[str, dict]:
+def shard_index(table: pa.Table, path: object = "a manifest") -> dict[str, dict]:
     """The shard index in a manifest table's metadata (as :func:`read_table` returns it):
-    ``{shard: {fingerprint, sha256, bytes, rejects}}``, empty for a manifest without one."""
-    meta = table.schema.metadata or {}
-    return json.loads(meta[SHARD_INDEX_KEY]) if SHARD_INDEX_KEY in meta else {}
+    ``{shard: {fingerprint, sha256, bytes, rejects}}``, empty for a manifest without one;
+    ``path`` names the file when the index is damaged."""
+    return _parse_index(table.schema.metadata or {}, path)
+
+
+def _parse_index(meta: dict, path: object) -> dict[str, dict]:
+    """The shard index of a manifest's metadata, refused naming ``path`` when it is not a
+    JSON object of objects (a damaged or edited file)."""
+    if SHARD_INDEX_KEY not in meta:
+        return {}
+    try:
+        index = json.loads(meta[SHARD_INDEX_KEY])
+    except (ValueError, UnicodeDecodeError) as e:
+        index, why = None, f"not JSON ({e})"
+    else:
+        why = "not a JSON object of shard entries"
+    if isinstance(index, dict) and all(isinstance(v, dict) for v in index.values()):
+        return index
+    raise MsaprError(f"{path}: its shard index ({SHARD_INDEX_KEY.decode()} metadata) is {why}; "
+                     "repack: `msapr pack` of the dataset's source into the same --out "
+                     "rebuilds it")
 
 
 def _file_metadata(path: Location) -> dict | None:
@@ -153,8 +171,8 @@ def _file_metadata(path: Location) -> dict | None:
 
 def read_shard_index(path: Location | str) -> dict[str, dict]:
     """The shard index stored in a manifest file's metadata (see :func:`shard_index`)."""
-    meta = _file_metadata(location(path)) or {}
-    return json.loads(meta[SHARD_INDEX_KEY]) if SHARD_INDEX_KEY in meta else {}
+    path = location(path)
+    return _parse_index(_file_metadata(path) or {}, path)
 
 
 def read_renormalised(root: Location | str, dataset: str) -> dict[tuple[str, str], int]:

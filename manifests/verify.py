@@ -122,7 +122,7 @@ def _check_tables(root: Path | RemotePath, report: VerifyReport
         rel = path.relative_to(root).as_posix()
         try:
             table = read_table(path, MANIFEST_SCHEMA)
-            rows, index = table.to_pylist(), shard_index(table)
+            rows, index = table.to_pylist(), shard_index(table, path)
         except MsaprError as e:
             bad(Problem(rel, "", str(e)))
             continue

@@ -324,7 +324,7 @@ def _collect(pack: Path | RemotePath, dataset: str, split: str,
     table = read_optional(path, MANIFEST_SCHEMA)  # a pack made otherwise may lack a split
     if table is None or table.num_rows == 0:
         return
-    index = shard_index(table)
+    index = shard_index(table, path)
     arrays = {c: column_array(table, c) for c in ("offset", "size", "position", "orientation",
                                                    "width", "height", "hfov_deg")}
     arrays["hfov_deg"] = arrays["hfov_deg"].astype(np.float64)  # nulls: NaN

@@ -113,3 +113,67 @@ def test_a_table_that_is_not_utf8_is_named(cli, tmp_path, where):
     cli("pack", f, "--name", "d", "--out", tmp_path / "pack", "--quiet").refused(str(f),
                                                                                  "UTF-8")
     cli("synth", "--trajectory", f, tmp_path / "out").refused(str(f), "UTF-8")
+
+
+# ----------------------------------------------------------------------------- synth
+
+
+@pytest.mark.parametrize("layout", ["7scenes", "cambridge"])
+def test_synth_renders_along_a_compact_trajectory(cli, tmp_path, layout):
+    """Six cameras within half a metre, one position repeated, every frame a test frame."""
+    points = [(0, 0, 0), (0.1, 0, 0), (0.2, 0.1, 0), (0.2, 0.1, 0), (0.3, 0.2, 0.1),
+              (0.4, 0.1, 0.2)]
+    lines = ["scene,split,seq,image,x,y,z,qw,qx,qy,qz"]
+    lines += [f"room,test,1,f{i}.png,{x},{y},{z},1,0,0,0" for i, (x, y, z) in enumerate(points)]
+    table = tmp_path / "compact" / "poses.csv"
+    table.parent.mkdir()
+    table.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "out"
+    r = cli("synth", "--trajectory", table, "--layout", layout, "--size", "32x24", out)
+    assert r.code == 0, r.err
+    assert len([p for p in out.rglob("*.png")]) == len(points)
+
+
+# ----------------------------------------------------------------------------- shard index
+
+
+def _damage_index(path: Path, value: bytes) -> None:
+    """Replace a manifest's ``msapr.shards`` metadata, its rows kept."""
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(path)
+    meta = {**(table.schema.metadata or {}), b"msapr.shards": value}
+    pq.write_table(table.replace_schema_metadata(meta), path)
+
+
+@pytest.mark.parametrize("value", [b"{not json", b"[1, 2]", b"\xff"])
+def test_a_shard_index_that_is_not_json_is_named_and_repacked(cli, synth_7scenes, tmp_path,
+                                                              value):
+    from msapr.manifests.verify import verify_pack
+
+    out = tmp_path / "pack"
+    args = ("pack", synth_7scenes, "--out", out, "--workers", "0", "--quiet")
+    assert cli(*args).code == 0
+    path = out / "manifests" / "7scenes-test.parquet"
+    _damage_index(path, value)
+    r = cli("verify", out, "--workers", "0")
+    assert r.code == 1 and str(path) in r.out + r.err and "shard index" in r.out + r.err, r
+    assert "Traceback" not in r.err
+    r = cli("inspect", out)
+    assert r.code in (0, 2) and "Traceback" not in r.err, r.err
+    r = cli(*args)  # docs/pack.md: pack repairs what it wrote
+    assert r.code == 0, r.err
+    assert verify_pack(out, workers=0).ok
+
+
+def test_eval_names_a_shard_index_that_is_not_json(cli, trained_run, fault_pack, tmp_path):
+    import shutil
+
+    pack = tmp_path / "pack"
+    shutil.copytree(fault_pack, pack)
+    path = next((pack / "manifests").glob("*-test.parquet"))
+    _damage_index(path, b"{not json")
+    r = cli("eval", trained_run / "last.pt", "--data", pack, "--out", tmp_path / "rep",
+            "--no-plots", "--quiet")
+    r.refused(str(path), "shard index", "msapr pack")
+    assert not (tmp_path / "rep").exists()
