@@ -30,6 +30,8 @@ def command(
     from rich.markup import escape
 
     console = make_console()
+    for what in report.skipped:
+        console.print(f"skipped: {escape(what)}")
     if report.ok:
         console.print(f"[green]OK[/]: {report.samples} samples in {report.shards} shards of "
                       f"{escape(str(pack_dir))} match their manifests")

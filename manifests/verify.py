@@ -11,7 +11,8 @@ JSON label equal to the manifest row (poses bit for bit); no sample the manifest
 
 A pack at a URL is checked the same way, each shard downloaded once (with retries); the
 check for files no manifest names needs a listing, which ``pipe:`` and most web servers do
-not give (it is then left out).
+not give: the manifests are then those the registry's datasets name, and that check is
+reported as skipped (:attr:`VerifyReport.skipped`), not as a problem.
 """
 
 from __future__ import annotations
@@ -62,6 +63,7 @@ class VerifyReport:
     shards: int = 0
     samples: int = 0  # samples read back from shards and checked
     problems: list[Problem] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)  # checks the location cannot give
 
     @property
     def ok(self) -> bool:
@@ -123,6 +125,8 @@ def _check_tables(root: Path | RemotePath, report: VerifyReport
         try:
             table = read_table(path, MANIFEST_SCHEMA)
             rows, index = table.to_pylist(), shard_index(table, path)
+        except NotAPackError:  # named by the registry, not listed: the counts tell
+            continue
         except MsaprError as e:
             bad(Problem(rel, "", str(e)))
             continue
@@ -166,7 +170,12 @@ def _check_tables(root: Path | RemotePath, report: VerifyReport
                             f"{reg[f'n_{split}']}, the manifests hold {n}"))
     on_disk = root / SHARDS_DIR
     if isinstance(on_disk, RemotePath):
-        for p in on_disk.files() or []:  # None: the location cannot be listed
+        listed = on_disk.files()
+        if listed is None:
+            report.skipped.append(f"files under {SHARDS_DIR}/ that no manifest lists: "
+                                  f"{on_disk} cannot be listed (the shards the manifests "
+                                  "name were checked)")
+        for p in listed or []:
             rel = p.relative_to(root).as_posix()
             if rel not in shards:
                 bad(Problem(rel, "", "file under shards/ that no manifest lists"))

@@ -465,7 +465,8 @@ class RemotePath:
 
     def files(self, retry: Retry = DEFAULT_RETRY) -> list[RemotePath] | None:
         """Every file under this folder (recursively), sorted; None where the location
-        cannot be listed (``pipe:``, and web servers without listings)."""
+        cannot be listed (``pipe:``, and web servers without listings: a web folder that
+        lists nothing counts as one that cannot be listed)."""
         if self.protocol == "pipe":
             return None
 
@@ -476,12 +477,15 @@ class RemotePath:
             except FileNotFoundError:
                 return []
 
+        web = self.protocol in ("http", "https")
         try:
             found = retrying("listing its files", self.url, once, retry)
         except StorageError:
-            if self.protocol in ("http", "https"):
+            if web:
                 return None
             raise
+        if web and not found:  # a server without listings answers "not found" for folders
+            return None
         _, root = self._fs()
         root = root.rstrip("/")
         out = []

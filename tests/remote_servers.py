@@ -159,11 +159,20 @@ class _QuietHandler(http.server.SimpleHTTPRequestHandler):
         pass
 
 
+class _NoListings(_QuietHandler):
+    """A web server that lists no folder (most do not): a folder's URL is not found."""
+
+    def list_directory(self, path):
+        self.send_error(404, "No listing")
+        return None
+
+
 @contextlib.contextmanager
-def http_server(directory: str):
+def http_server(directory: str, listings: bool = True):
     """``(host, port)`` of Python's plain ``http.server`` serving ``directory`` (it answers
-    range requests with the whole file)."""
-    handler = functools.partial(_QuietHandler, directory=directory)
+    range requests with the whole file); ``listings=False``: it lists no folder."""
+    handler = functools.partial(_QuietHandler if listings else _NoListings,
+                                directory=directory)
     server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
     threading.Thread(target=server.serve_forever, daemon=True).start()
     try:

@@ -177,3 +177,27 @@ def test_eval_names_a_shard_index_that_is_not_json(cli, trained_run, fault_pack,
             "--no-plots", "--quiet")
     r.refused(str(path), "shard index", "msapr pack")
     assert not (tmp_path / "rep").exists()
+
+
+# ----------------------------------------------------------------------------- web servers
+
+
+def test_verify_over_a_web_server_without_listings(cli, fault_pack, tmp_path):
+    """What the manifests name is checked; the listing-only check is skipped, not failed."""
+    import shutil
+
+    from remote_servers import http_server
+
+    with http_server(str(fault_pack.parent), listings=False) as (host, port):
+        url = f"http://{host}:{port}/{fault_pack.name}"
+        r = cli("verify", url, "--workers", "0", "--quiet")
+        assert r.code == 0 and "OK" in r.out and "skipped: files under shards/" in r.out, r
+        assert cli("inspect", url).code == 0
+    pack = tmp_path / "pack"
+    shutil.copytree(fault_pack, pack)
+    shard = sorted(pack.glob("shards/**/test-*.tar"))[0]
+    shard.write_bytes(shard.read_bytes()[:-600])
+    with http_server(str(tmp_path), listings=False) as (host, port):
+        r = cli("verify", f"http://{host}:{port}/pack", "--workers", "0", "--quiet")
+    assert r.code == 1 and str(shard.relative_to(pack)) in r.out, r
+    assert "n_train" not in r.out and "n_test" not in r.out
