@@ -66,6 +66,11 @@ def command(
         None, help="With a URL --out: the local folder the pack is built in (default: one "
         "per URL under ~/.cache/msapr/stage), kept so that reruns reuse its shards."
     ),
+    check_remote: bool = typer.Option(
+        False, "--check-remote", help="With a URL --out: read and hash every shard the "
+        "bucket's manifests name, and upload again one whose bytes are not the shard index's "
+        "(changed or damaged in the bucket). Without it a shard counts as uploaded when its "
+        "object has the recorded size."),
     storage_option: list[str] = storage_option(),
     name: str = typer.Option(
         None, help="Dataset name (default: the root folder's name). One SOURCE only."
@@ -144,7 +149,11 @@ def command(
     """
     from msapr.console import Progress, make_console
     from msapr.pipeline.pack import PackOptions, pack
+    from msapr.storage.remote import is_url
 
+    if check_remote and not is_url(out):
+        raise MsaprError(f"--check-remote checks a pack in object storage; --out {out} is a "
+                         "local folder (check it with `msapr verify`)")
     if name is not None and len(sources) > 1:
         raise MsaprError("--name names one dataset: pack one SOURCE per call when using it")
     source_options = SourceOptions(
@@ -190,7 +199,8 @@ def command(
 
     try:
         report = pack(out, sources, options, source_options, log=log, progress=on_progress,
-                      stage=stage, storage_options=parse_storage_options(storage_option))
+                      stage=stage, storage_options=parse_storage_options(storage_option),
+                      check_remote=check_remote)
     finally:
         for bar in bars.values():
             bar.close()

@@ -8,10 +8,12 @@ staging folder, then uploaded.
 2. `pack` runs on the staging folder as on any local pack (fingerprints decide which
    shards are encoded again; the staging folder keeps shards between runs).
 3. :func:`publish`: shards first, each one missing from the bucket or changed (by its
-   sha256 in the shard index), then rejects and manifests that differ, the registry last,
-   then the deletion of objects the new pack no longer names. A reader that opens the pack
-   before the registry is replaced sees the old pack, and a dataset added next to others
-   becomes visible at once, with the registry. (Object stores have no multi-object
+   sha256 in the shard index), or whose object no longer matches the index (its listed
+   size; with ``--check-remote`` also its bytes, hashed: a tampered object), then rejects
+   and manifests that differ, the registry last, then the deletion of objects the new
+   pack no longer names. A reader that opens the pack before the registry is replaced
+   sees the old pack, and a dataset added next to others becomes visible at once, with
+   the registry. (Object stores have no multi-object
    commit: a dataset *replaced* in place while jobs read it can show them a changed shard
    before its new manifest; pack to a new prefix for that.)
 
@@ -69,14 +71,16 @@ def _tables(root: Path) -> list[str]:
     return out
 
 
-def pull_tables(remote: RemotePath, stage: Path, log: Log) -> Pulled:
+def pull_tables(remote: RemotePath, stage: Path, log: Log, check: bool = False) -> Pulled:
     """Make the staging folder's tables those of the pack at ``remote`` (none if there is
-    no pack there yet; a location that holds something else is refused)."""
-    files = remote.files()
+    no pack there yet; a location that holds something else is refused). A shard counts as
+    uploaded when its object's listed size is the shard index's and, with ``check``
+    (``--check-remote``), when its bytes hash to the index's sha256 too."""
+    files = remote.sizes()
     if files is None:
         raise MsaprError(f"--out {remote}: cannot list it; pack into an object store "
                          "(s3://, gs://, az://) or a local folder")
-    rels = {f.relative_to(remote).as_posix() for f in files}
+    rels = {f.relative_to(remote).as_posix(): size for f, size in files.items()}
     if SCENES_FILE not in rels:
         # No pack yet, or the first upload of one was interrupted before its registry
         # (then the staging folder still holds that pack, and is uploaded again).
@@ -102,14 +106,42 @@ def pull_tables(remote: RemotePath, stage: Path, log: Log) -> Pulled:
             changed += 1
     if changed:
         log(f"{remote}: staged its registry and manifests ({changed} files) in {stage}")
-    shards: dict[str, str] = {}
-    for rel in wanted:
-        if rel.startswith(MANIFESTS_DIR + "/"):
-            for shard, entry in read_shard_index(stage / rel).items():
-                if entry.get("sha256"):
-                    shards[shard] = entry["sha256"]
-    present = {r for r in rels if r.startswith(SHARDS_DIR + "/")}
-    return Pulled(tables, {k: v for k, v in shards.items() if k in present})
+    index = _bucket_index(stage, [r for r in wanted if r.startswith(MANIFESTS_DIR + "/")],
+                          log)
+    return Pulled(tables, _uploaded(remote, index, rels, check, log))
+
+
+def _bucket_index(stage: Path, manifests: list[str], log: Log) -> dict[str, dict]:
+    """The shard index of the bucket's manifests (staged); one that is damaged names no
+    shard, so its shards are uploaded again."""
+    out: dict[str, dict] = {}
+    for rel in manifests:
+        try:
+            out.update(read_shard_index(stage / rel))
+        except MsaprError as e:
+            log(f"warning: {e}; its shards are uploaded again")
+    return out
+
+
+def _uploaded(remote: RemotePath, index: dict[str, dict], listed: dict[str, int | None],
+              check: bool, log: Log) -> dict[str, str]:
+    """``{shard: sha256}`` of the shards the bucket holds as its index records them: the
+    listed size (where the store gives one) and, with ``check``, the bytes' sha256."""
+    out: dict[str, str] = {}
+    for shard, entry in sorted(index.items()):
+        sha = entry.get("sha256")
+        if not sha or shard not in listed:
+            continue
+        size, recorded = listed[shard], entry.get("bytes")
+        if size is not None and recorded is not None and size != recorded:
+            log(f"{remote / shard}: {size} bytes, its shard index says {recorded}; "
+                "uploading it again")
+            continue
+        if check and hashlib.sha256((remote / shard).read_bytes()).hexdigest() != sha:
+            log(f"{remote / shard}: its sha256 is not its shard index's; uploading it again")
+            continue
+        out[shard] = sha
+    return out
 
 
 @dataclass

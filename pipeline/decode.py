@@ -47,7 +47,7 @@ from msapr.manifests.shards import ShardReadError, ShardTruncated, read_image_at
 from msapr.pipeline.selection import Shard
 from msapr.storage.cache import ShardCache
 from msapr.storage.reader import ByteSource, open_source
-from msapr.storage.remote import DEFAULT_RETRY, Retry
+from msapr.storage.remote import DEFAULT_RETRY, RemotePath, Retry
 
 SKIP_HINT = ('re-pack the data with `msapr pack` (or check it with `msapr verify`), or set '
              'data.on_error="skip" to skip such samples')
@@ -119,10 +119,12 @@ def read_selected(shard: Shard, *, skip: int = 0, on_error: str = "fail",
     """The selected samples of ``shard`` (its ``samples`` index) from the ``skip``-th on,
     in tar order, undecoded, each fetched at its recorded offset (see the module docstring).
 
-    ``cache``: a :class:`~msapr.storage.cache.ShardCache` for remote shards; ``hint``: what
-    an error tells the user to do; ``members()``, asked as each sample is read: whether to
-    read and check the members after its image (the label member, nothing else: needed to
-    verify the sample, ``data.verify``), else only its image is read. Under
+    ``cache``: a :class:`~msapr.storage.cache.ShardCache` for remote shards (a sample that
+    reads as malformed from a cached copy has the copy checked and, when it is not the
+    pack's, fetched again once: :meth:`~msapr.storage.cache.ShardCache.repair`); ``hint``:
+    what an error tells the user to do; ``members()``, asked as each sample is read: whether
+    to read and check the members after its image (the label member, nothing else: needed
+    to verify the sample, ``data.verify``), else only its image is read. Under
     ``on_error="skip"`` a malformed or unreadable sample is returned with ``error`` set, so
     the count (and every later sample's place in the schedule) stays as the manifest says.
     """
@@ -138,42 +140,30 @@ def read_selected(shard: Shard, *, skip: int = 0, on_error: str = "fail",
                              "verify`") from None
         except MsaprError as e:  # a remote shard that cannot be had (after retries)
             raise ShardError(_about(path, e)) from None
-        check_digest = src.remote
+        # A cached copy is checked once, at its first malformed sample.
+        cached = (cache is not None and isinstance(shard.loc, RemotePath)
+                  and bool(shard.sha256))
+        repairable = cached
         dead: str | None = None  # a remote read failed for good: the rest is not tried
-        keys, offsets, sizes = index.keys, index.offset.tolist(), index.size.tolist()
-        scene = shard.scene
         for i in range(skip, shard.n):
-            key = keys[i]
             if dead is not None:
-                yield RawSample(key, path, scene, {}, dead)
+                yield RawSample(index.keys[i], path, shard.scene, {}, dead)
                 continue
             checked = members()
+            # A verified sample of a cached copy is hashed here, where the copy can be fixed.
+            digest = checked and cached
             try:
-                found = (read_sample_at if checked else read_image_at)(
-                    src, key, offsets[i], sizes[i])
-            except ShardTruncated as e:
-                last = index.keys[i - 1] if i else "(none yet)"
-                raw = RawSample(key, path, scene, {},
-                                f"shard {path} cannot be read past sample {last!r} ({e})")
-            except ShardReadError as e:
-                raw = RawSample(key, path, scene, {}, _malformed(path, key, str(e)))
+                raw = _read_one(src, shard, i, checked, digest)
+                if raw.error and repairable:
+                    repairable = False
+                    fresh = cache.repair(shard.loc, shard.sha256, shard.bytes, retry)
+                    if fresh is not None:
+                        src.close()
+                        src = fresh
+                        raw = _read_one(src, shard, i, checked, digest)
             except MsaprError as e:  # a remote read that failed for good mid-shard
                 dead = _about(path, e)
-                raw = RawSample(key, path, scene, {}, dead)
-            else:
-                why = (sample.check_members if checked else sample.check_image_member)(
-                    key, found.fields)
-                if found.repeated:
-                    why = ("a member is repeated, or the sample's members are not adjacent in "
-                           "the tar")
-                if why is None and check_digest:
-                    image = found.fields[sample.image_ext(found.fields)]
-                    if hashlib.sha256(image).hexdigest() != index.sha256[i]:
-                        why = ("the image bytes differ from the manifest's sha256 (the object "
-                               "was changed or corrupted after packing)")
-                raw = RawSample(key, path, scene, found.fields,
-                                _malformed(path, key, why) if why else None, index, i,
-                                hashed=check_digest, members=checked)
+                raw = RawSample(index.keys[i], path, shard.scene, {}, dead)
             if raw.error and on_error == "fail":
                 raise ShardError(f"{raw.error}; {hint}")
             yield raw
@@ -185,6 +175,37 @@ def read_selected(shard: Shard, *, skip: int = 0, on_error: str = "fail",
     finally:
         if src is not None:
             src.close()
+
+
+def _read_one(src: ByteSource, shard: Shard, i: int, checked: bool,
+              digest: bool = False) -> RawSample:
+    """The ``i``-th sample of ``shard`` read from ``src`` at its recorded offset and checked
+    (``checked``: with the members after its image; ``digest``: its image's sha256 too, as
+    for every uncached remote read), ``error`` set when it is malformed; a remote read that
+    fails for good raises (a :class:`MsaprError`)."""
+    digest = digest or src.remote
+    index, path, scene = shard.samples, shard.path, shard.scene
+    key = index.keys[i]
+    try:
+        found = (read_sample_at if checked else read_image_at)(
+            src, key, int(index.offset[i]), int(index.size[i]))
+    except ShardTruncated as e:
+        last = index.keys[i - 1] if i else "(none yet)"
+        return RawSample(key, path, scene, {},
+                         f"shard {path} cannot be read past sample {last!r} ({e})")
+    except ShardReadError as e:
+        return RawSample(key, path, scene, {}, _malformed(path, key, str(e)))
+    why = (sample.check_members if checked else sample.check_image_member)(key, found.fields)
+    if found.repeated:
+        why = "a member is repeated, or the sample's members are not adjacent in the tar"
+    if why is None and digest:
+        image = found.fields[sample.image_ext(found.fields)]
+        if hashlib.sha256(image).hexdigest() != index.sha256[i]:
+            why = ("the image bytes differ from the manifest's sha256 (the object was changed "
+                   "or corrupted after packing)")
+    return RawSample(key, path, scene, found.fields,
+                     _malformed(path, key, why) if why else None, index, i,
+                     hashed=digest, members=checked)
 
 
 @dataclass(slots=True)

@@ -149,6 +149,7 @@ def pack(
     progress: EncodeProgress | None = None,
     stage: Path | None = None,
     storage_options: dict | None = None,
+    check_remote: bool = False,
 ) -> PackReport:
     """Pack each source (a SOURCE spec read with ``source_options``, or records already read)
     into the pack directory ``out``, one dataset after another, each committed when complete.
@@ -156,14 +157,16 @@ def pack(
     ``out`` may be a URL of an object store (``s3://bucket/pack``, written with
     ``storage_options``): the pack is then built in the local folder ``stage`` (default:
     :func:`msapr.manifests.publish.default_stage`) and uploaded, shards first and the
-    registry last (:mod:`msapr.manifests.publish`).
+    registry last (:mod:`msapr.manifests.publish`); ``check_remote``: hash the bucket's
+    shards first, so that one whose bytes were changed there is uploaded again.
 
     Rerunning with the same inputs is idempotent; rerunning after a kill finishes the job.
     Raises :class:`MsaprError` on bad input and when another `pack` holds ``out``.
     """
     if is_url(out):
         return _pack_to_url(str(out), sources, options, source_options, log=log,
-                            progress=progress, stage=stage, storage_options=storage_options)
+                            progress=progress, stage=stage, storage_options=storage_options,
+                            check_remote=check_remote)
     options = options or PackOptions()
     log = log or (lambda _msg: None)
     out = Path(out)
@@ -232,7 +235,7 @@ def _pack(out: Path, sources, options: PackOptions, source_options, log: Log,
 
 def _pack_to_url(url: str, sources: Iterable[str | SourceResult], options, source_options,
                  *, log: Log | None, progress: EncodeProgress | None, stage: Path | None,
-                 storage_options: dict | None) -> PackReport:
+                 storage_options: dict | None, check_remote: bool = False) -> PackReport:
     log = log or (lambda _msg: None)
     remote = location(url, storage_options)
     remote.check_writable()
@@ -242,7 +245,7 @@ def _pack_to_url(url: str, sources: Iterable[str | SourceResult], options, sourc
     # The staging folder's own lock is taken by the local pack; this one also covers pulling
     # the bucket's tables into it and uploading from it.
     with _publish_lock(stage, log):
-        pulled = pull_tables(remote, stage, log)
+        pulled = pull_tables(remote, stage, log, check=check_remote)
         report = pack(stage, sources, options, source_options, log=log, progress=progress)
         publish(stage, remote, pulled, log)
     report.root = remote.url

@@ -11,7 +11,12 @@ share its copy), ``CACHE/locks/<sha256>.lock``, ``CACHE/.evict.lock``.
   resumes at the byte where it broke), hashed while written; only a file whose size and
   sha256 are the pack's is fsync'ed and renamed into place, so no partial or wrong file is
   ever read. A mismatch is a :class:`~msapr.storage.remote.StorageError` naming the URL.
-* A hit touches the file (its mtime is the last use) and makes no request.
+* A hit touches the file (its mtime is the last use) and makes no request; a cached file
+  whose size is not the pack's (truncated or damaged on local disk) is dropped and fetched
+  again. When a sample of a cached file reads as malformed, :meth:`ShardCache.repair`
+  hashes the file: one that is not the pack's is fetched again, once, and the reader goes
+  on; one that is, is the pack's own fault. A copy that cannot be replaced is an error
+  naming the cache, a remote object whose bytes are wrong one naming the URL.
 * After each download, files are evicted least recently used first until the cache holds at
   most ``max_bytes`` (``data.cache_max_gb``; 0: no limit), never the file just fetched. An
   evicted file that another process has open stays readable to it (POSIX); one that
@@ -56,25 +61,55 @@ class ShardCache:
         """A source over the cached copy of ``remote``, downloading it first if needed."""
         final = self.path(sha256)
         for _ in range(3):
-            src = self._open_existing(final, remote)
+            src = self._open_existing(final, remote, size)
             if src is not None:
                 return src
             with self._locked(self.root / "locks" / f"{sha256}.lock"):
-                src = self._open_existing(final, remote)
+                src = self._open_existing(final, remote, size)
                 if src is not None:
                     return src
                 self._download(remote, sha256, size, final, retry)
-                src = self._open_existing(final, remote)
+                src = self._open_existing(final, remote, size)
             self._evict(keep=final)
             if src is not None:
                 return src
         raise StorageError(f"{remote.url}: its cached copy {final} keeps disappearing; is "
                            "another job evicting the same data.cache_dir with a smaller cap?")
 
-    def _open_existing(self, final: Path, remote: RemotePath) -> LocalSource | None:
+    def repair(self, remote: RemotePath, sha256: str, size: int | None,
+               retry: Retry = DEFAULT_RETRY) -> LocalSource | None:
+        """After a sample of the cached copy read as malformed: a source over a fresh copy
+        if the cached one's sha256 is not ``sha256`` (damaged on local disk), else None
+        (the copy is the pack's: the shard itself is malformed). A remote object that is
+        wrong itself is a :class:`StorageError` naming its URL, as on a first download."""
+        final = self.path(sha256)
+        with self._locked(self.root / "locks" / f"{sha256}.lock"):
+            if _sha256_of(final) == sha256:
+                return None
+            self._drop(final, remote)
+            self._download(remote, sha256, size, final, retry)
+        return self.open(remote, sha256, size, retry)
+
+    def _drop(self, final: Path, remote: RemotePath) -> None:
+        """Remove a damaged cached copy; one that cannot be removed is the cache's fault."""
+        try:
+            final.unlink(missing_ok=True)
+        except OSError as e:
+            raise StorageError(
+                f"{remote.url}: its cached copy {final} is damaged and cannot be replaced "
+                f"({e.strerror}); remove it, or set data.cache_dir to another folder") from None
+
+    def _open_existing(self, final: Path, remote: RemotePath,
+                       size: int | None = None) -> LocalSource | None:
+        """The cached copy, or None when there is none or its size is not ``size`` (a
+        truncated or damaged copy: it is dropped and fetched again)."""
         try:
             fd = os.open(final, os.O_RDONLY)
         except FileNotFoundError:
+            return None
+        if size is not None and os.fstat(fd).st_size != size:
+            os.close(fd)
+            self._drop(final, remote)
             return None
         with contextlib.suppress(OSError):
             now = time.time_ns()  # the clock's resolution, not the file system's coarser one
@@ -109,7 +144,8 @@ class ShardCache:
                 raise StorageError(
                     f"{remote.url}: its sha256 is {h.hexdigest()}, the pack's shard index "
                     f"says {sha256}: the object was changed or corrupted after packing; "
-                    "upload the pack again (`msapr pack ... --out URL`) or check it with "
+                    "upload it again with `msapr pack SOURCE --out URL --check-remote` "
+                    "(which hashes what the bucket holds), or check it with "
                     "`msapr verify URL`")
 
     def _evict(self, keep: Path) -> None:
@@ -137,3 +173,15 @@ class ShardCache:
                 with contextlib.suppress(FileNotFoundError):
                     p.unlink()
                 total -= s
+
+
+def _sha256_of(path: Path) -> str | None:
+    """The sha256 of a file, None when it is missing."""
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(DOWNLOAD_CHUNK), b""):
+                h.update(block)
+    except FileNotFoundError:
+        return None
+    return h.hexdigest()

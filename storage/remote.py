@@ -467,15 +467,21 @@ class RemotePath:
         """Every file under this folder (recursively), sorted; None where the location
         cannot be listed (``pipe:``, and web servers without listings: a web folder that
         lists nothing counts as one that cannot be listed)."""
+        found = self.sizes(retry)
+        return None if found is None else list(found)
+
+    def sizes(self, retry: Retry = DEFAULT_RETRY) -> dict[RemotePath, int | None] | None:
+        """:meth:`files` with each file's size as the listing gives it (None where it
+        gives none), in one listing."""
         if self.protocol == "pipe":
             return None
 
-        def once() -> list[str]:
+        def once() -> dict[str, Any]:
             fs, path = self._fresh_fs()
             try:
-                return sorted(fs.find(path))
+                return dict(sorted(fs.find(path, detail=True).items()))
             except FileNotFoundError:
-                return []
+                return {}
 
         web = self.protocol in ("http", "https")
         try:
@@ -488,14 +494,15 @@ class RemotePath:
             return None
         _, root = self._fs()
         root = root.rstrip("/")
-        out = []
-        for p in found:
-            if self.protocol in ("http", "https"):
+        out: dict[RemotePath, int | None] = {}
+        for p, info in found.items():
+            if web:
                 p = p.split("?")[0].split("#")[0]
             p = p.rstrip("/")
             if not p.startswith(root + "/"):
                 continue
-            out.append(self / p[len(root) + 1:])
+            size = info.get("size") if isinstance(info, dict) else None
+            out[self / p[len(root) + 1:]] = None if size is None else int(size)
         return out
 
     def glob(self, pattern: str) -> Iterator[RemotePath]:
