@@ -45,7 +45,7 @@ from msapr.manifests import sample
 from msapr.manifests.images import ImageFault, decode_image, resized_size
 from msapr.manifests.shards import ShardReadError, ShardTruncated, read_image_at, read_sample_at
 from msapr.pipeline.selection import Shard
-from msapr.storage.cache import ShardCache
+from msapr.storage.cache import CacheError, ShardCache
 from msapr.storage.reader import ByteSource, open_source
 from msapr.storage.remote import DEFAULT_RETRY, RemotePath, Retry
 
@@ -138,6 +138,8 @@ def read_selected(shard: Shard, *, skip: int = 0, on_error: str = "fail",
         except FileNotFoundError:
             raise ShardError(f"shard {path} does not exist; check the pack with `msapr "
                              "verify`") from None
+        except CacheError:  # the local cache's fault: skipping samples would not help
+            raise
         except MsaprError as e:  # a remote shard that cannot be had (after retries)
             raise ShardError(_about(path, e)) from None
         # A cached copy is checked once, at its first malformed sample.
@@ -161,6 +163,8 @@ def read_selected(shard: Shard, *, skip: int = 0, on_error: str = "fail",
                         src.close()
                         src = fresh
                         raw = _read_one(src, shard, i, checked, digest)
+            except CacheError:
+                raise
             except MsaprError as e:  # a remote read that failed for good mid-shard
                 dead = _about(path, e)
                 raw = RawSample(index.keys[i], path, shard.scene, {}, dead)

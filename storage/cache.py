@@ -15,8 +15,10 @@ share its copy), ``CACHE/locks/<sha256>.lock``, ``CACHE/.evict.lock``.
   whose size is not the pack's (truncated or damaged on local disk) is dropped and fetched
   again. When a sample of a cached file reads as malformed, :meth:`ShardCache.repair`
   hashes the file: one that is not the pack's is fetched again, once, and the reader goes
-  on; one that is, is the pack's own fault. A copy that cannot be replaced is an error
-  naming the cache, a remote object whose bytes are wrong one naming the URL.
+  on; one that is, is the pack's own fault. A copy that cannot be replaced, and a cache folder
+  that cannot be used (a file in its place, no permission), is a :class:`CacheError` naming
+  the cache (never a skipped sample); a remote object whose bytes are wrong one naming the
+  URL.
 * After each download, files are evicted least recently used first until the cache holds at
   most ``max_bytes`` (``data.cache_max_gb``; 0: no limit), never the file just fetched. An
   evicted file that another process has open stays readable to it (POSIX); one that
@@ -42,6 +44,10 @@ DOWNLOAD_CHUNK = 8 << 20
 STALE_TEMP_S = 3600.0
 
 
+class CacheError(StorageError):
+    """The cache folder cannot be used (not the remote's fault: never a skipped sample)."""
+
+
 class ShardCache:
     """Shards of remote packs on local disk, checked against their sha256 (plain data:
     loader workers get a copy and share the folder)."""
@@ -59,6 +65,23 @@ class ShardCache:
     def open(self, remote: RemotePath, sha256: str, size: int | None,
              retry: Retry = DEFAULT_RETRY) -> LocalSource:
         """A source over the cached copy of ``remote``, downloading it first if needed."""
+        with self._usable(remote):
+            return self._open(remote, sha256, size, retry)
+
+    @contextlib.contextmanager
+    def _usable(self, remote: RemotePath):
+        """The cache folder's own faults (a file in its place, no permission, a read-only
+        disk) as a :class:`CacheError`: the remote is fine, so no sample is skipped for it."""
+        try:
+            yield
+        except OSError as e:
+            raise CacheError(
+                f"data.cache_dir {self.root}: cannot keep {remote.url} there "
+                f"({e.filename or self.root}: {e.strerror}); set data.cache_dir to a writable "
+                "folder on local disk") from None
+
+    def _open(self, remote: RemotePath, sha256: str, size: int | None,
+              retry: Retry) -> LocalSource:
         final = self.path(sha256)
         for _ in range(3):
             src = self._open_existing(final, remote, size)
@@ -83,7 +106,7 @@ class ShardCache:
         (the copy is the pack's: the shard itself is malformed). A remote object that is
         wrong itself is a :class:`StorageError` naming its URL, as on a first download."""
         final = self.path(sha256)
-        with self._locked(self.root / "locks" / f"{sha256}.lock"):
+        with self._usable(remote), self._locked(self.root / "locks" / f"{sha256}.lock"):
             if _sha256_of(final) == sha256:
                 return None
             self._drop(final, remote)
@@ -95,7 +118,7 @@ class ShardCache:
         try:
             final.unlink(missing_ok=True)
         except OSError as e:
-            raise StorageError(
+            raise CacheError(
                 f"{remote.url}: its cached copy {final} is damaged and cannot be replaced "
                 f"({e.strerror}); remove it, or set data.cache_dir to another folder") from None
 

@@ -71,7 +71,8 @@ def test_a_last_checkpoint_that_cannot_be_written_names_it(cli, fault_pack, tmp_
     r.refused(str(run / "last.pt"), os.strerror(code))
 
 
-def test_a_cache_dir_that_is_a_file_names_it(cli, fault_pack, tmp_path):
+@pytest.mark.parametrize("workers", [0, 2])
+def test_a_cache_dir_that_is_a_file_names_it(cli, fault_pack, tmp_path, workers):
     from remote_servers import http_server
 
     f = _a_file(tmp_path)
@@ -79,8 +80,9 @@ def test_a_cache_dir_that_is_a_file_names_it(cli, fault_pack, tmp_path):
         url = f"http://{host}:{port}/{fault_pack.name}"
         r = cli("train", "--data", url, "--out", tmp_path / "run", "--preset", "tiny",
                 "--steps", "1", "--no-progress", *[f"--set={s}" for s in FAST],
-                f"--set=data.cache_dir={f}")
-    r.refused(str(f))
+                f"--set=data.cache_dir={f / 'cache'}", f"--set=data.workers={workers}",
+                "--set=data.on_error=skip")
+    r.refused(f"data.cache_dir {f / 'cache'}", "Not a directory")
     assert f.read_text() == "keep"
 
 
