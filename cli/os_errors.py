@@ -6,14 +6,14 @@ from __future__ import annotations
 
 import errno
 
-# What each errno means for the user and what to do about it.
+# What to do about each errno, after the system's own words.
 _HINTS = {
-    errno.EACCES: "permission denied; make it writable or choose another place",
-    errno.EPERM: "not permitted (an immutable or protected file?); choose another place",
-    errno.EROFS: "on a read-only file system; choose a place on a writable one",
+    errno.EACCES: "make it writable, or choose another place",
+    errno.EPERM: "it may be immutable or protected; choose another place",
+    errno.EROFS: "choose a place on a writable file system",
     errno.ENOTDIR: "a part of this path is a file, not a folder; choose another place",
     errno.EEXIST: "a file is in the way of a folder of this name; choose another place",
-    errno.EISDIR: "is a folder where a file is needed; give a file name",
+    errno.EISDIR: "it is a folder where a file is needed; give a file name",
 }
 
 
@@ -23,4 +23,4 @@ def os_error_line(e: OSError) -> str | None:
     hint = _HINTS.get(e.errno)
     if hint is None or not e.filename:
         return None
-    return f"{e.filename}: {hint} ({e.strerror})"
+    return f"{e.filename}: {e.strerror}; {hint}"

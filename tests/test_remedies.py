@@ -203,3 +203,25 @@ def test_verify_over_a_web_server_without_listings(cli, fault_pack, tmp_path):
         r = cli("verify", f"http://{host}:{port}/pack", "--workers", "0", "--quiet")
     assert r.code == 1 and str(shard.relative_to(pack)) in r.out, r
     assert "n_train" not in r.out and "n_test" not in r.out
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="permissions do not stop root")
+def test_a_folder_without_write_permission_is_named(cli, tmp_path):
+    folder = tmp_path / "locked"
+    folder.mkdir()
+    folder.chmod(0o555)
+    try:
+        cli("synth", folder / "out", "--scenes", "1", "--frames", "2").refused(str(folder))
+    finally:
+        folder.chmod(0o755)
+
+
+def test_every_write_error_reads_as_one_line():
+    from msapr.cli.os_errors import os_error_line
+
+    for code in (errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOTDIR, errno.EEXIST,
+                 errno.EISDIR):
+        line = os_error_line(OSError(code, os.strerror(code), "/some/path"))
+        assert line.startswith(f"/some/path: {os.strerror(code)}; ") and "\n" not in line
+    assert os_error_line(OSError(errno.EIO, "I/O error", "/x")) is None  # a bug: traceback
+    assert os_error_line(OSError(errno.EACCES, "Permission denied")) is None  # no path
