@@ -17,7 +17,10 @@ under ``"skip"`` the sample is dropped from its batch and counted, and the strea
 A shard that cannot be read at all (a remote one that stays unreadable after its retries, a
 missing one, one whose sha256 differs from the pack's record) fails the same way, or under
 ``"skip"`` turns each of its samples into a skipped one, so every later sample keeps its
-place in the schedule.
+place in the schedule. The first malformed sample of a remote shard has the shard looked
+at again, so the error blames what is at fault: a cached copy that is not the pack's is
+fetched again (and the stream goes on), an uncached object whose sha256 is not the shard
+index's is said to have changed in the bucket (with the command that uploads it again).
 
 Images decode with :func:`msapr.manifests.images.decode_image` (libjpeg-turbo for JPEGs,
 reduced-size DCT decoding where the stream's resize allows).
@@ -142,34 +145,35 @@ def read_selected(shard: Shard, *, skip: int = 0, on_error: str = "fail",
             raise
         except MsaprError as e:  # a remote shard that cannot be had (after retries)
             raise ShardError(_about(path, e)) from None
-        # A cached copy is checked once, at its first malformed sample.
-        cached = (cache is not None and isinstance(shard.loc, RemotePath)
-                  and bool(shard.sha256))
-        repairable = cached
+        # A remote shard is looked at again once, at its first malformed sample: a cached
+        # copy is checked (and fetched again), an uncached object hashed.
+        again = isinstance(shard.loc, RemotePath) and bool(shard.sha256)
+        digest = again and cache is not None  # a verified sample of a copy is hashed here
+        changed = ""  # said of every malformed sample of an object changed after packing
         dead: str | None = None  # a remote read failed for good: the rest is not tried
         for i in range(skip, shard.n):
             if dead is not None:
                 yield RawSample(index.keys[i], path, shard.scene, {}, dead)
                 continue
             checked = members()
-            # A verified sample of a cached copy is hashed here, where the copy can be fixed.
-            digest = checked and cached
             try:
-                raw = _read_one(src, shard, i, checked, digest)
-                if raw.error and repairable:
-                    repairable = False
-                    fresh = cache.repair(shard.loc, shard.sha256, shard.bytes, retry)
+                raw = _read_one(src, shard, i, checked, digest and checked)
+                if raw.error and again:
+                    again = False
+                    fresh, changed = _look_again(shard, cache, retry)
                     if fresh is not None:
                         src.close()
                         src = fresh
-                        raw = _read_one(src, shard, i, checked, digest)
+                        raw = _read_one(src, shard, i, checked, digest and checked)
             except CacheError:
                 raise
             except MsaprError as e:  # a remote read that failed for good mid-shard
                 dead = _about(path, e)
                 raw = RawSample(index.keys[i], path, shard.scene, {}, dead)
+            if raw.error and changed:
+                raw.error += changed
             if raw.error and on_error == "fail":
-                raise ShardError(f"{raw.error}; {hint}")
+                raise ShardError(raw.error if changed else f"{raw.error}; {hint}")
             yield raw
     except ShardError as e:
         if on_error == "fail":
@@ -179,6 +183,21 @@ def read_selected(shard: Shard, *, skip: int = 0, on_error: str = "fail",
     finally:
         if src is not None:
             src.close()
+
+
+def _look_again(shard: Shard, cache: ShardCache | None, retry: Retry
+                ) -> tuple[ByteSource | None, str]:
+    """After the first malformed sample of a remote shard: with a cache, a source over a
+    fresh copy if the cached one is not the pack's; without one, what to say of an object
+    whose sha256 is not the shard index's ("" when the object is the pack's)."""
+    if cache is not None:
+        return cache.repair(shard.loc, shard.sha256, shard.bytes, retry), ""
+    found = hashlib.sha256(shard.loc.read_bytes(retry)).hexdigest()
+    if found == shard.sha256:
+        return None, ""
+    return None, (f" (the object's sha256 is {found}, the pack's shard index says "
+                  f"{shard.sha256}: it was changed after packing; upload it again with "
+                  "`msapr pack SOURCE --out URL --check-remote`)")
 
 
 def _read_one(src: ByteSource, shard: Shard, i: int, checked: bool,

@@ -23,6 +23,8 @@ from test_remote import cfg, run
 cli = test_faults.cli
 s3_server, s3, bucket_pack = test_remote.s3_server, test_remote.s3, test_remote.bucket_pack
 
+ONCE = dict(mode="once", part="all", split="test")
+
 
 def _shard(pack: Path) -> tuple[str, dict]:
     """A test shard of ``pack`` and its shard index entry."""
@@ -56,9 +58,9 @@ def test_a_tampered_object_is_uploaded_again_by_the_command_its_error_names(
     data[len(data) // 2] ^= 0xFF  # same size, another sha256
     s3.fs.pipe_file(key, bytes(data))
     assert _verify(cli, s3, url).code == 1
-    with pytest.raises(ShardError, match="--check-remote"):
-        run([url], cfg(s3, cache_dir=str(tmp_path / "c")), mode="once", part="all",
-            split="test")
+    for cache in ({}, {"cache_dir": str(tmp_path / "c")}):  # streamed or cached: one remedy
+        with pytest.raises(ShardError, match="--check-remote"):
+            run([url], cfg(s3, **cache), **ONCE)
     _pack_to(cli, s3, synth_7scenes, "tampered", stage)  # the size alone cannot tell
     assert _verify(cli, s3, url).code == 1
     _, r = _pack_to(cli, s3, synth_7scenes, "tampered", stage, "--check-remote")
@@ -91,9 +93,6 @@ def test_check_remote_needs_a_url(cli, synth_7scenes, tmp_path):
 
 def _cached(cache: Path, sha256: str) -> Path:
     return cache / "shards" / f"{sha256}.tar"
-
-
-ONCE = dict(mode="once", part="all", split="test")
 
 
 def test_a_truncated_cached_shard_is_fetched_again(s3, packed, bucket_pack, tmp_path):
