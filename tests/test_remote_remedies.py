@@ -161,3 +161,22 @@ def test_a_bad_object_behind_a_damaged_copy_is_the_buckets(s3, packed, tmp_path)
     with pytest.raises(ShardError, match=rf"{url}/{rel}: its sha256 .*--check-remote"):
         run([url], config, **ONCE)
     shutil.rmtree(tmp_path / "c")
+
+
+@pytest.mark.parametrize("cached", [False, True])
+def test_a_pack_malformed_itself_is_blamed_on_the_pack(s3, packed, tmp_path, cached):
+    """The bucket holds what was packed: the error says to re-pack, not to upload again."""
+    import pyarrow.parquet as pq
+
+    pack = tmp_path / "pack"
+    shutil.copytree(packed, pack)
+    path = pack / "manifests" / "7scenes-test.parquet"
+    table = pq.read_table(path)
+    rows = table.to_pylist()
+    rows[0]["offset"] += 512  # the manifest places the image where it is not
+    pq.write_table(type(table).from_pylist(rows, schema=table.schema), path)
+    url = s3.upload(pack, f"malformed-{cached}")
+    extra = {"cache_dir": str(tmp_path / "c")} if cached else {}
+    with pytest.raises(ShardError, match="re-pack the data") as e:
+        run([url], cfg(s3, **extra), **ONCE)
+    assert "--check-remote" not in str(e.value)
