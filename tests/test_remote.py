@@ -51,7 +51,8 @@ class S3:
         self.options = {"endpoint_url": self.endpoint}
         # Set-up and checks go to the server directly, not through the proxy.
         self.fs = s3fs.S3FileSystem(endpoint_url=self.upstream)
-        self.fs.mkdir("msapr-test")
+        if not self.fs.exists("msapr-test"):  # moto's buckets outlive a server in-process
+            self.fs.mkdir("msapr-test")
 
     def upload(self, local: Path, name: str) -> str:
         self.fs.put(f"{local}/", f"msapr-test/{name}/", recursive=True)
