@@ -225,3 +225,22 @@ def test_every_write_error_reads_as_one_line():
         assert line.startswith(f"/some/path: {os.strerror(code)}; ") and "\n" not in line
     assert os_error_line(OSError(errno.EIO, "I/O error", "/x")) is None  # a bug: traceback
     assert os_error_line(OSError(errno.EACCES, "Permission denied")) is None  # no path
+
+
+def test_an_immutable_run_folder_is_named(cli, fault_pack, tmp_path, monkeypatch):
+    """A run folder whose files cannot be made (``chattr +i``: EPERM even for root)."""
+    from msapr.storage import lock
+
+    run = tmp_path / "run"
+    run.mkdir()
+    real = os.open
+
+    def immutable(path, *args, **kwargs):
+        if Path(path).parent == run:
+            raise PermissionError(errno.EPERM, os.strerror(errno.EPERM), str(path))
+        return real(path, *args, **kwargs)
+
+    monkeypatch.setattr(lock.os, "open", immutable)
+    r = cli("train", "--data", fault_pack, "--out", run, "--preset", "tiny", "--steps", "1",
+            "--no-progress", *[f"--set={s}" for s in FAST])
+    r.refused(str(run), "immutable")
