@@ -17,7 +17,10 @@ under ``"skip"`` the sample is dropped from its batch and counted, and the strea
 A shard that cannot be read at all (a remote one that stays unreadable after its retries, a
 missing one, one whose sha256 differs from the pack's record) fails the same way, or under
 ``"skip"`` turns each of its samples into a skipped one, so every later sample keeps its
-place in the schedule.
+place in the schedule. The first malformed sample of a remote shard has the shard looked
+at again, so the error blames what is at fault: a cached copy that is not the pack's is
+fetched again (and the stream goes on), an uncached object whose sha256 is not the shard
+index's is said to have changed in the bucket (with the command that uploads it again).
 
 Images decode with :func:`msapr.manifests.images.decode_image` (libjpeg-turbo for JPEGs,
 reduced-size DCT decoding where the stream's resize allows).
@@ -45,9 +48,9 @@ from msapr.manifests import sample
 from msapr.manifests.images import ImageFault, decode_image, resized_size
 from msapr.manifests.shards import ShardReadError, ShardTruncated, read_image_at, read_sample_at
 from msapr.pipeline.selection import Shard
-from msapr.storage.cache import ShardCache
+from msapr.storage.cache import CacheError, ShardCache
 from msapr.storage.reader import ByteSource, open_source
-from msapr.storage.remote import DEFAULT_RETRY, Retry
+from msapr.storage.remote import DEFAULT_RETRY, RemotePath, Retry
 
 SKIP_HINT = ('re-pack the data with `msapr pack` (or check it with `msapr verify`), or set '
              'data.on_error="skip" to skip such samples')
@@ -119,10 +122,12 @@ def read_selected(shard: Shard, *, skip: int = 0, on_error: str = "fail",
     """The selected samples of ``shard`` (its ``samples`` index) from the ``skip``-th on,
     in tar order, undecoded, each fetched at its recorded offset (see the module docstring).
 
-    ``cache``: a :class:`~msapr.storage.cache.ShardCache` for remote shards; ``hint``: what
-    an error tells the user to do; ``members()``, asked as each sample is read: whether to
-    read and check the members after its image (the label member, nothing else: needed to
-    verify the sample, ``data.verify``), else only its image is read. Under
+    ``cache``: a :class:`~msapr.storage.cache.ShardCache` for remote shards (a sample that
+    reads as malformed from a cached copy has the copy checked and, when it is not the
+    pack's, fetched again once: :meth:`~msapr.storage.cache.ShardCache.repair`); ``hint``:
+    what an error tells the user to do; ``members()``, asked as each sample is read: whether
+    to read and check the members after its image (the label member, nothing else: needed
+    to verify the sample, ``data.verify``), else only its image is read. Under
     ``on_error="skip"`` a malformed or unreadable sample is returned with ``error`` set, so
     the count (and every later sample's place in the schedule) stays as the manifest says.
     """
@@ -136,46 +141,39 @@ def read_selected(shard: Shard, *, skip: int = 0, on_error: str = "fail",
         except FileNotFoundError:
             raise ShardError(f"shard {path} does not exist; check the pack with `msapr "
                              "verify`") from None
+        except CacheError:  # the local cache's fault: skipping samples would not help
+            raise
         except MsaprError as e:  # a remote shard that cannot be had (after retries)
             raise ShardError(_about(path, e)) from None
-        check_digest = src.remote
+        # A remote shard is looked at again once, at its first malformed sample: a cached
+        # copy is checked (and fetched again), an uncached object hashed.
+        again = isinstance(shard.loc, RemotePath) and bool(shard.sha256)
+        digest = again and cache is not None  # a verified sample of a copy is hashed here
+        changed = ""  # said of every malformed sample of an object changed after packing
         dead: str | None = None  # a remote read failed for good: the rest is not tried
-        keys, offsets, sizes = index.keys, index.offset.tolist(), index.size.tolist()
-        scene = shard.scene
         for i in range(skip, shard.n):
-            key = keys[i]
             if dead is not None:
-                yield RawSample(key, path, scene, {}, dead)
+                yield RawSample(index.keys[i], path, shard.scene, {}, dead)
                 continue
             checked = members()
             try:
-                found = (read_sample_at if checked else read_image_at)(
-                    src, key, offsets[i], sizes[i])
-            except ShardTruncated as e:
-                last = index.keys[i - 1] if i else "(none yet)"
-                raw = RawSample(key, path, scene, {},
-                                f"shard {path} cannot be read past sample {last!r} ({e})")
-            except ShardReadError as e:
-                raw = RawSample(key, path, scene, {}, _malformed(path, key, str(e)))
+                raw = _read_one(src, shard, i, checked, digest and checked)
+                if raw.error and again:
+                    again = False
+                    fresh, changed = _look_again(shard, cache, retry)
+                    if fresh is not None:
+                        src.close()
+                        src = fresh
+                        raw = _read_one(src, shard, i, checked, digest and checked)
+            except CacheError:
+                raise
             except MsaprError as e:  # a remote read that failed for good mid-shard
                 dead = _about(path, e)
-                raw = RawSample(key, path, scene, {}, dead)
-            else:
-                why = (sample.check_members if checked else sample.check_image_member)(
-                    key, found.fields)
-                if found.repeated:
-                    why = ("a member is repeated, or the sample's members are not adjacent in "
-                           "the tar")
-                if why is None and check_digest:
-                    image = found.fields[sample.image_ext(found.fields)]
-                    if hashlib.sha256(image).hexdigest() != index.sha256[i]:
-                        why = ("the image bytes differ from the manifest's sha256 (the object "
-                               "was changed or corrupted after packing)")
-                raw = RawSample(key, path, scene, found.fields,
-                                _malformed(path, key, why) if why else None, index, i,
-                                hashed=check_digest, members=checked)
+                raw = RawSample(index.keys[i], path, shard.scene, {}, dead)
+            if raw.error and changed:
+                raw.error += changed
             if raw.error and on_error == "fail":
-                raise ShardError(f"{raw.error}; {hint}")
+                raise ShardError(raw.error if changed else f"{raw.error}; {hint}")
             yield raw
     except ShardError as e:
         if on_error == "fail":
@@ -185,6 +183,52 @@ def read_selected(shard: Shard, *, skip: int = 0, on_error: str = "fail",
     finally:
         if src is not None:
             src.close()
+
+
+def _look_again(shard: Shard, cache: ShardCache | None, retry: Retry
+                ) -> tuple[ByteSource | None, str]:
+    """After the first malformed sample of a remote shard: with a cache, a source over a
+    fresh copy if the cached one is not the pack's; without one, what to say of an object
+    whose sha256 is not the shard index's ("" when the object is the pack's)."""
+    if cache is not None:
+        return cache.repair(shard.loc, shard.sha256, shard.bytes, retry), ""
+    found = hashlib.sha256(shard.loc.read_bytes(retry)).hexdigest()
+    if found == shard.sha256:
+        return None, ""
+    return None, (f" (the object's sha256 is {found}, the pack's shard index says "
+                  f"{shard.sha256}: it was changed after packing; upload it again with "
+                  "`msapr pack SOURCE --out URL --check-remote`)")
+
+
+def _read_one(src: ByteSource, shard: Shard, i: int, checked: bool,
+              digest: bool = False) -> RawSample:
+    """The ``i``-th sample of ``shard`` read from ``src`` at its recorded offset and checked
+    (``checked``: with the members after its image; ``digest``: its image's sha256 too, as
+    for every uncached remote read), ``error`` set when it is malformed; a remote read that
+    fails for good raises (a :class:`MsaprError`)."""
+    digest = digest or src.remote
+    index, path, scene = shard.samples, shard.path, shard.scene
+    key = index.keys[i]
+    try:
+        found = (read_sample_at if checked else read_image_at)(
+            src, key, int(index.offset[i]), int(index.size[i]))
+    except ShardTruncated as e:
+        last = index.keys[i - 1] if i else "(none yet)"
+        return RawSample(key, path, scene, {},
+                         f"shard {path} cannot be read past sample {last!r} ({e})")
+    except ShardReadError as e:
+        return RawSample(key, path, scene, {}, _malformed(path, key, str(e)))
+    why = (sample.check_members if checked else sample.check_image_member)(key, found.fields)
+    if found.repeated:
+        why = "a member is repeated, or the sample's members are not adjacent in the tar"
+    if why is None and digest:
+        image = found.fields[sample.image_ext(found.fields)]
+        if hashlib.sha256(image).hexdigest() != index.sha256[i]:
+            why = ("the image bytes differ from the manifest's sha256 (the object was changed "
+                   "or corrupted after packing)")
+    return RawSample(key, path, scene, found.fields,
+                     _malformed(path, key, why) if why else None, index, i,
+                     hashed=digest, members=checked)
 
 
 @dataclass(slots=True)
