@@ -27,6 +27,12 @@ implementation reads) and in a pack as 341x256 JPEGs (quality 95, ``msapr pack``
   (and checks its sha256) as a first epoch does; and without a cache (range requests,
   each image checked against its sha256). ``s3_*_vs_local``: each over a one-worker local
   stream measured right before it;
+* with ``--peers`` (the ``bench-peers`` tools: webdataset, litdata, mosaicml-streaming):
+  ``webdataset_images_per_s``, ``litdata_images_per_s``, ``mosaic_images_per_s``, what a user
+  would pick instead, reading the same images with the same crop, batch and one worker
+  (bench/loader_peers.py), each with its own usual decoder (PIL) and, as
+  ``*_msapr_decoder_*``, with the stream's; ``ratio_w1_vs_fastest_peer``: the one-worker
+  stream over the fastest of them, per worker CPU second;
 * ``augment_cpu_images_per_s``: the train augmentation (ColorJiggle on the 224 crops) on the
   CPU, for machines without a GPU.
 
@@ -289,6 +295,34 @@ def augment_rate(seconds: float) -> float:
     return 8 * rate(one, [None], seconds)[0]
 
 
+def _peer_loaders(tmp: Path, pack: Path, jpgs: list[bytes]) -> dict:
+    sys.path.insert(0, str(Path(__file__).parent))
+    import loader_peers
+
+    return loader_peers.peer_loaders(pack, loader_peers.prepare(tmp, pack, jpgs))
+
+
+def peer_rates(peers: dict, pack: Path, batches: int) -> dict[str, float]:
+    """Each peer with one worker, with its own decoder and with the stream's, each right
+    after a one-worker stream measurement; the stream over the fastest peer per worker CPU
+    second (the median of the pairs' ratios)."""
+    import loader_peers
+
+    r: dict[str, float] = {}
+    ratios = []
+    for name, make in peers.items():
+        for decoder in ("pil", "msapr"):
+            local = stream_rate(pack, 1, batches)
+            m = loader_peers.loader_rate(make(decoder, 1), batches, children_cpu_s, 1)
+            key = name if decoder == "pil" else f"{name}_msapr_decoder"
+            r[f"{key}_images_per_s"] = m["wall"]
+            r[f"{key}_images_per_worker_cpu_s"] = m["worker_cpu"]
+            r[f"{key}_startup_s"] = m["startup"]
+            ratios.append((m["worker_cpu"], local["worker_cpu"] / m["worker_cpu"]))
+    r["ratio_w1_vs_fastest_peer"] = max(ratios)[1]
+    return r
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--images", type=int, default=300, help="distinct images (default 300)")
@@ -299,6 +333,8 @@ def main() -> None:
                     "worker per round (default 5)")
     ap.add_argument("--json", action="store_true", help="print a JSON object as the last line")
     ap.add_argument("--no-s3", action="store_true", help="leave out the loopback S3 rows")
+    ap.add_argument("--peers", action="store_true", help="also webdataset's, litdata's and "
+                    "mosaic-streaming's loaders over the same images (bench/loader_peers.py)")
     ap.add_argument("--verify-cost", action="store_true", help="only the stream (0 and 1 "
                     "worker) with data.verify=never against always, interleaved rounds")
     args = ap.parse_args()
@@ -319,6 +355,7 @@ def main() -> None:
             url, options = remote
             warm = {"storage_options": options, "cache_dir": f"{tmp}/cache-warm"}
             stream_rate(url, 0, args.images // 8 * 3, **warm)  # fills the cache
+        peers = _peer_loaders(Path(tmp), pack, jpgs) if args.peers else {}
         out["setup_s"] = round(time.perf_counter() - t, 1)
         out["png_kib"] = round(sum(p.stat().st_size for p in pngs) / len(pngs) / 1024, 1)
         out["jpg_kib"] = round(sum(map(len, jpgs)) / len(jpgs) / 1024, 1)
@@ -385,6 +422,8 @@ def main() -> None:
                     r[f"s3_{name}_images_per_s"] = m["wall"]
                     r[f"s3_{name}_images_per_worker_cpu_s"] = m["worker_cpu"]
                     r[f"s3_{name}_vs_local"] = m["wall"] / local["wall"]
+            if peers:
+                r.update(peer_rates(peers, pack, args.batches))
             r["ratio_w1_vs_per_file"] = r["stream_w1_images_per_s"] / r["per_file_images_per_s"]
             r["cpu_ratio_w2_vs_decode_only"] = (r["stream_w2_images_per_worker_cpu_s"]
                                                 / r["decode_only_images_per_cpu_s"])
