@@ -23,6 +23,15 @@ pred_scene_index                     int64             the scene the model chose
 pred_dataset, pred_scene             string            its name
 scene_correct                        bool              ``pred_scene_index == scene_index``
 scene_probs                          list<f32>[S]      softmax over the model's S scenes
+                                                       (at the checkpoint's temperature)
+scene_prob                           float64           the chosen scene's probability
+runner_up_dataset, runner_up_scene   string            the next most probable scene (null
+                                                       for a model of one scene)
+runner_up_prob                       float64           its probability (0 without one)
+scene_nll                            float64           ``-log p(true scene)``
+abstained                            bool              ``scene_prob`` below
+                                                       ``--min-scene-prob`` (the row is
+                                                       kept, its pose still given)
 baseline_position_error_m            float64           the mean-pose baseline's errors
 baseline_orientation_error_deg       float64
 nearest_train_key                    string            the training sample whose pose is
@@ -33,7 +42,8 @@ nearest_train_orientation_error_deg  float64
 ===================================  ================  ===================================
 
 The schema metadata ``msapr.model_scenes`` holds the JSON list ``[[dataset, scene], ...]``
-naming the entries of ``scene_probs`` (index = the model's scene index).
+naming the entries of ``scene_probs`` (index = the model's scene index), and
+``msapr.min_scene_prob`` the threshold the ``abstained`` column applies.
 """
 
 from __future__ import annotations
@@ -67,17 +77,24 @@ class Predictions:
     pred_scene_index: np.ndarray  # (N,) int64
     scene_probs: np.ndarray  # (N, S)
     seq: list[str] = field(default_factory=list)  # [N] or empty when unknown
+    # (N, S) float64, what scene_probs was taken from (None: the log of scene_probs)
+    scene_log_probs: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.key)
         if not self.seq:
             self.seq = [""] * n
+        if self.scene_log_probs is None:
+            tiny = np.finfo(np.float32).tiny  # a probability that underflowed stays finite
+            self.scene_log_probs = np.log(np.maximum(np.asarray(self.scene_probs, np.float64),
+                                                     tiny))
         for name in ("dataset", "scene", "seq"):
             if len(getattr(self, name)) != n:
                 raise ValueError(f"Predictions.{name} has {len(getattr(self, name))} rows, not {n}")
         shapes = {"scene_index": (n,), "pred_scene_index": (n,), "position_gt": (n, 3),
                   "orientation_gt": (n, 4), "position": (n, 3), "orientation": (n, 4),
-                  "scene_probs": (n, len(self.model_scenes))}
+                  "scene_probs": (n, len(self.model_scenes)),
+                  "scene_log_probs": (n, len(self.model_scenes))}
         for name, shape in shapes.items():
             a = np.asarray(getattr(self, name))
             if a.shape != shape:
@@ -91,17 +108,19 @@ class Predictions:
             raise ValueError("no predictions to join")
         lists = ("key", "dataset", "scene", "seq")
         arrays = ("scene_index", "position_gt", "orientation_gt", "position", "orientation",
-                  "pred_scene_index", "scene_probs")
+                  "pred_scene_index", "scene_probs", "scene_log_probs")
         kw = {n: [v for p in parts for v in getattr(p, n)] for n in lists}
         kw |= {n: np.concatenate([getattr(p, n) for p in parts]) for n in arrays}
         return cls(model_scenes=parts[0].model_scenes, **kw)
 
 
 def to_table(pred: Predictions, baselines: dict[tuple[str, str], SceneBaseline],
-             training: dict[tuple[str, str], TrainingPoses] | None = None) -> pa.Table:
+             training: dict[tuple[str, str], TrainingPoses] | None = None,
+             min_scene_prob: float = 0.0) -> pa.Table:
     """The full per-image table (columns in the module docstring), rows in input order.
     ``training``: each scene's training poses, for the nearest-training-pose columns (null
-    and NaN without)."""
+    and NaN without); ``min_scene_prob``: the images whose chosen scene's probability is
+    below it are marked ``abstained``."""
     n = len(pred.key)
     pos_err = position_error(pred.position, pred.position_gt)
     ori_err = orientation_error_deg(pred.orientation, pred.orientation_gt)
@@ -139,6 +158,7 @@ def to_table(pred: Predictions, baselines: dict[tuple[str, str], SceneBaseline],
         "scene_probs": pa.FixedSizeListArray.from_arrays(
             pa.array(probs.reshape(-1), pa.float32()), len(names)
         ),
+        **confidence_columns(pred, min_scene_prob),
         "baseline_position_error_m": pa.array(b_pos),
         "baseline_orientation_error_deg": pa.array(b_ori),
         "nearest_train_key": pa.array(n_key, pa.string()),
@@ -149,8 +169,32 @@ def to_table(pred: Predictions, baselines: dict[tuple[str, str], SceneBaseline],
         b"msapr.model_scenes": json.dumps([list(s) for s in names]).encode(),
         b"msapr.pose_convention": POSE_CONVENTION.encode(),
         b"msapr.version": MSAPR_VERSION.encode(),
+        b"msapr.min_scene_prob": json.dumps(float(min_scene_prob)).encode(),
     }
     return pa.table(columns).replace_schema_metadata(meta)
+
+
+def confidence_columns(pred: Predictions, min_scene_prob: float = 0.0) -> dict[str, pa.Array]:
+    """``scene_prob``, the runner-up scene and its probability, ``scene_nll`` and
+    ``abstained`` of each row."""
+    n, names = len(pred.key), pred.model_scenes
+    rows = np.arange(n)
+    probs = np.asarray(pred.scene_probs, np.float64)
+    chosen = probs[rows, pred.pred_scene_index]
+    others = probs.copy()
+    others[rows, pred.pred_scene_index] = -np.inf
+    second = np.argmax(others, axis=1) if len(names) > 1 else np.zeros(n, np.int64)
+    has = len(names) > 1
+    return {
+        "scene_prob": pa.array(chosen),
+        "runner_up_dataset": pa.array([names[i][0] if has else None for i in second],
+                                      pa.string()),
+        "runner_up_scene": pa.array([names[i][1] if has else None for i in second],
+                                    pa.string()),
+        "runner_up_prob": pa.array(others[rows, second] if has else np.zeros(n)),
+        "scene_nll": pa.array(-np.asarray(pred.scene_log_probs)[rows, pred.scene_index]),
+        "abstained": pa.array(chosen < min_scene_prob),
+    }
 
 
 def _fixed(a: np.ndarray, width: int) -> pa.FixedSizeListArray:

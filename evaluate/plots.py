@@ -1,4 +1,5 @@
-"""PNG figures of an evaluation: error CDFs, top-down trajectories, scene confusion.
+"""PNG figures of an evaluation: error CDFs, top-down trajectories, scene confusion, scene
+calibration (reliability) and coverage / accuracy.
 
 Drawn with matplotlib's object API (``Figure`` rendered by Agg), never ``pyplot``: no global
 state, no display needed, safe in worker processes and tests. Inputs are the per-image table of
@@ -13,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+from msapr.evaluate.calibration import coverage_curve
 from msapr.geometry import pose
 from msapr.manifests.io import column_array
 from msapr.storage import atomic
@@ -258,4 +260,64 @@ def plot_confusion(counts: np.ndarray, rows: Sequence[str], columns: Sequence[st
     acc = right / max(int(counts.sum()), 1)
     ax.set_title(f"scene classification: {100 * acc:.1f}% of {int(counts.sum())} images right",
                  fontsize=10)
+    return _save(fig, path)
+
+
+# ----------------------------------------------------------------------------- confidence
+
+
+def plot_reliability(report: dict, path: Path) -> Path:
+    """Reliability diagram of the chosen scene's probability over all images: per bin the
+    share right against the mean stated probability (the diagonal is perfect calibration),
+    bar widths the bins, the number of images in each bin above it."""
+    cal = report["calibration"]
+    fig = _figure(5.5, 4.6)
+    ax = fig.subplots()
+    bins = cal["reliability"]
+    width = 1.0 / cal["bins"]
+    ax.bar([b["lo"] for b in bins], [b["accuracy"] for b in bins], width=width, align="edge",
+           color="tab:blue", alpha=0.75, edgecolor="white", label="share right")
+    ax.plot([b["confidence"] for b in bins], [b["accuracy"] for b in bins], "o",
+            color="tab:orange", ms=4, label="mean scene_prob of the bin")
+    for b in bins:
+        ax.text(b["lo"] + width / 2, min(b["accuracy"] + 0.02, 0.97), str(b["n"]),
+                ha="center", fontsize=6)
+    ax.plot([0, 1], [0, 1], ls="--", color="0.4", lw=1.0, label="perfect calibration")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1.02)
+    ax.set_xlabel("probability of the chosen scene (scene_prob)")
+    ax.set_ylabel("share of images whose scene is right")
+    ece = cal.get("ece")
+    t = report.get("scene_temperature")
+    ax.set_title(f"scene calibration: ECE {100 * ece:.1f}%" if ece is not None else
+                 "scene calibration", fontsize=10)
+    ax.legend(fontsize=8, loc="upper left",
+              title=f"temperature {t:.3g}" if t is not None else "no temperature",
+              title_fontsize=8)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def plot_coverage(table: pa.Table, scenes: Sequence[tuple[str, str]], path: Path) -> Path:
+    """Scene accuracy of the answered images against the share answered, the most confident
+    first: one curve per scene and one for all images (black)."""
+    prob = np.asarray(column_array(table, "scene_prob"), np.float64)
+    correct = column_array(table, "scene_correct").astype(bool)
+    fig = _figure(6.5, 4.6)
+    ax = fig.subplots()
+    cmap = _colours(len(scenes))
+    for i, (d, s) in enumerate(scenes):
+        mask = _scene_mask(table, d, s)
+        if mask.any():
+            cov, acc, _ = coverage_curve(prob[mask], correct[mask])
+            ax.plot(cov, acc, color=cmap[i], lw=1.2, label=f"{d}/{s}")
+    cov, acc, _ = coverage_curve(prob, correct)
+    ax.plot(cov, acc, color="black", lw=2.0, label="all images")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(max(0.0, float(acc.min()) - 0.05) if len(acc) else 0.0, 1.01)
+    ax.set_xlabel("share of images answered (most confident first)")
+    ax.set_ylabel("scene accuracy of the answered images")
+    ax.set_title("coverage / accuracy of the scene probabilities", fontsize=10)
+    ax.legend(fontsize=7, loc="lower left")
+    ax.grid(alpha=0.3)
     return _save(fig, path)

@@ -18,6 +18,11 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 from msapr.console import markdown_lines, print_table
+from msapr.evaluate.calibration import (
+    calibration_summary,
+    coverage_points,
+    expected_calibration_error,
+)
 from msapr.evaluate.metrics import (
     RECALL_THRESHOLDS,
     average_of_medians,
@@ -41,6 +46,7 @@ SCENE_KEYS = (
     "baseline_median_position_m", "baseline_median_orientation_deg",
     "baseline_position", "baseline_orientation", "baseline_n_train",
     "nearest_train_median_position_m", "nearest_train_median_orientation_deg",
+    "scene_ece", "scene_nll", "mean_scene_prob", "abstained", "answered", "coverage_accuracy",
 )
 
 
@@ -52,6 +58,7 @@ def build_report(
     meta: dict[str, Any] | None = None,
     runtime: dict[str, Any] | None = None,
     units: dict[str, str] | None = None,
+    min_scene_prob: float = 0.0,
 ) -> dict[str, Any]:
     """The report as plain JSON-safe data.
 
@@ -60,6 +67,7 @@ def build_report(
     evaluated scene; ``meta`` (checkpoint, packs, split, ...) and ``runtime`` are copied in;
     ``units``: a dataset's position units where not metres (``"sfm"``: a capture mapped
     without a scale), recorded per dataset and printed in its tables.
+    ``min_scene_prob``: the threshold the table's ``abstained`` column applied (recorded).
     Scenes appear in the model's scene order; only scenes with at least one image are listed.
     """
     dataset = np.asarray(column_array(table, "dataset"), dtype=object)
@@ -72,6 +80,7 @@ def build_report(
     b_pos = column_array(table, "baseline_position_error_m")
     b_ori = column_array(table, "baseline_orientation_error_deg")
     n_pos, n_ori = _nearest_columns(table)
+    conf = _Confidence.of(table, pos, ori, correct)
 
     scenes = []
     for scene_id, (d, s) in enumerate(model_scenes):
@@ -91,7 +100,8 @@ def build_report(
                  "nearest_train_median_position_m": near["median_position_m"],
                  "nearest_train_median_orientation_deg": near["median_orientation_deg"],
                  "misclassified_as": _misclassified(pred_dataset[mask & ~correct],
-                                                    pred_scene[mask & ~correct])}
+                                                    pred_scene[mask & ~correct]),
+                 **conf.entry(mask)}
         scenes.append({k: entry[k] for k in SCENE_KEYS})
 
     evaluated = {(e["dataset"], e["scene"]) for e in scenes}
@@ -101,11 +111,14 @@ def build_report(
 
     datasets = [
         _group(d, [e for e in scenes if e["dataset"] == d], dataset == d, pos, ori, correct)
+        | conf.group(dataset == d, [e for e in scenes if e["dataset"] == d])
         for d in sorted({e["dataset"] for e in scenes})
     ]
     for d in datasets:
         d["units"] = (units or {}).get(d["dataset"], "m")
-    overall = _group(None, scenes, np.ones(len(pos), bool), pos, ori, correct)
+    everything = np.ones(len(pos), bool)
+    overall = _group(None, scenes, everything, pos, ori, correct) | conf.group(everything,
+                                                                                scenes)
     return {
         "schema_version": SCHEMA_VERSION,
         "created_utc": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
@@ -120,6 +133,8 @@ def build_report(
         "scenes": scenes,
         "datasets": datasets,
         "overall": overall,
+        "calibration": {"min_scene_prob": float(min_scene_prob),
+                        **calibration_summary(conf.prob, correct)},
         "runtime": runtime or {},
     }
 
@@ -131,6 +146,54 @@ def _nearest_columns(table: pa.Table) -> tuple[np.ndarray, np.ndarray]:
     if not all(n in table.column_names for n in names):
         return np.full(table.num_rows, np.nan), np.full(table.num_rows, np.nan)
     return tuple(np.asarray(column_array(table, n), np.float64) for n in names)
+
+
+@dataclass(frozen=True)
+class _Confidence:
+    """The per-image confidence columns (``scene_prob``, ``scene_nll``, ``abstained``) and
+    the errors, summarised per scene and per group of images."""
+
+    prob: np.ndarray
+    nll: np.ndarray
+    abstained: np.ndarray
+    pos: np.ndarray
+    ori: np.ndarray
+    correct: np.ndarray
+
+    @classmethod
+    def of(cls, table: pa.Table, pos, ori, correct) -> _Confidence:
+        return cls(np.asarray(column_array(table, "scene_prob"), np.float64),
+                   np.asarray(column_array(table, "scene_nll"), np.float64),
+                   column_array(table, "abstained").astype(bool), pos, ori, correct)
+
+    def answered(self, mask: np.ndarray) -> dict[str, Any]:
+        """``{"n", "median_position_m", "median_orientation_deg", "scene_accuracy"}`` over
+        the images of ``mask`` that did not abstain."""
+        m = mask & ~self.abstained
+        summary = error_summary(self.pos[m], self.ori[m])
+        return {"n": summary["n"], "median_position_m": summary["median_position_m"],
+                "median_orientation_deg": summary["median_orientation_deg"],
+                "scene_accuracy": float(self.correct[m].mean()) if m.any() else None}
+
+    def entry(self, mask: np.ndarray) -> dict[str, Any]:
+        """A scene's calibration (ECE, NLL, mean ``scene_prob``), abstentions, the answered
+        images' medians and its coverage / accuracy points."""
+        return {"scene_ece": expected_calibration_error(self.prob[mask], self.correct[mask]),
+                "scene_nll": float(self.nll[mask].mean()) if mask.any() else None,
+                "mean_scene_prob": float(self.prob[mask].mean()) if mask.any() else None,
+                "abstained": int((mask & self.abstained).sum()),
+                "answered": self.answered(mask),
+                "coverage_accuracy": coverage_points(self.prob[mask], self.correct[mask])}
+
+    def group(self, mask: np.ndarray, entries: list[dict[str, Any]]) -> dict[str, Any]:
+        """A dataset's (or all scenes') pooled ECE and NLL, abstentions, and the averages
+        over its scenes of the answered images' medians."""
+        answered = [e["answered"] for e in entries]
+        return {"scene_ece": expected_calibration_error(self.prob[mask], self.correct[mask]),
+                "scene_nll": float(self.nll[mask].mean()) if mask.any() else None,
+                "abstained": int((mask & self.abstained).sum()),
+                "answered": {"n": int((mask & ~self.abstained).sum()),
+                             **average_of_medians(answered)}}
 
 
 def _misclassified(datasets: np.ndarray, scenes: np.ndarray) -> list[dict[str, Any]]:
@@ -280,9 +343,9 @@ def summary_table(report: dict[str, Any]) -> ReportTable | None:
 
 def detail_table(report: dict[str, Any]) -> ReportTable:
     """Per scene: median, mean and 90th percentile, the split by scene classification, and
-    the recalls."""
+    the recalls, and the scene classifier's NLL (mean ``-log p(true scene)``)."""
     names = [t["name"] for t in report["recall_thresholds"]]
-    header = ["Scene", "n", "Median", "Mean", "P90", "Right", "Wrong", *names]
+    header = ["Scene", "n", "Median", "Mean", "P90", "Right", "Wrong", *names, "NLL"]
     units = {d["dataset"]: d.get("units", "m") for d in report["datasets"]}
     rows = []
     for e in report["scenes"]:
@@ -297,8 +360,59 @@ def detail_table(report: dict[str, Any]) -> ReportTable:
             f"{fmt_pose(w['median_position_m'], w['median_orientation_deg'], u)} ({w['n']})"
             if w["n"] else "- (0)",
             *[fmt_pct(e["recall"][n]) for n in names],
+            fmt_num(e.get("scene_nll")),
         ])
     return ReportTable("Per-scene details", header, rows, "l" + "r" * (len(header) - 1))
+
+
+def fmt_num(v: float | None) -> str:
+    return "-" if v is None or not math.isfinite(v) else f"{v:.3f}"
+
+
+def confidence_table(report: dict[str, Any]) -> ReportTable:
+    """Per scene and for all: scene accuracy, the mean probability of the chosen scene, ECE,
+    NLL, the images that abstained (``--min-scene-prob``) and the median errors of the
+    answered images beside those of all."""
+    units = {d["dataset"]: d.get("units", "m") for d in report["datasets"]}
+    rows = []
+    for e in report["scenes"]:
+        u, a = units.get(e["dataset"], "m"), e["answered"]
+        rows.append([f"{e['dataset']}/{e['scene']}", str(e["n"]), fmt_pct(e["scene_accuracy"]),
+                     fmt_pct(e["mean_scene_prob"]), fmt_pct(e["scene_ece"]),
+                     fmt_num(e["scene_nll"]), str(e["abstained"]),
+                     fmt_pose(e["median_position_m"], e["median_orientation_deg"], u),
+                     f"{fmt_pose(a['median_position_m'], a['median_orientation_deg'], u)} "
+                     f"({a['n']})"])
+    ov = report["overall"]
+    u = "m" if all(d.get("units", "m") == "m" for d in report["datasets"]) else "sfm"
+    ans = ov["answered"]
+    rows.append(["all", str(ov["n"]), fmt_pct(ov["scene_accuracy"]), "", fmt_pct(ov["scene_ece"]),
+                 fmt_num(ov["scene_nll"]), str(ov["abstained"]),
+                 fmt_pose(ov["avg_median_position_m"], ov["avg_median_orientation_deg"], u),
+                 f"{fmt_pose(ans['avg_median_position_m'], ans['avg_median_orientation_deg'], u)}"
+                 f" ({ans['n']})"])
+    header = ["Scene", "n", "Scene accuracy", "Mean scene_prob", "ECE", "NLL", "Abstained",
+              "Median (all)", "Median (answered)"]
+    return ReportTable("Scene confidence", header, rows, "lrrrrrrrr")
+
+
+def _confidence_lines(report: dict[str, Any]) -> list[str]:
+    """``report.md``'s section on the scene probabilities."""
+    t = report.get("scene_temperature")
+    cal = report.get("calibration") or {}
+    p = cal.get("min_scene_prob", 0.0)
+    temp = (f"at the temperature {t:.3g} fitted at the end of training" if t is not None
+            else "as the model gives them (no temperature applied)")
+    return ["## Scene confidence", "",
+            f"Scene probabilities {temp}. *Mean scene_prob*: the mean probability of the "
+            "chosen scene; *ECE*: the expected calibration error of that probability "
+            f"({cal.get('bins', '?')} equal-width bins); *NLL*: the mean negative "
+            "log-probability of the true scene. "
+            + (f"Images whose chosen scene's probability is below {p:g} abstain "
+               "(`--min-scene-prob`): they are counted, kept in predictions.parquet "
+               "(`abstained`), and left out of the answered medians (image counts in "
+               "brackets)." if p > 0 else "No image abstains (`--min-scene-prob` 0)."),
+            "", *confidence_table(report).markdown()]
 
 
 def confusion_table(report: dict[str, Any]) -> ReportTable | None:
@@ -363,6 +477,7 @@ def render_markdown(report: dict[str, Any]) -> str:
               "Errors as position/orientation. *Right*/*wrong*: median over the images whose "
               "scene the model classified right/wrong (count in brackets). Recall: share of "
               "images within both thresholds.", "", *detail_table(report).markdown()]
+    lines += _confidence_lines(report)
     confusion = confusion_table(report)
     if confusion is not None:
         lines += ["## Misclassified images", "",

@@ -41,6 +41,7 @@ from msapr.model.checkpoint import LoadedModel, load_model
 from msapr.model.device import resolve_device
 from msapr.model.eval_loop import run_model, sync
 from msapr.model.inference import inference_model
+from msapr.model.temperature import tempered
 from msapr.model.threads import set_threads
 from msapr.pipeline.augment import Augmenter
 from msapr.pipeline.decode import NO_SKIP_HINT
@@ -81,6 +82,7 @@ def predict_batches(
     to_model_index: np.ndarray,
     prepare: Callable[[dict[str, Any]], dict[str, Any]],
     keep_for_timing: int = 0,
+    temperature: float | None = None,
 ) -> tuple[Predictions, dict[str, Any], torch.Tensor | None]:
     """Run ``model`` over stream batches ``{image uint8 (B,3,H,W), position (B,3),
     orientation (B,4), scene (B,) = index into data_scenes, key [B]}``
@@ -90,7 +92,8 @@ def predict_batches(
     input on the model's device (the test-time centre crop). The model picks the scene itself
     (argmax). Returns the predictions, the eval-batch timing (the model's forward only,
     synchronised on GPU, the first batch left out as warm-up when there are more), and up to
-    ``keep_for_timing`` prepared images for the batch-1 timing.
+    ``keep_for_timing`` prepared images for the batch-1 timing. ``temperature``: the scene
+    probabilities' (:mod:`msapr.model.temperature`; ``None``: as the model gives them).
     """
     parts: list[Predictions] = []
     kept: list[torch.Tensor] = []
@@ -104,6 +107,8 @@ def predict_batches(
         times.append((seconds, len(images)))
         data_index = batch["scene"].cpu().numpy().astype(np.int64)
         pairs = [data_scenes[i] for i in data_index]
+        log_probs = tempered(out["scene_log_probs"].double(), temperature).cpu().numpy()
+        probs = tempered(out["scene_log_probs"].float(), temperature).exp().cpu().numpy()
         parts.append(Predictions(
             model_scenes=list(model_scenes),
             key=list(batch["key"]),
@@ -115,7 +120,8 @@ def predict_batches(
             position=out["position"].double().cpu().numpy(),
             orientation=out["orientation"].double().cpu().numpy(),
             pred_scene_index=out["scene"].cpu().numpy().astype(np.int64),
-            scene_probs=out["scene_log_probs"].float().exp().cpu().numpy(),
+            scene_probs=probs,
+            scene_log_probs=log_probs,
         ))
     if not parts:
         raise MsaprError("the stream delivered no images for the selected scenes and split")
@@ -161,21 +167,22 @@ def write_outputs(
     training: dict[tuple[str, str], TrainingPoses] | None = None,
     make_plots: bool = True,
     run_dir: Path | None = None,
+    min_scene_prob: float = 0.0,
 ) -> dict[str, Any]:
     """Write the report directory ``out`` (replacing an earlier report there) and return the
     report. ``training`` (per scene) gives the nearest-training-pose reference and the
     training cameras drawn behind the trajectories; ``run_dir``: the checkpoint's run folder,
     whose training curves join the plots (``plots/training_*.png``, the checkpoint's step
-    marked)."""
+    marked); ``min_scene_prob``: the images below it abstain (kept, marked and counted)."""
     out = Path(out)
     train_positions = {s: t.position for s, t in (training or {}).items()}
     check_report_dir(out)
     with atomic.staged_dir(out, replace=True) as tmp:
         (tmp / "plots").mkdir()
-        table = to_table(pred, baselines, training)
+        table = to_table(pred, baselines, training, min_scene_prob)
         write_parquet(table, tmp / "predictions.parquet")
         report = build_report(table, pred.model_scenes, baselines, meta=meta, runtime=runtime,
-                              units=meta.get("position_units"))
+                              units=meta.get("position_units"), min_scene_prob=min_scene_prob)
         plot_files = (_write_plots(tmp, table, report, pred.model_scenes, train_positions or {})
                       if make_plots else [])
         curve_files = []
@@ -221,7 +228,10 @@ def _write_plots(root: Path, table, report, model_scenes, train_positions) -> li
     plots.plot_confusion(counts, [f"{e['dataset']}/{e['scene']}" for e in report["scenes"]],
                          [f"{d}/{s}" for d, s in model_scenes], root / "plots/confusion.png", rows)
     files.append("plots/confusion.png")
-    return files
+    plots.plot_reliability(report, root / "plots/reliability.png")
+    plots.plot_coverage(table, [(e["dataset"], e["scene"]) for e in report["scenes"]],
+                        root / "plots/coverage.png")
+    return [*files, "plots/reliability.png", "plots/coverage.png"]
 
 
 # ----------------------------------------------------------------------------- evaluate
@@ -242,6 +252,10 @@ class EvalOptions:
     checkpoint's run when its ``metrics.jsonl`` lies beside it. ``verify``: check every
     image's sha256 and pose against its manifest row as it is read (``data.verify``;
     ``always`` by default: a report must not rest on tampered ground truth).
+    ``min_scene_prob``: images whose chosen scene's probability is below it abstain: kept in
+    ``predictions.parquet`` (``abstained``), counted per scene, and the report gives the
+    medians of the answered images beside those of all. ``temperature``: apply the
+    checkpoint's ``scene_temperature`` to the scene probabilities (when it has one).
     """
 
     split: str = "test"
@@ -256,6 +270,8 @@ class EvalOptions:
     threads: int = 0
     progress: bool = False
     verify: str = "always"
+    min_scene_prob: float = 0.0
+    temperature: bool = True
 
     def check(self) -> None:
         """An error naming the option for a batch size or a ``verify`` that cannot be."""
@@ -263,6 +279,8 @@ class EvalOptions:
             raise MsaprError(f"--batch-size must be at least 1, got {self.batch_size}")
         if self.verify not in ("always", "first-epoch", "never"):
             raise MsaprError(f"--verify {self.verify!r}: choose always, first-epoch or never")
+        if not 0.0 <= self.min_scene_prob <= 1.0:
+            raise MsaprError(f"--min-scene-prob must be in [0, 1], got {self.min_scene_prob}")
 
 
 def evaluate(checkpoint: Path | str, packs: Sequence[Path | str], out: Path,
@@ -295,7 +313,7 @@ def evaluate(checkpoint: Path | str, packs: Sequence[Path | str], out: Path,
         pred, timing, kept = predict_batches(
             model, _counted(stream.loader(), bar), model_scenes=loaded.scenes,
             data_scenes=data_scenes, to_model_index=to_model, prepare=prepare,
-            keep_for_timing=opts.timing_images)
+            keep_for_timing=opts.timing_images, temperature=_temperature(loaded, opts))
     wall = time.perf_counter() - t0
     _check_complete(pred, expected, opts.split)
     runtime = _runtime(dev, opts, timing, wall, len(pred.key))
@@ -309,8 +327,13 @@ def evaluate(checkpoint: Path | str, packs: Sequence[Path | str], out: Path,
         bar.message("drawing the plots")
     meta = _meta(checkpoint, loaded, packs, opts, selection)
     return write_outputs(out, pred, baselines, meta=meta, runtime=runtime, training=training,
-                         make_plots=opts.make_plots,
+                         make_plots=opts.make_plots, min_scene_prob=opts.min_scene_prob,
                          run_dir=curves.run_of_checkpoint(checkpoint))
+
+
+def _temperature(loaded: LoadedModel, opts: EvalOptions) -> float | None:
+    """The temperature the scene probabilities get: the checkpoint's, unless turned off."""
+    return loaded.scene_temperature if opts.temperature else None
 
 
 def _data_config(data: DataConfig, opts: EvalOptions) -> DataConfig:
@@ -362,6 +385,9 @@ def _meta(checkpoint: Path, loaded: LoadedModel, packs: Sequence[Path], opts: Ev
         "scenes_requested": list(opts.scenes or []),
         "crop": loaded.config.augment.crop,
         "position_units": units,
+        "scene_temperature": _temperature(loaded, opts),
+        "checkpoint_scene_temperature": loaded.scene_temperature,
+        "min_scene_prob": opts.min_scene_prob,
     }
 
 

@@ -25,7 +25,10 @@ run code. :data:`CHECKPOINT_KEYS` are its keys, in the order written, and
 * ``window`` (dict | None): the logging window in progress (``names``, ``sum``: a float
   tensor, ``steps``, ``seconds``), so a resumed run logs the same first average;
 * ``skipped``: one entry per rank, ``{shard: samples skipped}`` under
-  ``data.on_error="skip"`` since the run began.
+  ``data.on_error="skip"`` since the run began;
+* ``scene_temperature`` (optional, float > 0): the temperature of the scene probabilities
+  fitted on the held-out frames at the end of training (:mod:`msapr.model.temperature`);
+  absent from earlier checkpoints and those written during training.
 
 Run folders (``RUN/last.pt``, the periodic and best checkpoints) are
 :mod:`msapr.train.checkpoint`'s.
@@ -33,6 +36,7 @@ Run folders (``RUN/last.pt``, the periodic and best checkpoints) are
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -52,10 +56,11 @@ class CheckpointError(MsaprError):
 CHECKPOINT_KEYS = (
     "step", "model", "ema", "ema_updates", "criterion", "optimizer", "scheduler", "config",
     "scenes", "stage", "msapr_version", "world_size", "rng", "stream", "best_score", "window",
-    "skipped",
+    "skipped", "scene_temperature",
 )
-# Present only when the run keeps a moving average of the weights.
-OPTIONAL_KEYS = ("ema", "ema_updates")
+# Present only when the run keeps a moving average of the weights, or (the temperature) once
+# the run has fitted one at its end.
+OPTIONAL_KEYS = ("ema", "ema_updates", "scene_temperature")
 
 
 def build_checkpoint(**fields: Any) -> dict[str, Any]:
@@ -167,6 +172,17 @@ def _check_fields(ckpt: dict[str, Any], path: Path) -> None:
     if ckpt.get("ema") is not None and not (_is_int(ckpt.get("ema_updates"))
                                             and ckpt["ema_updates"] >= 0):
         raise _bad(path, "ema_updates", f"is {ckpt.get('ema_updates')!r}, not a step count")
+    _check_temperature(ckpt, path)
+
+
+def _check_temperature(ckpt: dict[str, Any], path: Path) -> None:
+    """``scene_temperature``, when there, is a finite number above zero."""
+    t = ckpt.get("scene_temperature")
+    if t is None:
+        return
+    if not (isinstance(t, (int, float)) and not isinstance(t, bool) and math.isfinite(t)
+            and t > 0):
+        raise _bad(path, "scene_temperature", f"is {t!r}, not a temperature (a number > 0)")
 
 
 def check_weights(ckpt: dict[str, Any], path: str | Path) -> None:
@@ -288,13 +304,15 @@ def checkpoint_scenes(ckpt: dict[str, Any]) -> list[tuple[str, str]]:
 
 class LoadedModel(tuple):
     """What :func:`load_model` returns: it unpacks as ``(model, run_config, scenes)``, and
-    ``step`` and ``msapr_version`` are the checkpoint's (what a report names), so a
-    command reads its checkpoint once."""
+    ``step``, ``msapr_version`` and ``scene_temperature`` (``None`` when it has none) are the
+    checkpoint's (what a report names), so a command reads its checkpoint once."""
 
     def __new__(cls, model: torch.nn.Module, config: RunConfig, scenes: list[tuple[str, str]],
-                *, step: int, msapr_version: str | None):
+                *, step: int, msapr_version: str | None,
+                scene_temperature: float | None = None):
         self = super().__new__(cls, (model, config, scenes))
         self.step, self.msapr_version = step, msapr_version
+        self.scene_temperature = scene_temperature
         return self
 
     @property
@@ -326,5 +344,7 @@ def load_model(path: str | Path, device: str | torch.device = "cpu") -> LoadedMo
     scenes = checkpoint_scenes(ckpt)
     model = build_model(cfg.model, num_scenes=len(scenes), load_backbone_weights=False)
     load_weights(model, ckpt, path)
+    t = ckpt.get("scene_temperature")
     return LoadedModel(model.to(device).eval(), cfg, scenes, step=ckpt["step"],
-                       msapr_version=ckpt.get("msapr_version"))
+                       msapr_version=ckpt.get("msapr_version"),
+                       scene_temperature=None if t is None else float(t))
