@@ -45,13 +45,23 @@ def command(
     verify: Verify = typer.Option(Verify("always"), help="Check each image's sha256 and pose "
                                   "against its manifest row as it is read (data.verify): always (a "
                                "report must not rest on tampered ground truth), or never."),
+    min_scene_prob: float = typer.Option(0.0, "--min-scene-prob", min=0.0, max=1.0,
+                                         metavar="P", help="Abstain where the chosen scene's "
+                                         "probability is below P: such images are kept in "
+                                         "predictions.parquet (abstained), counted per scene, "
+                                         "and the report gives the answered images' medians "
+                                         "beside all images'."),
+    temperature: bool = typer.Option(True, "--temperature/--no-temperature", help="Apply the "
+                                     "checkpoint's scene temperature (fitted at the end of "
+                                     "training) to the scene probabilities."),
     storage_option: list[str] = storage_option(),
 ) -> None:
     """Evaluate a checkpoint per scene, the way the MS-Transformer paper reports it.
 
     For every scene: median, mean and 90th-percentile position error (m, camera centres) and
     orientation error (deg), scene accuracy, recall at 5cm/5deg, 25cm/2deg, 50cm/5deg and
-    5m/10deg, and the same medians for a do-nothing baseline (the scene's mean training pose).
+    5m/10deg, and the same medians for a do-nothing baseline (the scene's mean training pose);
+    the scene probabilities' calibration (ECE, NLL) and abstentions (--min-scene-prob).
     Per dataset: the average of the per-scene medians. Writes OUT/report.json, OUT/report.md,
     OUT/predictions.parquet (one row per image) and OUT/plots/*.png.
     """
@@ -62,6 +72,7 @@ def command(
                           device=device, precision=precision.value, timing_images=timing_images,
                           workers=workers, make_plots=plots, threads=threads,
                           progress=not quiet, verify=verify.value,
+                          min_scene_prob=min_scene_prob, temperature=temperature,
                           storage_options=parse_storage_options(storage_option))
     report = evaluate(checkpoint, list(data), out, options)
     _print(report, out)
@@ -69,12 +80,24 @@ def command(
 
 def _print(report: dict[str, Any], out: Path) -> None:
     from msapr.console import make_console
-    from msapr.evaluate.report import confusion_table, dataset_tables, summary_table
+    from msapr.evaluate.report import (
+        confidence_table,
+        confusion_table,
+        dataset_tables,
+        summary_table,
+    )
 
     console = make_console()
-    extra = [t for t in (summary_table(report), confusion_table(report)) if t is not None]
+    extra = [t for t in (summary_table(report), confusion_table(report),
+                         confidence_table(report)) if t is not None]
     for t in [*dataset_tables(report), *extra]:
         t.print(console)
+    t, ov = report.get("scene_temperature"), report["overall"]
+    console.print(("scene probabilities at the checkpoint's temperature " + f"{t:.3g}"
+                   if t is not None else "scene probabilities without a temperature")
+                  + (f"; {ov['abstained']} of {ov['n']} images abstained (scene_prob < "
+                     f"{report['min_scene_prob']:g})" if report.get("min_scene_prob") else ""),
+                  markup=False, highlight=False)
     rt = report.get("runtime") or {}
     if rt.get("ms_per_image_batch") is not None:
         b1 = rt.get("ms_per_image_batch1")

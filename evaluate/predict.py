@@ -14,6 +14,7 @@ import csv
 import io
 import sys
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -27,10 +28,12 @@ from msapr.geometry.pose_torch import canonical_quat
 from msapr.model.checkpoint import load_model
 from msapr.model.device import resolve_device
 from msapr.model.inference import inference_model
+from msapr.model.temperature import tempered
 from msapr.model.threads import set_threads
 from msapr.storage import atomic
 
-CSV_COLUMNS = ("file", "dataset", "scene", "scene_prob", "x", "y", "z", "qw", "qx", "qy", "qz")
+CSV_COLUMNS = ("file", "dataset", "scene", "scene_prob", "x", "y", "z", "qw", "qx", "qy", "qz",
+               "runner_up_dataset", "runner_up_scene", "runner_up_prob", "abstained")
 
 
 Scenes = list[tuple[str, str]] | list[dict[str, str]]
@@ -108,17 +111,28 @@ def _default_on_skip(path: Path, reason: str) -> None:
     print(f"skipped {reason}", file=sys.stderr)
 
 
+@dataclass(frozen=True)
+class Confidence:
+    """How :func:`predict_files` states its scene probabilities: at ``temperature`` (the
+    checkpoint's ``scene_temperature``; ``None``: as the model gives them), abstaining below
+    ``min_scene_prob``."""
+
+    temperature: float | None = None
+    min_scene_prob: float = 0.0
+
+
 def predict_files(model: torch.nn.Module, scenes: Scenes, files: list[Path], *,
                   crop: int, resize_short: int, scene: int | None = None, batch_size: int = 16,
                   on_skip: Callable[[Path, str], None] = _default_on_skip,
-                  on_batch: Callable[[int], None] | None = None) -> list[dict]:
+                  on_batch: Callable[[int], None] | None = None,
+                  confidence: Confidence = Confidence()) -> list[dict]:
     """Predictions for ``files`` with a loaded model (see :func:`predict` for the rows).
     ``on_batch(n)``: called after each batch with its number of images."""
     pairs = scene_pairs(scenes)
     rows: list[dict] = []
     for paths, images in _batches(files, batch_size, crop, resize_short, on_skip):
         out = forward_images(model, images, scene)
-        probs = out["scene_log_probs"].exp()
+        probs = tempered(out["scene_log_probs"], confidence.temperature).exp()
         chosen = out["scene"].long()
         quats = canonical_quat(out["orientation"].double())  # the convention: unit, w >= 0
         for i, path in enumerate(paths):
@@ -132,10 +146,24 @@ def predict_files(model: torch.nn.Module, scenes: Scenes, files: list[Path], *,
                 "scene_forced": scene is not None,
                 "position": [_sig(float(v)) for v in out["position"][i]],
                 "orientation": [_sig(float(v)) for v in quats[i]],
+                **_runner_up(probs[i], k, pairs),
+                "abstained": float(probs[i, k]) < confidence.min_scene_prob,
             })
         if on_batch is not None:
             on_batch(len(paths))
     return rows
+
+
+def _runner_up(probs: torch.Tensor, chosen: int, pairs: list[tuple[str, str]]) -> dict:
+    """The most probable scene besides ``chosen`` and its probability (``None`` names and
+    probability 0 for a model of one scene)."""
+    others = probs.double().clone()
+    others[chosen] = -1.0
+    if len(pairs) < 2:
+        return {"runner_up_dataset": None, "runner_up_scene": None, "runner_up_prob": 0.0}
+    j = int(torch.argmax(others))
+    return {"runner_up_dataset": pairs[j][0], "runner_up_scene": pairs[j][1],
+            "runner_up_prob": _sig(float(probs[j]))}
 
 
 def rows_to_csv(rows: list[dict]) -> str:
@@ -145,7 +173,8 @@ def rows_to_csv(rows: list[dict]) -> str:
     w.writerow(CSV_COLUMNS)
     for r in rows:
         w.writerow([r["file"], r["dataset"], r["scene"], r["scene_prob"], *r["position"],
-                    *r["orientation"]])
+                    *r["orientation"], r["runner_up_dataset"] or "", r["runner_up_scene"] or "",
+                    r["runner_up_prob"], str(r["abstained"]).lower()])
     return buf.getvalue()
 
 
@@ -153,17 +182,22 @@ def predict(checkpoint: str | Path, inputs: list[str | Path], scene: str | None 
             out_csv: str | Path | None = None, out_json: str | Path | None = None, *,
             batch_size: int = 16, device: str = "auto", precision: str = "fp32",
             on_skip: Callable[[Path, str], None] = _default_on_skip, threads: int = 0,
-            progress: bool = False) -> list[dict]:
+            progress: bool = False, min_scene_prob: float = 0.0,
+            temperature: bool = True) -> list[dict]:
     """Predict scene and pose for image files and directories of images.
 
     ``inputs``: files and directories (a directory stands for its image files, sorted by
     name). ``scene``: ``DATASET/SCENE`` (or a unique ``SCENE``) forces the scene selection;
-    ``scene_prob`` is then the classifier's probability of that scene.
+    ``scene_prob`` is then the classifier's probability of that scene. Probabilities are at
+    the checkpoint's ``scene_temperature`` when it has one and ``temperature`` is on.
+    ``min_scene_prob``: a row whose ``scene_prob`` is below it has ``abstained`` true (it is
+    kept, with its pose: what to do with it is the caller's call).
 
     Returns one dict per readable image, in input order::
 
         {"file", "dataset", "scene", "scene_index", "scene_prob", "scene_forced",
-         "position": [x, y, z], "orientation": [w, x, y, z]}
+         "position": [x, y, z], "orientation": [w, x, y, z],
+         "runner_up_dataset", "runner_up_scene", "runner_up_prob", "abstained"}
 
     Unreadable files are passed to ``on_skip(path, reason)`` and left out. ``out_csv`` gets
     the columns ``CSV_COLUMNS``; ``out_json`` gets the rows together with the scenes, the
@@ -177,12 +211,16 @@ def predict(checkpoint: str | Path, inputs: list[str | Path], scene: str | None 
                                   (out_json, "--json", "predictions.json")):
         if path is not None:
             atomic.check_output_file(Path(path), option, example)
+    if not 0.0 <= min_scene_prob <= 1.0:
+        raise MsaprError(f"--min-scene-prob must be in [0, 1], got {min_scene_prob}")
     files = expand_inputs(inputs)
     if not files:
         raise MsaprError("no input images: name image files or directories that hold some")
     set_threads(threads, workers=0)  # images are read in this process
-    model, cfg, scenes = load_model(checkpoint, device=str(resolve_device(device)))
+    loaded = load_model(checkpoint, device=str(resolve_device(device)))
+    model, cfg, scenes = loaded
     model = inference_model(model, precision)
+    confidence = Confidence(loaded.scene_temperature if temperature else None, min_scene_prob)
     forced = None if scene is None else scene_index(scenes, scene)
     skipped: list[dict[str, str]] = []
 
@@ -197,7 +235,7 @@ def predict(checkpoint: str | Path, inputs: list[str | Path], scene: str | None 
     with bar:
         rows = predict_files(model, scenes, files, crop=crop, resize_short=resize_short,
                              scene=forced, batch_size=batch_size, on_skip=skip,
-                             on_batch=bar.advance)
+                             on_batch=bar.advance, confidence=confidence)
     if out_csv is not None:
         atomic.write_text(Path(out_csv), rows_to_csv(rows))
     if out_json is not None:
@@ -207,6 +245,9 @@ def predict(checkpoint: str | Path, inputs: list[str | Path], scene: str | None 
             "preprocess": {"resize_short": resize_short, "crop": crop},
             "pose_convention": POSE_CONVENTION,
             "msapr_version": MSAPR_VERSION,
+            "scene_temperature": confidence.temperature,
+            "min_scene_prob": min_scene_prob,
+            "abstained": sum(r["abstained"] for r in rows),
             "predictions": rows,
             "skipped": skipped,
         }
