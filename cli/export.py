@@ -19,6 +19,9 @@ def command(
     check: bool = typer.Option(True, help="Run the written file once on random images and "
                                "compare it with the PyTorch model."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress; only the result."),
+    temperature: bool = typer.Option(True, "--temperature/--no-temperature", help="Bake the "
+                                     "checkpoint's scene temperature (fitted at the end of "
+                                     "training) into scene_log_probs."),
 ) -> None:
     """Export a trained model that takes a uint8 image batch and returns scene
     log-probabilities, position and quaternion.
@@ -35,6 +38,7 @@ def command(
     from msapr.console import Progress
     from msapr.evaluate.export import export_checked, export_model
     from msapr.model.checkpoint import load_model
+    from msapr.model.temperature import Tempered
     from msapr.storage import atomic
 
     fmt = fmt.value
@@ -45,7 +49,9 @@ def command(
     bar = Progress(f"export {fmt}", 1, unit="steps", enabled=not quiet)
     bar.message(f"exporting {checkpoint} to {fmt} (tracing the model: up to a minute)"
                 + (", then checking it against PyTorch on random images" if checking else ""))
-    model, cfg, scenes = load_model(checkpoint, device="cpu")  # refuses non-finite weights
+    loaded = load_model(checkpoint, device="cpu")  # refuses non-finite weights
+    cfg, scenes = loaded.config, loaded.scenes
+    model = Tempered(loaded.model, loaded.scene_temperature if temperature else None)
     diff = None
     if checking:
         # Checked before it is published: a file that differs never takes --out's name.
@@ -57,6 +63,9 @@ def command(
     size_mb = out.stat().st_size / 2**20
     typer.echo(f"wrote {out} ({size_mb:.1f} MiB, {len(scenes)} scenes, input uint8 "
                f"(B, 3, {cfg.augment.crop}, {cfg.augment.crop}))")
+    t = model.scene_temperature
+    typer.echo(f"scene_log_probs at the scene temperature {t:.3g}" if t is not None
+               else "scene_log_probs without a temperature")
     if diff is not None:
         typer.echo(f"checked: max |difference| to PyTorch {diff:.2e}")
     elif check:

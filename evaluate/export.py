@@ -6,7 +6,11 @@ already resized and centre-cropped to the model's crop ``S`` (see
 the client), and does the rest inside: to float, ``/ 255``, the model's own normalisation,
 the forward pass. It returns, in this order:
 
-* ``scene_log_probs (B, N)``: log-probabilities over the checkpoint's scenes;
+* ``scene_log_probs (B, N)``: log-probabilities over the checkpoint's scenes, at the
+  checkpoint's ``scene_temperature`` when it has one (baked into the program:
+  :class:`msapr.model.temperature.Tempered`; the metadata's ``scene_temperature`` says which,
+  ``null`` for none). ``exp`` of its row is the scene probabilities: the argmax's is
+  ``scene_prob``, the second largest the runner-up's;
 * ``position (B, 3)``: camera centre in world coordinates (metres) for the argmax scene;
 * ``orientation (B, 4)``: unit quaternion ``(w, x, y, z)``, ``w >= 0``, of the
   camera-to-world rotation.
@@ -41,6 +45,7 @@ from msapr.evaluate.predict import Scenes, scene_names
 from msapr.geometry.pose import POSE_CONVENTION
 from msapr.geometry.pose_torch import canonical_quat
 from msapr.model.checkpoint import load_model
+from msapr.model.temperature import Tempered
 from msapr.storage import atomic
 from torch import nn
 
@@ -65,8 +70,10 @@ class UInt8Model(nn.Module):
         return out["scene_log_probs"], out["position"], canonical_quat(out["orientation"])
 
 
-def export_metadata(cfg: Any, scenes: Scenes) -> dict[str, Any]:
-    """The description stored in every exported file (plain JSON data)."""
+def export_metadata(cfg: Any, scenes: Scenes, temperature: float | None = None
+                    ) -> dict[str, Any]:
+    """The description stored in every exported file (plain JSON data); ``temperature``:
+    the one baked into ``scene_log_probs`` (``None``: none)."""
     crop = cfg.augment.crop
     return {
         "format_version": FORMAT_VERSION,
@@ -75,6 +82,7 @@ def export_metadata(cfg: Any, scenes: Scenes) -> dict[str, Any]:
         "input": {"name": "images", "dtype": "uint8", "shape": ["batch", 3, crop, crop],
                   "layout": "RGB, channels first, 0..255"},
         "outputs": list(OUTPUT_NAMES),
+        "scene_temperature": temperature,
         "preprocess": {
             "resize_short": cfg.augment.resize_short,
             "crop": crop,
@@ -149,7 +157,8 @@ def save_onnx(program: torch.export.ExportedProgram, meta: dict[str, Any], out: 
 def export_model(model: nn.Module, cfg: Any, scenes: Scenes,
                  fmt: ExportFormat, out: str | Path,
                  program: torch.export.ExportedProgram | None = None) -> Path:
-    """Export a loaded, eval-mode model to ``out`` in format ``fmt``; returns ``out``.
+    """Export a loaded, eval-mode model to ``out`` in format ``fmt``; returns ``out``. A
+    :class:`~msapr.model.temperature.Tempered` model exports with its temperature.
 
     ``program``: this model's :func:`export_program`, to reuse when writing both formats
     (``torch.export`` is the slow part)."""
@@ -159,7 +168,7 @@ def export_model(model: nn.Module, cfg: Any, scenes: Scenes,
         require_onnx()
     out.parent.mkdir(parents=True, exist_ok=True)
     model = model.to("cpu").eval()
-    meta = export_metadata(cfg, scenes)
+    meta = export_metadata(cfg, scenes, getattr(model, "scene_temperature", None))
     if program is None:
         program = export_program(model, cfg.augment.crop)
     (save_onnx if fmt == "onnx" else save_pt2)(program, meta, out)
@@ -193,9 +202,11 @@ def export_checked(model: nn.Module, cfg: Any, scenes: Scenes, fmt: ExportFormat
 
 
 def export(checkpoint: str | Path, fmt: ExportFormat, out: str | Path) -> Path:
-    """Export the model of a checkpoint (``msapr export``); returns the written path."""
-    model, cfg, scenes = load_model(checkpoint, device="cpu")
-    return export_model(model, cfg, scenes, fmt, out)
+    """Export the model of a checkpoint (``msapr export``), at its scene temperature;
+    returns the written path."""
+    loaded = load_model(checkpoint, device="cpu")
+    model = Tempered(loaded.model, loaded.scene_temperature)
+    return export_model(model, loaded.config, loaded.scenes, fmt, out)
 
 
 @dataclass

@@ -81,3 +81,19 @@ def fit_temperature(log_probs: np.ndarray, labels: np.ndarray, iterations: int =
             b = lo + _GOLDEN * (hi - lo)
             fb = loss(b)
     return float(math.exp((lo + hi) / 2))
+
+
+class Tempered(torch.nn.Module):
+    """``model`` with its ``scene_log_probs`` at ``temperature`` (``None``: unchanged): what
+    ``msapr export`` wraps, so the exported program carries the checkpoint's temperature.
+    The other outputs, the chosen scene included, are the model's."""
+
+    def __init__(self, model: torch.nn.Module, temperature: float | None) -> None:
+        super().__init__()
+        self.model = model
+        self.scene_temperature = None if temperature is None else float(temperature)
+
+    def forward(self, images: torch.Tensor, *args, **kwargs) -> dict[str, torch.Tensor]:
+        out = dict(self.model(images, *args, **kwargs))
+        out["scene_log_probs"] = tempered(out["scene_log_probs"], self.scene_temperature)
+        return out
