@@ -317,6 +317,10 @@ class TrainConfig:
     # (RUN/tb/), "mlflow" (a local file: store in RUN/mlruns/), "wandb" (offline, RUN/wandb/);
     # "auto": TensorBoard when it is installed. "jsonl" alone: nothing else.
     loggers: list[Logger] = field(default_factory=lambda: ["auto"])
+    # When the run ends, fit the scene probabilities' temperature on the held-out frames
+    # (data.val_fraction) and store it in RUN/last.pt and RUN/best.pt (scene_temperature), so
+    # that eval, predict and export state probabilities that match the observed accuracy.
+    fit_temperature: bool = True
 
     def validate(self) -> None:
         for name in ("batch_size", "log_every"):

@@ -37,7 +37,7 @@ from msapr.model.threads import set_threads
 from msapr.pipeline.stream import SceneStream, StreamSpec, StreamView
 from msapr.storage import atomic
 from msapr.storage.remote import location
-from msapr.train import checkpoint, distributed, incremental, tracking
+from msapr.train import checkpoint, distributed, incremental, temperature, tracking
 from msapr.train.checkpoint import RunFolder
 from msapr.train.display import TrainingDisplay
 from msapr.train.plan import StagePlan, plan_stage
@@ -234,6 +234,8 @@ class _Run:
                                 f"{', '.join(p.name for p in stale[:3])}")
         try:
             task, stopped_at = self._stages(ctx, model, first, step0, saved, on_batch)
+            if stopped_at is None and self.env.is_main:  # the run has ended: calibrate it
+                temperature.fit_at_end(ctx, self.plans[-1])
         finally:
             ctx.display.close()
             if ctx.log is not None:

@@ -27,7 +27,7 @@ RESUMABLE_CHANGES = {
     "train.steps", "train.epochs", "train.log_every", "train.val_every",
     "train.checkpoint_every", "train.keep_checkpoints", "train.threads", "train.loggers",
     "data.cache_dir", "data.cache_max_gb", "data.io_retries", "data.storage_options",
-    "data.verify",
+    "data.verify", "train.fit_temperature",
 }
 
 # The settings of a run from its base: the resumed run's saved settings (``--resume``), the

@@ -1,0 +1,110 @@
+"""The scene probabilities' temperature, fitted when a run ends (``train.fit_temperature``).
+
+A classifier trained to near-zero loss states probabilities near 1 also where it is wrong.
+When the last stage has finished, rank 0 runs the model each of the run's final checkpoints
+hands on (``RUN/last.pt`` and ``RUN/best.pt``, the moving average where the run keeps one)
+over the frames held out of the training split (``data.val_fraction``, never trained on),
+fits the temperature that minimises their negative log-probability
+(:func:`msapr.model.temperature.fit_temperature`) and writes it into that checkpoint as
+``scene_temperature``; files that are links to it (a periodic checkpoint, a stage's copy) are
+linked again. Nothing a step computes changes: the fit runs after the last step, under a
+forked RNG.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from msapr.model import build_model
+from msapr.model.checkpoint import (
+    build_checkpoint,
+    checkpoint_scenes,
+    load_weights,
+    read_checkpoint,
+    save_checkpoint,
+)
+from msapr.model.eval_loop import run_model
+from msapr.model.temperature import fit_temperature
+from msapr.pipeline.augment import Augmenter
+from msapr.pipeline.stream import SceneStream, StreamSpec, StreamView
+from msapr.storage import atomic
+from msapr.train import incremental
+from msapr.train.plan import StagePlan
+from msapr.train.stage import RunContext
+from msapr.train.step import to_device
+
+
+def fit_at_end(run: RunContext, plan: StagePlan) -> None:
+    """Fit and store the temperature of each final checkpoint of the run (rank 0, after the
+    last stage ``plan``); nothing without held-out frames or with the setting off."""
+    cfg = plan.cfg
+    if not (cfg.train.fit_temperature and cfg.data.val_fraction > 0):
+        return
+    device = run.device
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        for group in checkpoint_groups(run.folder.out, run.folder.stage_dir(plan.name)):
+            t = fit_file(group, run, plan)
+            run.display.message(
+                f"scene temperature {t:.3g} fitted on the held-out frames: {group[0]}"
+                if t is not None else f"no held-out frames to fit a temperature: {group[0]}")
+
+
+def checkpoint_groups(out: Path, stage_dir: Path) -> list[list[Path]]:
+    """The run's final checkpoints (``out``'s ``last.pt`` and ``best.pt``), each with the
+    files of the final stage's folder that are the same file (hard links)."""
+    candidates = [stage_dir / "last.pt", stage_dir / "best.pt", out / "last.pt", out / "best.pt",
+                  *sorted(stage_dir.glob("step-*.pt"))]
+    existing = list(dict.fromkeys(p for p in candidates if p.is_file()))
+    groups: list[list[Path]] = []
+    for final in (out / "last.pt", out / "best.pt"):
+        if not final.is_file() or any(final in g for g in groups):
+            continue
+        groups.append([final, *[p for p in existing
+                                if p != final and os.path.samefile(p, final)]])
+    return groups
+
+
+def fit_file(group: list[Path], run: RunContext, plan: StagePlan) -> float | None:
+    """The temperature of ``group[0]``'s model on the held-out frames, written into it (and
+    its links); ``None`` (nothing written) without frames."""
+    path = group[0]
+    ckpt = read_checkpoint(path)
+    model = build_model(plan.cfg.model, num_scenes=len(ckpt["scenes"]),
+                        load_backbone_weights=False)
+    load_weights(model, ckpt, path)
+    log_probs, labels = held_out_log_probs(model.to(run.device), plan, run,
+                                           checkpoint_scenes(ckpt))
+    t = fit_temperature(log_probs, labels)
+    if t is None:
+        return None
+    save_checkpoint(build_checkpoint(**{**ckpt, "scene_temperature": t}), path)
+    for other in group[1:]:
+        atomic.link(path, other)
+    return t
+
+
+def held_out_log_probs(model: torch.nn.Module, plan: StagePlan, run: RunContext,
+                       scenes: list[tuple[str, str]]) -> tuple[np.ndarray, np.ndarray]:
+    """``(log_probs (N, S), true scene (N,))`` of the model over the held-out frames, read
+    and centre-cropped as validation reads them."""
+    cfg = plan.cfg
+    spec = StreamSpec(split="train", part="val", mode="once", batch_size=cfg.train.batch_size,
+                      seed=cfg.train.seed, view=StreamView.from_augment(cfg.augment, train=False))
+    stream = SceneStream(run.packs, cfg.data, spec, rank=0, world_size=1)
+    lut = incremental.scene_lut(scenes, [tuple(s) for s in stream.scenes]).to(run.device)
+    view = Augmenter(cfg.augment, train=False)
+
+    def prepare(batch: dict[str, Any]) -> dict[str, Any]:
+        return view(to_device(batch, run.device), step=0, seed=0)
+
+    parts, labels = [], []
+    for batch, out, _ in run_model(model, stream.loader(), prepare):
+        parts.append(out["scene_log_probs"].double().cpu().numpy())
+        labels.append(lut[batch["scene"]].cpu().numpy())
+    if not parts:
+        return np.zeros((0, len(scenes))), np.zeros(0, np.int64)
+    return np.concatenate(parts), np.concatenate(labels)
