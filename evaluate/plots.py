@@ -306,15 +306,17 @@ def plot_coverage(table: pa.Table, scenes: Sequence[tuple[str, str]], path: Path
     fig = _figure(6.5, 4.6)
     ax = fig.subplots()
     cmap = _colours(len(scenes))
+    lowest = 1.0
     for i, (d, s) in enumerate(scenes):
         mask = _scene_mask(table, d, s)
         if mask.any():
             cov, acc, _ = coverage_curve(prob[mask], correct[mask])
             ax.plot(cov, acc, color=cmap[i], lw=1.2, label=f"{d}/{s}")
+            lowest = min(lowest, float(acc.min()))
     cov, acc, _ = coverage_curve(prob, correct)
     ax.plot(cov, acc, color="black", lw=2.0, label="all images")
     ax.set_xlim(0, 1)
-    ax.set_ylim(max(0.0, float(acc.min()) - 0.05) if len(acc) else 0.0, 1.01)
+    ax.set_ylim(max(0.0, lowest - 0.05), 1.01)
     ax.set_xlabel("share of images answered (most confident first)")
     ax.set_ylabel("scene accuracy of the answered images")
     ax.set_title("coverage / accuracy of the scene probabilities", fontsize=10)

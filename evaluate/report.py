@@ -191,9 +191,11 @@ class _Confidence:
         answered = [e["answered"] for e in entries]
         return {"scene_ece": expected_calibration_error(self.prob[mask], self.correct[mask]),
                 "scene_nll": float(self.nll[mask].mean()) if mask.any() else None,
+                "mean_scene_prob": float(self.prob[mask].mean()) if mask.any() else None,
                 "abstained": int((mask & self.abstained).sum()),
                 "answered": {"n": int((mask & ~self.abstained).sum()),
-                             **average_of_medians(answered)}}
+                             **average_of_medians(answered),
+                             "scene_accuracy": self.answered(mask)["scene_accuracy"]}}
 
 
 def _misclassified(datasets: np.ndarray, scenes: np.ndarray) -> list[dict[str, Any]]:
@@ -371,29 +373,31 @@ def fmt_num(v: float | None) -> str:
 
 def confidence_table(report: dict[str, Any]) -> ReportTable:
     """Per scene and for all: scene accuracy, the mean probability of the chosen scene, ECE,
-    NLL, the images that abstained (``--min-scene-prob``) and the median errors of the
-    answered images beside those of all."""
+    NLL, the images that abstained (``--min-scene-prob``), the scene accuracy and the median
+    errors of the answered images beside those of all (for all: averages of the per-scene
+    medians)."""
     units = {d["dataset"]: d.get("units", "m") for d in report["datasets"]}
     rows = []
     for e in report["scenes"]:
         u, a = units.get(e["dataset"], "m"), e["answered"]
         rows.append([f"{e['dataset']}/{e['scene']}", str(e["n"]), fmt_pct(e["scene_accuracy"]),
                      fmt_pct(e["mean_scene_prob"]), fmt_pct(e["scene_ece"]),
-                     fmt_num(e["scene_nll"]), str(e["abstained"]),
+                     fmt_num(e["scene_nll"]), str(e["abstained"]), fmt_pct(a["scene_accuracy"]),
                      fmt_pose(e["median_position_m"], e["median_orientation_deg"], u),
                      f"{fmt_pose(a['median_position_m'], a['median_orientation_deg'], u)} "
                      f"({a['n']})"])
     ov = report["overall"]
     u = "m" if all(d.get("units", "m") == "m" for d in report["datasets"]) else "sfm"
     ans = ov["answered"]
-    rows.append(["all", str(ov["n"]), fmt_pct(ov["scene_accuracy"]), "", fmt_pct(ov["scene_ece"]),
-                 fmt_num(ov["scene_nll"]), str(ov["abstained"]),
+    rows.append(["all", str(ov["n"]), fmt_pct(ov["scene_accuracy"]),
+                 fmt_pct(ov["mean_scene_prob"]), fmt_pct(ov["scene_ece"]),
+                 fmt_num(ov["scene_nll"]), str(ov["abstained"]), fmt_pct(ans["scene_accuracy"]),
                  fmt_pose(ov["avg_median_position_m"], ov["avg_median_orientation_deg"], u),
                  f"{fmt_pose(ans['avg_median_position_m'], ans['avg_median_orientation_deg'], u)}"
                  f" ({ans['n']})"])
     header = ["Scene", "n", "Scene accuracy", "Mean scene_prob", "ECE", "NLL", "Abstained",
-              "Median (all)", "Median (answered)"]
-    return ReportTable("Scene confidence", header, rows, "lrrrrrrrr")
+              "Accuracy (answered)", "Median (all)", "Median (answered)"]
+    return ReportTable("Scene confidence", header, rows, "l" + "r" * (len(header) - 1))
 
 
 def _confidence_lines(report: dict[str, Any]) -> list[str]:
