@@ -111,6 +111,21 @@ def test_tempered_model_scales_only_the_scene_log_probs(tiny_checkpoint):
     assert torch.equal(warm["scene"], plain["scene"])
 
 
+def test_an_export_bakes_in_and_names_the_temperature(tiny_checkpoint):
+    from msapr.evaluate.export import UInt8Model, export_metadata
+
+    _, model, cfg, scenes = tiny_checkpoint
+    images = torch.randint(0, 256, (2, 3, cfg.augment.crop, cfg.augment.crop),
+                           dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        plain = UInt8Model(model).eval()(images)
+        warm = UInt8Model(Tempered(model, 2.0)).eval()(images)
+    torch.testing.assert_close(warm[0], torch.log_softmax(plain[0] / 2.0, -1))
+    torch.testing.assert_close(warm[1], plain[1])
+    assert export_metadata(cfg, scenes, 2.0)["scene_temperature"] == 2.0
+    assert export_metadata(cfg, scenes)["scene_temperature"] is None
+
+
 # ----------------------------------------------------------------------------- checkpoint
 
 

@@ -230,3 +230,38 @@ def test_cli_predict(tiny_checkpoint, images, tmp_path):
     assert res.exit_code == 0, res.output
     assert "a.jpg" in res.output and "3 predicted, 1 skipped" in res.output
     assert (tmp_path / "o.csv").is_file()
+
+
+def test_predict_runner_up_abstention_and_temperature(tiny_checkpoint, images, tmp_path):
+    from msapr.model.checkpoint import save_checkpoint
+
+    path, model, cfg, scenes = tiny_checkpoint
+    files = [images / "a.jpg", images / "b.png"]
+    rows = predict(path, files, device="cpu", out_csv=tmp_path / "p.csv",
+                   out_json=tmp_path / "p.json", min_scene_prob=0.99)
+    for r in rows:
+        x = preprocess_file(r["file"], cfg.augment.crop, cfg.augment.resize_short).image
+        probs = forward_images(model, x[None])["scene_log_probs"][0].exp()
+        second = int(torch.argsort(probs, descending=True)[1])
+        assert r["abstained"] and r["scene_prob"] < 0.99  # kept, marked
+        assert r["runner_up_prob"] == pytest.approx(float(probs[second]), rel=1e-5)
+        assert r["runner_up_prob"] <= r["scene_prob"]
+        assert (r["runner_up_dataset"], r["runner_up_scene"]) != (r["dataset"], r["scene"])
+    with open(tmp_path / "p.csv") as f:
+        table = list(csv.DictReader(f))
+    assert [t["abstained"] for t in table] == ["true", "true"]
+    assert {"runner_up_dataset", "runner_up_scene", "runner_up_prob"} <= set(table[0])
+    doc = json.loads((tmp_path / "p.json").read_text())
+    assert doc["abstained"] == 2 and doc["scene_temperature"] is None
+    assert not any(r["abstained"] for r in predict(path, files, device="cpu"))
+
+    # A checkpoint with a temperature: the same choices, probabilities at that temperature.
+    warm = tmp_path / "warm.pt"
+    save_checkpoint({**torch.load(path, weights_only=True), "scene_temperature": 4.0}, warm)
+    hot = predict(warm, files, device="cpu")
+    raw = predict(warm, files, device="cpu", temperature=False)
+    assert [r["scene_index"] for r in hot] == [r["scene_index"] for r in raw]
+    for h, r in zip(hot, raw, strict=True):
+        assert abs(h["scene_prob"] - 1 / len(scenes)) <= abs(r["scene_prob"] - 1 / len(scenes))
+    with pytest.raises(MsaprError, match="--min-scene-prob"):
+        predict(path, files, device="cpu", min_scene_prob=1.5)
