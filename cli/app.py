@@ -29,10 +29,12 @@ from msapr.cli import (
     plot,
     predict,
     synth,
+    torchrun,
     train,
     verify,
 )
 from msapr.cli import config as config_cmd
+from msapr.cli.os_errors import os_error_line
 from msapr.cli.usage_errors import OneLineErrors
 from msapr.config.errors import MsaprError
 
@@ -103,6 +105,7 @@ app.command("pack")(pack.command)
 app.command("inspect")(inspect_cmd.command)
 app.command("verify")(verify.command)
 app.command("train")(train.command)
+app.command("torchrun", context_settings=torchrun.CONTEXT)(torchrun.command)
 app.command("eval")(eval_cmd.command)
 app.command("plot")(plot.command)
 app.command("predict")(predict.command)
@@ -118,9 +121,15 @@ def main() -> None:
     if "torch" not in sys.modules:
         cpu_environment(os.environ)
     try:
-        app(args=train.resume_argv(sys.argv[1:]))
+        app(args=train.resume_argv(sys.argv[1:]), obj={"process": True})
     except MsaprError as e:
         typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)
+        sys.exit(2)
+    except OSError as e:  # a path that cannot be written, named without a traceback
+        line = os_error_line(e)
+        if line is None:
+            raise
+        typer.secho(f"error: {line}", fg=typer.colors.RED, err=True)
         sys.exit(2)
     except KeyboardInterrupt:
         typer.secho("interrupted", err=True)

@@ -34,6 +34,7 @@ from msapr.manifests.schema import (
     SCENES_SCHEMA,
     SCHEMA_VERSION,
     SPLITS,
+    registry_problems,
 )
 from msapr.manifests.staging import pending_commits
 from msapr.storage import atomic
@@ -135,11 +136,29 @@ def read_table(path: Location | str, schema: pa.Schema) -> pa.Table:
     return table.select(schema.names).cast(schema).replace_schema_metadata(meta)
 
 
-def shard_index(table: pa.Table) -> dict[str, dict]:
+def shard_index(table: pa.Table, path: object = "a manifest") -> dict[str, dict]:
     """The shard index in a manifest table's metadata (as :func:`read_table` returns it):
-    ``{shard: {fingerprint, sha256, bytes, rejects}}``, empty for a manifest without one."""
-    meta = table.schema.metadata or {}
-    return json.loads(meta[SHARD_INDEX_KEY]) if SHARD_INDEX_KEY in meta else {}
+    ``{shard: {fingerprint, sha256, bytes, rejects}}``, empty for a manifest without one;
+    ``path`` names the file when the index is damaged."""
+    return _parse_index(table.schema.metadata or {}, path)
+
+
+def _parse_index(meta: dict, path: object) -> dict[str, dict]:
+    """The shard index of a manifest's metadata, refused naming ``path`` when it is not a
+    JSON object of objects (a damaged or edited file)."""
+    if SHARD_INDEX_KEY not in meta:
+        return {}
+    try:
+        index = json.loads(meta[SHARD_INDEX_KEY])
+    except (ValueError, UnicodeDecodeError) as e:
+        index, why = None, f"not JSON ({e})"
+    else:
+        why = "not a JSON object of shard entries"
+    if isinstance(index, dict) and all(isinstance(v, dict) for v in index.values()):
+        return index
+    raise MsaprError(f"{path}: its shard index ({SHARD_INDEX_KEY.decode()} metadata) is {why}; "
+                     "repack: `msapr pack` of the dataset's source into the same --out "
+                     "rebuilds it")
 
 
 def _file_metadata(path: Location) -> dict | None:
@@ -157,8 +176,8 @@ def _file_metadata(path: Location) -> dict | None:
 
 def read_shard_index(path: Location | str) -> dict[str, dict]:
     """The shard index stored in a manifest file's metadata (see :func:`shard_index`)."""
-    meta = _file_metadata(location(path)) or {}
-    return json.loads(meta[SHARD_INDEX_KEY]) if SHARD_INDEX_KEY in meta else {}
+    path = location(path)
+    return _parse_index(_file_metadata(path) or {}, path)
 
 
 def read_renormalised(root: Location | str, dataset: str) -> dict[tuple[str, str], int]:
@@ -218,9 +237,17 @@ def _registry(root: Location) -> pa.Table:
 
 
 def read_scenes(root: Location | str) -> pa.Table:
-    """The scene registry (SCENES_SCHEMA), sorted by ``scene_id``."""
+    """The scene registry (SCENES_SCHEMA), sorted by ``scene_id``; a registry that
+    :func:`~msapr.manifests.schema.registry_problems` finds unusable is an error."""
     root = _require_pack(root)
-    return _registry(root).sort_by("scene_id")
+    table = _registry(root)
+    problems = registry_problems(table.to_pylist())
+    if problems:
+        raise MsaprError(
+            f"{root / SCENES_FILE}: {'; '.join(problems)}: the scene registry is damaged; "
+            f"any `msapr pack SOURCE --out {root}` rebuilds it from the manifests (`msapr "
+            f"verify {root}` checks the pack)")
+    return table.sort_by("scene_id")
 
 
 def manifest_paths(root: Location | str) -> list[Location]:

@@ -21,6 +21,7 @@ from typing import BinaryIO, Protocol
 from msapr.manifests.images import IMAGE_FORMATS, has_signature
 from msapr.manifests.sample import LABEL_EXT
 from msapr.storage import atomic
+from msapr.storage.regular import open_regular_file
 
 _BLOCK = tarfile.BLOCKSIZE  # 512
 _RECORD = tarfile.RECORDSIZE  # 10240: tar files are padded to a whole record
@@ -150,7 +151,7 @@ def iter_samples(src: str | Path | BinaryIO) -> Iterator[TarSample]:
     samples before it are yielded first); ``FileNotFoundError`` for a missing file.
     """
     own = not hasattr(src, "read")
-    f = open(src, "rb") if own else src
+    f = open_regular_file(src) if own else src
     try:
         key: str | None = None
         fields: dict[str, bytes] = {}
@@ -189,6 +190,7 @@ def iter_samples(src: str | Path | BinaryIO) -> Iterator[TarSample]:
 
 class _Source(Protocol):
     where: str
+    size: int | None
 
     def read(self, start: int, n: int) -> bytes: ...
 
@@ -261,11 +263,19 @@ def _image_ext(image: bytes, key: str, offset: int, size: int, base: str, ext: s
     return ext.lower() if base == key else _sniff(image)
 
 
-def _first_member_at(key: str, offset: int) -> int:
+def _first_member_at(src: _Source, key: str, offset: int, size: int) -> int:
+    """Where sample ``key``'s image header lies, refused before anything is read when the
+    manifest's ``offset`` and ``size`` do not fit in the shard."""
     start = offset - _BLOCK
     if start < 0:
         raise ShardReadError(f"the manifest places sample {key!r} at byte {offset}, before "
                              "any tar member")
+    if src.size is not None and offset + size > src.size:
+        where = "before" if offset > src.size else "inside"
+        raise ShardTruncated(
+            f"the file ends {where} sample {key!r} (at byte {src.size}, short of the {size} "
+            f"bytes the manifest places at byte {offset}: truncated, or the manifest was "
+            "edited?)")
     return start
 
 
@@ -273,7 +283,7 @@ def read_image_at(src: _Source, key: str, offset: int, size: int) -> TarSample:
     """Only the image of sample ``key`` (``size`` bytes at ``offset``, the manifest's), in one
     read: its tar header is checked as :func:`read_sample_at` checks it, the members after it
     are not read (a stream that has checked them already: ``data.verify``)."""
-    start = _first_member_at(key, offset)
+    start = _first_member_at(src, key, offset, size)
     buf = src.read(start, _BLOCK + size)
     base, ext = _image_header(buf[:_BLOCK], key, offset, size)
     image = buf[_BLOCK:]
@@ -291,7 +301,7 @@ def read_sample_at(src: _Source, key: str, offset: int, size: int) -> TarSample:
     names another member or size (the manifest and the shard disagree), or a shard that
     ends before the sample does (truncated).
     """
-    start = _first_member_at(key, offset)
+    start = _first_member_at(src, key, offset, size)
     win = _Window(src, start, _BLOCK + _padded(size) + 4 * _BLOCK)
     base, ext = _image_header(win.get(start, _BLOCK), key, offset, size)
     image = win.get(offset, size)
@@ -367,7 +377,7 @@ def _pax_records(data: bytes) -> dict[str, str]:
 def file_sha256(path: Path) -> str:
     """The sha256 (hex) of a file's bytes, read in 1 MiB blocks."""
     h = hashlib.sha256()
-    with open(path, "rb") as f:
+    with open_regular_file(path) as f:
         while block := f.read(1 << 20):
             h.update(block)
     return h.hexdigest()

@@ -11,7 +11,8 @@ JSON label equal to the manifest row (poses bit for bit); no sample the manifest
 
 A pack at a URL is checked the same way, each shard downloaded once (with retries); the
 check for files no manifest names needs a listing, which ``pipe:`` and most web servers do
-not give (it is then left out).
+not give: the manifests are then those the registry's datasets name, and that check is
+reported as skipped (:attr:`VerifyReport.skipped`), not as a problem.
 """
 
 from __future__ import annotations
@@ -37,10 +38,11 @@ from msapr.manifests.io import (
     read_table,
     shard_index,
 )
-from msapr.manifests.schema import MANIFEST_SCHEMA, SCENES_SCHEMA, SPLITS
+from msapr.manifests.schema import MANIFEST_SCHEMA, SCENES_SCHEMA, SPLITS, registry_problems
 from msapr.manifests.shards import ShardReadError, iter_samples
 from msapr.manifests.staging import pending_commits
 from msapr.manifests.workers import WorkerPool, default_workers
+from msapr.storage.regular import NotARegularFile, read_regular
 from msapr.storage.remote import RemotePath, location
 
 
@@ -62,6 +64,7 @@ class VerifyReport:
     shards: int = 0
     samples: int = 0  # samples read back from shards and checked
     problems: list[Problem] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)  # checks the location cannot give
 
     @property
     def ok(self) -> bool:
@@ -107,13 +110,9 @@ def _check_tables(root: Path | RemotePath, report: VerifyReport
     except MsaprError as e:
         bad(Problem(SCENES_FILE, "", str(e)))
         registry = []
-    ids = Counter(r["scene_id"] for r in registry)
-    for i, n in ids.items():
-        if n > 1:
-            bad(Problem(SCENES_FILE, "", f"scene_id {i} is used by {n} scenes"))
+    for what in registry_problems(registry):
+        bad(Problem(SCENES_FILE, "", what))
     scenes = {(r["dataset"], r["scene"]): r for r in registry}
-    if len(scenes) != len(registry):
-        bad(Problem(SCENES_FILE, "", "a (dataset, scene) is registered twice"))
 
     shards: dict[str, tuple[list[dict], dict]] = {}
     counts: Counter = Counter()
@@ -122,7 +121,9 @@ def _check_tables(root: Path | RemotePath, report: VerifyReport
         rel = path.relative_to(root).as_posix()
         try:
             table = read_table(path, MANIFEST_SCHEMA)
-            rows, index = table.to_pylist(), shard_index(table)
+            rows, index = table.to_pylist(), shard_index(table, path)
+        except NotAPackError:  # named by the registry, not listed: the counts tell
+            continue
         except MsaprError as e:
             bad(Problem(rel, "", str(e)))
             continue
@@ -166,7 +167,12 @@ def _check_tables(root: Path | RemotePath, report: VerifyReport
                             f"{reg[f'n_{split}']}, the manifests hold {n}"))
     on_disk = root / SHARDS_DIR
     if isinstance(on_disk, RemotePath):
-        for p in on_disk.files() or []:  # None: the location cannot be listed
+        listed = on_disk.files()
+        if listed is None:
+            report.skipped.append(f"files under {SHARDS_DIR}/ that no manifest lists: "
+                                  f"{on_disk} cannot be listed (the shards the manifests "
+                                  "name were checked)")
+        for p in listed or []:
             rel = p.relative_to(root).as_posix()
             if rel not in shards:
                 bad(Problem(rel, "", "file under shards/ that no manifest lists"))
@@ -190,9 +196,11 @@ def check_shard(task: tuple[Path | RemotePath | str, str, list[dict], dict]
     problems: list[Problem] = []
     bad = problems.append
     try:
-        data = path.read_bytes()
+        data = path.read_bytes() if isinstance(path, RemotePath) else read_regular(path)
     except FileNotFoundError:
         return [Problem(rel, "", f"shard file is missing ({len(rows)} samples)")], 0
+    except NotARegularFile as e:
+        return [Problem(rel, "", f"shard file is {e.what}, not a regular file")], 0
     except MsaprError as e:  # a remote file (after retries)
         return [Problem(rel, "", f"shard file cannot be read ({e})")], 0
     if entry.get("sha256") and hashlib.sha256(data).hexdigest() != entry["sha256"]:

@@ -271,8 +271,9 @@ def _select_scene(index: int, ident: Scene, pack: Path | RemotePath, found: dict
         # A remote pack's shards are not checked one by one here (a request each): a
         # missing one is an error naming it when it is read.
         if not isinstance(path, RemotePath) and not path.is_file():
+            what = "is not a regular file" if path.exists() else "does not exist"
             raise SelectionError(
-                f"{path} is listed in {pack / 'manifests'} but does not exist; "
+                f"{path} is listed in {pack / 'manifests'} but {what}; "
                 f"check the pack with `msapr verify {pack}`"
             )
         kept = _kept(g.keys, part, below)
@@ -324,7 +325,7 @@ def _collect(pack: Path | RemotePath, dataset: str, split: str,
     table = read_optional(path, MANIFEST_SCHEMA)  # a pack made otherwise may lack a split
     if table is None or table.num_rows == 0:
         return
-    index = shard_index(table)
+    index = shard_index(table, path)
     arrays = {c: column_array(table, c) for c in ("offset", "size", "position", "orientation",
                                                    "width", "height", "hfov_deg")}
     arrays["hfov_deg"] = arrays["hfov_deg"].astype(np.float64)  # nulls: NaN

@@ -98,9 +98,20 @@ def location(text: str | os.PathLike | RemotePath, options: dict | None = None
     if s.startswith("file://"):
         return Path(s[len("file://"):])
     if is_url(s):
+        _check_has_path(s)
         check_not_redacted(options or {}, "data.storage_options")  # a saved run's, not sent
         return RemotePath(s, "", options or {})
     return Path(s)
+
+
+def _check_has_path(url: str) -> None:
+    """An error for a URL with nothing after its ``scheme://`` (no bucket, host or path)."""
+    m = _SCHEME.match(url)
+    if m is not None and not url[m.end():].strip("/"):
+        scheme = m.group(1).lower()
+        where = "HOST" if scheme in ("http", "https") else "BUCKET"
+        raise MsaprError(f"{url}: the URL has no path; give the pack's location as "
+                         f"{scheme}://{where}/PATH")
 
 
 # --------------------------------------------------------------------------- retries
@@ -465,33 +476,44 @@ class RemotePath:
 
     def files(self, retry: Retry = DEFAULT_RETRY) -> list[RemotePath] | None:
         """Every file under this folder (recursively), sorted; None where the location
-        cannot be listed (``pipe:``, and web servers without listings)."""
+        cannot be listed (``pipe:``, and web servers without listings: a web folder that
+        lists nothing counts as one that cannot be listed)."""
+        found = self.sizes(retry)
+        return None if found is None else list(found)
+
+    def sizes(self, retry: Retry = DEFAULT_RETRY) -> dict[RemotePath, int | None] | None:
+        """:meth:`files` with each file's size as the listing gives it (None where it
+        gives none), in one listing."""
         if self.protocol == "pipe":
             return None
 
-        def once() -> list[str]:
+        def once() -> dict[str, Any]:
             fs, path = self._fresh_fs()
             try:
-                return sorted(fs.find(path))
+                return dict(sorted(fs.find(path, detail=True).items()))
             except FileNotFoundError:
-                return []
+                return {}
 
+        web = self.protocol in ("http", "https")
         try:
             found = retrying("listing its files", self.url, once, retry)
         except StorageError:
-            if self.protocol in ("http", "https"):
+            if web:
                 return None
             raise
+        if web and not found:  # a server without listings answers "not found" for folders
+            return None
         _, root = self._fs()
         root = root.rstrip("/")
-        out = []
-        for p in found:
-            if self.protocol in ("http", "https"):
+        out: dict[RemotePath, int | None] = {}
+        for p, info in found.items():
+            if web:
                 p = p.split("?")[0].split("#")[0]
             p = p.rstrip("/")
             if not p.startswith(root + "/"):
                 continue
-            out.append(self / p[len(root) + 1:])
+            size = info.get("size") if isinstance(info, dict) else None
+            out[self / p[len(root) + 1:]] = None if size is None else int(size)
         return out
 
     def glob(self, pattern: str) -> Iterator[RemotePath]:

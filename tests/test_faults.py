@@ -740,3 +740,243 @@ def test_a_manifest_cannot_name_a_shard_outside_its_pack(fault_pack, tmp_path, s
         inspect_pack(pack)
     report = verify_pack(pack, workers=0)
     assert [p.key for p in report.problems if "outside the pack" in p.what] == [key]
+
+
+# ----------------------------------------------------------------------------- 35 messages
+
+
+@pytest.mark.parametrize("url", ["http://", "s3://", "s3:///"])
+def test_a_url_with_no_path_says_so(cli, url):
+    scheme = url.split(":")[0]
+    line = cli("inspect", url).refused(url, "has no path", f"{scheme}://")
+    assert "NoneType" not in line, line
+
+
+def test_a_pickle_given_as_a_checkpoint_is_one_short_line(cli, tmp_path):
+    import pickle
+
+    path = tmp_path / "model.pt"
+    path.write_bytes(pickle.dumps({"step": 1, "model": Path("x")}))
+    image = tmp_path / "img.png"
+    Image.new("RGB", (64, 48)).save(image)
+    line = cli("predict", path, image).refused(str(path), "not an msapr checkpoint")
+    assert "weights_only" not in line, line
+
+
+# ----------------------------------------------------------------------------- 35 limits
+
+
+def _laughs(levels: int = 9) -> str:
+    """A YAML document of nested aliases: ten of the level below on each level."""
+    lines = ["a0: &a0 [x, x, x, x, x, x, x, x, x, x]"]
+    lines += [f"a{i}: &a{i} [" + ", ".join([f"*a{i - 1}"] * 10) + "]" for i in range(1, levels)]
+    return "\n".join([*lines, "train: {steps: 2}", ""])
+
+
+@pytest.mark.parametrize("text, words", [
+    (_laughs(), ("more than", "values once its aliases are expanded")),
+    ("train: &t\n  x: *t\n", ("alias inside its own anchor", "train.x")),
+])
+def test_yaml_aliases_are_expanded_within_a_budget(cli, fault_pack, tmp_path, text, words):
+    config = tmp_path / "run.yaml"
+    config.write_text(text)
+    r = cli("train", "--config", config, "--data", fault_pack, "--out", tmp_path / "run",
+            "--dry-run")
+    r.refused(f"config file {config}", *words)
+
+
+def test_yaml_aliases_within_the_budget_are_read(tmp_path):
+    from msapr.config.structured import load_file
+
+    config = tmp_path / "run.yaml"
+    config.write_text("train: &t {steps: 5}\nstages: [{name: a, train: *t}]\n")
+    assert load_file(config) == {"train": {"steps": 5}, "stages": [{"name": "a",
+                                                                    "train": {"steps": 5}}]}
+
+
+@pytest.mark.parametrize("setting, words", [
+    ("train.steps=1e12", ("train.steps=1000000000000 is more than", "steps a stage may plan")),
+    ("train.epochs=1e12", ("train.epochs=1e+12 makes", "steps a stage may plan")),
+    ("train.steps=" + "1" * 23, ("train.steps=" + "1" * 23, "steps a stage may plan")),
+    ("train.lr_step=1", ("train.lr_step=1 decays the learning rate", "decays a stage may plan")),
+])
+def test_a_plan_past_its_limits_is_refused_not_listed(cli, fault_pack, tmp_path, setting,
+                                                      words):
+    extra = ["train.steps=100000"] if setting.startswith("train.lr_step") else []
+    r = cli("train", "--data", fault_pack, "--out", tmp_path / "run", "--dry-run",
+            *[f"--set={s}" for s in [*FAST, *extra, setting]])
+    r.refused(*words)
+
+
+@pytest.mark.parametrize("verify", ["always", "never"])
+def test_a_manifest_size_past_the_shard_is_refused_before_it_is_read(fault_pack, tmp_path,
+                                                                     verify):
+    from msapr.config.errors import MsaprError
+    from msapr.config.run import DataConfig
+    from msapr.manifests.io import manifest_paths
+    from msapr.pipeline.stream import SceneStream
+
+    pack = shutil.copytree(fault_pack, tmp_path / "pack")
+    path = next(p for p in manifest_paths(pack) if p.name.endswith("-train.parquet"))
+    table = pq.read_table(path)
+    rows = table.to_pylist()
+    rows[0]["size"] = 10**12
+    pq.write_table(type(table).from_pylist(rows, schema=table.schema), path)
+    s = SceneStream([pack], DataConfig(val_fraction=0, verify=verify), batch_size=4,
+                    mode="once")
+    with pytest.raises(MsaprError) as e:
+        list(s.loader())
+    for w in (rows[0]["shard"], repr(rows[0]["key"]), f"{10**12} bytes", "manifest"):
+        assert w in str(e.value), (w, str(e.value))
+
+
+def _special(kind: str, tmp_path: Path) -> Path:
+    """A path named like an image that is no regular file: a FIFO, a folder, a device."""
+    if kind == "device":
+        return Path("/dev/zero")  # reads without end
+    path = tmp_path / "image.png"
+    os.mkfifo(path) if kind == "fifo" else path.mkdir()
+    return path
+
+
+@pytest.mark.parametrize("kind, what", [("fifo", "a FIFO"), ("folder", "a directory"),
+                                        ("device", "a character device")])
+def test_only_regular_files_are_opened_as_images(tiny_checkpoint, tmp_path, kind, what):
+    image = _special(kind, tmp_path)
+
+    def msapr(*args) -> subprocess.CompletedProcess:  # a blocking open fails, never hangs
+        return subprocess.run([sys.executable, "-m", "msapr", *map(str, args)], text=True,
+                              capture_output=True, timeout=120)
+
+    r = msapr("attention", tiny_checkpoint[0], image, "--out", tmp_path / "att")
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("error: ")]
+    assert r.returncode == 2 and "Traceback" not in r.stderr and len(lines) == 1, r.stderr
+    assert f"{image}: is {what}" in lines[0] and "not an image file" in lines[0], lines
+    if kind != "fifo":  # predict reads the images in a folder (here none)
+        return
+    # predict names each file it cannot use and goes on (exit 1: no image was read)
+    r = msapr("predict", tiny_checkpoint[0], image)
+    assert r.returncode == 1 and f"{image}: is {what}" in r.stderr, r.stderr
+
+
+def _unblocked(fn, fifo: Path, seconds: float = 60):
+    """``fn()`` in a thread, its result or error; an open of ``fifo`` that blocks is let go
+    (a writer opens it) and fails the test, so a regression fails rather than hangs."""
+    import threading
+
+    out: dict = {}
+
+    def run() -> None:
+        try:
+            out["value"] = fn()
+        except BaseException as e:  # handed to the test's thread
+            out["error"] = e
+
+    worker = threading.Thread(target=run, daemon=True)
+    worker.start()
+    worker.join(seconds)
+    if worker.is_alive():
+        with open(fifo, "wb"):
+            pass
+        worker.join(seconds)
+        pytest.fail(f"opening the FIFO {fifo} blocked")
+    if "error" in out:
+        raise out["error"]
+    return out.get("value")
+
+
+def test_a_shard_that_is_a_fifo_is_refused_not_waited_on(fault_pack, tmp_path):
+    from msapr.config.errors import MsaprError
+    from msapr.config.run import DataConfig
+    from msapr.manifests.verify import verify_pack
+    from msapr.pipeline.stream import SceneStream
+    from msapr.storage.reader import LocalSource
+
+    pack = shutil.copytree(fault_pack, tmp_path / "pack")
+    shard = next((pack / "shards").rglob("train-*.tar"))
+    shard.unlink()
+    os.mkfifo(shard)
+    for attempt in (lambda: list(SceneStream([pack], DataConfig(val_fraction=0), batch_size=4,
+                                             mode="once").loader()),
+                    lambda: LocalSource(shard)):  # what the stream's workers open
+        with pytest.raises(MsaprError, match="not a regular file") as e:
+            _unblocked(attempt, shard)
+        assert str(shard) in str(e.value), str(e.value)
+    report = _unblocked(lambda: verify_pack(pack, workers=0), shard)
+    rel = shard.relative_to(pack).as_posix()
+    assert [(p.where, p.what) for p in report.problems] == [
+        (rel, "shard file is a FIFO (named pipe), not a regular file")], report.problems
+
+
+@pytest.mark.parametrize("member", ["color.png", "pose.txt"])
+def test_pack_refuses_a_fifo_in_a_source_tree(cli, synth_7scenes, tmp_path, member):
+    src = shutil.copytree(synth_7scenes, tmp_path / "src", symlinks=True)
+    fifo = sorted(src.rglob(f"frame-*.{member}"))[0]
+    fifo.unlink()
+    os.mkfifo(fifo)
+    r = _unblocked(lambda: cli("pack", src, "--out", tmp_path / "pack", "--workers", "0",
+                               "--quiet"), fifo)
+    r.refused(fifo.name, "a FIFO", "not a file")
+
+
+def test_a_registry_with_a_scene_id_twice_is_refused_wherever_it_is_read(cli, trained_run,
+                                                                         fault_pack, tmp_path):
+    from msapr.manifests.verify import verify_pack
+
+    pack = shutil.copytree(fault_pack, tmp_path / "pack")
+    table = pq.read_table(pack / "scenes.parquet")
+    rows = table.to_pylist()
+    rows[1]["scene_id"] = rows[0]["scene_id"]
+    pq.write_table(type(table).from_pylist(rows, schema=table.schema), pack / "scenes.parquet")
+    words = (str(pack / "scenes.parquet"), f"scene_id {rows[0]['scene_id']} is used by 2 scenes",
+             "msapr pack")
+    cli("eval", trained_run / "last.pt", "--data", pack, "--out", tmp_path / "rep",
+        "--no-plots", "--quiet").refused(*words)
+    assert not (tmp_path / "rep").exists()
+    cli("train", "--data", pack, "--out", tmp_path / "run", "--dry-run").refused(*words)
+    problems = [p.what for p in verify_pack(pack, workers=0).problems]
+    assert f"scene_id {rows[0]['scene_id']} is used by 2 scenes" in problems, problems
+
+
+def _trajectory(pack: Path, path: Path, scale_first: float = 1.0) -> Path:
+    """A pose table (c2w, centres, w first) of ``pack``'s test rows; the first row's
+    quaternion times ``scale_first``."""
+    from msapr.manifests.io import read_pack
+
+    rows = [r for r in read_pack(pack).manifest.to_pylist() if r["split"] == "test"]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as f:
+        f.write("image,scene,split,seq,x,y,z,qw,qx,qy,qz\n")
+        for i, r in enumerate(rows):
+            q = [v * (scale_first if i == 0 else 1.0) for v in r["orientation"]]
+            f.write(",".join(map(str, [r["key"] + ".png", r["scene"], "test", r["seq"],
+                                       *r["position"], *q])) + "\n")
+    return path
+
+
+def test_synth_along_a_trajectory_notes_the_quaternions_it_normalised(cli, fault_pack,
+                                                                      tmp_path):
+    table = _trajectory(fault_pack, tmp_path / "capture" / "poses.csv", scale_first=2.0)
+    r = cli("synth", tmp_path / "out", "--trajectory", f"table:{table}", "--size", "32x24",
+            "--quiet")
+    assert r.code == 0, r.err
+    note = next(ln for ln in r.out.splitlines() if "label quaternions" in ln)
+    assert note.startswith("capture: 1 label quaternions were not of unit norm"), note
+    assert note.endswith("and were normalised: room00/test 1"), note
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".parquet"])
+def test_a_trajectory_table_past_the_row_limit_is_refused(cli, fault_pack, tmp_path,
+                                                           monkeypatch, suffix):
+    from msapr.synth import along_poses
+
+    table = _trajectory(fault_pack, tmp_path / "capture" / "poses.csv")
+    if suffix == ".parquet":
+        import pyarrow.csv as pacsv
+
+        pq.write_table(pacsv.read_csv(table), table.with_suffix(suffix))
+        table = table.with_suffix(suffix)
+    monkeypatch.setattr(along_poses, "MAX_TRAJECTORY_ROWS", 3)
+    r = cli("synth", tmp_path / "out", "--trajectory", f"table:{table}", "--quiet")
+    r.refused(f"--trajectory table:{table}", "more than 3 rows")
+    assert not (tmp_path / "out").exists()
