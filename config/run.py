@@ -339,6 +339,10 @@ class TrainConfig:
     # else. Where MLflow and W&B send the run: logger_options.
     loggers: list[Logger] = field(default_factory=lambda: ["auto"])
     logger_options: LoggerOptions = field(default_factory=LoggerOptions)
+    # When the run ends, fit the scene probabilities' temperature on the held-out frames
+    # (data.val_fraction) and store it in RUN/last.pt and RUN/best.pt (scene_temperature), so
+    # that eval, predict and export state probabilities that match the observed accuracy.
+    fit_temperature: bool = True
 
     def validate(self) -> None:
         for name in ("batch_size", "log_every"):
