@@ -772,3 +772,22 @@ def test_pinned_batches_copy_the_image_once_out_of_the_workers_ring(packs, monke
     for x, y in zip(batches, plain, strict=True):
         assert x["key"] == y["key"] and torch.equal(x["image"], y["image"])
         assert torch.equal(x["position"], y["position"])
+
+
+def test_docs_stream_md_reads_a_pack_with_stock_webdataset(packed):
+    """docs/stream.md's pipeline for users who keep their own webdataset code: it runs, and
+    reads every training sample once with its label."""
+    import re
+
+    import pyarrow.parquet as pq
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "stream.md").read_text()
+    (block,) = [b for b in re.findall(r"^```python\n(.*?)^```", text, flags=re.S | re.M)
+                if "wds.WebDataset" in b]
+    namespace = {"pack": str(packed)}
+    exec(compile(block, "docs/stream.md webdataset block", "exec"), namespace)
+    seen = [(label["dataset"], label["scene_id"], image.shape[2])
+            for image, label in namespace["dataset"]]
+    rows = sum(pq.read_metadata(m).num_rows for m in (packed / "manifests").glob("*-train.parquet"))
+    assert len(seen) == rows
+    assert {s[0] for s in seen} == {"7scenes", "cambridge"} and {s[2] for s in seen} == {3}
