@@ -36,8 +36,14 @@ class WorkerPool:
         if workers > 0:
             method = "fork" if sys.platform.startswith("linux") else "spawn"
             ctx = multiprocessing.get_context(method)
-            self._pool = ctx.Pool(workers, initializer=_start_worker,
-                                  initargs=(os.getpid(),))
+            # SIGTERM stays blocked from the fork until the worker has reset its handler, so
+            # that `close` cannot reach a worker still running the parent's handler.
+            blocked = _block_sigterm()
+            try:
+                self._pool = ctx.Pool(workers, initializer=_start_worker,
+                                      initargs=(os.getpid(),))
+            finally:
+                _restore_mask(blocked)
 
     def imap(self, fn: Callable[[Any], Any], items: Iterable[Any], n: int) -> Iterator[Any]:
         """``fn(item)`` for each of the ``n`` items, in order, computed ahead in parallel."""
@@ -66,3 +72,17 @@ def _start_worker(parent: int) -> None:
     prints a stack trace, is inherited through fork)."""
     die_with_parent(parent)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    if hasattr(signal, "pthread_sigmask"):
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
+
+
+def _block_sigterm():
+    """Block SIGTERM in this thread (forked workers inherit the mask); the previous mask."""
+    if not hasattr(signal, "pthread_sigmask"):
+        return None
+    return signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
+
+
+def _restore_mask(previous) -> None:
+    if previous is not None:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)

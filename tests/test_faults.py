@@ -13,6 +13,7 @@ import json
 import math
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import textwrap
@@ -59,10 +60,15 @@ def cli(capsys, monkeypatch):
         # --max-pixels sets the environment for the workers: keep it to this command.
         monkeypatch.setenv("MSAPR_MAX_PIXELS", os.environ.get("MSAPR_MAX_PIXELS", ""))
         code = 0
+        # `msapr train` holds the stop signals for its process's life: not this one's.
+        handlers = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGUSR1)}
         try:
             main()
         except SystemExit as e:
             code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        finally:
+            for s, handler in handlers.items():
+                signal.signal(s, handler)
         out, err = capsys.readouterr()
         return Result(code, out, err)
 

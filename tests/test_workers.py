@@ -23,3 +23,25 @@ def test_workers_end_on_sigterm_by_default_whatever_the_parent_installed():
     finally:
         signal.signal(signal.SIGTERM, before)
     assert seen == {str(signal.SIG_DFL)}
+
+
+def test_a_pool_closed_at_once_ends_even_when_the_parent_swallows_sigterm():
+    """A pool closed right after it started (pack's first input refused) must not reach a
+    worker still running the parent's handler: one that records SIGTERM and goes on (what
+    `msapr train` holds) would leave `close` waiting for the worker forever."""
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent("""
+        import signal
+        from msapr.manifests.workers import WorkerPool
+        signal.signal(signal.SIGTERM, lambda signum, frame: None)
+        for _ in range(30):
+            with WorkerPool(2):
+                pass
+        print("closed")
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0 and proc.stdout.strip() == "closed", proc.stderr
