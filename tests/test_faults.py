@@ -17,6 +17,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -67,8 +68,9 @@ def cli(capsys, monkeypatch):
         except SystemExit as e:
             code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
         finally:
-            for s, handler in handlers.items():
-                signal.signal(s, handler)
+            if threading.current_thread() is threading.main_thread():
+                for s, handler in handlers.items():
+                    signal.signal(s, handler)
         out, err = capsys.readouterr()
         return Result(code, out, err)
 
