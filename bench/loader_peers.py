@@ -81,15 +81,18 @@ def webdataset_loader(pack: Path, decoder: str, workers: int):
 
 
 def write_litdata(jpgs: list[bytes], poses: list[dict], out: Path) -> Path:
-    """The same JPEG bytes and poses in litdata's chunked format (``litdata.optimize``)."""
-    from litdata import optimize
+    """The same JPEG bytes and poses in litdata's chunked format, written in this process by
+    the writer ``litdata.optimize`` runs in its workers."""
+    from litdata.streaming.writer import BinaryWriter
 
-    def item(i: int) -> dict:
-        return {"jpg": jpgs[i], "position": np.asarray(poses[i]["position"], np.float64),
-                "orientation": np.asarray(poses[i]["orientation"], np.float64)}
-
-    optimize(fn=item, inputs=list(range(len(jpgs))), output_dir=str(out), chunk_bytes="64MB",
-             num_workers=1, mode="overwrite")
+    out.mkdir(parents=True)
+    writer = BinaryWriter(str(out), chunk_bytes="64MB")
+    for i, (jpg, pose) in enumerate(zip(jpgs, poses, strict=True)):
+        writer.add_item(i, {"jpg": jpg,
+                            "position": np.asarray(pose["position"], np.float64),
+                            "orientation": np.asarray(pose["orientation"], np.float64)})
+    writer.done()
+    writer.merge()
     return out
 
 
@@ -113,7 +116,7 @@ def litdata_loader(root: Path, decoder: str, workers: int):
     class Dataset(StreamingDataset):
         def __getitem__(self, index):
             s = super().__getitem__(index)
-            return crop_sample(decode(s["jpg"]), s, rng)
+            return crop_sample(decode(bytes(s["jpg"])), s, rng)
 
     ds = Dataset(str(root), shuffle=True)
     return torch.utils.data.DataLoader(Endless(ds), batch_size=BATCH, num_workers=workers)
@@ -142,7 +145,7 @@ def mosaic_loader(root: Path, decoder: str, workers: int):
     class Dataset(StreamingDataset):
         def __getitem__(self, index):
             s = super().__getitem__(index)
-            return crop_sample(decode(s["jpg"]), s, rng)
+            return crop_sample(decode(bytes(s["jpg"])), s, rng)
 
     ds = Dataset(local=str(root), shuffle=True, batch_size=BATCH)
     return torch.utils.data.DataLoader(Endless(ds), batch_size=BATCH, num_workers=workers)
