@@ -25,7 +25,7 @@ NOT_HERE = {
                        "fresh venvs, tests/test_demo.py runs the demo (--quick)",
     ". .venv/bin/activate": "the test command; .ci/run runs it",
     "tensorboard": "not msapr's command; tests/test_tracking.py reads RUN/tb/ back",
-    "torchrun": "several processes; tests/test_cluster.py runs torchrun on gloo",
+    "msapr torchrun": "several processes; tests/test_cluster.py runs msapr torchrun on gloo",
     "msapr pack data/indoor data/outdoor --out s3://": "a bucket; tests/test_remote.py packs "
                                                        "to a loopback S3 server",
     "msapr pack downloads/": "the real datasets' zips; tests/test_sources.py reads both layouts",
