@@ -305,6 +305,28 @@ def test_the_weight_average_follows_its_formula_and_copies_integer_buffers():
         TrainConfig(ema_decay=1.0).validate()
 
 
+class _Stop(Exception):
+    pass
+
+
+def _whole_and_resumed(run: dict, pack, tmp_path) -> tuple[dict, dict]:
+    """``run`` trained in one go, and again stopped at step 5 (its checkpoint of step 3
+    kept) and resumed: both final checkpoints."""
+    from msapr.train.loop import train
+
+    def stop(step, _batch):
+        if step == 5:
+            raise _Stop
+
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    train(run, [pack], whole, progress=False)
+    with pytest.raises(_Stop):
+        train(run, [pack], cut, progress=False, on_batch=stop)
+    assert read_checkpoint(cut / "last.pt")["step"] == 3
+    train(None, [pack], cut, resume=True, progress=False)
+    return read_checkpoint(whole / "last.pt"), read_checkpoint(cut / "last.pt")
+
+
 def _ema_run(steps: int = 6) -> dict:
     from msapr.config.run import merge, preset
 
@@ -320,20 +342,8 @@ def test_a_run_with_a_weight_average_resumes_exactly_and_hands_the_average_on(sm
     from msapr.model.checkpoint import load_model
     from msapr.train.loop import train
 
-    class Stop(Exception):
-        pass
-
-    def stop(step, _batch):
-        if step == 5:
-            raise Stop
-
-    whole, cut = tmp_path / "whole", tmp_path / "cut"
-    train(_ema_run(), [small_pack], whole, progress=False)
-    with pytest.raises(Stop):
-        train(_ema_run(), [small_pack], cut, progress=False, on_batch=stop)
-    assert read_checkpoint(cut / "last.pt")["step"] == 3
-    train(None, [small_pack], cut, resume=True, progress=False)
-    a, b = read_checkpoint(whole / "last.pt"), read_checkpoint(cut / "last.pt")
+    a, b = _whole_and_resumed(_ema_run(), small_pack, tmp_path)
+    whole = tmp_path / "whole"
     assert a["ema_updates"] == b["ema_updates"] == 6
     for field in ("model", "ema"):
         for k, v in a[field].items():
@@ -406,23 +416,10 @@ def _eager_scaler(monkeypatch) -> None:
 def test_an_fp16_run_skips_overflowing_steps_and_resumes_exactly(small_pack, tmp_path,
                                                                 monkeypatch):
     from msapr.model.checkpoint import OPTIONAL_KEYS, check_resumable
-    from msapr.train.loop import train
-
-    class Stop(Exception):
-        pass
-
-    def stop(step, _batch):
-        if step == 5:
-            raise Stop
 
     _eager_scaler(monkeypatch)
+    a, b = _whole_and_resumed(_fp16_run(), small_pack, tmp_path)
     whole, cut = tmp_path / "whole", tmp_path / "cut"
-    train(_fp16_run(), [small_pack], whole, progress=False)
-    with pytest.raises(Stop):
-        train(_fp16_run(), [small_pack], cut, progress=False, on_batch=stop)
-    assert read_checkpoint(cut / "last.pt")["step"] == 3
-    train(None, [small_pack], cut, resume=True, progress=False)
-    a, b = read_checkpoint(whole / "last.pt"), read_checkpoint(cut / "last.pt")
     assert a["scaler"] == b["scaler"]
     for k, v in a["model"].items():
         assert torch.equal(v, b["model"][k]), k
