@@ -108,17 +108,22 @@ class Endless(torch.utils.data.IterableDataset):
             yield from self.ds
 
 
-def litdata_loader(root: Path, decoder: str, workers: int):
-    from litdata import StreamingDataset
-
+def _decoding(base: type, decoder: str) -> type:
+    """A subclass of a streaming dataset class whose items are decoded and cropped."""
     decode, rng = DECODERS[decoder], np.random.default_rng(0)
 
-    class Dataset(StreamingDataset):
+    class Dataset(base):
         def __getitem__(self, index):
             s = super().__getitem__(index)
             return crop_sample(decode(bytes(s["jpg"])), s, rng)
 
-    ds = Dataset(str(root), shuffle=True)
+    return Dataset
+
+
+def litdata_loader(root: Path, decoder: str, workers: int):
+    from litdata import StreamingDataset
+
+    ds = _decoding(StreamingDataset, decoder)(str(root), shuffle=True)
     return torch.utils.data.DataLoader(Endless(ds), batch_size=BATCH, num_workers=workers)
 
 
@@ -140,14 +145,7 @@ def write_mosaic(jpgs: list[bytes], poses: list[dict], out: Path) -> Path:
 def mosaic_loader(root: Path, decoder: str, workers: int):
     from streaming import StreamingDataset
 
-    decode, rng = DECODERS[decoder], np.random.default_rng(0)
-
-    class Dataset(StreamingDataset):
-        def __getitem__(self, index):
-            s = super().__getitem__(index)
-            return crop_sample(decode(bytes(s["jpg"])), s, rng)
-
-    ds = Dataset(local=str(root), shuffle=True, batch_size=BATCH)
+    ds = _decoding(StreamingDataset, decoder)(local=str(root), shuffle=True, batch_size=BATCH)
     return torch.utils.data.DataLoader(Endless(ds), batch_size=BATCH, num_workers=workers)
 
 
