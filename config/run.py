@@ -38,6 +38,7 @@ from msapr.config.structured import ConfigError, from_dict, merge
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+MAX_SHORTLIST = 100_000  # more scenes than any site holds; keeps a typo from meaning "all"
 
 
 def _require(ok: bool, setting: str, value: Any, what: str) -> None:
@@ -94,6 +95,10 @@ class ModelConfig:
     # metres, and the position loss is measured in scale_s units, so a 1 m room weighs as
     # much as a 100 m courtyard.
     position_frame: PositionFrame = "world"
+    # Scenes decoded per image (msapr.model.shortlist): 0 decodes all N, the paper's exact
+    # computation; K > 0 lets a classifier on the pooled backbone maps pick K (training: the
+    # true scene and K - 1 hard negatives), so the decoders' cost stops growing with N.
+    scene_shortlist: int = 0
 
     def validate(self) -> None:
         if self.d_model % self.nhead:
@@ -108,6 +113,9 @@ class ModelConfig:
                 raise ConfigError(f"model.{name} must be in [0, 1)")
         if self.pos_embed_size < 1:
             raise ConfigError("model.pos_embed_size must be at least 1")
+        if not 0 <= self.scene_shortlist <= MAX_SHORTLIST:
+            raise ConfigError(f"model.scene_shortlist={self.scene_shortlist} must be 0 (decode "
+                              f"every scene) or a number of scenes up to {MAX_SHORTLIST}")
 
 
 @dataclass

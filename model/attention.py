@@ -79,8 +79,9 @@ def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, dropout_p: floa
     weights (pass 0 in eval mode). Returns the output ``(B, H, Lq, d)`` and, only when
     ``need_weights``, the weights averaged over heads ``(B, Lq, Lk)`` (before dropout),
     computed explicitly; otherwise ``None`` and a fused kernel where one exists.
-    ``attn_mask (Lq, Lk)`` bool, True where a query may attend to a key (every row needs
-    one True); only the decoders' small query self-attention uses it.
+    ``attn_mask (Lq, Lk)`` bool (or broadcastable to ``(B, H, Lq, Lk)``), True where a query
+    may attend to a key (every row needs one True); only the decoders' small query
+    self-attention uses it.
     """
     if need_weights or (attn_mask is not None and dropout_p > 0 and q.device.type == "cpu"):
         s = q @ k.transpose(-2, -1) * q.shape[-1] ** -0.5

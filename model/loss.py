@@ -4,6 +4,7 @@
     L_p = L_x exp(-s_x) + s_x + L_q exp(-s_q) + s_q      (learned s_x, s_q; Kendall et al.)
       or  beta_x L_x + beta_q L_q                        (``learn_weights=False``)
     loss = L_p + scene_weight * NLL(scene log-probabilities, ground-truth scene)
+           (+ scene_weight * the shortlist classifier's NLL, with model.scene_shortlist > 0)
 
 ``x0``: ground-truth camera centre (world); L_x is in metres, or with
 ``model.position_frame="scene"`` in units of each sample's scene scale (the model's
@@ -34,7 +35,8 @@ class PoseLoss(nn.Module):
         ``scene_log_probs (B, N)``, optional ``position_scale (B,)``); targets
         ``position (B, 3)``, ``orientation (B, 4)`` and ``scene (B,)``. Returns scalar tensors
         ``loss`` (the total), ``pose`` (L_p), ``position`` (L_x), ``orientation`` (L_q),
-        ``scene_nll``, ``s_x``, ``s_q``."""
+        ``scene_nll``, ``s_x``, ``s_q`` (and ``shortlist_nll`` when the outputs have
+        ``shortlist_log_probs``)."""
         l_x = torch.linalg.vector_norm(position - outputs["position"], dim=-1)
         if "position_scale" in outputs:  # the scene's position frame unit (1 for metres)
             l_x = l_x / outputs["position_scale"]
@@ -47,12 +49,18 @@ class PoseLoss(nn.Module):
         else:
             pose = self.cfg.beta_x * l_x + self.cfg.beta_q * l_q
         nll = F.nll_loss(outputs["scene_log_probs"], scene)
+        scene_terms = nll
+        extra = {}
+        if "shortlist_log_probs" in outputs:  # the pooled classifier that picks the shortlist
+            extra["shortlist_nll"] = F.nll_loss(outputs["shortlist_log_probs"], scene)
+            scene_terms = nll + extra["shortlist_nll"]
         return {
-            "loss": pose + self.cfg.scene_weight * nll,
+            "loss": pose + self.cfg.scene_weight * scene_terms,
             "pose": pose,
             "position": l_x,
             "orientation": l_q,
             "scene_nll": nll,
             "s_x": self.s_x.detach().clone(),
             "s_q": self.s_q.detach().clone(),
+            **extra,
         }

@@ -6,6 +6,8 @@
     scene classifier: one Linear(2 C_d, 1) shared by all scenes on each scene's concatenated
     position and orientation embeddings, log-softmax over the N scenes
     selection: the given scene (training: the ground truth) else the argmax
+    optional (model.scene_shortlist = K > 0): a pooled-feature classifier picks the K scenes
+    decoded (msapr.model.shortlist); the distribution stays over all N scenes
     heads: MLP C_d -> 1024 -> 3 (position) and C_d -> 1024 -> 4 (quaternion, normalised)
 
 Outputs are in the pose convention of :mod:`msapr.geometry.pose`: position = camera centre in
@@ -26,6 +28,7 @@ import torch.nn.functional as F
 from msapr.config.errors import MsaprError
 from msapr.config.run import ModelConfig
 from msapr.model.backbone import Backbone, build_backbone
+from msapr.model.shortlist import SceneShortlist, combine, select
 from msapr.model.transformer import Transformer
 from torch import nn
 
@@ -86,14 +89,20 @@ class Branch(nn.Module):
         self.head = PoseHead(d, cfg.head_hidden, out_dim)
 
     def forward(self, fmap: torch.Tensor, return_attention: bool = False,
-                query_mask: torch.Tensor | None = None
+                query_mask: torch.Tensor | None = None, index: torch.Tensor | None = None
                 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """``fmap (B, C_a, h, w)`` -> per-scene embeddings ``(B, N, C_d)``; ``query_mask``
-        ``(N, N)`` bool, True where scene query i may attend to scene query j."""
+        ``(N, N)`` bool, True where scene query i may attend to scene query j. With
+        ``index (B, K)`` only those scenes' queries are decoded: ``(B, K, C_d)``."""
         h, w = fmap.shape[-2:]
         src = self.input_proj(fmap).flatten(2).transpose(1, 2)  # (B, h*w, C_d)
-        return self.transformer(src, self.pos_embed(h, w), self.queries.weight,
-                                return_attention, query_mask)
+        queries = self.queries.weight
+        if index is not None:
+            queries = queries[index]
+            if query_mask is not None:
+                query_mask = query_mask[index.unsqueeze(-1), index.unsqueeze(-2)]
+        return self.transformer(src, self.pos_embed(h, w), queries, return_attention,
+                                query_mask)
 
 
 class MSTransformer(nn.Module):
@@ -116,6 +125,9 @@ class MSTransformer(nn.Module):
         if cfg.share_pos_embed:  # the reference: one pair of tables for both maps
             self.orientation.pos_embed = self.position.pos_embed
         self.scene_classifier = nn.Linear(2 * cfg.d_model, 1)
+        if cfg.scene_shortlist:
+            self.scene_shortlist = SceneShortlist(
+                backbone.position_channels + backbone.orientation_channels, num_scenes)
         # The generation in which each scene joined the model (0: trained from the start,
         # g: the g-th add_scenes). A scene's decoder query attends only to queries of its own
         # or earlier generations, so adding scenes leaves the old scenes' outputs exactly as
@@ -177,11 +189,14 @@ class MSTransformer(nn.Module):
 
         Returns ``position (B, 3)`` (metres, world), ``orientation (B, 4)`` (unit, w-first,
         camera-to-world), ``scene_log_probs (B, N)``, ``scene (B,)`` (the index used),
-        ``position_scale (B,)`` (that scene's position frame scale: the loss's unit), and with
+        ``position_scale (B,)`` (that scene's position frame scale: the loss's unit); with a
+        shortlist also ``shortlist_log_probs (B, N)`` (the pooled classifier's) and
+        ``shortlist (B, K)`` (the scenes decoded, ascending); with
         ``return_attention`` also ``attention``: head-averaged weights of the last encoder
         layer ``position_encoder (B, T_x, T_x)`` / ``orientation_encoder (B, T_q, T_q)`` and
         of the last decoder cross-attention ``position_decoder (B, N, T_x)`` /
-        ``orientation_decoder (B, N, T_q)`` (tokens row-major over the feature map).
+        ``orientation_decoder (B, N, T_q)`` (tokens row-major over the feature map; zeros
+        for scenes a shortlist left out).
         """
         x = (images - self.mean) / self.std
         # The body's dtype: float32, or bfloat16 after msapr.model.inference.for_inference.
@@ -190,32 +205,50 @@ class MSTransformer(nn.Module):
         mask = self._query_mask
         if mask is not None and mask.device != images.device:
             mask = self._query_mask = mask.to(images.device)
-        ex, att_x = self.position(fx, return_attention, mask)  # (B, N, C_d)
-        eq, att_q = self.orientation(fq, return_attention, mask)
-        logits = self.scene_classifier(torch.cat([ex, eq], dim=-1)).squeeze(-1)
-        log_probs = F.log_softmax(logits.float(), dim=-1)
+        out: dict[str, torch.Tensor] = {}
+        decoded = None
+        k = min(self.cfg.scene_shortlist, self.num_scenes)
+        if k:
+            pooled = self.scene_shortlist(fx, fq)
+            out["shortlist_log_probs"] = F.log_softmax(pooled, dim=-1)
+            decoded = out["shortlist"] = select(pooled, k, scene)
+        ex, att_x = self.position(fx, return_attention, mask, decoded)  # (B, N or K, C_d)
+        eq, att_q = self.orientation(fq, return_attention, mask, decoded)
+        logits = self.scene_classifier(torch.cat([ex, eq], dim=-1)).squeeze(-1).float()
+        if decoded is None:
+            log_probs = F.log_softmax(logits, dim=-1)
+        else:
+            log_probs = combine(out["shortlist_log_probs"], decoded, logits)
         if scene is None:
             scene = log_probs.argmax(dim=-1)
-        index = scene.view(-1, 1, 1).expand(-1, 1, ex.shape[-1])
+        row = scene if decoded is None else (decoded == scene.unsqueeze(-1)).int().argmax(-1)
+        index = row.view(-1, 1, 1).expand(-1, 1, ex.shape[-1])
         scale = self.position_scale[scene]
         position = (self.position_centre[scene]
                     + scale.unsqueeze(-1) * self.position.head(ex.gather(1, index).squeeze(1)))
         q = self.orientation.head(eq.gather(1, index).squeeze(1))
-        out = {
+        out.update({
             "position": position,
             "position_scale": scale,
             "orientation": F.normalize(q.float(), dim=-1),
             "scene_log_probs": log_probs,
             "scene": scene,
-        }
+        })
         if return_attention:
             out["attention"] = {
                 "position_encoder": att_x["encoder"],
                 "orientation_encoder": att_q["encoder"],
-                "position_decoder": att_x["decoder"],
-                "orientation_decoder": att_q["decoder"],
+                "position_decoder": self._all_scenes(att_x["decoder"], decoded),
+                "orientation_decoder": self._all_scenes(att_q["decoder"], decoded),
             }
         return out
+
+    def _all_scenes(self, weights: torch.Tensor, decoded: torch.Tensor | None) -> torch.Tensor:
+        """Decoder weights ``(B, K, T)`` of the ``decoded (B, K)`` scenes as ``(B, N, T)``."""
+        if decoded is None:
+            return weights
+        full = weights.new_zeros(weights.shape[0], self.num_scenes, weights.shape[-1])
+        return full.scatter(1, decoded.unsqueeze(-1).expand_as(weights), weights)
 
     def set_position_frames(self, scenes: list[int], positions: list[np.ndarray]) -> None:
         """Fix the position frame of each scene index in ``scenes`` from its training camera
@@ -265,6 +298,8 @@ class MSTransformer(nn.Module):
         self.position_centre = torch.cat([self.position_centre,
                                           self.position_centre.new_zeros(n, 3)])
         self.position_scale = torch.cat([self.position_scale, self.position_scale.new_ones(n)])
+        if self.cfg.scene_shortlist:
+            self.scene_shortlist.grow(n)
         self._update_query_mask()
         return self.num_scenes
 

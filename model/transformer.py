@@ -10,7 +10,8 @@ self-attention's queries and keys, and its cross-attention's queries). The paper
 
 Each layer is pre-norm (LayerNorm before attention and MLP, residual after) with a two-layer
 MLP; the encoder and the decoder end in a LayerNorm. Tensors are batch-first: tokens
-``(B, L, C)``, encodings ``(L, C)`` shared by the batch, scene queries ``(N, C)``.
+``(B, L, C)``, encodings ``(L, C)`` shared by the batch, scene queries ``(N, C)`` shared by
+the batch, or ``(B, K, C)``, each image's own K (``model.scene_shortlist``).
 
 Residual/MLP dropout (``dropout``) and attention-weight dropout (``attn_dropout``) are separate
 settings (see :mod:`msapr.model.attention` for why the latter matters on CPUs). Parameter names
@@ -155,10 +156,13 @@ class Decoder(nn.Module):
     def forward(self, memory: torch.Tensor, pos: torch.Tensor, query_pos: torch.Tensor,
                 need_weights: bool = False, query_mask: torch.Tensor | None = None
                 ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Decodes ``N = len(query_pos)`` queries in parallel from zeros; returns ``(B, N, C)``
-        and (if asked) the last layer's cross-attention ``(B, N, S)``. ``query_mask (N, N)``
-        bool: True where query i may attend to query j in the self-attention."""
-        tgt = memory.new_zeros(memory.shape[0], query_pos.shape[0], memory.shape[2])
+        """Decodes the ``N`` queries of ``query_pos`` (``(N, C)``, or ``(B, N, C)`` per image)
+        in parallel from zeros; returns ``(B, N, C)`` and (if asked) the last layer's
+        cross-attention ``(B, N, S)``. ``query_mask (N, N)`` or ``(B, N, N)`` bool: True where
+        query i may attend to query j in the self-attention."""
+        tgt = memory.new_zeros(memory.shape[0], query_pos.shape[-2], memory.shape[2])
+        if query_mask is not None and query_mask.dim() == 3:  # per image, shared by the heads
+            query_mask = query_mask.unsqueeze(1)
         memory_key = memory + pos
         weights = None
         for i, layer in enumerate(self.layers):
@@ -186,7 +190,8 @@ class Transformer(nn.Module):
     def forward(self, src: torch.Tensor, pos: torch.Tensor, query_pos: torch.Tensor,
                 return_attention: bool = False, query_mask: torch.Tensor | None = None
                 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """``src (B, L, C)`` tokens, ``pos (L, C)``, ``query_pos (N, C)`` -> ``(B, N, C)`` and
+        """``src (B, L, C)`` tokens, ``pos (L, C)``, ``query_pos (N, C)`` or ``(B, N, C)`` ->
+        ``(B, N, C)`` and
         ``{"encoder": (B, L, L), "decoder": (B, N, L)}`` when ``return_attention``;
         ``query_mask (N, N)``: see :class:`Decoder`."""
         memory, enc_w = self.encoder(src, pos, return_attention)
