@@ -59,11 +59,18 @@ def scene_nll(log_probs: np.ndarray, labels: np.ndarray, temperature: float | No
 def fit_temperature(log_probs: np.ndarray, labels: np.ndarray, iterations: int = 60
                     ) -> float | None:
     """The temperature in ``exp(LOG_T_RANGE)`` minimising :func:`scene_nll` of ``log_probs
-    (N, S)`` against ``labels (N,)``; ``None`` without images to fit on."""
+    (N, S)`` against ``labels (N,)``; ``None`` without images to fit on.
+
+    When every image's argmax is its true scene the negative log-probability falls all the
+    way to ``T -> 0`` (each true scene's probability rises towards 1 as the scores sharpen):
+    the images hold no evidence of how sure a wrong answer is, and the minimiser would make
+    the model certain of everything. ``1`` (the model as trained) is returned then."""
     labels = np.asarray(labels, np.int64)
     if not labels.size:
         return None
     lp = np.asarray(log_probs, np.float64)
+    if bool(np.all(np.argmax(lp, axis=-1) == labels)):
+        return 1.0
 
     def loss(u: float) -> float:
         return scene_nll(lp, labels, math.exp(u))

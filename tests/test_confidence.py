@@ -87,6 +87,16 @@ def test_temperature_fit_recovers_a_known_temperature(t0):
     assert fit_temperature(np.zeros((0, 5)), np.zeros(0, np.int64)) is None
 
 
+def test_temperature_is_one_when_no_image_is_wrong():
+    """Every argmax right: the NLL falls towards T -> 0, no evidence to sharpen on."""
+    rng = np.random.default_rng(2)
+    logits = rng.normal(0, 1, (300, 4))
+    labels = logits.argmax(1)
+    assert fit_temperature(log_softmax(logits), labels) == 1.0
+    labels[0] = (labels[0] + 1) % 4  # one wrong answer: a finite optimum again
+    assert 0.05 < fit_temperature(log_softmax(logits), labels) < 20
+
+
 def test_tempering_keeps_the_argmax_and_equals_scaled_logits():
     rng = np.random.default_rng(1)
     logits = rng.normal(0, 2, (50, 4))
@@ -280,6 +290,12 @@ def test_training_stores_a_temperature_that_eval_applies(calibrated, packed, tmp
     assert 0.05 <= t <= 20 and list(last)[-1] == "scene_temperature"
     assert os.path.samefile(calibrated / "last.pt", calibrated / "step-0000002.pt")
     assert "scene_temperature" in read_checkpoint(calibrated / "best.pt")
+    from msapr.train.metrics_jsonl import read_metrics
+
+    fitted = {r["checkpoint"]: r for r in read_metrics(calibrated / "metrics.jsonl",
+                                                         "temperature")}
+    assert fitted["last.pt"]["scene_temperature"] == pytest.approx(t)
+    assert fitted["last.pt"]["step"] == 2 and fitted["last.pt"]["held_out"] > 0
     out = tmp_path / "r"
     res = CliRunner().invoke(app, ["eval", str(calibrated / "last.pt"), "--data", str(packed),
                                    "--out", str(out), "--device", "cpu", "--workers", "0",

@@ -10,7 +10,10 @@ lines after the checkpoint's step so the file reads as one uninterrupted run. Ev
 strict JSON: a value that is not finite is written as ``null``. Under
 ``data.on_error="skip"`` training records also hold ``skipped`` (samples skipped so far) and
 each step that skipped samples adds ``{"kind": "skipped", "step", "shards": {shard: n},
-"total", "last"}`` (rank 0's stream).
+"total", "last"}`` (rank 0's stream). A run that fits its scene temperature at the end
+(``train.fit_temperature``) adds one ``{"kind": "temperature", "step", "stage", "checkpoint"
+("last.pt" or "best.pt"), "scene_temperature", "held_out" (frames fitted on)}`` per final
+checkpoint.
 """
 
 from __future__ import annotations

@@ -47,10 +47,16 @@ def fit_at_end(run: RunContext, plan: StagePlan) -> None:
     device = run.device
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
         for group in checkpoint_groups(run.folder.out, run.folder.stage_dir(plan.name)):
-            t = fit_file(group, run, plan)
+            t, step, held_out = fit_file(group, run, plan)
+            if run.log is not None and t is not None:
+                run.log.write({"kind": "temperature", "step": step, "stage": plan.name,
+                               "checkpoint": group[0].name, "scene_temperature": t,
+                               "held_out": held_out})
             run.display.message(
-                f"scene temperature {t:.3g} fitted on the held-out frames: {group[0]}"
-                if t is not None else f"no held-out frames to fit a temperature: {group[0]}")
+                f"no held-out frames to fit a temperature: {group[0]}" if t is None else
+                f"every held-out frame's scene right, the scene temperature left at 1: "
+                f"{group[0]}" if t == 1.0 else
+                f"scene temperature {t:.3g} fitted on the held-out frames: {group[0]}")
 
 
 def checkpoint_groups(out: Path, stage_dir: Path) -> list[list[Path]]:
@@ -68,9 +74,11 @@ def checkpoint_groups(out: Path, stage_dir: Path) -> list[list[Path]]:
     return groups
 
 
-def fit_file(group: list[Path], run: RunContext, plan: StagePlan) -> float | None:
+def fit_file(group: list[Path], run: RunContext, plan: StagePlan
+             ) -> tuple[float | None, int, int]:
     """The temperature of ``group[0]``'s model on the held-out frames, written into it (and
-    its links); ``None`` (nothing written) without frames."""
+    its links; ``None``, nothing written, without frames), the checkpoint's step and the
+    number of frames it was fitted on."""
     path = group[0]
     ckpt = read_checkpoint(path)
     model = build_model(plan.cfg.model, num_scenes=len(ckpt["scenes"]),
@@ -80,11 +88,11 @@ def fit_file(group: list[Path], run: RunContext, plan: StagePlan) -> float | Non
                                            checkpoint_scenes(ckpt))
     t = fit_temperature(log_probs, labels)
     if t is None:
-        return None
+        return None, int(ckpt["step"]), len(labels)
     save_checkpoint(build_checkpoint(**{**ckpt, "scene_temperature": t}), path)
     for other in group[1:]:
         atomic.link(path, other)
-    return t
+    return t, int(ckpt["step"]), len(labels)
 
 
 def held_out_log_probs(model: torch.nn.Module, plan: StagePlan, run: RunContext,
