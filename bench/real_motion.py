@@ -260,11 +260,12 @@ def print_rows(title: str, rows: list[dict]) -> None:
         went = ", ".join(f"{k.split('/')[1]} {v}" for k, v in r["misclassified_as"].items())
         nv = r["nearest_view_ratios"] or (float("nan"), float("nan"))
         lv = r["look_alike_view_ratios"] or (float("nan"), float("nan"))
+        nll = float("nan") if r.get("scene_nll") is None else r["scene_nll"]
         print(f"{r['scene']:<22} {r['n_train']:5d} {r['n_test']:4d} "
               f"{r['median_position_m']:7.3f} {r['baseline_median_position_m']:6.2f} "
               f"{r['position_ratio']:5.2f} {r['median_orientation_deg']:7.2f} "
               f"{r['baseline_median_orientation_deg']:6.2f} {r['orientation_ratio']:5.2f} "
-              f"{100 * r['scene_accuracy']:5.1f}% {r.get('scene_nll') or float('nan'):5.3f} "
+              f"{100 * r['scene_accuracy']:5.1f}% {nll:5.3f} "
               f"{nv[0]:4.2f}/{nv[1]:4.2f} "
               f"{lv[0]:4.2f}/{lv[1]:4.2f} "
               f"{'ok' if r['passed'] else 'MISS'}"
