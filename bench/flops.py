@@ -24,7 +24,10 @@ Method:
   convolution + activation (``mkldnn._convolution_pointwise``, ``for_inference``'s kernel).
   Each convolution's count is also split into depthwise (weight ``[C, 1, k, k]`` on a
   ``C``-channel input: groups == channels) and dense (everything else: stem, 1x1 expand,
-  project and squeeze-excitation convolutions). Counts are multiply-adds times 2 of the
+  project and squeeze-excitation convolutions). A convolution's backward counts the
+  forward's FLOPs once for the input gradient and once for the weight gradient, each where
+  computed (``flop_counter``'s own formula drops the groups of the weight gradient, counting
+  a depthwise one ``C`` times over). Counts are multiply-adds times 2 of the
   convolutions, matrix products and attention only; elementwise work, normalisation,
   activations and the optimiser count as 0 (the flop counter's convention), so a class's
   rate is defined for the four FLOP classes only.
@@ -176,7 +179,7 @@ def _conv_backward_flop(grad_out, x, w, *args, out_val=None, **kwargs) -> int:
     """The input and the weight gradient each cost the forward's multiply-adds.
     ``flop_counter``'s own formula counts a grouped convolution's weight gradient ``groups``
     times over (it drops the groups), which would inflate the depthwise count."""
-    mask = args[-1] if len(args) >= 8 else kwargs.get("output_mask", [True, True, True])
+    mask = args[7] if len(args) >= 8 else kwargs.get("output_mask", [True, True, True])
     transposed = args[4] if len(args) >= 5 else False
     forward = fc.conv_flop_count(x.shape, w.shape, grad_out.shape, transposed=transposed)
     return forward * (int(bool(mask[0])) + int(bool(mask[1])))
