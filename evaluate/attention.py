@@ -29,6 +29,7 @@ from msapr.evaluate.predict import Scenes, scene_names
 from msapr.evaluate.preprocess import Preprocessed, load_rgb, preprocess_pil
 from msapr.model.checkpoint import load_model
 from msapr.model.device import resolve_device
+from msapr.model.temperature import tempered
 from msapr.storage import atomic
 from PIL import Image, ImageDraw, ImageFont
 
@@ -48,7 +49,8 @@ class AttentionMaps:
     token, last encoder layer, head mean. ``position_decoder (N, h4, w4)``: each scene
     query's cross-attention over the position tokens, last decoder layer, head mean, one
     shared normalisation. ``scenes``: ``dataset/scene`` names in index order;
-    ``scene_probs (N,)``: the classifier's probabilities; ``scene``: its argmax.
+    ``scene_probs (N,)``: the classifier's probabilities (at the checkpoint's temperature);
+    ``scene``: its argmax.
     """
 
     position_encoder: np.ndarray
@@ -93,8 +95,11 @@ def per_query(cross_attention: torch.Tensor) -> np.ndarray:
 
 
 @torch.inference_mode()
-def attention_maps(model: torch.nn.Module, image: torch.Tensor, scenes: Scenes) -> AttentionMaps:
-    """The normalised maps of one uint8 crop ``image (3, S, S)`` (see :class:`AttentionMaps`)."""
+def attention_maps(model: torch.nn.Module, image: torch.Tensor, scenes: Scenes,
+                   temperature: float | None = None) -> AttentionMaps:
+    """The normalised maps of one uint8 crop ``image (3, S, S)`` (see :class:`AttentionMaps`);
+    the scene probabilities at ``temperature`` (the checkpoint's, as eval and predict give
+    them; ``None``: as the model gives them)."""
     device = next(model.parameters()).device
     x = image[None].to(device).float().div_(255.0)
     out = model(x, return_attention=True)
@@ -107,7 +112,7 @@ def attention_maps(model: torch.nn.Module, image: torch.Tensor, scenes: Scenes) 
         orientation_encoder=normalise(received(_last(att, "orientation_encoder")[0])),
         position_decoder=normalise(per_query(_last(att, "position_decoder")[0])),
         scenes=scene_names(scenes),
-        scene_probs=out["scene_log_probs"][0].exp().float().cpu().numpy(),
+        scene_probs=tempered(out["scene_log_probs"][0].float(), temperature).exp().cpu().numpy(),
         scene=int(out["scene"][0]),
     )
 
@@ -240,8 +245,9 @@ def write_attention(checkpoint: str | Path, image: str | Path, out_dir: str | Pa
     """``msapr attention``: load the checkpoint, preprocess ``image`` as for prediction, and
     write the figures (see :func:`render`) into ``out_dir``."""
     atomic.check_output_dir(Path(out_dir), "--out")
-    model, cfg, scenes = load_model(checkpoint, device=str(resolve_device(device)))
+    loaded = load_model(checkpoint, device=str(resolve_device(device)))
+    model, cfg, scenes = loaded
     img = load_rgb(image)
     pre = preprocess_pil(img, cfg.augment.crop, cfg.augment.resize_short)
-    maps = attention_maps(model, pre.image, scenes)
+    maps = attention_maps(model, pre.image, scenes, loaded.scene_temperature)
     return render(img, pre, maps, Path(out_dir))

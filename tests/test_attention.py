@@ -56,6 +56,20 @@ def test_maps_normalised(figures, tiny_checkpoint):
     assert maps["scene_probs"].sum() == pytest.approx(1.0, abs=1e-5)
 
 
+def test_probabilities_at_the_checkpoints_temperature(figures, tiny_checkpoint, tmp_path):
+    """As eval and predict state them: a checkpoint's scene temperature applies here too."""
+    from msapr.model.checkpoint import read_checkpoint, save_checkpoint
+    from msapr.model.temperature import tempered_log_probs
+
+    image, files = figures
+    plain = np.load(files["maps"])["scene_probs"].astype(np.float64)
+    warm = save_checkpoint({**read_checkpoint(tiny_checkpoint[0]), "scene_temperature": 4.0},
+                           tmp_path / "t.pt")
+    got = np.load(write_attention(warm, image, tmp_path / "out", device="cpu")["maps"])
+    want = np.exp(tempered_log_probs(np.log(plain), 4.0))
+    np.testing.assert_allclose(got["scene_probs"], want, atol=1e-5)
+
+
 def test_overlay_places_map_on_crop():
     img = Image.new("RGB", (40, 20), (100, 100, 100))
     heat = np.zeros((2, 2), np.float32)
