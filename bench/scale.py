@@ -17,9 +17,10 @@ from a few rendered frames, so the disk holds little and every command reads rea
   own cost shows, not decoding);
 * ``eval``: ``msapr eval`` of a one-step ``tiny`` checkpoint of all S scenes (with
   ``model.scene_shortlist`` so the model's share stays small) on the test split: the
-  command's wall seconds less the model's forward time the report gives
-  (``runtime.ms_per_image_batch``), the time eval spends on everything else (manifests,
-  matching, baselines, nearest training poses, the report), also per test image.
+  command's wall seconds less the model's forward time (the report's
+  ``runtime.ms_per_image_batch`` times the test images), the time eval spends on
+  everything else (manifests, matching, baselines, nearest training poses, the report),
+  also per test image.
 
 Model side, for each scene count N of ``--model-scenes``: the paper's architecture
 (``preset("paper").model``, random weights, attention dropout 0, fp32), the training step at
@@ -138,8 +139,9 @@ def eval_cost(work: Path, pack_dir: Path, shortlist: int) -> dict[str, float]:
     shutil.rmtree(report, ignore_errors=True)
     wall, _ = msapr_cli("eval", str(run / "last.pt"), "--data", str(pack_dir), "--out",
                         str(report), "--no-plots", "--timing-images", "0", "--quiet")
-    runtime = json.loads((report / "report.json").read_text())["runtime"]
-    n = runtime["n_timed_batch"]
+    data = json.loads((report / "report.json").read_text())
+    runtime, n = data["runtime"], data["overall"]["n"]
+    # The report times every batch but the first (warm-up); that rate covers all images.
     model_s = runtime["ms_per_image_batch"] * n / 1000
     return {"eval_s": wall, "eval_model_s": model_s, "eval_other_s": wall - model_s,
             "eval_other_ms_per_image": 1000 * (wall - model_s) / n, "eval_images": n}
