@@ -30,7 +30,9 @@ Column ``nearest``: the position/orientation ratios of the training view nearest
 image's pose (:func:`nearest_view`), how far the test walk leaves the training coverage.
 Column ``alike``: the same for the training image most alike in pixels
 (:func:`look_alike_view`). Column ``nll``: the mean negative log-probability of the true scene
-(:func:`scene_nll`), the scene classifier's measure that moves with every image.
+(:func:`scene_nll`), the scene classifier's measure that moves with every image. Under each
+table a line of what the scene probabilities are worth (:func:`confidence`): the expected
+calibration error, and the accuracy of the images answered at the threshold that keeps 90%.
 
 Exit status 0 when every scene meets its targets, 1 otherwise; ``--json FILE`` writes the
 numbers. Wall times depend on the machine's load.
@@ -251,6 +253,27 @@ def scene_rows(report: dict, targets: tuple[float, float, float],
     return rows
 
 
+def confidence(report: dict) -> dict:
+    """What the scene probabilities are worth (``msapr eval``'s calibration, at the
+    checkpoint's temperature): the expected calibration error over all test images, and at
+    the threshold that keeps at least 90% of them answered, the share answered and their
+    accuracy."""
+    cal = report["calibration"]
+    kept = [p for p in cal["coverage_accuracy"] if p["coverage"] >= 0.9 - 1e-9]
+    at90 = min(kept, key=lambda p: p["coverage"]) if kept else None
+    return {"scene_temperature": report.get("scene_temperature"), "ece": cal["ece"],
+            "coverage_90": at90}
+
+
+def print_confidence(c: dict) -> None:
+    at = c["coverage_90"]
+    t = c["scene_temperature"]
+    print(f"scene probabilities (temperature {'none' if t is None else f'{t:.3g}'}): "
+          f"ECE {c['ece']:.3f}"
+          + (f"; answering {100 * at['coverage']:.0f}% (p >= {at['min_scene_prob']:.3g}): "
+             f"{100 * at['accuracy']:.1f}% right" if at else ""))
+
+
 def print_rows(title: str, rows: list[dict]) -> None:
     print(f"\n{title}")
     print(f"{'scene':<22} {'train':>5} {'test':>4} {'pos m':>7} {'base':>6} {'ratio':>5} "
@@ -301,8 +324,10 @@ def main(argv: list[str] | None = None) -> int:
         report = evaluate(ckpt, [pack_dir], out, EvalOptions(
             make_plots=False, timing_images=0, scenes=trained))
         results[name] = {"step": report["checkpoint"]["step"],
-                         "scenes": scene_rows(report, targets, nearest, alike, scene_nll(out))}
+                         "scenes": scene_rows(report, targets, nearest, alike, scene_nll(out)),
+                         "confidence": confidence(report)}
         print_rows(f"{name}.pt (step {results[name]['step']})", results[name]["scenes"])
+        print_confidence(results[name]["confidence"])
     judged = results[a.checkpoint]["scenes"]
     ok = all(r["passed"] for r in judged)
     print(f"\nscene set {a.scenes}; targets: position <= {targets[0]}x, orientation <= "
