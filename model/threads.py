@@ -28,9 +28,10 @@ WORKERS_PER_CORE = 4
 
 def choose_threads(requested: int = 0, *, workers: int = 0,
                    env: Mapping[str, str] | None = None,
-                   cpus: float | None = None) -> tuple[int, str]:
+                   cpus: float | None = None, ranks_here: int = 0) -> tuple[int, str]:
     """``(threads, why)``: ``requested`` when > 0; else the environment's
-    ``OMP_NUM_THREADS``; else the usable CPUs (per rank on this node) less one for every
+    ``OMP_NUM_THREADS``; else the usable CPUs (per rank on this node: ``LOCAL_WORLD_SIZE``,
+    else ``ranks_here`` when > 0, a SLURM job step's count) less one for every
     :data:`WORKERS_PER_CORE` loader workers, at least 1."""
     env = os.environ if env is None else env
     if requested > 0:
@@ -40,7 +41,7 @@ def choose_threads(requested: int = 0, *, workers: int = 0,
         return int(text), "OMP_NUM_THREADS"
     cpus = usable_cpus() if cpus is None else cpus
     local = env.get("LOCAL_WORLD_SIZE", "").strip()
-    ranks = int(local) if local.isdigit() and int(local) > 0 else 1
+    ranks = int(local) if local.isdigit() and int(local) > 0 else max(1, ranks_here)
     per_rank = cpus / ranks
     given_up = workers // WORKERS_PER_CORE
     n = max(1, math.floor(per_rank + 1e-9) - given_up)
@@ -48,11 +49,11 @@ def choose_threads(requested: int = 0, *, workers: int = 0,
                + (f", {workers} loader workers" if workers else ""))
 
 
-def set_threads(requested: int = 0, *, workers: int = 0) -> int:
+def set_threads(requested: int = 0, *, workers: int = 0, ranks_here: int = 0) -> int:
     """Choose (:func:`choose_threads`) and set torch's intra-op threads; returns the count."""
     import torch
 
-    n, _ = choose_threads(requested, workers=workers)
+    n, _ = choose_threads(requested, workers=workers, ranks_here=ranks_here)
     if torch.get_num_threads() != n:
         torch.set_num_threads(n)
     return n

@@ -218,6 +218,32 @@ def test_a_slurm_job_step_gives_rank_world_size_and_where_the_ranks_meet(monkeyp
     assert distributed.detect().world_size == 1
 
 
+@pytest.mark.parametrize(("tasks", "node", "here"), [
+    ("4(x2),3", "0", 4), ("4(x2),3", "1", 4), ("4(x2),3", "2", 3), ("2", "0", 2),
+    ("4(x2)", "5", None), ("many", "0", None), ("", "0", None)])
+def test_tasks_on_this_node_from_slurm_step_tasks_per_node(tasks, node, here):
+    from msapr.train.slurm import tasks_on_node
+
+    assert tasks_on_node({"SLURM_STEP_TASKS_PER_NODE": tasks, "SLURM_NODEID": node}) == here
+
+
+def test_a_slurm_step_shares_the_node_s_cpus_among_its_tasks_there(monkeypatch):
+    """srun sets no LOCAL_WORLD_SIZE: without the step's tasks per node each of four tasks
+    would start a thread per CPU of the whole node."""
+    from msapr.model.threads import choose_threads
+    from msapr.train import distributed
+
+    for name in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "LOCAL_WORLD_SIZE"):
+        monkeypatch.delenv(name, raising=False)
+    for k, v in _slurm(1, SLURM_LOCALID="1", SLURM_STEP_NUM_TASKS="8",
+                       SLURM_STEP_TASKS_PER_NODE="4(x2)", SLURM_NODEID="0").items():
+        monkeypatch.setenv(k, v)
+    here = distributed.detect().local_world_size
+    assert here == 4
+    assert choose_threads(0, env={}, cpus=16.0, ranks_here=here)[0] == 4
+    assert choose_threads(0, env={"LOCAL_WORLD_SIZE": "2"}, cpus=16.0, ranks_here=here)[0] == 8
+
+
 def _rank_env(**extra: str) -> dict[str, str]:
     env = {k: v for k, v in ENV.items() if not k.startswith(("SLURM_", "TORCHELASTIC_"))
            and k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "LOCAL_WORLD_SIZE",

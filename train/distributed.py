@@ -33,6 +33,9 @@ class DistEnv:
     world_size: int = 1
     local_rank: int = 0
     init_method: str = ""  # where the ranks meet ("": torchrun's MASTER_ADDR and MASTER_PORT)
+    # Ranks on this node, which share its CPUs (0: unknown, the environment's
+    # LOCAL_WORLD_SIZE decides; see msapr.model.threads).
+    local_world_size: int = 0
 
     @property
     def is_main(self) -> bool:
@@ -59,16 +62,19 @@ def detect() -> DistEnv:
     step = None
     if not {"WORLD_SIZE", "RANK"} & os.environ.keys():
         step = slurm.step_layout(os.environ)
+    here = 0
     if step is not None:
         rank, world, local, method = step
         source = "SLURM_PROCID and SLURM_STEP_NUM_TASKS"
+        here = slurm.tasks_on_node(os.environ) or 0
     else:
         world, rank, method = _env_int("WORLD_SIZE", 1), _env_int("RANK", 0), ""
         local = _env_int("LOCAL_RANK", rank)
         source = "RANK and WORLD_SIZE"
     if world < 1 or not 0 <= rank < world:
         raise MsaprError(f"{source} from the environment do not fit: rank {rank} of {world}")
-    return DistEnv(rank=rank, world_size=world, local_rank=local, init_method=method)
+    return DistEnv(rank=rank, world_size=world, local_rank=local, init_method=method,
+                   local_world_size=here)
 
 
 def init(env: DistEnv, device: torch.device) -> None:

@@ -132,7 +132,8 @@ def run_training(start: Start, packs: Sequence[Path], out: Path, *, progress: bo
         device = resolve_device(cfg.train.device, local_rank=env.local_rank,
                                 option="train.device")
         # Compute threads from the CPUs this process may use, before anything runs.
-        set_threads(cfg.train.threads, workers=cfg.data.workers)
+        set_threads(cfg.train.threads, workers=cfg.data.workers,
+                    ranks_here=env.local_world_size)
         owns_group = env.distributed and not torch.distributed.is_initialized()
         distributed.init(env, device)
         try:

@@ -65,6 +65,27 @@ def job_port(env: Mapping[str, str]) -> int:
     return _PORT_BASE + job % _PORT_SPAN
 
 
+_TASKS = re.compile(r"(\d+)(?:\(x(\d+)\))?")
+
+
+def tasks_on_node(env: Mapping[str, str]) -> int | None:
+    """How many tasks of the job step run on this node: ``SLURM_STEP_TASKS_PER_NODE``
+    (``"4(x2),3"``: four on each of the first two nodes, three on the third;
+    ``SLURM_TASKS_PER_NODE`` in older releases) at this node's place, ``SLURM_NODEID``;
+    ``None`` where they do not say it."""
+    text = (env.get("SLURM_STEP_TASKS_PER_NODE") or env.get("SLURM_TASKS_PER_NODE") or "")
+    node = _int(env, "SLURM_NODEID")
+    if not text.strip() or node is None:
+        return None
+    counts: list[int] = []
+    for part in text.strip().split(","):
+        m = _TASKS.fullmatch(part.strip())
+        if m is None:
+            return None
+        counts += [int(m[1])] * int(m[2] or 1)
+    return counts[node] if 0 <= node < len(counts) and counts[node] > 0 else None
+
+
 def step_layout(env: Mapping[str, str]) -> tuple[int, int, int, str] | None:
     """``(rank, world_size, local_rank, init_method)`` of a SLURM job step, or ``None``
     outside one (no ``SLURM_STEP_ID`` or ``SLURM_PROCID``)."""
