@@ -28,19 +28,25 @@ import time
 from pathlib import Path
 
 
-def build_source(root: Path, scenes: int, frames: int, unique: int) -> Path:
-    """A 7Scenes-layout dataset: ``scenes`` scenes x 3 sequences (2 train, 1 test) x
-    ``frames`` frames of 640x480 PNG, images and poses reused from ``unique`` rendered frames."""
+def build_source(root: Path, scenes: int, frames: int, unique: int,
+                 size: tuple[int, int] = (640, 480),
+                 counts: tuple[int, int, int] | None = None) -> Path:
+    """A 7Scenes-layout dataset: ``scenes`` scenes x 3 sequences (2 train, 1 test) of
+    ``counts`` frames (default ``frames`` each) of ``size`` PNG, images and poses reused from
+    ``unique`` rendered frames (hard links for the images)."""
     from msapr.synth import write_dataset
 
-    rendered = root / "rendered"
+    counts = counts or (frames, frames, frames)
+    default = size == (640, 480) and counts == (frames, frames, frames)
+    rendered = root / ("rendered" if size == (640, 480) else f"rendered-{size[0]}x{size[1]}")
     if not rendered.exists():
         write_dataset(rendered, layout="7scenes", scenes=1, train_seqs=1, test_seqs=1,
-                      frames=unique, size=(640, 480), seed=0)
+                      frames=unique, size=size, seed=0)
     scene0 = sorted(p for p in rendered.iterdir() if p.is_dir())[0]
     pngs = sorted((scene0 / "seq-01").glob("*.color.png"))
     poses = sorted((scene0 / "seq-01").glob("*.pose.txt"))
-    src = root / f"7scenes-{scenes}x3x{frames}"
+    src = root / (f"7scenes-{scenes}x3x{frames}" if default else
+                  f"7scenes-{scenes}x{'-'.join(map(str, counts))}-{size[0]}x{size[1]}")
     if src.exists():
         return src
     tmp = root / f".{src.name}.tmp"
@@ -50,8 +56,8 @@ def build_source(root: Path, scenes: int, frames: int, unique: int) -> Path:
         for q in range(1, 4):
             seq = scene / f"seq-{q:02d}"
             seq.mkdir(parents=True)
-            for f in range(frames):
-                i = (s * 3 * frames + q * frames + f) % len(pngs)
+            for f in range(counts[q - 1]):
+                i = (s * sum(counts) + sum(counts[:q]) + f) % len(pngs)
                 os.link(pngs[i], seq / f"frame-{f:06d}.color.png")
                 shutil.copy(poses[i], seq / f"frame-{f:06d}.pose.txt")
         (scene / "TrainSplit.txt").write_text("sequence1\nsequence2\n")

@@ -51,44 +51,18 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import pack_speed
 from model_speed import make_batch, msapr_train
 
 HERE = Path(__file__).resolve().parent
 
 
 def build_source(root: Path, scenes: int, frames: int) -> Path:
-    """A 7Scenes-layout dataset of ``scenes`` rooms x ``frames`` frames (seq-01, seq-02
-    training, 40% each; seq-03 test, 20%), images and poses hard-linked from 24 rendered
-    frames of one scene."""
-    from msapr.synth import write_dataset
-
-    rendered = root / "rendered"
-    if not rendered.exists():
-        write_dataset(rendered, layout="7scenes", scenes=1, train_seqs=1, test_seqs=1,
-                      frames=24, size=(160, 120), seed=0)
-    scene0 = sorted(p for p in rendered.iterdir() if p.is_dir())[0]
-    pngs = sorted((scene0 / "seq-01").glob("*.color.png"))
-    poses = sorted((scene0 / "seq-01").glob("*.pose.txt"))
-    src = root / f"7scenes-{scenes}x{frames}"
-    if src.exists():
-        return src
-    tmp = root / f".{src.name}.tmp"
-    shutil.rmtree(tmp, ignore_errors=True)
-    counts = {1: frames * 2 // 5, 2: frames * 2 // 5}
-    counts[3] = frames - counts[1] - counts[2]
-    for s in range(scenes):
-        scene = tmp / f"room{s:04d}"
-        for q, n in counts.items():
-            seq = scene / f"seq-{q:02d}"
-            seq.mkdir(parents=True)
-            for f in range(n):
-                i = (s * 7 + q * 5 + f) % len(pngs)
-                os.link(pngs[i], seq / f"frame-{f:06d}.color.png")
-                os.link(poses[i], seq / f"frame-{f:06d}.pose.txt")
-        (scene / "TrainSplit.txt").write_text("sequence1\nsequence2\n")
-        (scene / "TestSplit.txt").write_text("sequence3\n")
-    tmp.rename(src)
-    return src
+    """A 7Scenes-layout dataset of ``scenes`` rooms x ``frames`` frames of 160x120 PNG (seq-01,
+    seq-02 training, 40% each; seq-03 test, 20%) from 24 rendered frames of one scene."""
+    train = frames * 2 // 5
+    return pack_speed.build_source(root, scenes, frames, 24, size=(160, 120),
+                                   counts=(train, train, frames - 2 * train))
 
 
 def msapr_cli(*args: str) -> tuple[float, str]:
