@@ -219,9 +219,14 @@ class MSTransformer(nn.Module):
             log_probs = F.log_softmax(logits, dim=-1)
         else:
             log_probs = combine(out["shortlist_log_probs"], decoded, logits)
-        if scene is None:
-            scene = log_probs.argmax(dim=-1)
-        row = scene if decoded is None else (decoded == scene.unsqueeze(-1)).int().argmax(-1)
+        if decoded is None:
+            scene = log_probs.argmax(dim=-1) if scene is None else scene
+            row = scene
+        elif scene is None:  # the most probable decoded scene: the argmax, ties aside
+            row = log_probs.gather(1, decoded).argmax(dim=-1)
+            scene = decoded.gather(1, row.unsqueeze(-1)).squeeze(-1)
+        else:  # the given scene's place among the decoded ones (select forced it in)
+            row = (decoded == scene.unsqueeze(-1)).int().argmax(dim=-1)
         index = row.view(-1, 1, 1).expand(-1, 1, ex.shape[-1])
         scale = self.position_scale[scene]
         position = (self.position_centre[scene]
