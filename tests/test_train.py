@@ -261,7 +261,8 @@ def test_cli_refuses_what_would_make_a_different_run(small_pack, tmp_path):
     config = json.loads((run / "config.json").read_text())
     assert config["scenes"] == [{"dataset": "synth", "scene": "room00"},
                                 {"dataset": "synth", "scene": "room01"}]
-    assert {r["kind"] for r in read_metrics(run / "metrics.jsonl")} == {"train", "val"}
+    kinds = {r["kind"] for r in read_metrics(run / "metrics.jsonl")}
+    assert kinds == {"train", "val", "temperature"}
     assert (run / "best.pt").exists()
 
     again = _msapr(*_train_args(small_pack, run, 2, 2))
