@@ -39,8 +39,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
-import platform
 import shutil
 import statistics
 import subprocess
@@ -52,6 +50,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import pack_speed
+from flops import machine_info
 from model_speed import make_batch, msapr_train
 
 HERE = Path(__file__).resolve().parent
@@ -228,13 +227,9 @@ def plot(result: dict, out: Path) -> None:
 
 
 def machine() -> str:
-    try:
-        cpu = next(line.split(":", 1)[1].strip() for line in
-                   Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("model name"))
-    except (OSError, StopIteration):
-        cpu = platform.processor()
-    return (f"{cpu}, {os.cpu_count()} CPUs, torch {torch.__version__}, "
-            f"{torch.get_num_threads()} threads")
+    """One line for the plot and the JSON, from :func:`flops.machine_info`."""
+    m = machine_info()
+    return f"{m['cpu']}, {m['cpus']} CPUs, torch {m['torch']}, {m['threads']} threads"
 
 
 def _ints(text: str) -> list[int]:
