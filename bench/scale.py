@@ -40,7 +40,6 @@ import argparse
 import dataclasses
 import json
 import shutil
-import statistics
 import subprocess
 import sys
 import time
@@ -51,7 +50,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import pack_speed
 from flops import machine_info
-from model_speed import make_batch, msapr_train
+from model_speed import Config, make_batch, msapr_train
 
 HERE = Path(__file__).resolve().parent
 
@@ -141,19 +140,9 @@ def data_side(work: Path, scenes: int, frames: int, batches: int, shortlist: int
     return row
 
 
-class Timed:
-    """One model configuration at one scene count: a callable and its times per round."""
-
-    def __init__(self, name: str, scenes: int, fn):
-        self.name, self.scenes, self.fn, self.times = name, scenes, fn, []
-
-    def run(self) -> None:
-        t = time.perf_counter()
-        self.fn()
-        self.times.append(time.perf_counter() - t)
-
-
-def model_configs(counts: list[int], shortlist: int, batch: int, size: int) -> list[Timed]:
+def model_configs(counts: list[int], shortlist: int, batch: int, size: int) -> list[Config]:
+    """model_speed's timed configurations, a training step and batch-1 inference per scene
+    count, exact and with the shortlist (``settings["scenes"]``: the count)."""
     from msapr.config.run import preset
     from msapr.model import build_model
     from msapr.model.inference import for_inference
@@ -163,8 +152,8 @@ def model_configs(counts: list[int], shortlist: int, batch: int, size: int) -> l
     for n in counts:
         for name, k in (("exact", 0), (f"shortlist{shortlist}", shortlist)):
             data = make_batch(batch, size, n)
-            _, step = msapr_train(run, n, data, attn_dropout=0.0, scene_shortlist=k)
-            configs.append(Timed(f"train_{name}", n, step))
+            net, step = msapr_train(run, n, data, attn_dropout=0.0, scene_shortlist=k)
+            configs.append(Config(f"train_{name}", net, step, {"scenes": n}))
             torch.manual_seed(0)
             mcfg = dataclasses.replace(run.model, backbone_weights="none", attn_dropout=0.0,
                                        scene_shortlist=k)
@@ -175,7 +164,7 @@ def model_configs(counts: list[int], shortlist: int, batch: int, size: int) -> l
                 with torch.inference_mode():
                     model(x)
 
-            configs.append(Timed(f"infer_b1_{name}", n, infer))
+            configs.append(Config(f"infer_b1_{name}", model, infer, {"scenes": n}))
     return configs
 
 
@@ -187,14 +176,9 @@ def model_side(counts: list[int], shortlist: int, rounds: int, batch: int, size:
             c.run()
             if r == 0:
                 c.times.clear()
-    rows = []
-    base = {c.name: c for c in configs if c.scenes == min(counts)}
-    for c in configs:
-        ratio = statistics.median(t / b for t, b in zip(c.times, base[c.name].times,
-                                                        strict=True))
-        rows.append({"config": c.name, "scenes": c.scenes,
-                     "seconds": statistics.median(c.times), "ratio_to_fewest": ratio})
-    return rows
+    base = {c.name: c for c in configs if c.settings["scenes"] == min(counts)}
+    return [{"config": c.name, "scenes": c.settings["scenes"], "seconds": c.median,
+             "ratio_to_fewest": c.ratio(base[c.name])} for c in configs]
 
 
 def plot(result: dict, out: Path) -> None:
