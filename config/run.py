@@ -129,6 +129,9 @@ class LossConfig:
     beta_x: float = 1.0
     beta_q: float = 1.0
     scene_weight: float = 1.0  # weight of the scene NLL term
+    # Label smoothing of the scene terms (msapr.model.loss): the share of the target spread
+    # evenly over all scenes; 0, the paper's, is the plain NLL.
+    scene_smoothing: float = 0.0
 
     def validate(self) -> None:
         for name in ("s_x", "s_q"):
@@ -137,6 +140,8 @@ class LossConfig:
         for name in ("beta_x", "beta_q", "scene_weight"):
             v = getattr(self, name)
             _require(_finite(v) and v >= 0, f"loss.{name}", v, "must be a finite number >= 0")
+        _require(_finite(self.scene_smoothing) and 0 <= self.scene_smoothing < 1,
+                 "loss.scene_smoothing", self.scene_smoothing, "must be in [0, 1)")
 
 
 @dataclass

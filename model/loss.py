@@ -6,6 +6,11 @@
     loss = L_p + scene_weight * NLL(scene log-probabilities, ground-truth scene)
            (+ scene_weight * the shortlist classifier's NLL, with model.scene_shortlist > 0)
 
+With ``scene_smoothing`` = e > 0 each scene term is label-smoothed: (1 - e) NLL + e times the
+mean over the N scenes of -log p(scene), the cross-entropy against a target that gives the
+true scene 1 - e and spreads e evenly over all N (Szegedy et al., 2016); ``scene_nll`` stays
+the plain NLL, the measure validation and the report share.
+
 ``x0``: ground-truth camera centre (world); L_x is in metres, or with
 ``model.position_frame="scene"`` in units of each sample's scene scale (the model's
 ``position_scale`` output); ``q0``: ground-truth unit quaternion (w, x, y, z),
@@ -49,11 +54,12 @@ class PoseLoss(nn.Module):
         else:
             pose = self.cfg.beta_x * l_x + self.cfg.beta_q * l_q
         nll = F.nll_loss(outputs["scene_log_probs"], scene)
-        scene_terms = nll
+        scene_terms = self._smoothed(nll, outputs["scene_log_probs"])
         extra = {}
         if "shortlist_log_probs" in outputs:  # the pooled classifier that picks the shortlist
             extra["shortlist_nll"] = F.nll_loss(outputs["shortlist_log_probs"], scene)
-            scene_terms = nll + extra["shortlist_nll"]
+            scene_terms = scene_terms + self._smoothed(extra["shortlist_nll"],
+                                                       outputs["shortlist_log_probs"])
         return {
             "loss": pose + self.cfg.scene_weight * scene_terms,
             "pose": pose,
@@ -64,3 +70,9 @@ class PoseLoss(nn.Module):
             "s_q": self.s_q.detach().clone(),
             **extra,
         }
+
+    def _smoothed(self, nll: torch.Tensor, log_probs: torch.Tensor) -> torch.Tensor:
+        e = self.cfg.scene_smoothing
+        if not e:
+            return nll
+        return (1 - e) * nll - e * log_probs.mean(dim=-1).mean()

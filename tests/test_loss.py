@@ -7,6 +7,7 @@ import math
 import pytest
 import torch
 from msapr.config.run import LossConfig
+from msapr.config.structured import ConfigError
 from msapr.model import PoseLoss
 
 # Two samples. Position errors: |(0, 0, 1)| = 1 and |(3, 4, 0)| = 5, so L_x = 3.
@@ -51,6 +52,23 @@ def test_fixed_betas_and_scene_weight():
     assert t["pose"].item() == pytest.approx(2.0 * L_X + 0.5 * L_Q)
     assert t["loss"].item() == pytest.approx(2.0 * L_X + 0.5 * L_Q + 0.1 * NLL)
     assert not loss.s_x.requires_grad and not loss.s_q.requires_grad
+
+
+def test_scene_smoothing_is_the_cross_entropy_against_smoothed_targets():
+    e = 0.2
+    t = PoseLoss(LossConfig(learn_weights=False, beta_x=0.0, beta_q=0.0, scene_smoothing=e))(
+        OUTPUTS, POSITION, ORIENTATION, SCENE)
+    # Targets (0.9, 0.1) and (0.1, 0.9): the true scene 1 - e plus its e / N share.
+    ce = -((0.9 * math.log(0.5) + 0.1 * math.log(0.5))
+           + (0.1 * math.log(0.25) + 0.9 * math.log(0.75))) / 2
+    assert t["loss"].item() == pytest.approx(ce)
+    assert t["scene_nll"].item() == pytest.approx(NLL)  # the measure stays the plain NLL
+
+
+def test_scene_smoothing_must_be_below_one():
+    for bad in (-0.1, 1.0, float("nan")):
+        with pytest.raises(ConfigError, match=r"loss\.scene_smoothing"):
+            LossConfig(scene_smoothing=bad).validate()
 
 
 def test_loss_weights_are_parameters_in_the_state_dict():
