@@ -32,6 +32,9 @@ scene_nll                            float64           ``-log p(true scene)``
 abstained                            bool              ``scene_prob`` below
                                                        ``--min-scene-prob`` (the row is
                                                        kept, its pose still given)
+in_shortlist                         bool              the true scene was among those a
+                                                       ``model.scene_shortlist`` decoded
+                                                       (null for a model without one)
 baseline_position_error_m            float64           the mean-pose baseline's errors
 baseline_orientation_error_deg       float64
 nearest_train_key                    string            the training sample whose pose is
@@ -79,6 +82,8 @@ class Predictions:
     seq: list[str] = field(default_factory=list)  # [N] or empty when unknown
     # (N, S) float64, what scene_probs was taken from (None: the log of scene_probs)
     scene_log_probs: np.ndarray | None = None
+    # (N,) bool: the true scene was decoded (None: the model has no shortlist)
+    in_shortlist: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.key)
@@ -100,6 +105,8 @@ class Predictions:
             if a.shape != shape:
                 raise ValueError(f"Predictions.{name} has shape {a.shape}, expected {shape}")
             setattr(self, name, a)
+        if self.in_shortlist is not None:
+            self.in_shortlist = np.asarray(self.in_shortlist, bool).reshape(n)
 
     @classmethod
     def concatenate(cls, parts: list[Predictions]) -> Predictions:
@@ -111,6 +118,9 @@ class Predictions:
                   "pred_scene_index", "scene_probs", "scene_log_probs")
         kw = {n: [v for p in parts for v in getattr(p, n)] for n in lists}
         kw |= {n: np.concatenate([getattr(p, n) for p in parts]) for n in arrays}
+        hits = [p.in_shortlist for p in parts]
+        if all(h is not None for h in hits):
+            kw["in_shortlist"] = np.concatenate(hits)
         return cls(model_scenes=parts[0].model_scenes, **kw)
 
 
@@ -194,6 +204,8 @@ def confidence_columns(pred: Predictions, min_scene_prob: float = 0.0) -> dict[s
         "runner_up_prob": pa.array(others[rows, second] if has else np.zeros(n)),
         "scene_nll": pa.array(-np.asarray(pred.scene_log_probs)[rows, pred.scene_index]),
         "abstained": pa.array(chosen < min_scene_prob),
+        "in_shortlist": pa.array(pred.in_shortlist if pred.in_shortlist is not None
+                                 else [None] * n, pa.bool_()),
     }
 
 

@@ -47,6 +47,7 @@ SCENE_KEYS = (
     "baseline_position", "baseline_orientation", "baseline_n_train",
     "nearest_train_median_position_m", "nearest_train_median_orientation_deg",
     "scene_ece", "scene_nll", "mean_scene_prob", "abstained", "answered", "coverage_accuracy",
+    "shortlist_recall",
 )
 
 
@@ -101,7 +102,8 @@ def build_report(
                  "nearest_train_median_orientation_deg": near["median_orientation_deg"],
                  "misclassified_as": _misclassified(pred_dataset[mask & ~correct],
                                                     pred_scene[mask & ~correct]),
-                 **conf.entry(mask)}
+                 **conf.entry(mask),
+                 "shortlist_recall": _shortlist_recall(table, mask)}
         scenes.append({k: entry[k] for k in SCENE_KEYS})
 
     evaluated = {(e["dataset"], e["scene"]) for e in scenes}
@@ -119,6 +121,7 @@ def build_report(
     everything = np.ones(len(pos), bool)
     overall = _group(None, scenes, everything, pos, ori, correct) | conf.group(everything,
                                                                                 scenes)
+    overall["shortlist_recall"] = _shortlist_recall(table, everything)
     return {
         "schema_version": SCHEMA_VERSION,
         "created_utc": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
@@ -196,6 +199,15 @@ class _Confidence:
                 "answered": {"n": int((mask & ~self.abstained).sum()),
                              **average_of_medians(answered),
                              "scene_accuracy": self.answered(mask)["scene_accuracy"]}}
+
+
+def _shortlist_recall(table: pa.Table, mask: np.ndarray) -> float | None:
+    """The share of ``mask``'s images whose true scene the model's shortlist decoded
+    (``None`` for a model without one, or a table written before the column existed)."""
+    if "in_shortlist" not in table.column_names or table.column("in_shortlist").null_count:
+        return None
+    hit = column_array(table, "in_shortlist").astype(bool)
+    return float(hit[mask].mean()) if mask.any() else None
 
 
 def _misclassified(datasets: np.ndarray, scenes: np.ndarray) -> list[dict[str, Any]]:
@@ -416,7 +428,18 @@ def _confidence_lines(report: dict[str, Any]) -> list[str]:
                "(`--min-scene-prob`): they are counted, kept in predictions.parquet "
                "(`abstained`), and left out of the answered medians (image counts in "
                "brackets)." if p > 0 else "No image abstains (`--min-scene-prob` 0)."),
-            "", *confidence_table(report).markdown()]
+            "", *confidence_table(report).markdown(), *_shortlist_lines(report)]
+
+
+def _shortlist_lines(report: dict[str, Any]) -> list[str]:
+    """With a scene shortlist: how often each scene's true scene was decoded."""
+    overall = (report.get("overall") or {}).get("shortlist_recall")
+    if overall is None:
+        return []
+    each = ", ".join(f"{e['dataset']}/{e['scene']} {fmt_pct(e['shortlist_recall'])}"
+                     for e in report["scenes"])
+    return ["", f"Shortlist recall (the true scene among those decoded, an upper bound on "
+                f"the scene accuracy): {fmt_pct(overall)} of all images; {each}."]
 
 
 def confusion_table(report: dict[str, Any]) -> ReportTable | None:

@@ -122,6 +122,7 @@ def predict_batches(
             pred_scene_index=out["scene"].cpu().numpy().astype(np.int64),
             scene_probs=probs,
             scene_log_probs=log_probs,
+            in_shortlist=_in_shortlist(out, to_model_index[data_index]),
         ))
     if not parts:
         raise MsaprError("the stream delivered no images for the selected scenes and split")
@@ -129,6 +130,15 @@ def predict_batches(
     n = sum(k for _, k in timed)
     timing = {"ms_per_image_batch": 1000 * sum(t for t, _ in timed) / n, "n_timed_batch": n}
     return Predictions.concatenate(parts), timing, torch.cat(kept) if kept else None
+
+
+def _in_shortlist(out: dict[str, torch.Tensor], truth: np.ndarray) -> np.ndarray | None:
+    """Per image, whether its true scene (model indices ``truth``) was decoded; ``None``
+    for a model without a shortlist."""
+    if "shortlist" not in out:
+        return None
+    decoded = out["shortlist"].cpu().numpy()
+    return (decoded == truth[:, None]).any(axis=1)
 
 
 @torch.inference_mode()

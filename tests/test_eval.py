@@ -280,6 +280,42 @@ def test_report_lists_every_scene_with_documented_keys(fake_report):
         on_disk["datasets"][0])
 
 
+class FakeShortlistModel(FakeModel):
+    """FakeModel with a shortlist of two, the chosen scene and the next index: an image sent
+    to the wrong scene (true + 1) decodes true + 1 and true + 2, never its true scene."""
+
+    def forward(self, images):
+        out = super().forward(images)
+        n = len(MODEL_SCENES)
+        out["shortlist"] = torch.stack([out["scene"], (out["scene"] + 1) % n], -1).sort(-1).values
+        return out
+
+
+def test_shortlist_recall_is_reported_per_scene(fake_report, tmp_path):
+    _, plain, _ = fake_report
+    assert plain["overall"]["shortlist_recall"] is None
+    assert all(e["shortlist_recall"] is None for e in plain["scenes"])
+    rng = np.random.default_rng(0)
+    batches, to_model = _batches(rng)
+    pred, _, _ = predict_batches(
+        FakeShortlistModel(), batches, model_scenes=MODEL_SCENES, data_scenes=DATA_SCENES,
+        to_model_index=to_model, prepare=lambda b: {**b, "image": b["image"].float() / 255})
+    baselines = {s: fit_baseline(rng.normal(0, 5, (4, 3)),
+                                 pose.canonical_quat(rng.normal(size=(4, 4))))
+                 for s in DATA_SCENES}
+    report = write_outputs(tmp_path / "r", pred, baselines, meta={}, runtime={},
+                           make_plots=False)
+    t = pq.read_table(tmp_path / "r" / "predictions.parquet")
+    hit = np.asarray(t["in_shortlist"].to_pylist())
+    # The true scene is decoded exactly when the scene was classified right.
+    np.testing.assert_array_equal(hit, np.asarray(t["scene_correct"].to_pylist()))
+    assert 0 < hit.mean() < 1
+    for e in report["scenes"]:
+        assert e["shortlist_recall"] == pytest.approx(e["scene_accuracy"])
+    assert report["overall"]["shortlist_recall"] == pytest.approx(hit.mean())
+    assert "Shortlist recall" in (tmp_path / "r" / "report.md").read_text()
+
+
 def test_report_medians_recomputed_from_predictions_parquet(fake_report):
     out, report, _ = fake_report
     t = pq.read_table(out / "predictions.parquet")
