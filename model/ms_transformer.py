@@ -127,7 +127,8 @@ class MSTransformer(nn.Module):
         self.scene_classifier = nn.Linear(2 * cfg.d_model, 1)
         if cfg.scene_shortlist:
             self.scene_shortlist = SceneShortlist(
-                backbone.position_channels + backbone.orientation_channels, num_scenes)
+                backbone.position_channels + backbone.orientation_channels, num_scenes,
+                trains_backbone=cfg.shortlist_trains_backbone)
         # The generation in which each scene joined the model (0: trained from the start,
         # g: the g-th add_scenes). A scene's decoder query attends only to queries of its own
         # or earlier generations, so adding scenes leaves the old scenes' outputs exactly as

@@ -107,6 +107,19 @@ def test_training_forces_the_true_scene_in_and_the_loss_trains_the_shortlist():
     assert (q[unused] == 0).all()  # scenes not decoded get no gradient through the decoder
 
 
+@pytest.mark.parametrize("trains_backbone", [True, False])
+def test_the_shortlist_trains_the_backbone_only_when_asked(trains_backbone):
+    torch.manual_seed(3)
+    model = build_model(dataclasses.replace(cfg(2), shortlist_trains_backbone=trains_backbone),
+                        5, load_backbone_weights=False).train()
+    out = model(images(2), torch.tensor([1, 4]))
+    out["shortlist_log_probs"][:, 1].sum().backward()  # a shortlist term alone
+    assert model.scene_shortlist.classifier.weight.grad.abs().sum() > 0
+    grads = [p.grad for p in model.backbone.parameters()]
+    reached = any(g is not None and g.abs().sum() > 0 for g in grads)
+    assert reached == trains_backbone
+
+
 def test_select_and_combine():
     logits = torch.tensor([[0.0, 3.0, 1.0, 2.0]])
     assert select(logits, 2, None).tolist() == [[1, 3]]
