@@ -249,6 +249,7 @@ def scene_rows(report: dict, targets: tuple[float, float, float],
             "look_alike_view_ratios": alike.get(f"{s['dataset']}/{s['scene']}"),
             "misclassified_as": {f"{m['dataset']}/{m['scene']}": m["n"]
                                  for m in s["misclassified_as"]},
+            "shortlist_recall": s.get("shortlist_recall"),
             "passed": pr <= pos_t and orr <= ori_t and s["scene_accuracy"] >= acc_t})
     return rows
 
@@ -293,6 +294,10 @@ def print_rows(title: str, rows: list[dict]) -> None:
               f"{lv[0]:4.2f}/{lv[1]:4.2f} "
               f"{'ok' if r['passed'] else 'MISS'}"
               + (f"  (wrong: {went})" if went else ""))
+    hits = [r for r in rows if r.get("shortlist_recall") is not None]
+    if hits:
+        print("shortlist recall (true scene decoded): " + ", ".join(
+            f"{r['scene'].split('/')[1]} {100 * r['shortlist_recall']:.1f}%" for r in hits))
 
 
 def main(argv: list[str] | None = None) -> int:
