@@ -306,14 +306,24 @@ def _rng_fault(state: Any) -> str | None:
 
 
 def load_weights(model: torch.nn.Module, ckpt: dict[str, Any], path: str | Path, *,
-                 averaged: bool = True) -> None:
+                 averaged: bool = True, fresh: tuple[str, ...] = ()) -> None:
     """``model.load_state_dict`` of the checkpoint's weights, or a :class:`CheckpointError`
     saying that they do not fit the architecture and scene count. ``averaged``: the moving
     average (``ema``) when the run kept one, the model a run hands on; else (``--resume``)
-    the weights as trained (``model``)."""
+    the weights as trained (``model``). ``fresh``: submodule names (``"scene_shortlist"``)
+    whose weights may be missing from the checkpoint (they keep their new values) or absent
+    from the model (the checkpoint's are dropped); every other weight must fit."""
     field = "ema" if averaged and ckpt.get("ema") is not None else "model"
+    state = ckpt[field]
+    if fresh:
+        def part(key: str) -> bool:
+            return key.split(".", 1)[0] in fresh
+
+        own = model.state_dict()
+        state = {k: v for k, v in state.items() if not part(k) or k in own}
+        state |= {k: v for k, v in own.items() if part(k) and k not in state}
     try:
-        model.load_state_dict(ckpt[field])
+        model.load_state_dict(state)
     except RuntimeError as e:
         first = str(e).strip().splitlines()
         detail = "; ".join(line.strip() for line in first[1:4]) or first[0]

@@ -477,3 +477,29 @@ def test_only_fp16_scales_gradients():
     for amp, dtype in (("none", None), ("bf16", torch.bfloat16)):
         assert build_scaler(TrainConfig(amp=amp), cpu) is None
         assert amp_dtype(TrainConfig(amp=amp)) == dtype
+
+
+def test_init_from_may_add_or_drop_the_shortlist_and_keeps_every_other_weight(small_pack,
+                                                                              tmp_path):
+    from msapr.model.checkpoint import read_checkpoint
+    from msapr.train.loop import train
+
+    def run(name, *sets, init_from=None):
+        cfg = _cfg("train.steps=1", "train.val_every=0", "train.lr=1e-12", *sets)
+        return read_checkpoint(train(cfg, [small_pack], tmp_path / name, init_from=init_from,
+                                     progress=False))
+
+    exact = run("exact")
+    added = run("added", "model.scene_shortlist=2", init_from=tmp_path / "exact" / "last.pt")
+    assert added["config"]["model"]["scene_shortlist"] == 2
+    assert {k for k in added["model"] if k.startswith("scene_shortlist.")}
+    for k, v in exact["model"].items():  # a step of 1e-12 (BatchNorm statistics move)
+        if "running_" not in k and "num_batches" not in k:
+            torch.testing.assert_close(added["model"][k], v, rtol=0, atol=1e-6)
+    dropped = run("dropped", "model.scene_shortlist=0",
+                  init_from=tmp_path / "added" / "last.pt")
+    assert dropped["config"]["model"]["scene_shortlist"] == 0
+    assert not any(k.startswith("scene_shortlist.") for k in dropped["model"])
+    # Any other architecture setting still comes with the weights.
+    wider = run("wider", "model.d_model=128", init_from=tmp_path / "exact" / "last.pt")
+    assert wider["config"]["model"]["d_model"] == exact["config"]["model"]["d_model"]

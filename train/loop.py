@@ -198,7 +198,9 @@ class _Run:
             model = build_model(cfg.model, num_scenes=len(old), load_backbone_weights=False)
             # --resume continues the weights as trained, --init-from takes their average.
             path = self.folder.last if saved is not None else self.start.init_from
-            load_weights(model, source, path, averaged=saved is None)
+            # A run from --init-from may add (or drop) the shortlist (ADDABLE_MODEL_SETTINGS).
+            load_weights(model, source, path, averaged=saved is None,
+                         fresh=("scene_shortlist",) if saved is None else ())
             scenes = old if saved is not None else incremental.add_scenes(
                 model, old, data_scenes)
             new = scenes[len(old):] if saved is None else []

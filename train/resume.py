@@ -5,8 +5,10 @@ checkpoint's weights), resolved once, reading each checkpoint once (:func:`resol
 The rules: ``--resume`` and ``--init-from`` exclude each other, except that a requeued
 ``--resume auto`` run which began from ``--init-from`` resumes its own ``last.pt``; a resumed
 run may change only :data:`RESUMABLE_CHANGES`; the architecture comes with the weights (a run
-from ``--init-from`` takes the source's ``model`` settings, and so does its requeued resume);
-a new run refuses a folder that already holds one.
+from ``--init-from`` takes the source's ``model`` settings, and so does its requeued resume),
+except :data:`ADDABLE_MODEL_SETTINGS`, the scene shortlist, which the run's settings decide
+(its classifier starts fresh when the source has none); a new run refuses a folder that
+already holds one.
 """
 
 from __future__ import annotations
@@ -31,6 +33,11 @@ RESUMABLE_CHANGES = {
         "run_name", "mlflow_tracking_uri", "mlflow_experiment", "wandb_project", "wandb_entity",
         "wandb_mode")),
 }
+
+# Model settings a run from --init-from may set other than its source's: the shortlist's
+# classifier is new when added (msapr.model.checkpoint.load_weights), and the rest of the
+# weights fit either way.
+ADDABLE_MODEL_SETTINGS = ("scene_shortlist", "shortlist_trains_backbone")
 
 # The settings of a run from its base: the resumed run's saved settings (``--resume``), the
 # source's (``--init-from``) or None (a new run); None back: the saved settings unchanged.
@@ -71,7 +78,7 @@ def resolve_start(out: Path, settings: Settings, *, resume: bool | str = False,
         cfg = settings(source_cfg if auto and source is not None else
                        None if auto else saved_cfg)
         if source_cfg is not None and cfg is not None:  # the architecture it took from the source
-            cfg = dataclasses.replace(cfg, model=source_cfg.model)
+            cfg = _architecture_of(source_cfg, cfg)
         return Start(check_resume_config(saved_cfg, cfg), saved=saved)
     if last.exists():
         raise MsaprError(f"{out} already holds a run ({last}); pass --resume to continue it "
@@ -81,9 +88,15 @@ def resolve_start(out: Path, settings: Settings, *, resume: bool | str = False,
         raise MsaprError("train() needs a RunConfig unless it resumes")
     if source is not None:
         check_weights(source, init_from)
-        if source_cfg.model != cfg.model:  # the architecture comes with the weights
-            cfg = dataclasses.replace(cfg, model=source_cfg.model)
+        cfg = _architecture_of(source_cfg, cfg)
     return Start(cfg, init_from=None if source is None else Path(init_from), source=source)
+
+
+def _architecture_of(source: RunConfig, cfg: RunConfig) -> RunConfig:
+    """``cfg`` with the source's model settings, but for :data:`ADDABLE_MODEL_SETTINGS`."""
+    model = dataclasses.replace(source.model, **{k: getattr(cfg.model, k)
+                                                 for k in ADDABLE_MODEL_SETTINGS})
+    return cfg if model == cfg.model else dataclasses.replace(cfg, model=model)
 
 
 def check_resume_config(saved: RunConfig, given: RunConfig | None) -> RunConfig:
