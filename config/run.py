@@ -99,9 +99,10 @@ class ModelConfig:
     # computation; K > 0 lets a classifier on the pooled backbone maps pick K (training: the
     # true scene and K - 1 hard negatives), so the decoders' cost stops growing with N.
     scene_shortlist: int = 0
-    # Whether the shortlist's classifier trains the backbone too (false: it reads the maps
-    # detached, a linear probe, so the backbone learns only from the paper's losses).
-    shortlist_trains_backbone: bool = True
+    # Whether the shortlist's classifier trains the backbone too. False: it reads the maps
+    # detached, a linear probe, so the backbone learns only from the paper's losses (closer
+    # to the exact computation's poses: bench/RESULTS.md, "Recognition variants, second pass").
+    shortlist_trains_backbone: bool = False
 
     def validate(self) -> None:
         if self.d_model % self.nhead:

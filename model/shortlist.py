@@ -19,10 +19,10 @@ by the decoder classifier's softmax over the K decoded scenes,
 so with K = N it is the paper's distribution exactly, and the argmax is always a decoded
 scene (each decoded scene's share is at least the shortlist's mean pooled probability, which
 no scene left out exceeds). The pooled classifier trains with its own NLL term beside the
-model's (``shortlist_log_probs``, see :mod:`msapr.model.loss`); with
-``model.shortlist_trains_backbone`` false it reads the maps detached, so that term and the
-shortlist's share of the scene NLL train only the pooled classifier, and the backbone
-learns from the paper's losses alone.
+model's (``shortlist_log_probs``, see :mod:`msapr.model.loss`). It reads the maps detached
+(``model.shortlist_trains_backbone`` false, the default), so that term and the shortlist's
+share of the scene NLL train only the pooled classifier and the backbone learns from the
+paper's losses alone; true lets them train the backbone too.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ class SceneShortlist(nn.Module):
     """``Linear(C_x + C_q, N)`` on the average-pooled position and orientation maps
     (detached from the backbone unless ``trains_backbone``)."""
 
-    def __init__(self, in_features: int, num_scenes: int, trains_backbone: bool = True):
+    def __init__(self, in_features: int, num_scenes: int, trains_backbone: bool = False):
         super().__init__()
         self.classifier = nn.Linear(in_features, num_scenes)
         self.trains_backbone = trains_backbone
