@@ -82,6 +82,7 @@ def build_report(
     b_ori = column_array(table, "baseline_orientation_error_deg")
     n_pos, n_ori = _nearest_columns(table)
     conf = _Confidence.of(table, pos, ori, correct)
+    hits = _shortlist_hits(table)
 
     scenes = []
     for scene_id, (d, s) in enumerate(model_scenes):
@@ -103,7 +104,7 @@ def build_report(
                  "misclassified_as": _misclassified(pred_dataset[mask & ~correct],
                                                     pred_scene[mask & ~correct]),
                  **conf.entry(mask),
-                 "shortlist_recall": _shortlist_recall(table, mask)}
+                 "shortlist_recall": _share(hits, mask)}
         scenes.append({k: entry[k] for k in SCENE_KEYS})
 
     evaluated = {(e["dataset"], e["scene"]) for e in scenes}
@@ -121,7 +122,7 @@ def build_report(
     everything = np.ones(len(pos), bool)
     overall = _group(None, scenes, everything, pos, ori, correct) | conf.group(everything,
                                                                                 scenes)
-    overall["shortlist_recall"] = _shortlist_recall(table, everything)
+    overall["shortlist_recall"] = _share(hits, everything)
     return {
         "schema_version": SCHEMA_VERSION,
         "created_utc": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
@@ -201,13 +202,17 @@ class _Confidence:
                              "scene_accuracy": self.answered(mask)["scene_accuracy"]}}
 
 
-def _shortlist_recall(table: pa.Table, mask: np.ndarray) -> float | None:
-    """The share of ``mask``'s images whose true scene the model's shortlist decoded
-    (``None`` for a model without one, or a table written before the column existed)."""
+def _shortlist_hits(table: pa.Table) -> np.ndarray | None:
+    """The ``in_shortlist`` column as bools (``None`` for a model without a shortlist, or a
+    table written before the column existed)."""
     if "in_shortlist" not in table.column_names or table.column("in_shortlist").null_count:
         return None
-    hit = column_array(table, "in_shortlist").astype(bool)
-    return float(hit[mask].mean()) if mask.any() else None
+    return column_array(table, "in_shortlist").astype(bool)
+
+
+def _share(hits: np.ndarray | None, mask: np.ndarray) -> float | None:
+    """The share of ``mask``'s images whose true scene the shortlist decoded."""
+    return float(hits[mask].mean()) if hits is not None and mask.any() else None
 
 
 def _misclassified(datasets: np.ndarray, scenes: np.ndarray) -> list[dict[str, Any]]:
