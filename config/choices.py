@@ -22,6 +22,7 @@ ColorJitter = Literal["torchvision", "jiggle"]
 Mixing = Literal["natural", "uniform", "temperature", "weights"]
 OnError = Literal["fail", "skip"]
 Verify = Literal["first-epoch", "always", "never"]
+ValBy = Literal["frame", "sequence"]
 # Training (TrainConfig).
 Amp = Literal["none", "bf16", "fp16"]
 Logger = Literal["auto", "jsonl", "tensorboard", "mlflow", "wandb"]

@@ -30,6 +30,7 @@ from msapr.config.choices import (
     Mixing,
     OnError,
     PositionFrame,
+    ValBy,
     Verify,
     WandbMode,
 )
@@ -238,8 +239,12 @@ class DataConfig:
     shuffle_buffer: int = 256
     workers: int = 2
     # Validation taken from the training split, excluded from training: a fraction of each
-    # scene's training sequences' frames chosen by a hash of the key (deterministic).
+    # scene's training frames, chosen by a hash (deterministic). val_by="frame": single
+    # frames of every training sequence; "sequence": whole training sequences (walks), so
+    # validation sees views no training frame neighbours (a scene with one training
+    # sequence falls back to frames).
     val_fraction: float = 0.05
+    val_by: ValBy = "frame"
     decode_scale: bool = True  # reduced-size JPEG decoding where the crop allows
     # Draws per epoch; 0: the smallest count in which every scene is drawn, in expectation,
     # at least as often as it has samples (max_s n_s / p_s; natural: the sample count).

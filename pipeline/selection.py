@@ -10,15 +10,20 @@ Parts of a split (``part``):
 
 * ``"all"``: every sample of the split (the only part of ``test``);
 * ``"val"``: ``DataConfig.val_fraction`` of each scene's ``train`` samples, held out for
-  validation: the ``round(val_fraction * n)`` samples (at least one when the fraction is
-  positive and the scene has two or more) whose keys hash lowest (64-bit BLAKE2b of the
-  key). The choice depends on the keys alone, so it is the same on every machine and run,
-  and adding frames to a scene moves only the frames near the cut;
+  validation. With ``val_by="frame"`` (the default), the ``round(val_fraction * n)``
+  samples (at least one when the fraction is positive and the scene has two or more) whose
+  keys hash lowest (64-bit BLAKE2b of the key). With ``val_by="sequence"``, whole training
+  sequences: taken in the order of their names' hashes until they hold at least
+  ``round(val_fraction * n)`` samples (at least one sequence, never all of them); a scene
+  with a single training sequence falls back to frames. Either choice depends on the keys
+  and sequence names alone, so it is the same on every machine and run;
 * ``"train"``: the other ``train`` samples; never overlaps ``"val"``.
 
-The held-out frames come from the training sequences (neighbouring video frames are in
-``"train"``), so validation errors are optimistic compared with the test split; they are for
-model selection and early stopping, not for reporting.
+Frames held out one by one come from the training sequences (neighbouring video frames are
+in ``"train"``), so their errors are optimistic compared with the test split and a model is
+often right on all of them; held-out sequences are views no training frame neighbours, at
+the price of their frames. Either is for model selection, early stopping and the scene
+temperature, not for reporting.
 """
 
 from __future__ import annotations
@@ -104,9 +109,10 @@ class SceneInfo:
     pack: str
     n: int  # selected samples
     shards: tuple[int, ...]  # indices into Selection.shards with n > 0, sorted by path
-    # Keys hashing below this are the validation part (0: none held out).
+    # Keys hashing below this are the validation part (0: none held out by frame).
     val_below: int
     sizes: tuple[tuple[int, int], ...]  # distinct stored (width, height) of selected samples
+    val_sequences: tuple[str, ...] = ()  # sequences held out whole (data.val_by="sequence")
 
 
 @dataclass(frozen=True)
@@ -135,13 +141,6 @@ class Selection:
         parts = [self.shards[k].samples.position for k in self.scenes[scene].shards]
         return np.concatenate(parts) if parts else np.zeros((0, 3))
 
-    def keeps(self, scene: int, key: str) -> bool:
-        """Whether sample ``key`` of scene index ``scene`` belongs to the selected part."""
-        if self.part == "all":
-            return True
-        held_out = key_hash(key) < self.scenes[scene].val_below
-        return held_out if self.part == "val" else not held_out
-
 
 def _check_convention(table: pa.Table, path: object) -> None:
     meta = table.schema.metadata or {}
@@ -162,6 +161,24 @@ def _val_threshold(keys: list[str], fraction: float) -> int:
     if n_val <= 0:
         return 0
     return sorted(key_hash(k) for k in keys)[n_val]
+
+
+def _val_sequences(ident: Scene, counts: dict[str, int], fraction: float) -> tuple[str, ...]:
+    """The sequences of scene ``ident`` held out whole (see the module docstring);
+    ``counts``: its training samples per sequence. Empty when fewer than two sequences or
+    no fraction. The hash includes the scene, so scenes whose sequences share names do not
+    all hold out the same-named one."""
+    if fraction <= 0 or len(counts) < 2:
+        return ()
+    wanted = max(1, round(fraction * sum(counts.values())))
+    order = sorted(counts, key=lambda q: (key_hash(f"{ident[0]}/{ident[1]}/{q}"), q))
+    held: list[str] = []
+    for seq in order[:-1]:  # one stays for training
+        held.append(seq)
+        wanted -= counts[seq]
+        if wanted <= 0:
+            break
+    return tuple(sorted(held))
 
 
 def _matches(wanted: Sequence[str], dataset: str, scene: str) -> set[str]:
@@ -261,9 +278,17 @@ def _select_scene(index: int, ident: Scene, pack: Path | RemotePath, found: dict
                   cfg: DataConfig, shards: list[Shard]) -> SceneInfo:
     """Scene ``index``'s info; appends its shards with samples of ``part`` to ``shards``."""
     groups: dict[str, _Group] = found["shards"]
-    below = 0
+    below, held = 0, ()
     if part != "all":  # the val and train parts exist only in the train split
-        below = _val_threshold([k for g in groups.values() for k in g.keys], cfg.val_fraction)
+        if cfg.val_by == "sequence":
+            counts: dict[str, int] = {}
+            for g in groups.values():
+                for q in g.seqs:
+                    counts[q] = counts.get(q, 0) + 1
+            held = _val_sequences(ident, counts, cfg.val_fraction)
+        if not held:
+            below = _val_threshold([k for g in groups.values() for k in g.keys],
+                                   cfg.val_fraction)
     members: list[int] = []
     for rel in sorted(groups):
         g = groups[rel]
@@ -276,7 +301,7 @@ def _select_scene(index: int, ident: Scene, pack: Path | RemotePath, found: dict
                 f"{path} is listed in {pack / 'manifests'} but {what}; "
                 f"check the pack with `msapr verify {pack}`"
             )
-        kept = _kept(g.keys, part, below)
+        kept = _kept(g, part, below, frozenset(held))
         n = int(kept.sum())
         if n:  # a shard without samples of the part is never opened
             members.append(len(shards))
@@ -285,14 +310,20 @@ def _select_scene(index: int, ident: Scene, pack: Path | RemotePath, found: dict
                                 samples=g.index(kept)))
     return SceneInfo(dataset=ident[0], scene=ident[1], pack=str(pack),
                      n=sum(shards[i].n for i in members), shards=tuple(members),
-                     val_below=below, sizes=tuple(sorted(found["sizes"])))
+                     val_below=below, sizes=tuple(sorted(found["sizes"])),
+                     val_sequences=held)
 
 
-def _kept(keys: list[str], part: str, below: int) -> np.ndarray:
-    """Which of a shard's ``keys`` belong to ``part`` (keys hashing below ``below``: val)."""
+def _kept(g: _Group, part: str, below: int, held: frozenset[str]) -> np.ndarray:
+    """Which of a shard's samples belong to ``part`` (val: keys hashing below ``below``,
+    or samples of the ``held`` sequences)."""
+    n = len(g.keys)
     if part == "all":
-        return np.ones(len(keys), bool)
-    held_out = np.fromiter((key_hash(k) < below for k in keys), bool, len(keys))
+        return np.ones(n, bool)
+    if held:
+        held_out = np.fromiter((q in held for q in g.seqs), bool, n)
+    else:
+        held_out = np.fromiter((key_hash(k) < below for k in g.keys), bool, n)
     return held_out if part == "val" else ~held_out
 
 
@@ -304,6 +335,7 @@ class _Group:
     cols: dict
     rows: np.ndarray
     keys: list[str]
+    seqs: list[str]
     sha256: str | None
     bytes: int | None
 
@@ -345,7 +377,7 @@ def _collect(pack: Path | RemotePath, dataset: str, split: str,
                              f"{row['hfov_deg']!r} is not in (0, 180) degrees ({len(bad)} such "
                              "rows); re-pack the dataset with `msapr pack` (--hfov DEG)")
     cols = {c: table.column(c).to_pylist()
-            for c in ("key", "shard", "dataset", "scene", "width", "height", "sha256")}
+            for c in ("key", "shard", "dataset", "scene", "seq", "width", "height", "sha256")}
     arrays["sha256"] = cols["sha256"]
     rows_of: dict[tuple[Scene, str], list[int]] = {}
     for i, (rel, d, s, w, h) in enumerate(zip(cols["shard"], cols["dataset"], cols["scene"],
@@ -361,5 +393,5 @@ def _collect(pack: Path | RemotePath, dataset: str, split: str,
         rows = rows[np.argsort(arrays["offset"][rows], kind="stable")]  # tar order
         entry = index.get(rel, {})
         found[ident]["shards"][rel] = _Group(
-            arrays, rows, [cols["key"][i] for i in rows.tolist()], entry.get("sha256"),
-            entry.get("bytes"))
+            arrays, rows, [cols["key"][i] for i in rows.tolist()],
+            [cols["seq"][i] for i in rows.tolist()], entry.get("sha256"), entry.get("bytes"))

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import torch
 from msapr.config.errors import MsaprError
-from msapr.config.run import AugmentConfig, DataConfig
+from msapr.config.run import AugmentConfig, DataConfig, resolve
 from msapr.config.structured import to_dict
 from msapr.manifests.images import decode_image
 from msapr.pipeline.augment import Augmenter
@@ -132,6 +132,41 @@ def test_validation_part_is_deterministic_disjoint_and_sized(packs):
     test = select([a, b], cfg(), split="test")
     assert test.identities == parts["all"].identities
     assert [s.n for s in test.scenes] == [0, 0, 30]
+
+
+def test_validation_by_sequence_holds_out_whole_walks(packs):
+    a, b = packs
+    by_seq = cfg(val_fraction=0.2, val_by="sequence")
+    val, train = (select([a, b], by_seq, part=p) for p in ("val", "train"))
+
+    def seq_of(key: str) -> str:
+        return key.split("_")[2]
+
+    val_keys = set(keys_of(SceneStream([a, b], by_seq, part="val", mode="once",
+                                       batch_size=5).loader()))
+    train_keys = set(keys_of(SceneStream([a, b], by_seq, part="train", mode="once",
+                                         batch_size=7).loader()))
+    assert not val_keys & train_keys
+    assert val_keys | train_keys == set(all_keys(a, "alpha")) | set(all_keys(b, "beta"))
+    for i, (dataset, scene) in enumerate(val.identities):
+        mine = [k for k in all_keys(a if dataset == "alpha" else b, dataset)
+                if k.startswith(f"{dataset}_{scene}_")]
+        held = {k for k in mine if k in val_keys}
+        seqs = {seq_of(k) for k in mine}
+        if len(seqs) == 1:  # alpha/s1, one walk: its lowest-hashing frames, as by frame
+            assert val.scenes[i].val_sequences == ()
+            assert held == set(sorted(mine, key=key_hash)[:2])
+            continue
+        # Whole walks, at least the fraction's frames, never every walk.
+        assert set(val.scenes[i].val_sequences) == {seq_of(k) for k in held}
+        assert held == {k for k in mine if seq_of(k) in val.scenes[i].val_sequences}
+        assert round(0.2 * len(mine)) <= len(held) < len(mine)
+        assert val.scenes[i].n + train.scenes[i].n == len(mine)
+    # beta/x: two walks of 15, one held out; the choice is the names' alone.
+    assert len(val.scenes[2].val_sequences) == 1 and val.scenes[2].n == 15
+    assert select([a, b], by_seq, part="val").scenes == val.scenes
+    with pytest.raises(MsaprError, match=r"data\.val_by 'walk': choose frame or sequence"):
+        resolve("tiny", overrides={"data": {"val_by": "walk"}})
 
 
 # ----------------------------------------------------------------------------- mixing

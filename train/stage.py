@@ -28,6 +28,7 @@ from msapr.manifests.baseline import baselines_from_packs
 from msapr.model import PoseLoss
 from msapr.model.checkpoint import CheckpointError, build_checkpoint
 from msapr.pipeline.augment import Augmenter
+from msapr.pipeline.selection import Selection
 from msapr.pipeline.stream import SceneStream, StreamSpec, StreamView
 from msapr.train import distributed, incremental
 from msapr.train.average import WeightAverage
@@ -142,6 +143,8 @@ class Stage:
         if run.env.is_main:
             run.folder.stage_dir(self.plan.name).mkdir(parents=True, exist_ok=True)
             run.display.message(self._start_line())
+            if self.val_stream is not None and self.cfg.data.val_by == "sequence":
+                run.display.message(_held_out_line(self.val_stream.selection))
 
     def _task(self, model: nn.Module, loss_state: dict[str, Any] | None) -> PoseTask:
         criterion = PoseLoss(self.cfg.loss)
@@ -405,3 +408,11 @@ def val_line(step: int, r: dict[str, Any], improved: bool) -> str:
                  f"x{worst.get('orientation_ratio', math.nan):.2f} ori of baseline")
     return text + (" (best)" if improved else "")
 
+
+def _held_out_line(selection: Selection) -> str:
+    """What ``data.val_by="sequence"`` held out: each scene's sequences, or that it fell
+    back to frames (a single training sequence)."""
+    parts = [f"{s.dataset}/{s.scene} {', '.join(s.val_sequences) or 'frames'}"
+             for s in selection.scenes if s.n]
+    return (f"validation: {selection.num_samples} held-out frames, whole training sequences "
+            f"(data.val_by=sequence): {'; '.join(parts)}")

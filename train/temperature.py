@@ -3,12 +3,13 @@
 A classifier trained to near-zero loss states probabilities near 1 also where it is wrong.
 When the last stage has finished, rank 0 runs the model each of the run's final checkpoints
 hands on (``RUN/last.pt`` and ``RUN/best.pt``, the moving average where the run keeps one)
-over the frames held out of the training split (``data.val_fraction``, never trained on),
-fits the temperature that minimises their negative log-probability
-(:func:`msapr.model.temperature.fit_temperature`) and writes it into that checkpoint as
-``scene_temperature``; files that are links to it (a periodic checkpoint, a stage's copy) are
-linked again. Nothing a step computes changes: the fit runs after the last step, under a
-forked RNG.
+over the frames held out of the training split (``data.val_fraction``, never trained on;
+whole sequences with ``data.val_by="sequence"``, which give a model wrong answers to learn
+from where held-out single frames seldom do), fits the temperature that minimises their
+negative log-probability (:func:`msapr.model.temperature.fit_temperature`) and writes it
+into that checkpoint as ``scene_temperature``; files that are links to it (a periodic
+checkpoint, a stage's copy) are linked again. Nothing a step computes changes: the fit
+runs after the last step, under a forked RNG.
 """
 
 from __future__ import annotations

@@ -1,8 +1,9 @@
 """Validation during training: per-scene median errors on frames held out of the training split.
 
 The held-out frames are the stream's ``part="val"`` (``data.val_fraction`` of each scene's
-training frames, chosen by a hash of the key and never trained on); the test split is not
-touched. Poses are predicted as at test time: the model picks the scene itself (argmax).
+training frames, never trained on: single frames chosen by a hash of the key, or whole
+sequences with ``data.val_by="sequence"``); the test split is not touched. Poses are
+predicted as at test time: the model picks the scene itself (argmax).
 
 Each scene's medians are compared with the do-nothing baseline of
 :mod:`msapr.manifests.baseline` (the scene's mean training position and chordal-mean
