@@ -7,6 +7,7 @@ import json
 import math
 import os
 import random
+import re
 import signal
 import subprocess
 import sys
@@ -251,6 +252,23 @@ def test_scene_position_frames_are_fixed_from_the_training_part_and_saved(small_
         rms = np.sqrt(((xyz - centre) ** 2).sum(axis=1).mean())
         np.testing.assert_allclose(model.position_centre[i].numpy(), centre, rtol=1e-6)
         np.testing.assert_allclose(float(model.position_scale[i]), rms, rtol=1e-6)
+
+
+def test_sequence_validation_holds_out_a_walk_of_each_scene_and_says_so(small_pack, tmp_path,
+                                                                        capsys):
+    from msapr.train.loop import train
+
+    cfg = _cfg("train.steps=2", "train.val_every=2", "data.val_by=sequence")
+    train(cfg, [small_pack], tmp_path / "r", progress=True)
+    said = capsys.readouterr()
+    line = next(t for t in (said.out + said.err).splitlines() if t.startswith("validation:"))
+    # Two walks of 16 frames per room: one of each held out, 32 frames in all.
+    assert re.fullmatch(r"validation: 32 held-out frames, whole training sequences "
+                        r"\(data\.val_by=sequence\): synth/room00 seq-0\d; synth/room01 seq-0\d",
+                        line), line
+    fits = [r for r in read_metrics(tmp_path / "r" / "metrics.jsonl")
+            if r.get("kind") == "temperature"]
+    assert fits and all(r["held_out"] == 32 for r in fits)
 
 
 @pytest.mark.slow
