@@ -13,10 +13,10 @@ Parts of a split (``part``):
   validation. With ``val_by="frame"`` (the default), the ``round(val_fraction * n)``
   samples (at least one when the fraction is positive and the scene has two or more) whose
   keys hash lowest (64-bit BLAKE2b of the key). With ``val_by="sequence"``, whole training
-  sequences: taken in the order of their names' hashes until they hold at least
-  ``round(val_fraction * n)`` samples (at least one sequence, never all of them); a scene
-  with a single training sequence falls back to frames. Either choice depends on the keys
-  and sequence names alone, so it is the same on every machine and run;
+  sequences: in the order of their names' hashes, each that still fits within
+  ``round(val_fraction * n)`` samples (the smallest sequence when none fits; never all of
+  them); a scene with a single training sequence falls back to frames. Either choice
+  depends on the keys and sequence names alone, so it is the same on every machine and run;
 * ``"train"``: the other ``train`` samples; never overlaps ``"val"``.
 
 Frames held out one by one come from the training sequences (neighbouring video frames are
@@ -170,14 +170,15 @@ def _val_sequences(ident: Scene, counts: dict[str, int], fraction: float) -> tup
     all hold out the same-named one."""
     if fraction <= 0 or len(counts) < 2:
         return ()
-    wanted = max(1, round(fraction * sum(counts.values())))
+    room = max(1, round(fraction * sum(counts.values())))
     order = sorted(counts, key=lambda q: (key_hash(f"{ident[0]}/{ident[1]}/{q}"), q))
     held: list[str] = []
-    for seq in order[:-1]:  # one stays for training
-        held.append(seq)
-        wanted -= counts[seq]
-        if wanted <= 0:
-            break
+    for seq in order:
+        if counts[seq] <= room and len(held) < len(order) - 1:  # one stays for training
+            held.append(seq)
+            room -= counts[seq]
+    if not held:  # every sequence is larger than the fraction: the smallest one
+        held = [min(order, key=counts.__getitem__)]
     return tuple(sorted(held))
 
 

@@ -157,12 +157,13 @@ def test_validation_by_sequence_holds_out_whole_walks(packs):
             assert val.scenes[i].val_sequences == ()
             assert held == set(sorted(mine, key=key_hash)[:2])
             continue
-        # Whole walks, at least the fraction's frames, never every walk.
+        # Whole walks, never every walk.
         assert set(val.scenes[i].val_sequences) == {seq_of(k) for k in held}
         assert held == {k for k in mine if seq_of(k) in val.scenes[i].val_sequences}
-        assert round(0.2 * len(mine)) <= len(held) < len(mine)
-        assert val.scenes[i].n + train.scenes[i].n == len(mine)
-    # beta/x: two walks of 15, one held out; the choice is the names' alone.
+        assert val.scenes[i].n + train.scenes[i].n == len(mine) > len(held)
+    # alpha/s0, walks of 20, 20 and 7 frames: only the 7 fit within 20% (9 frames).
+    assert val.scenes[0].val_sequences == ("seq-02",) and val.scenes[0].n == 7
+    # beta/x: two walks of 15, neither fits within 6 frames: one of them.
     assert len(val.scenes[2].val_sequences) == 1 and val.scenes[2].n == 15
     assert select([a, b], by_seq, part="val").scenes == val.scenes
     with pytest.raises(MsaprError, match=r"data\.val_by 'walk': choose frame or sequence"):
