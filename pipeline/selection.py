@@ -29,6 +29,7 @@ temperature, not for reporting.
 from __future__ import annotations
 
 import hashlib
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -282,14 +283,12 @@ def _select_scene(index: int, ident: Scene, pack: Path | RemotePath, found: dict
     below, held = 0, ()
     if part != "all":  # the val and train parts exist only in the train split
         if cfg.val_by == "sequence":
-            counts: dict[str, int] = {}
-            for g in groups.values():
-                for q in g.seqs:
-                    counts[q] = counts.get(q, 0) + 1
+            counts = Counter(q for g in groups.values() for q in g.seqs)
             held = _val_sequences(ident, counts, cfg.val_fraction)
         if not held:
             below = _val_threshold([k for g in groups.values() for k in g.keys],
                                    cfg.val_fraction)
+    held_set = frozenset(held)
     members: list[int] = []
     for rel in sorted(groups):
         g = groups[rel]
@@ -302,7 +301,7 @@ def _select_scene(index: int, ident: Scene, pack: Path | RemotePath, found: dict
                 f"{path} is listed in {pack / 'manifests'} but {what}; "
                 f"check the pack with `msapr verify {pack}`"
             )
-        kept = _kept(g, part, below, frozenset(held))
+        kept = _kept(g, part, below, held_set)
         n = int(kept.sum())
         if n:  # a shard without samples of the part is never opened
             members.append(len(shards))
