@@ -365,6 +365,11 @@ class TrainConfig:
     # (data.val_fraction) and store it in RUN/last.pt and RUN/best.pt (scene_temperature), so
     # that eval, predict and export state probabilities that match the observed accuracy.
     fit_temperature: bool = True
+    # The lowest temperature that fit may choose. 1: it only ever softens (held-out frames
+    # come from the training walks, so evidence that the model is too timid on them does not
+    # carry over, docs/train.md "Scene temperature"); down to 0.05 lets it sharpen a model
+    # whose probabilities are held below 1, e.g. by loss.scene_smoothing.
+    temperature_min: float = 1.0
 
     def validate(self) -> None:
         for name in ("batch_size", "log_every"):
@@ -378,6 +383,8 @@ class TrainConfig:
         _require(_finite(self.weight_decay) and self.weight_decay >= 0, "train.weight_decay",
                  self.weight_decay, "must be >= 0")
         _require(0 < self.lr_gamma <= 1, "train.lr_gamma", self.lr_gamma, "must be in (0, 1]")
+        _require(_finite(self.temperature_min) and 0.05 <= self.temperature_min <= 1,
+                 "train.temperature_min", self.temperature_min, "must be in [0.05, 1]")
         _require(_finite(self.epochs) and self.epochs >= 0, "train.epochs", self.epochs,
                  "must be >= 0 (0: use train.steps)")
         _require(self.steps >= 1 or self.epochs > 0, "train.steps", self.steps,

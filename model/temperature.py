@@ -8,9 +8,11 @@ pose, never changes.
 
 :func:`fit_temperature` picks the ``T`` that minimises the mean negative log-probability of
 the true scenes (a golden-section search over ``log T`` in :data:`LOG_T_RANGE`: the loss is
-unimodal there, the search deterministic and cheap). The training run fits it on its held-out
-frames (:mod:`msapr.train.temperature`) and stores it in the checkpoint as
-``scene_temperature``; ``msapr eval``, ``msapr predict`` and ``msapr export`` apply it.
+unimodal there: the loss is convex in ``1 / T``; the search deterministic and cheap), at
+least a given floor. The training run fits it on its held-out frames
+(:mod:`msapr.train.temperature`), by default never below 1 (``train.temperature_min``),
+and stores it in the checkpoint as ``scene_temperature``; ``msapr eval``, ``msapr predict``
+and ``msapr export`` apply it.
 """
 
 from __future__ import annotations
@@ -56,15 +58,17 @@ def scene_nll(log_probs: np.ndarray, labels: np.ndarray, temperature: float | No
     return float(-np.mean(lp[np.arange(labels.size), labels]))
 
 
-def fit_temperature(log_probs: np.ndarray, labels: np.ndarray, iterations: int = 60
-                    ) -> float | None:
-    """The temperature in ``exp(LOG_T_RANGE)`` minimising :func:`scene_nll` of ``log_probs
-    (N, S)`` against ``labels (N,)``; ``None`` without images to fit on.
+def fit_temperature(log_probs: np.ndarray, labels: np.ndarray, iterations: int = 60, *,
+                    lowest: float = 0.05) -> float | None:
+    """The temperature in ``[lowest, exp(LOG_T_RANGE[1])]`` minimising :func:`scene_nll` of
+    ``log_probs (N, S)`` against ``labels (N,)``; ``None`` without images to fit on.
 
     When every image's argmax is its true scene the negative log-probability falls all the
     way to ``T -> 0`` (each true scene's probability rises towards 1 as the scores sharpen):
     the images hold no evidence of how sure a wrong answer is, and the minimiser would make
-    the model certain of everything. ``1`` (the model as trained) is returned then."""
+    the model certain of everything. ``1`` (the model as trained) is returned then.
+    ``lowest`` (at least ``exp(LOG_T_RANGE[0])``) is returned exactly where the optimum lies
+    at or below it: the loss is unimodal in ``log T``, so it then rises from ``lowest`` on."""
     labels = np.asarray(labels, np.int64)
     if not labels.size:
         return None
@@ -75,7 +79,9 @@ def fit_temperature(log_probs: np.ndarray, labels: np.ndarray, iterations: int =
     def loss(u: float) -> float:
         return scene_nll(lp, labels, math.exp(u))
 
-    lo, hi = LOG_T_RANGE
+    lo, hi = max(math.log(lowest), LOG_T_RANGE[0]), LOG_T_RANGE[1]
+    if lo > LOG_T_RANGE[0] and loss(lo) <= loss(lo + 1e-6):
+        return float(lowest)
     a, b = hi - _GOLDEN * (hi - lo), lo + _GOLDEN * (hi - lo)
     fa, fb = loss(a), loss(b)
     for _ in range(iterations):

@@ -97,6 +97,20 @@ def test_temperature_is_one_when_no_image_is_wrong():
     assert 0.05 < fit_temperature(log_softmax(logits), labels) < 20
 
 
+def test_temperature_floor_keeps_a_timid_fit_at_the_floor_and_lets_softening_through():
+    """A floor at 1 (train.temperature_min's default) never sharpens: a fit whose optimum lies
+    below it returns the floor exactly, one above it is the unconstrained fit."""
+    rng = np.random.default_rng(3)
+    logits = rng.normal(0, 3, (4000, 5))
+    for t0, floor in [(0.5, 1.0), (0.5, 0.25), (2.5, 1.0)]:
+        p = np.exp(log_softmax(logits / t0))
+        labels = (rng.random(len(p))[:, None] > np.cumsum(p, axis=1)).sum(axis=1)
+        free = fit_temperature(log_softmax(logits), labels)
+        assert free == pytest.approx(t0, rel=0.1)
+        t = fit_temperature(log_softmax(logits), labels, lowest=floor)
+        assert t == (floor if free < floor else pytest.approx(free, rel=1e-6))
+
+
 def test_tempering_keeps_the_argmax_and_equals_scaled_logits():
     rng = np.random.default_rng(1)
     logits = rng.normal(0, 2, (50, 4))

@@ -44,6 +44,7 @@ def test_toml_file(tmp_path):
         (["model.backbone=resnet"], "model.backbone"),
         (["model.nhead=3"], "not divisible"),
         (["nokey"], "expected KEY=VALUE"),
+        (["train.temperature_min=2"], r"train\.temperature_min.*must be in \[0\.05, 1\]"),
     ],
 )
 def test_bad_settings_name_the_key(overrides, message):

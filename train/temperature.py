@@ -6,7 +6,8 @@ hands on (``RUN/last.pt`` and ``RUN/best.pt``, the moving average where the run 
 over the frames held out of the training split (``data.val_fraction``, never trained on;
 whole sequences with ``data.val_by="sequence"``, which give a model wrong answers to learn
 from where held-out single frames seldom do), fits the temperature that minimises their
-negative log-probability (:func:`msapr.model.temperature.fit_temperature`) and writes it
+negative log-probability (:func:`msapr.model.temperature.fit_temperature`), no lower than
+``train.temperature_min`` (1 by default: it may soften, never sharpen), and writes it
 into that checkpoint as ``scene_temperature``; files that are links to it (a periodic
 checkpoint, a stage's copy) are linked again. Nothing a step computes changes: the fit
 runs after the last step, under a forked RNG.
@@ -48,16 +49,12 @@ def fit_at_end(run: RunContext, plan: StagePlan) -> None:
     device = run.device
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
         for group in checkpoint_groups(run.folder.out, run.folder.stage_dir(plan.name)):
-            t, step, held_out = fit_file(group, run, plan)
+            t, step, held_out, wrong = fit_file(group, run, plan)
             if run.log is not None and t is not None:
                 run.log.write({"kind": "temperature", "step": step, "stage": plan.name,
                                "checkpoint": group[0].name, "scene_temperature": t,
                                "held_out": held_out})
-            run.display.message(
-                f"no held-out frames to fit a temperature: {group[0]}" if t is None else
-                f"every held-out frame's scene right, the scene temperature left at 1: "
-                f"{group[0]}" if t == 1.0 else
-                f"scene temperature {t:.3g} fitted on the held-out frames: {group[0]}")
+            run.display.message(_fitted_line(t, group[0], cfg.train.temperature_min, wrong))
 
 
 def checkpoint_groups(out: Path, stage_dir: Path) -> list[list[Path]]:
@@ -75,11 +72,24 @@ def checkpoint_groups(out: Path, stage_dir: Path) -> list[list[Path]]:
     return groups
 
 
+def _fitted_line(t: float | None, path: Path, lowest: float, wrong: int) -> str:
+    """What the run says of the temperature fitted for ``path`` (``wrong``: the held-out
+    frames whose scene the model got wrong)."""
+    if t is None:
+        return f"no held-out frames to fit a temperature: {path}"
+    if wrong == 0:
+        return f"every held-out frame's scene right, the scene temperature left at 1: {path}"
+    if t == lowest:
+        return (f"scene temperature kept at {t:g}, train.temperature_min ({wrong} held-out "
+                f"frames wrong; a lower one would sharpen the probabilities): {path}")
+    return f"scene temperature {t:.3g} fitted on the held-out frames: {path}"
+
+
 def fit_file(group: list[Path], run: RunContext, plan: StagePlan
-             ) -> tuple[float | None, int, int]:
+             ) -> tuple[float | None, int, int, int]:
     """The temperature of ``group[0]``'s model on the held-out frames, written into it (and
-    its links; ``None``, nothing written, without frames), the checkpoint's step and the
-    number of frames it was fitted on."""
+    its links; ``None``, nothing written, without frames), the checkpoint's step, the
+    number of frames it was fitted on and how many of them the model got wrong."""
     path = group[0]
     ckpt = read_checkpoint(path)
     model = build_model(plan.cfg.model, num_scenes=len(ckpt["scenes"]),
@@ -87,13 +97,14 @@ def fit_file(group: list[Path], run: RunContext, plan: StagePlan
     load_weights(model, ckpt, path)
     log_probs, labels = held_out_log_probs(model.to(run.device), plan, run,
                                            checkpoint_scenes(ckpt))
-    t = fit_temperature(log_probs, labels)
+    t = fit_temperature(log_probs, labels, lowest=plan.cfg.train.temperature_min)
     if t is None:
-        return None, int(ckpt["step"]), len(labels)
+        return None, int(ckpt["step"]), 0, 0
     save_checkpoint(build_checkpoint(**{**ckpt, "scene_temperature": t}), path)
     for other in group[1:]:
         atomic.link(path, other)
-    return t, int(ckpt["step"]), len(labels)
+    wrong = int(np.sum(np.argmax(log_probs, axis=-1) != labels))
+    return t, int(ckpt["step"]), len(labels), wrong
 
 
 def held_out_log_probs(model: torch.nn.Module, plan: StagePlan, run: RunContext,
