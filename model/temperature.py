@@ -8,8 +8,8 @@ pose, never changes.
 
 :func:`fit_temperature` picks the ``T`` that minimises the mean negative log-probability of
 the true scenes (a golden-section search over ``log T`` in :data:`LOG_T_RANGE`: the loss is
-unimodal there: the loss is convex in ``1 / T``; the search deterministic and cheap), at
-least a given floor. The training run fits it on its held-out frames
+convex in ``1 / T``, so unimodal there; the search is deterministic and cheap), no lower
+than a given floor. The training run fits it on its held-out frames
 (:mod:`msapr.train.temperature`), by default never below 1 (``train.temperature_min``),
 and stores it in the checkpoint as ``scene_temperature``; ``msapr eval``, ``msapr predict``
 and ``msapr export`` apply it.

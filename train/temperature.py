@@ -80,8 +80,9 @@ def _fitted_line(t: float | None, path: Path, lowest: float, wrong: int) -> str:
     if wrong == 0:
         return f"every held-out frame's scene right, the scene temperature left at 1: {path}"
     if t == lowest:
-        return (f"scene temperature kept at {t:g}, train.temperature_min ({wrong} held-out "
-                f"frames wrong; a lower one would sharpen the probabilities): {path}")
+        frames = f"{wrong} held-out frame{'s' if wrong > 1 else ''}"
+        return (f"scene temperature kept at {t:g}, train.temperature_min ({frames} wrong; "
+                f"a lower one would sharpen the probabilities): {path}")
     return f"scene temperature {t:.3g} fitted on the held-out frames: {path}"
 
 
