@@ -1,0 +1,121 @@
+"""How far a setting moves `tiny`'s per-scene results, against how far the seed alone does.
+
+Reads the ``--json`` files of ``bench/real_motion.py`` runs, several seeds per variant, and
+prints per scene the baseline variant's mean position and orientation ratio (to the mean-pose
+baseline) with the seeds' standard deviation, and for each other variant its means as a
+change from the baseline's, with the standard error of that change (from both variants'
+seed spreads) and the lowest scene accuracy over its seeds. A change smaller than about twice
+its standard error is not told apart from another draw of seeds.
+
+    python bench/seeds.py tiny=/tmp/a-s0.json,/tmp/a-s1.json,/tmp/a-s2.json \\
+        k3=/tmp/k3-s0.json,/tmp/k3-s1.json,/tmp/k3-s2.json
+
+The first ``NAME=FILE,...`` is the baseline; ``--json FILE`` writes the numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+
+def scene_rows(files: list[Path]) -> dict[str, list[tuple[float, float, float]]]:
+    """Per scene ``dataset/scene``: one ``(position ratio, orientation ratio, accuracy)``
+    per file (run), from its ``last`` checkpoint's results."""
+    rows: dict[str, list[tuple[float, float, float]]] = {}
+    for f in files:
+        try:
+            scenes = json.loads(f.read_text())["last"]["scenes"]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise SystemExit(f"{f}: not a `bench/real_motion.py --json` file ({e})") from None
+        for s in scenes:
+            rows.setdefault(s["scene"], []).append(
+                (s["position_ratio"], s["orientation_ratio"], s["scene_accuracy"]))
+    return rows
+
+
+def _mean_sd(x: list[float]) -> tuple[float, float]:
+    m = sum(x) / len(x)
+    sd = math.sqrt(sum((v - m) ** 2 for v in x) / (len(x) - 1)) if len(x) > 1 else math.nan
+    return m, sd
+
+
+def compare(groups: dict[str, list[Path]]) -> dict[str, dict]:
+    """Per scene: the baseline's (first group's) means and spreads, and each other group's
+    relative change in position and orientation with its standard error."""
+    names = list(groups)
+    data = {n: scene_rows(fs) for n, fs in groups.items()}
+    out: dict[str, dict] = {}
+    for scene, base in data[names[0]].items():
+        entry: dict[str, dict] = {}
+        ref = [_mean_sd([r[k] for r in base]) for k in (0, 1)]
+        for n in names:
+            runs = data[n].get(scene)
+            if not runs:
+                continue
+            cell = {"seeds": len(runs), "min_accuracy": min(r[2] for r in runs),
+                    "mean_accuracy": sum(r[2] for r in runs) / len(runs)}
+            for k, what in ((0, "position"), (1, "orientation")):
+                m, sd = _mean_sd([r[k] for r in runs])
+                (bm, bsd), nb = ref[k], len(base)
+                cell[what] = m
+                cell[f"{what}_sd"] = sd
+                cell[f"{what}_change"] = m / bm - 1
+                cell[f"{what}_change_se"] = math.sqrt(sd ** 2 / len(runs) + bsd ** 2 / nb) / bm
+            entry[n] = cell
+        out[scene] = entry
+    return out
+
+
+def markdown(table: dict[str, dict], names: list[str]) -> str:
+    head = f"| scene | {names[0]} |" + "".join(f" {n} |" for n in names[1:])
+    lines = [head, "|:--" * (len(names) + 1) + "|"]
+    for scene, entry in table.items():
+        b = entry[names[0]]
+        cells = [f"{b['position']:.3f} / {b['orientation']:.3f} (sd {b['position_sd']:.3f} / "
+                 f"{b['orientation_sd']:.3f}, {b['seeds']} seeds), lowest accuracy "
+                 f"{100 * b['min_accuracy']:.0f}%"]
+        for n in names[1:]:
+            c = entry.get(n)
+            cells.append("-" if c is None else
+                         f"{100 * c['position_change']:+.0f}% ± {100 * c['position_change_se']:.0f}"
+                         f" / {100 * c['orientation_change']:+.0f}% ± "
+                         f"{100 * c['orientation_change_se']:.0f}, lowest accuracy "
+                         f"{100 * c['min_accuracy']:.0f}% ({c['seeds']} seeds)")
+        lines.append(f"| {scene} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def parse_groups(args: list[str]) -> dict[str, list[Path]]:
+    groups: dict[str, list[Path]] = {}
+    for a in args:
+        name, sep, files = a.partition("=")
+        if not sep or not name or not files:
+            raise SystemExit(f"{a!r}: expected NAME=FILE[,FILE...]")
+        if name in groups:
+            raise SystemExit(f"{name!r} is given twice")
+        groups[name] = [Path(f) for f in files.split(",") if f]
+    if not groups:
+        raise SystemExit("give at least one NAME=FILE[,FILE...], the baseline first")
+    return groups
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("groups", nargs="+", metavar="NAME=FILE,...",
+                   help="a variant's run files, the baseline first")
+    p.add_argument("--json", type=Path, default=None, help="write the numbers here")
+    a = p.parse_args(argv)
+    groups = parse_groups(a.groups)
+    table = compare(groups)
+    print(markdown(table, list(groups)))
+    if a.json:
+        a.json.write_text(json.dumps(table, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
