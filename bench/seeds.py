@@ -28,12 +28,11 @@ def scene_rows(files: list[Path]) -> dict[str, list[tuple[float, float, float]]]
     rows: dict[str, list[tuple[float, float, float]]] = {}
     for f in files:
         try:
-            scenes = json.loads(f.read_text())["last"]["scenes"]
+            for s in json.loads(f.read_text())["last"]["scenes"]:
+                rows.setdefault(s["scene"], []).append(
+                    (s["position_ratio"], s["orientation_ratio"], s["scene_accuracy"]))
         except (OSError, ValueError, KeyError, TypeError) as e:
-            raise SystemExit(f"{f}: not a `bench/real_motion.py --json` file ({e})") from None
-        for s in scenes:
-            rows.setdefault(s["scene"], []).append(
-                (s["position_ratio"], s["orientation_ratio"], s["scene_accuracy"]))
+            raise SystemExit(f"{f}: not a `bench/real_motion.py --json` file ({e!r})") from None
     return rows
 
 
@@ -92,12 +91,13 @@ def markdown(table: dict[str, dict], names: list[str]) -> str:
 def parse_groups(args: list[str]) -> dict[str, list[Path]]:
     groups: dict[str, list[Path]] = {}
     for a in args:
-        name, sep, files = a.partition("=")
-        if not sep or not name or not files:
+        name, _, files = a.partition("=")
+        paths = [Path(f) for f in files.split(",") if f]
+        if not name or not paths:
             raise SystemExit(f"{a!r}: expected NAME=FILE[,FILE...]")
         if name in groups:
             raise SystemExit(f"{name!r} is given twice")
-        groups[name] = [Path(f) for f in files.split(",") if f]
+        groups[name] = paths
     if not groups:
         raise SystemExit("give at least one NAME=FILE[,FILE...], the baseline first")
     return groups

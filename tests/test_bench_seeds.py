@@ -34,8 +34,12 @@ def test_change_and_its_standard_error_come_from_both_variants_seeds(tmp_path, c
 
 
 def test_bad_arguments_name_what_is_wrong(tmp_path):
-    with pytest.raises(SystemExit, match="expected NAME=FILE"):
-        seeds.main(["nofiles"])
+    for bad in ("nofiles", "a=,"):
+        with pytest.raises(SystemExit, match="expected NAME=FILE"):
+            seeds.main([bad])
     (tmp_path / "x.json").write_text("{}")
     with pytest.raises(SystemExit, match=r"x\.json: not a `bench/real_motion\.py --json` file"):
         seeds.main([f"a={tmp_path / 'x.json'}"])
+    (tmp_path / "y.json").write_text('{"last": {"scenes": [{"scene": "indoor/room"}]}}')
+    with pytest.raises(SystemExit, match=r"y\.json: not a .*position_ratio"):
+        seeds.main([f"a={tmp_path / 'y.json'}"])
