@@ -11,7 +11,11 @@ implementation reads) and in a pack as 341x256 JPEGs (quality 95, ``msapr pack``
   stream's own kind (msapr.pipeline.forked), where the stream's work runs, each measurement
   paired with a one-worker stream measurement right after it (``--pairs`` per round);
   ``ratio_w1_vs_decode_only_worker`` is the median of the pairs' ratios (``cpu_ratio_...``:
-  per CPU second of the worker);
+  per CPU second of the worker). The stream decodes only each image's crop where a
+  libjpeg-turbo 3 library is found (``data.region_decode``; ``region_decoder`` names the
+  library, null if none): ``stream_w1_whole_images_per_s`` and
+  ``ratio_w1_whole_vs_decode_only_worker`` are the same stream decoding whole images, in
+  the same pairs;
 * ``per_file_images_per_s``: a reference-style per-file loader: open the PNG file, decode,
   resize the short side to 256, random crop 224, colour jitter (0.5, 0.5, 0.5, 0.2) and
   normalise, per sample, with PIL and numpy;
@@ -341,11 +345,14 @@ def main() -> None:
 
     import torch
     from msapr.manifests.images import decode_image
+    from msapr.manifests.jpeg_region import region_decoder
 
     torch.set_num_threads(1)  # one core per measured loader, as a loader worker has
     out: dict = {"images": args.images, "recipe": "stored 341x256 JPEG q95 -> 224 crop",
                  "cpu_count": os.cpu_count(), "python": platform.python_version(),
                  "torch": torch.__version__}
+    found = region_decoder()
+    out["region_decoder"] = found.path if found is not None else None
     rounds: list[dict[str, float]] = []
     with tempfile.TemporaryDirectory() as tmp, contextlib.ExitStack() as stack:
         t = time.perf_counter()
@@ -392,19 +399,24 @@ def main() -> None:
                 main_rate = rate(lambda b: decode_image(b, "jpg"), jpgs, args.batches * 8 / 1e3)
                 d = decode_worker_rate(jpgs, args.batches)
                 m = stream_rate(pack, 1, args.batches)
+                whole = stream_rate(pack, 1, args.batches, region_decode=False)
                 triples.append((*main_rate, d["wall"], d["worker_cpu"], m["wall"],
-                                m["worker_cpu"]))
+                                m["worker_cpu"], whole["wall"], whole["worker_cpu"]))
             a = np.array(triples)
             for j, key in enumerate(("decode_only_images_per_s", "decode_only_images_per_cpu_s",
                                      "decode_only_worker_images_per_s",
                                      "decode_only_worker_images_per_cpu_s",
                                      "stream_w1_images_per_s",
-                                     "stream_w1_images_per_worker_cpu_s")):
+                                     "stream_w1_images_per_worker_cpu_s",
+                                     "stream_w1_whole_images_per_s",
+                                     "stream_w1_whole_images_per_worker_cpu_s")):
                 r[key] = float(np.median(a[:, j]))
             r["ratio_w1_vs_decode_only"] = float(np.median(a[:, 4] / a[:, 0]))
             r["cpu_ratio_w1_vs_decode_only"] = float(np.median(a[:, 5] / a[:, 1]))
             r["ratio_w1_vs_decode_only_worker"] = float(np.median(a[:, 4] / a[:, 2]))
             r["cpu_ratio_w1_vs_decode_only_worker"] = float(np.median(a[:, 5] / a[:, 3]))
+            r["ratio_w1_whole_vs_decode_only_worker"] = float(np.median(a[:, 6] / a[:, 2]))
+            r["cpu_ratio_w1_whole_vs_decode_only_worker"] = float(np.median(a[:, 7] / a[:, 3]))
             for w in (0, 2):
                 m = stream_rate(pack, w, args.batches)
                 r[f"stream_w{w}_images_per_s"] = m["wall"]

@@ -246,6 +246,9 @@ class DataConfig:
     val_fraction: float = 0.05
     val_by: ValBy = "frame"
     decode_scale: bool = True  # reduced-size JPEG decoding where the crop allows
+    # A JPEG of which the view keeps a crop decodes only that window, the same pixels, where
+    # a libjpeg-turbo 3 library is found (msapr.manifests.jpeg_region; `msapr[jpeg]`).
+    region_decode: bool = True
     # Draws per epoch; 0: the smallest count in which every scene is drawn, in expectation,
     # at least as often as it has samples (max_s n_s / p_s; natural: the sample count).
     epoch_samples: int = 0

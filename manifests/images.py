@@ -18,6 +18,7 @@ from typing import BinaryIO
 
 import numpy as np
 from msapr.config.errors import MsaprError
+from msapr.manifests.jpeg_region import region_decoder
 from msapr.storage.regular import NotARegularFile, open_regular_file
 from PIL import Image, UnidentifiedImageError
 
@@ -223,3 +224,23 @@ def decode_image(data: bytes, ext: str, *, resize_short: int = 0,
             raise
         except Exception as e:  # OSError, SyntaxError, ValueError, Image.DecompressionBombError
             raise ImageFault(f"cannot decode the {fmt} image ({e})") from None
+
+
+def decode_jpeg_window(data: bytes, size: tuple[int, int], window: tuple[int, int, int],
+                       resize_short: int = 0) -> np.ndarray | None:
+    """The ``crop x crop`` square at ``window = (top, left, crop)`` of the JPEG ``data``,
+    which is ``size = (height, width)``, decoding only that part of it
+    (:mod:`msapr.manifests.jpeg_region`): the pixels of :func:`decode_image` cut afterwards,
+    as a view that the next call overwrites. None where that cannot be done (no libjpeg-turbo
+    3 library, an image that ``resize_short`` shrinks, a kind of JPEG that library is not used
+    for, or a damaged image): the caller then decodes the whole image, which names the
+    fault."""
+    height, width = size
+    if (resized_size(width, height, resize_short) != (width, height)
+            or not has_signature(data, "jpg") or width * height > max_pixels()):
+        return None
+    decoder = region_decoder()
+    if decoder is None:
+        return None
+    top, left, crop = window
+    return decoder.decode(data, size, top, left, (crop, crop))

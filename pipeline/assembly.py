@@ -12,6 +12,7 @@ from collections.abc import Iterator
 
 import numpy as np
 from msapr.config.errors import MsaprError
+from msapr.manifests.images import resized_size
 from msapr.pipeline.crops import crop_window, focal_px, turned_orientations
 from msapr.pipeline.cursors import BlockShuffle, OnceCursor
 from msapr.pipeline.decode import (
@@ -124,37 +125,46 @@ class BatchMaker(IterableDataset):
         labels = _Labels(self.view)
         skipped: list[tuple[str, str]] = []
         for draws, raw in zip(u, samples, strict=True):
-            d = self._decoded(raw, verify)
+            window = self._window(raw, draws)
+            d = self._decoded(raw, verify, window)
             if d is None:
                 skipped.append((raw.shard, raw.error))
                 continue
-            image, window = self._cut(d.image, draws)
-            out[len(labels.keys)] = image
+            out[len(labels.keys)] = d.image
             labels.add(raw, d, window)
-            del d, image  # the decoder's next output reuses this memory, still in cache
+            del d  # the decoder's next output reuses this memory, still in cache
         return self._wire(out, k, g, labels, skipped)
 
-    def _decoded(self, raw: RawSample, verify: bool) -> Decoded | None:
-        """The decoded sample, or None for a malformed one (``raw.error`` then says why)."""
+    def _decoded(self, raw: RawSample, verify: bool, window: Window) -> Decoded | None:
+        """The decoded sample cut to ``window``, or None for a malformed one (``raw.error``
+        then says why)."""
         if raw.error is None:
+            size = self.view.image_size
             try:
                 return decode_sample(raw, self.identities[raw.scene],
                                      resize_short=self.view.resize_short,
-                                     decode_scale=self.policy.decode_scale, verify=verify)
+                                     decode_scale=self.policy.decode_scale, verify=verify,
+                                     window=None if size is None else (*window[:2], size),
+                                     region_decode=self.policy.region_decode)
             except ShardError as e:
                 if self.policy.on_error == "fail":
                     raise ShardError(f"{e}; {self.policy.hint}") from None
                 raw.error = str(e)
         return None
 
-    def _cut(self, image: np.ndarray, draws: list[float]) -> tuple[np.ndarray, Window]:
-        """The view's window of ``image`` and where it lies (all of it without a crop)."""
-        h, w = image.shape[:2]
+    def _window(self, raw: RawSample, draws: list[float]) -> Window:
+        """Where the view's window of ``raw``'s image lies (all of it without a crop), from
+        the manifest's size of the image (which decoding checks)."""
+        if raw.error is not None:
+            return (0, 0, 0, 0)
+        i = raw.row
+        w, h = resized_size(int(raw.index.width[i]), int(raw.index.height[i]),
+                            self.view.resize_short)
         size = self.view.image_size
         if size is None:
-            return image, (0, 0, h, w)
+            return (0, 0, h, w)
         y, x = crop_window(h, w, size, self.view.crop == "centre", draws, self.view.crop_shift)
-        return image[y:y + size, x:x + size], (y, x, h, w)
+        return (y, x, h, w)
 
     def _wire(self, out: np.ndarray, k: int, g: int, labels: _Labels,
               skipped: list[tuple[str, str]]) -> WireBatch:

@@ -23,7 +23,9 @@ fetched again (and the stream goes on), an uncached object whose sha256 is not t
 index's is said to have changed in the bucket (with the command that uploads it again).
 
 Images decode with :func:`msapr.manifests.images.decode_image` (libjpeg-turbo for JPEGs,
-reduced-size DCT decoding where the stream's resize allows).
+reduced-size DCT decoding where the stream's resize allows); a JPEG of which the stream
+keeps only a crop decodes just that window where a libjpeg-turbo 3 library is found
+(:mod:`msapr.manifests.jpeg_region`, ``data.region_decode``), the same pixels.
 
 With ``data.verify`` (:func:`decode_sample`'s ``verify``) each sample is also checked
 against its manifest row as it is read: its label member must say the row's scene, pose and
@@ -45,7 +47,7 @@ import numpy as np
 from msapr.config.errors import MsaprError
 from msapr.config.run import DataConfig
 from msapr.manifests import sample
-from msapr.manifests.images import ImageFault, decode_image, resized_size
+from msapr.manifests.images import ImageFault, decode_image, decode_jpeg_window, resized_size
 from msapr.manifests.shards import ShardReadError, ShardTruncated, read_image_at, read_sample_at
 from msapr.pipeline.selection import Shard
 from msapr.storage.cache import CacheError, ShardCache
@@ -66,7 +68,8 @@ class ShardError(MsaprError):
 @dataclass(frozen=True)
 class ReadPolicy:
     """How a stream's loader workers read and decode samples (plain data: each worker gets a
-    copy). ``on_error``, ``verify``, ``decode_scale``: the ``data`` settings of those names;
+    copy). ``on_error``, ``verify``, ``decode_scale``, ``region_decode``: the ``data``
+    settings of those names;
     ``hint``: what an error about a malformed sample tells the user to do; ``cache``: where
     remote shards are kept (``data.cache_dir``; None: read directly); ``retry``: how remote
     reads are retried (``data.io_retries``)."""
@@ -74,6 +77,7 @@ class ReadPolicy:
     on_error: str = "fail"
     verify: str = "never"
     decode_scale: bool = True
+    region_decode: bool = True
     hint: str = SKIP_HINT
     cache: ShardCache | None = None
     retry: Retry = field(default_factory=Retry)
@@ -83,7 +87,8 @@ class ReadPolicy:
         cache = (ShardCache(cfg.cache_dir, int(cfg.cache_max_gb * 1e9)) if cfg.cache_dir
                  else None)
         return cls(on_error=cfg.on_error, verify=cfg.verify, decode_scale=cfg.decode_scale,
-                   hint=hint, cache=cache, retry=Retry(attempts=cfg.io_retries + 1))
+                   region_decode=cfg.region_decode, hint=hint, cache=cache,
+                   retry=Retry(attempts=cfg.io_retries + 1))
 
 
 @dataclass(slots=True)
@@ -239,11 +244,14 @@ class Decoded:
 
 
 def decode_sample(raw: RawSample, identity: tuple[str, str], *, resize_short: int = 0,
-                  decode_scale: bool = True, verify: bool = False) -> Decoded:
+                  decode_scale: bool = True, verify: bool = False,
+                  window: tuple[int, int, int] | None = None,
+                  region_decode: bool = True) -> Decoded:
     """Decode one checked sample of scene ``identity``, its label from the manifest row;
     raises :class:`ShardError` naming the shard and key when its content is malformed, or
     (``verify``: ``data.verify``) when its label member or image bytes are not the
-    manifest's."""
+    manifest's. ``window = (top, left, size)``: only that square of the (resized) image is
+    returned, decoded alone where ``region_decode`` and the image allow."""
     index, i = raw.index, raw.row
     width, height = int(index.width[i]), int(index.height[i])
     position, orientation = index.position[i], index.orientation[i]
@@ -258,15 +266,15 @@ def decode_sample(raw: RawSample, identity: tuple[str, str], *, resize_short: in
             if why:
                 raise ValueError(why)
         ext = sample.image_ext(raw.fields)
-        image = decode_image(raw.fields[ext], ext, resize_short=resize_short,
-                             decode_scale=decode_scale)
-        if image.shape != (height, width, 3):  # resized, or not the manifest's image
-            w, h = resized_size(width, height, resize_short)
-            if image.shape != (h, w, 3):
-                raise ValueError(f"the image decodes to shape {image.shape}, the manifest's "
-                                 f"{width}x{height} RGB"
-                                 + (f" resized to {w}x{h}" if (w, h) != (width, height)
-                                    else ""))
+        image = None
+        if window is not None and region_decode and ext == "jpg":
+            image = decode_jpeg_window(raw.fields[ext], (height, width), window, resize_short)
+        if image is None:
+            image = _decoded_whole(raw.fields[ext], ext, (height, width), resize_short,
+                                   decode_scale)
+            if window is not None:
+                top, left, size = window
+                image = image[top:top + size, left:left + size]
         # After decoding: a broken image says how it is broken. A remote image read without
         # a cache was hashed already (read_selected).
         if verify and not raw.hashed and (
@@ -276,3 +284,18 @@ def decode_sample(raw: RawSample, identity: tuple[str, str], *, resize_short: in
     except (ValueError, ImageFault) as e:
         raise ShardError(_malformed(raw.shard, raw.key, str(e))) from None
     return Decoded(image, position, orientation)
+
+
+def _decoded_whole(data: bytes, ext: str, size: tuple[int, int], resize_short: int,
+                   decode_scale: bool) -> np.ndarray:
+    """The whole image, checked to be the manifest's ``size = (height, width)`` (resized by
+    ``resize_short``); raises ValueError or ImageFault."""
+    height, width = size
+    image = decode_image(data, ext, resize_short=resize_short, decode_scale=decode_scale)
+    if image.shape != (height, width, 3):  # resized, or not the manifest's image
+        w, h = resized_size(width, height, resize_short)
+        if image.shape != (h, w, 3):
+            raise ValueError(f"the image decodes to shape {image.shape}, the manifest's "
+                             f"{width}x{height} RGB"
+                             + (f" resized to {w}x{h}" if (w, h) != (width, height) else ""))
+    return image

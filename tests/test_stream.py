@@ -732,6 +732,32 @@ def test_the_verify_setting_never_changes_the_batches(packs):
             assert torch.equal(x["position"], y["position"])
 
 
+def test_decoding_only_the_crop_never_changes_the_batches(tmp_path, monkeypatch):
+    """data.region_decode: the crops decoded alone are the crops of whole decodes."""
+    from msapr.manifests import jpeg_region
+
+    pack = write_pack(tmp_path / "p", {("d", "a"): [10], ("d", "b"): [7]},
+                      size=lambda i: (70, 52) if i % 3 else (64, 64))
+    got = {}
+    for region in (True, False):
+        s = SceneStream([pack], cfg(workers=2, region_decode=region), batch_size=4,
+                        image_size=40, seed=5, mode="infinite")
+        got[region] = take(s, 2 * s.batches_per_epoch)
+    assert keys_of(got[True]) == keys_of(got[False])
+    assert torch.equal(_images(got[True]), _images(got[False]))
+    if jpeg_region.region_decoder() is None:
+        pytest.skip("no libjpeg-turbo 3 library here: both streams decoded whole images")
+    calls = []
+    decode = jpeg_region.RegionDecoder.decode
+    monkeypatch.setattr(jpeg_region.RegionDecoder, "decode",
+                        lambda self, *a: calls.append(a) or decode(self, *a))
+    main = {region: take(SceneStream([pack], cfg(workers=0, region_decode=region),
+                                     batch_size=4, image_size=40, seed=5, mode="infinite"), 3)
+            for region in (False, True)}
+    assert torch.equal(_images(main[True]), _images(main[False]))
+    assert len(calls) == 12  # every image of the three batches was cut by the library
+
+
 def _live_children() -> set[int]:
     """PIDs of this process's children that have not ended (zombies are ended, unreaped)."""
     kids = set()

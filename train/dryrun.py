@@ -7,7 +7,10 @@ The plan is :mod:`msapr.train.plan`'s, the very one the loop runs. JSON (docs/tr
                  "lr_gamma", "weight_decay", "crop", "color_jitter", "loss": {"s_x", "s_q",
                  "learned"}, "frozen", "trainable_parameters",
                  "scenes": [{"dataset", "scene", "n_train", "p", "draws_per_epoch"}]}],
-     "total_steps", "world_size"}
+     "total_steps", "world_size", "jpeg_windows"}
+
+``jpeg_windows``: the libjpeg-turbo 3 library that decodes the JPEG crops alone
+(``data.region_decode``), or null where the crops are cut from whole decodes.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from msapr.config.run import RunConfig
+from msapr.manifests.jpeg_region import region_decoder
 from msapr.model.checkpoint import checkpoint_scenes
 from msapr.storage.remote import location
 from msapr.train import distributed, incremental
@@ -34,8 +38,10 @@ def dry_run_plan(cfg: RunConfig, packs: Sequence[Path | str], *,
     if source is not None:
         scenes = incremental.merged_scenes(checkpoint_scenes(source), scenes)
     stages = [p.describe(stage_model(p.cfg, len(scenes))) for p in plans]
+    windows = region_decoder() if cfg.data.region_decode else None
     return {"stages": stages, "total_steps": sum(p.steps for p in plans),
-            "world_size": env.world_size}
+            "world_size": env.world_size,
+            "jpeg_windows": windows.path if windows is not None else None}
 
 
 def render_plan(plan: dict[str, Any]) -> str:
@@ -63,4 +69,9 @@ def render_plan(plan: dict[str, Any]) -> str:
             lines.append(f"    {s['dataset']}/{s['scene']}: {s['n_train']} frames, p "
                          f"{s['p']:.4f}, {s['draws_per_epoch']:g} draws per epoch")
     lines.append(f"{plan['total_steps']} steps in all on {plan['world_size']} rank(s)")
+    if plan.get("jpeg_windows"):
+        lines.append(f"JPEG crops decode alone (data.region_decode) with {plan['jpeg_windows']}")
+    else:
+        lines.append("JPEG crops are cut from whole decodes (data.region_decode off, or no "
+                     "libjpeg-turbo 3 library found: pip install \"msapr[jpeg]\")")
     return "\n".join(lines)

@@ -29,7 +29,7 @@ RESUMABLE_CHANGES = {
     "train.steps", "train.epochs", "train.log_every", "train.val_every",
     "train.checkpoint_every", "train.keep_checkpoints", "train.threads", "train.loggers",
     "data.cache_dir", "data.cache_max_gb", "data.io_retries", "data.storage_options",
-    "data.verify", "train.fit_temperature", "train.temperature_min",
+    "data.verify", "data.region_decode", "train.fit_temperature", "train.temperature_min",
     *(f"train.logger_options.{k}" for k in (
         "run_name", "mlflow_tracking_uri", "mlflow_experiment", "wandb_project", "wandb_entity",
         "wandb_mode")),
