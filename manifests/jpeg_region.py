@@ -20,7 +20,7 @@ way; anything else, or any error or warning from the library, returns None and t
 decodes the whole image as before (which names what is wrong with a broken one).
 
 The TurboJPEG API reports errors by return value, never by ``longjmp``, so calling it from
-Python is safe; each process (each forked loader worker) opens its own handle.
+Python is safe; each process (each forked loader worker) and thread opens its own handle.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ import ctypes
 import ctypes.util
 import glob
 import os
+import threading
 from importlib import metadata
 
 import numpy as np
@@ -140,7 +141,7 @@ class RegionDecoder:
         buffer (valid until the next call), or None where this decoder does not take the
         image (the caller then decodes it whole)."""
         lib, h = self.lib, self.handle
-        if lib.tj3DecompressHeader(h, data, len(data)) != 0:
+        if not isinstance(data, bytes) or lib.tj3DecompressHeader(h, data, len(data)) != 0:
             return None
         height, width = size
         if (lib.tj3Get(h, _PARAM_WIDTH), lib.tj3Get(h, _PARAM_HEIGHT)) != (width, height):
@@ -169,13 +170,15 @@ class RegionDecoder:
         return out[top - y0:top - y0 + ch, left - x0:left - x0 + cw]
 
 
-_decoders: dict[int, RegionDecoder | None] = {}  # per process; None: no library found
+# Per process and thread (a handle and its buffer serve one caller at a time); None: no
+# library found.
+_decoders: dict[tuple[int, int], RegionDecoder | None] = {}
 
 
 def region_decoder() -> RegionDecoder | None:
-    """This process's decoder, or None when no TurboJPEG 3 library is found."""
-    pid = os.getpid()
-    if pid not in _decoders:
+    """This thread's decoder, or None when no TurboJPEG 3 library is found."""
+    key = (os.getpid(), threading.get_ident())
+    if key not in _decoders:
         found = find_library()
-        _decoders[pid] = RegionDecoder(*found) if found is not None else None
-    return _decoders[pid]
+        _decoders[key] = RegionDecoder(*found) if found is not None else None
+    return _decoders[key]

@@ -89,3 +89,22 @@ def test_the_library_setting_names_itself_when_it_is_wrong(monkeypatch, tmp_path
         pytest.skip("no libjpeg-turbo 3 library here (pip install 'msapr[jpeg]')")
     monkeypatch.setenv(jpeg_region.LIBRARY_ENV, found[1])
     assert jpeg_region.find_library()[1] == found[1]
+
+
+def test_threads_each_decode_with_their_own_handle():
+    _decoder()
+    from concurrent.futures import ThreadPoolExecutor
+
+    images = [_jpeg(_photo(96, 80, seed)) for seed in range(4)]
+    wholes = [decode_image(data, "jpg") for data in images]
+
+    def windows(k: int) -> bool:
+        for r in range(50):
+            top, left = (r * 7 + k) % 17, (r * 5 + k) % 33
+            got = decode_jpeg_window(images[k], (80, 96), (top, left, 63))
+            if not np.array_equal(got, wholes[k][top:top + 63, left:left + 63]):
+                return False
+        return True
+
+    with ThreadPoolExecutor(4) as pool:
+        assert all(pool.map(windows, range(4)))
