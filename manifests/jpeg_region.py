@@ -108,11 +108,26 @@ def find_library() -> tuple[ctypes.CDLL, str] | None:
                              "it and msapr looks for one itself (data.region_decode=false "
                              "decodes whole images)")
         return lib, asked
-    for path in _wheel_libraries() + _system_libraries():
-        lib = _open(path)
-        if lib is not None:
-            return lib, path
+    for candidates in (_wheel_libraries, _system_libraries):  # the system's only if needed
+        for path in candidates():
+            lib = _open(path)
+            if lib is not None:
+                return lib, path
     return None
+
+
+_UNSEARCHED = object()
+_library: object = _UNSEARCHED  # what library() found; forked workers inherit it
+
+
+def library() -> tuple[ctypes.CDLL, str] | None:
+    """:func:`find_library`'s answer, searched once per process tree: a stream calls this
+    before its workers fork, so a bad ``MSAPR_TURBOJPEG`` stops it at once and the workers
+    search nothing."""
+    global _library
+    if _library is _UNSEARCHED:
+        _library = find_library()
+    return _library  # type: ignore[return-value]
 
 
 class RegionDecoder:
@@ -179,6 +194,6 @@ def region_decoder() -> RegionDecoder | None:
     """This thread's decoder, or None when no TurboJPEG 3 library is found."""
     key = (os.getpid(), threading.get_ident())
     if key not in _decoders:
-        found = find_library()
+        found = library()
         _decoders[key] = RegionDecoder(*found) if found is not None else None
     return _decoders[key]

@@ -32,6 +32,7 @@ from typing import Any
 
 import torch
 from msapr.config.run import DataConfig
+from msapr.manifests import jpeg_region
 from msapr.pipeline.assembly import BatchMaker
 from msapr.pipeline.decode import ReadPolicy, ShardError
 from msapr.pipeline.mixing import epoch_samples, scene_probabilities
@@ -231,6 +232,8 @@ class SceneStream:
 
     def _maker(self, start: int, end: int | None, ring: ImageRing | None) -> BatchMaker:
         policy = ReadPolicy.from_data(self.cfg, self.spec.hint)
+        if policy.region_decode:
+            jpeg_region.library()  # searched here, before the workers fork
         return BatchMaker(self.selection, self.schedule, self.view, policy, self.image_hw,
                           (start, end), ring)
 

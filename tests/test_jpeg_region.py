@@ -108,3 +108,21 @@ def test_threads_each_decode_with_their_own_handle():
 
     with ThreadPoolExecutor(4) as pool:
         assert all(pool.map(windows, range(4)))
+
+
+def test_a_stream_stops_at_once_on_a_wrong_library_setting(monkeypatch, tmp_path):
+    from msapr.config.run import DataConfig
+    from msapr.pipeline.stream import SceneStream
+    from stream_packs import write_pack
+
+    pack = write_pack(tmp_path / "p", {("d", "a"): [6]}, size=lambda i: (40, 32))
+    monkeypatch.setattr(jpeg_region, "_library", jpeg_region._UNSEARCHED)
+    monkeypatch.setenv(jpeg_region.LIBRARY_ENV, str(tmp_path / "missing.so"))
+    stream = SceneStream([pack], DataConfig(workers=2, val_fraction=0), batch_size=2,
+                         image_size=24)
+    with pytest.raises(MsaprError, match=r"MSAPR_TURBOJPEG=.*missing.so: not a libjpeg-turbo 3"):
+        next(iter(stream.loader()))
+    # data.region_decode=false never looks for the library
+    off = SceneStream([pack], DataConfig(workers=0, val_fraction=0, region_decode=False),
+                      batch_size=2, image_size=24)
+    assert next(iter(off.loader()))["image"].shape == (2, 3, 24, 24)
