@@ -4,8 +4,9 @@ conversion of any image mode to 8-bit RGB, the pixel limit, and decoding to arra
 Used by `pack` (encode), the stream and `verify` (decode stored samples) and `predict`
 (users' own files), so every path sees the same pixels for the same file.
 
-Only Pillow, numpy and (when installed) kornia_rs: no torch, so `pack` and `verify` workers
-start in a fraction of a second.
+Only Pillow, numpy, kornia_rs (when installed) and libjpeg-turbo 3 through ctypes (when
+found, for windows: :mod:`msapr.manifests.jpeg_region`): no torch, so `pack` and `verify`
+workers start in a fraction of a second.
 """
 
 from __future__ import annotations
