@@ -345,14 +345,14 @@ def main() -> None:
 
     import torch
     from msapr.manifests.images import decode_image
-    from msapr.manifests.jpeg_region import region_decoder
+    from msapr.manifests.jpeg_region import library
 
     torch.set_num_threads(1)  # one core per measured loader, as a loader worker has
     out: dict = {"images": args.images, "recipe": "stored 341x256 JPEG q95 -> 224 crop",
                  "cpu_count": os.cpu_count(), "python": platform.python_version(),
                  "torch": torch.__version__}
-    found = region_decoder()
-    out["region_decoder"] = found.path if found is not None else None
+    found = library()
+    out["region_decoder"] = found[1] if found is not None else None
     rounds: list[dict[str, float]] = []
     with tempfile.TemporaryDirectory() as tmp, contextlib.ExitStack() as stack:
         t = time.perf_counter()

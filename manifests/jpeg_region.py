@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import glob
 import os
 import threading
@@ -116,18 +117,12 @@ def find_library() -> tuple[ctypes.CDLL, str] | None:
     return None
 
 
-_UNSEARCHED = object()
-_library: object = _UNSEARCHED  # what library() found; forked workers inherit it
-
-
+@functools.cache
 def library() -> tuple[ctypes.CDLL, str] | None:
     """:func:`find_library`'s answer, searched once per process tree: a stream calls this
-    before its workers fork, so a bad ``MSAPR_TURBOJPEG`` stops it at once and the workers
-    search nothing."""
-    global _library
-    if _library is _UNSEARCHED:
-        _library = find_library()
-    return _library  # type: ignore[return-value]
+    before its workers fork (they inherit the answer), so a bad ``MSAPR_TURBOJPEG`` stops it
+    at once and the workers search nothing."""
+    return find_library()
 
 
 class RegionDecoder:

@@ -84,7 +84,8 @@ def test_the_library_setting_names_itself_when_it_is_wrong(monkeypatch, tmp_path
     with pytest.raises(MsaprError, match=r"MSAPR_TURBOJPEG=.*libturbojpeg.so.0: not a "
                                          r"libjpeg-turbo 3 .* or unset it"):
         jpeg_region.find_library()
-    found = (monkeypatch.delenv(jpeg_region.LIBRARY_ENV), jpeg_region.find_library())[1]
+    monkeypatch.delenv(jpeg_region.LIBRARY_ENV)
+    found = jpeg_region.find_library()
     if found is None:
         pytest.skip("no libjpeg-turbo 3 library here (pip install 'msapr[jpeg]')")
     monkeypatch.setenv(jpeg_region.LIBRARY_ENV, found[1])
@@ -116,7 +117,7 @@ def test_a_stream_stops_at_once_on_a_wrong_library_setting(monkeypatch, tmp_path
     from stream_packs import write_pack
 
     pack = write_pack(tmp_path / "p", {("d", "a"): [6]}, size=lambda i: (40, 32))
-    monkeypatch.setattr(jpeg_region, "_library", jpeg_region._UNSEARCHED)
+    jpeg_region.library.cache_clear()  # searched again, under the setting below
     monkeypatch.setenv(jpeg_region.LIBRARY_ENV, str(tmp_path / "missing.so"))
     stream = SceneStream([pack], DataConfig(workers=2, val_fraction=0), batch_size=2,
                          image_size=24)

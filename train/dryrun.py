@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from msapr.config.run import RunConfig
-from msapr.manifests.jpeg_region import region_decoder
+from msapr.manifests.jpeg_region import library
 from msapr.model.checkpoint import checkpoint_scenes
 from msapr.storage.remote import location
 from msapr.train import distributed, incremental
@@ -38,10 +38,10 @@ def dry_run_plan(cfg: RunConfig, packs: Sequence[Path | str], *,
     if source is not None:
         scenes = incremental.merged_scenes(checkpoint_scenes(source), scenes)
     stages = [p.describe(stage_model(p.cfg, len(scenes))) for p in plans]
-    windows = region_decoder() if cfg.data.region_decode else None
+    windows = library() if cfg.data.region_decode else None
     return {"stages": stages, "total_steps": sum(p.steps for p in plans),
             "world_size": env.world_size,
-            "jpeg_windows": windows.path if windows is not None else None}
+            "jpeg_windows": windows[1] if windows is not None else None}
 
 
 def render_plan(plan: dict[str, Any]) -> str:
