@@ -11,6 +11,15 @@ its standard error is not told apart from another draw of seeds.
         k3=/tmp/k3-s0.json,/tmp/k3-s1.json,/tmp/k3-s2.json
 
 The first ``NAME=FILE,...`` is the baseline; ``--json FILE`` writes the numbers.
+
+``--margin 0.05`` asks what a bar of "within 5% of the baseline on every scene measure" can
+tell at these seed counts. For each variant it prints how many measures (a scene's
+position or orientation) moved by more than the margin, how many would on average if the
+variant changed nothing at all (each measure's seed spread, both variants' pooled, against
+the margin), the chance that such a no-change variant stays within it on every measure,
+at these seed counts and at 2, 4 and 8 times them, the mean change over all measures, and
+the sum of the squared changes in standard errors, which under no change follows a
+chi-squared law with one degree of freedom per measure (its 95th percentile beside it).
 """
 
 from __future__ import annotations
@@ -88,6 +97,58 @@ def markdown(table: dict[str, dict], names: list[str]) -> str:
     return "\n".join(lines)
 
 
+def _normal_cdf(z: float) -> float:
+    return 0.5 * (1 + math.erf(z / math.sqrt(2)))
+
+
+def chi2_95(dof: int) -> float:
+    """The 95th percentile of the chi-squared law (Wilson and Hilferty's approximation,
+    within 1% from 3 degrees of freedom up)."""
+    a = 2 / (9 * dof)
+    return dof * (1 - a + 1.6449 * math.sqrt(a)) ** 3
+
+
+def margin_check(table: dict[str, dict], base: str, name: str, margin: float) -> dict:
+    """What "within ``margin`` on every measure" tells for variant ``name`` against ``base``:
+    see the module docstring. Needs two or more seeds of each."""
+    spreads, changes, z2 = [], [], 0.0
+    for entry in table.values():
+        b, v = entry[base], entry.get(name)
+        if v is None:
+            continue
+        for what in ("position", "orientation"):
+            pooled = math.sqrt((b[f"{what}_sd"] ** 2 + v[f"{what}_sd"] ** 2) / 2) / b[what]
+            spreads.append((pooled, b["seeds"], v["seeds"]))
+            changes.append(v[f"{what}_change"])
+            z2 += (v[f"{what}_change"] / v[f"{what}_change_se"]) ** 2
+
+    def no_change(times: int) -> tuple[float, float]:
+        probs = [2 * (1 - _normal_cdf(margin / (sd * math.sqrt(1 / (times * na)
+                                                                + 1 / (times * nb)))))
+                 for sd, na, nb in spreads]
+        return sum(probs), math.prod(1 - q for q in probs)
+
+    mean = sum(changes) / len(changes)
+    sd = math.sqrt(sum((c - mean) ** 2 for c in changes) / (len(changes) - 1))
+    expected = no_change(1)[0]
+    return {"measures": len(changes), "beyond": sum(abs(c) > margin for c in changes),
+            "worse_beyond": sum(c > margin for c in changes),
+            "expected_beyond_if_no_change": expected,
+            "all_within_if_no_change": {t: no_change(t)[1] for t in (1, 2, 4, 8)},
+            "mean_change": mean, "mean_change_se": sd / math.sqrt(len(changes)),
+            "sum_z2": z2, "sum_z2_95": chi2_95(len(changes))}
+
+
+def margin_text(name: str, m: dict, margin: float) -> str:
+    chances = ", ".join(f"{t}x {100 * q:.2g}%" for t, q in m["all_within_if_no_change"].items())
+    return (f"{name}: {m['beyond']} of {m['measures']} measures beyond ±{100 * margin:.0f}% "
+            f"({m['worse_beyond']} worse); a variant that changed nothing would put "
+            f"{m['expected_beyond_if_no_change']:.1f} beyond on average, and stay within on "
+            f"all {m['measures']} with chance (at these seed counts and multiples) {chances}; "
+            f"mean change {100 * m['mean_change']:+.1f}% ± {100 * m['mean_change_se']:.1f}; "
+            f"sum of z^2 {m['sum_z2']:.1f} (no change: below {m['sum_z2_95']:.1f} in 95%)")
+
+
 def parse_groups(args: list[str]) -> dict[str, list[Path]]:
     groups: dict[str, list[Path]] = {}
     for a in args:
@@ -108,12 +169,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("groups", nargs="+", metavar="NAME=FILE,...",
                    help="a variant's run files, the baseline first")
     p.add_argument("--json", type=Path, default=None, help="write the numbers here")
+    p.add_argument("--margin", type=float, default=None,
+                   help="e.g. 0.05: what a bar of 'within 5%% on every scene' can tell")
     a = p.parse_args(argv)
     groups = parse_groups(a.groups)
+    names = list(groups)
+    if a.margin is not None:
+        if not 0 < a.margin < 1:
+            raise SystemExit(f"--margin {a.margin}: give a fraction, e.g. 0.05 for 5%")
+        if any(len(f) < 2 for f in groups.values()):
+            raise SystemExit("--margin needs two or more seeds of every variant")
     table = compare(groups)
-    print(markdown(table, list(groups)))
+    print(markdown(table, names))
+    margins = {}
+    if a.margin is not None:
+        for n in names[1:]:
+            margins[n] = margin_check(table, names[0], n, a.margin)
+            print("\n" + margin_text(n, margins[n], a.margin))
     if a.json:
-        a.json.write_text(json.dumps(table, indent=1) + "\n")
+        a.json.write_text(json.dumps({**table, **({"margin": margins} if margins else {})},
+                                     indent=1) + "\n")
     return 0
 
 
