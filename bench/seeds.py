@@ -17,9 +17,10 @@ tell at these seed counts. For each variant it prints how many measures (a scene
 position or orientation) moved by more than the margin, how many would on average if the
 variant changed nothing at all (each measure's seed spread, both variants' pooled, against
 the margin), the chance that such a no-change variant stays within it on every measure,
-at these seed counts and at 2, 4 and 8 times them, the mean change over all measures, and
-the sum of the squared changes in standard errors, which under no change follows a
-chi-squared law with one degree of freedom per measure (its 95th percentile beside it).
+at these seed counts and at twice, four and eight times as many, the mean change over all
+measures, and the sum of the squared changes in standard errors, which under no change
+follows a chi-squared law with one degree of freedom per measure (its 95th percentile
+beside it).
 """
 
 from __future__ import annotations
