@@ -40,7 +40,6 @@ from msapr.config.structured import ConfigError, from_dict, merge
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 MAX_SHORTLIST = 100_000  # more scenes than any site holds; keeps a typo from meaning "all"
-MAX_REGISTERS = 64  # the decoders' self-attention grows with their square
 
 
 def _require(ok: bool, setting: str, value: Any, what: str) -> None:
@@ -105,10 +104,6 @@ class ModelConfig:
     # detached, a linear probe, so the backbone learns only from the paper's losses (closer
     # to the exact computation's poses: bench/RESULTS.md, "Recognition variants, second pass").
     shortlist_trains_backbone: bool = False
-    # Extra learned decoder queries tied to no scene, decoded beside the shortlist's K in
-    # every image and then dropped (msapr.model.shortlist): the decoders' self-attention reads
-    # R + K queries whatever N is. 0: none. Needs model.scene_shortlist > 0.
-    shortlist_registers: int = 0
 
     def validate(self) -> None:
         if self.d_model % self.nhead:
@@ -126,13 +121,6 @@ class ModelConfig:
         if not 0 <= self.scene_shortlist <= MAX_SHORTLIST:
             raise ConfigError(f"model.scene_shortlist={self.scene_shortlist} must be 0 (decode "
                               f"every scene) or a number of scenes up to {MAX_SHORTLIST}")
-        if not 0 <= self.shortlist_registers <= MAX_REGISTERS:
-            raise ConfigError(f"model.shortlist_registers={self.shortlist_registers} must be "
-                              f"in 0..{MAX_REGISTERS}")
-        if self.shortlist_registers and not self.scene_shortlist:
-            raise ConfigError("model.shortlist_registers needs model.scene_shortlist > 0 (the "
-                              "exact computation already decodes every scene's query); set "
-                              "model.scene_shortlist=K or model.shortlist_registers=0")
 
 
 @dataclass

@@ -310,15 +310,14 @@ def load_weights(model: torch.nn.Module, ckpt: dict[str, Any], path: str | Path,
     """``model.load_state_dict`` of the checkpoint's weights, or a :class:`CheckpointError`
     saying that they do not fit the architecture and scene count. ``averaged``: the moving
     average (``ema``) when the run kept one, the model a run hands on; else (``--resume``)
-    the weights as trained (``model``). ``fresh``: dotted submodule names
-    (``"scene_shortlist"``, ``"position.registers"``) whose weights may be missing from the
-    checkpoint (they keep their new values) or absent from the model (the checkpoint's are
-    dropped); every other weight must fit."""
+    the weights as trained (``model``). ``fresh``: submodule names (``"scene_shortlist"``)
+    whose weights may be missing from the checkpoint (they keep their new values) or absent
+    from the model (the checkpoint's are dropped); every other weight must fit."""
     field = "ema" if averaged and ckpt.get("ema") is not None else "model"
     state = ckpt[field]
     if fresh:
         def part(key: str) -> bool:
-            return any(key.startswith(name + ".") for name in fresh)
+            return key.split(".", 1)[0] in fresh
 
         own = model.state_dict()
         state = {k: v for k, v in state.items() if not part(k) or k in own}

@@ -86,8 +86,6 @@ class Branch(nn.Module):
                                        cfg.dim_feedforward, cfg.dropout, cfg.attn_dropout,
                                        cfg.activation)
         self.queries = nn.Embedding(num_scenes, d)  # normal(0, 1), as the reference
-        if cfg.shortlist_registers:  # model.shortlist_registers: see msapr.model.shortlist
-            self.registers = nn.Embedding(cfg.shortlist_registers, d)
         self.head = PoseHead(d, cfg.head_hidden, out_dim)
 
     def forward(self, fmap: torch.Tensor, return_attention: bool = False,
@@ -95,41 +93,16 @@ class Branch(nn.Module):
                 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """``fmap (B, C_a, h, w)`` -> per-scene embeddings ``(B, N, C_d)``; ``query_mask``
         ``(N, N)`` bool, True where scene query i may attend to scene query j. With
-        ``index (B, K)`` only those scenes' queries are decoded: ``(B, K, C_d)`` (and the
-        registers beside them, whose outputs are dropped)."""
+        ``index (B, K)`` only those scenes' queries are decoded: ``(B, K, C_d)``."""
         h, w = fmap.shape[-2:]
         src = self.input_proj(fmap).flatten(2).transpose(1, 2)  # (B, h*w, C_d)
         queries = self.queries.weight
         if index is not None:
             queries = queries[index]
-            first = None if query_mask is None else query_mask.all(dim=0)[index]
             if query_mask is not None:
                 query_mask = query_mask[index.unsqueeze(-1), index.unsqueeze(-2)]
-            if hasattr(self, "registers"):
-                queries, query_mask = self._with_registers(queries, query_mask, first)
-        out, att = self.transformer(src, self.pos_embed(h, w), queries, return_attention,
-                                    query_mask)
-        if index is not None and hasattr(self, "registers"):
-            k = index.shape[-1]
-            out = out[:, :k]
-            att = {name: w[:, :k] if name == "decoder" else w for name, w in att.items()}
-        return out, att
-
-    def _with_registers(self, queries: torch.Tensor, mask: torch.Tensor | None,
-                        first: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """The registers appended to ``queries (B, K, C_d)``, and to ``mask (B, K, K)``:
-        every scene query sees them, and they see the scenes every query may see (those
-        trained from the start, ``first (B, K)``), so scenes added later change no older
-        scene's output through them."""
-        b, k, _ = queries.shape
-        reg = self.registers.weight
-        queries = torch.cat([queries, reg.unsqueeze(0).expand(b, -1, -1)], dim=1)
-        if mask is None:
-            return queries, None
-        r = reg.shape[0]
-        top = torch.cat([mask, mask.new_ones(b, k, r)], dim=-1)
-        bottom = torch.cat([first.unsqueeze(1).expand(b, r, k), mask.new_ones(b, r, r)], dim=-1)
-        return queries, torch.cat([top, bottom], dim=1)
+        return self.transformer(src, self.pos_embed(h, w), queries, return_attention,
+                                query_mask)
 
 
 class MSTransformer(nn.Module):

@@ -23,13 +23,6 @@ model's (``shortlist_log_probs``, see :mod:`msapr.model.loss`). It reads the map
 (``model.shortlist_trains_backbone`` false, the default), so that term and the shortlist's
 share of the scene NLL train only the pooled classifier and the backbone learns from the
 paper's losses alone; true lets them train the backbone too.
-
-Registers (``model.shortlist_registers = R``): R learned decoder queries of no scene, decoded
-beside the K in every image (each branch its own) and then dropped. The exact computation's
-decoded scenes read all N - 1 others in the decoders' self-attention; with a shortlist they
-read K - 1, and with registers R more, the same R whatever N is. With scenes added later
-(``add_scenes``) the registers read only the first generation's queries, so they change no
-older scene's output.
 """
 
 from __future__ import annotations
@@ -37,10 +30,6 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import nn
-
-# The model's submodules that the shortlist settings add: a run from --init-from that adds
-# them starts them fresh (msapr.model.checkpoint.load_weights).
-SHORTLIST_PARTS = ("scene_shortlist", "position.registers", "orientation.registers")
 
 
 class SceneShortlist(nn.Module):

@@ -22,9 +22,9 @@ def one_thread():
     torch.set_num_threads(before)
 
 
-def cfg(k: int = 0, registers: int = 0) -> ModelConfig:
+def cfg(k: int = 0) -> ModelConfig:
     base = dataclasses.replace(preset("tiny").model, backbone_weights="none")
-    return dataclasses.replace(base, scene_shortlist=k, shortlist_registers=registers)
+    return dataclasses.replace(base, scene_shortlist=k)
 
 
 def images(b: int, seed: int = 0) -> torch.Tensor:
@@ -144,17 +144,15 @@ def test_add_scenes_grows_the_shortlist_and_keeps_its_rows():
     assert out["scene_log_probs"].shape == (2, 7) and out["shortlist"].shape == (2, 2)
 
 
-@pytest.mark.parametrize("registers", [0, 2])
-def test_saved_config_rebuilds_the_shortlist(registers):
+def test_saved_config_rebuilds_the_shortlist():
     """A checkpoint's config (``dataclasses.asdict`` of the run) alone rebuilds the model."""
     from msapr.config.run import run_config_from_dict
 
-    run = dataclasses.replace(preset("tiny"), model=cfg(2, registers))
+    run = dataclasses.replace(preset("tiny"), model=cfg(2))
     torch.manual_seed(4)
     model = build_model(run.model, 4, load_backbone_weights=False).eval()
     rebuilt = run_config_from_dict(dataclasses.asdict(run))
     assert rebuilt.model.scene_shortlist == 2
-    assert rebuilt.model.shortlist_registers == registers
     again = build_model(rebuilt.model, 4, load_backbone_weights=False).eval()
     again.load_state_dict(model.state_dict())  # strict: the same parameters
     with torch.no_grad():
@@ -162,16 +160,15 @@ def test_saved_config_rebuilds_the_shortlist(registers):
     torch.testing.assert_close(b["scene_log_probs"], a["scene_log_probs"])
 
 
-@pytest.mark.parametrize("registers", [0, 2])
-def test_export_with_a_shortlist(tmp_path, registers):
+def test_export_with_a_shortlist(tmp_path):
     from msapr.evaluate.export import check_export, export_metadata, export_program, save_pt2
 
     run = preset("tiny")
     torch.manual_seed(5)
-    model = build_model(cfg(2, registers), 6, load_backbone_weights=False).eval()
+    model = build_model(cfg(2), 6, load_backbone_weights=False).eval()
     out = tmp_path / "m.pt2"
     save_pt2(export_program(model, run.augment.crop),
-             export_metadata(dataclasses.replace(run, model=cfg(2, registers)),
+             export_metadata(dataclasses.replace(run, model=cfg(2)),
                              [("d", f"s{i}") for i in range(6)]), out)
     assert check_export(model, out, batch=3) < 1e-4
 
@@ -180,60 +177,3 @@ def test_export_with_a_shortlist(tmp_path, registers):
 def test_bad_shortlist_sizes_are_refused(value):
     with pytest.raises(MsaprError, match=r"model\.scene_shortlist"):
         cfg(value).validate()
-
-
-def test_registers_are_decoded_beside_the_shortlist_and_dropped():
-    torch.manual_seed(6)
-    plain = build_model(cfg(3), 7, load_backbone_weights=False).eval()
-    model = build_model(cfg(3, 2), 7, load_backbone_weights=False).eval()
-    missing, unexpected = model.load_state_dict(plain.state_dict(), strict=False)
-    assert not unexpected
-    assert sorted(missing) == ["orientation.registers.weight", "position.registers.weight"]
-    scene = torch.tensor([6, 0, 3])
-    with torch.no_grad():
-        a = plain(images(3), scene, return_attention=True)
-        b = model(images(3), scene, return_attention=True)
-    assert torch.equal(a["shortlist"], b["shortlist"])  # the registers pick nothing
-    for key in ("scene_log_probs", "position", "orientation"):
-        assert b[key].shape == a[key].shape
-    with torch.no_grad():  # the decoded scenes read the registers, in both branches
-        # maps that vary from token to token (a random backbone's barely do, and then every
-        # query, the registers too, decodes about the same average)
-        maps = [torch.randn(3, c, 6, 6, generator=torch.Generator().manual_seed(8))
-                for c in (model.backbone.position_channels, model.backbone.orientation_channels)]
-        for name, fmap in zip(("position", "orientation"), maps, strict=True):
-            with_reg, _ = getattr(model, name)(fmap, index=b["shortlist"])
-            without, _ = getattr(plain, name)(fmap, index=b["shortlist"])
-            assert with_reg.shape == without.shape == (3, 3, 64)
-            assert (with_reg - without).abs().amax() > 1e-3
-    assert b["attention"]["position_decoder"].shape == (3, 7, 36)
-    model.train()
-    out = model(images(3), scene)
-    terms = PoseLoss(preset("tiny").loss)(out, torch.zeros(3, 3),
-                                          torch.tensor([[1.0, 0, 0, 0]]).expand(3, 4), scene)
-    terms["loss"].backward()
-    for branch in (model.position, model.orientation):
-        assert (branch.registers.weight.grad.abs().sum(-1) > 0).all()
-
-
-def test_registers_leave_older_scenes_unchanged_when_scenes_are_added():
-    torch.manual_seed(7)
-    model = build_model(cfg(10, 2), 3, load_backbone_weights=False).eval()
-    scene = torch.tensor([0, 2, 1, 2])
-    with torch.no_grad():
-        before = model(images(4), scene)
-        model.add_scenes(2)
-        after = model(images(4), scene)
-    assert after["shortlist"].shape == (4, 5)  # every scene decoded, the new ones too
-    for key in ("position", "orientation"):
-        torch.testing.assert_close(after[key], before[key], rtol=1e-5, atol=1e-5)
-
-
-@pytest.mark.parametrize(("k", "registers", "match"), [
-    (0, 2, r"model\.shortlist_registers needs model\.scene_shortlist"),
-    (3, -1, r"model\.shortlist_registers=-1 must be in 0\.\.64"),
-    (3, 65, r"model\.shortlist_registers=65"),
-])
-def test_bad_register_settings_are_refused(k, registers, match):
-    with pytest.raises(MsaprError, match=match):
-        cfg(k, registers).validate()

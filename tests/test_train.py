@@ -508,21 +508,16 @@ def test_init_from_may_add_or_drop_the_shortlist_and_keeps_every_other_weight(sm
                                      progress=False))
 
     exact = run("exact")
-    added = run("added", "model.scene_shortlist=2", "model.shortlist_registers=1",
-                init_from=tmp_path / "exact" / "last.pt")
+    added = run("added", "model.scene_shortlist=2", init_from=tmp_path / "exact" / "last.pt")
     assert added["config"]["model"]["scene_shortlist"] == 2
-    assert added["config"]["model"]["shortlist_registers"] == 1
     assert {k for k in added["model"] if k.startswith("scene_shortlist.")}
-    assert {k for k in added["model"] if ".registers." in k} == {
-        "position.registers.weight", "orientation.registers.weight"}
     for k, v in exact["model"].items():  # a step of 1e-12 (BatchNorm statistics move)
         if "running_" not in k and "num_batches" not in k:
             torch.testing.assert_close(added["model"][k], v, rtol=0, atol=1e-6)
     dropped = run("dropped", "model.scene_shortlist=0",
                   init_from=tmp_path / "added" / "last.pt")
     assert dropped["config"]["model"]["scene_shortlist"] == 0
-    assert not any(k.startswith("scene_shortlist.") or ".registers." in k
-                   for k in dropped["model"])
+    assert not any(k.startswith("scene_shortlist.") for k in dropped["model"])
     # Any other architecture setting still comes with the weights.
     wider = run("wider", "model.d_model=128", init_from=tmp_path / "exact" / "last.pt")
     assert wider["config"]["model"]["d_model"] == exact["config"]["model"]["d_model"]

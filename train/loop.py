@@ -34,7 +34,6 @@ from msapr.config.version import MSAPR_VERSION
 from msapr.model import build_model
 from msapr.model.checkpoint import checkpoint_scenes, load_weights
 from msapr.model.device import resolve_device
-from msapr.model.shortlist import SHORTLIST_PARTS
 from msapr.model.threads import set_threads
 from msapr.pipeline.stream import SceneStream, StreamSpec, StreamView
 from msapr.storage import atomic
@@ -201,7 +200,7 @@ class _Run:
             path = self.folder.last if saved is not None else self.start.init_from
             # A run from --init-from may add (or drop) the shortlist (ADDABLE_MODEL_SETTINGS).
             load_weights(model, source, path, averaged=saved is None,
-                         fresh=SHORTLIST_PARTS if saved is None else ())
+                         fresh=("scene_shortlist",) if saved is None else ())
             scenes = old if saved is not None else incremental.add_scenes(
                 model, old, data_scenes)
             new = scenes[len(old):] if saved is None else []

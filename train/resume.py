@@ -7,8 +7,8 @@ The rules: ``--resume`` and ``--init-from`` exclude each other, except that a re
 run may change only :data:`RESUMABLE_CHANGES`; the architecture comes with the weights (a run
 from ``--init-from`` takes the source's ``model`` settings, and so does its requeued resume),
 except :data:`ADDABLE_MODEL_SETTINGS`, the scene shortlist, which the run's settings decide
-(its classifier and registers start fresh when the source has none); a new run refuses a
-folder that already holds one.
+(its classifier starts fresh when the source has none); a new run refuses a folder that
+already holds one.
 """
 
 from __future__ import annotations
@@ -36,9 +36,9 @@ RESUMABLE_CHANGES = {
 }
 
 # Model settings a run from --init-from may set other than its source's: the shortlist's
-# classifier and registers are new when added (msapr.model.checkpoint.load_weights), and the
-# rest of the weights fit either way.
-ADDABLE_MODEL_SETTINGS = ("scene_shortlist", "shortlist_trains_backbone", "shortlist_registers")
+# classifier is new when added (msapr.model.checkpoint.load_weights), and the rest of the
+# weights fit either way.
+ADDABLE_MODEL_SETTINGS = ("scene_shortlist", "shortlist_trains_backbone")
 
 # The settings of a run from its base: the resumed run's saved settings (``--resume``), the
 # source's (``--init-from``) or None (a new run); None back: the saved settings unchanged.
