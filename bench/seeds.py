@@ -120,13 +120,15 @@ def margin_check(table: dict[str, dict], base: str, name: str, margin: float) ->
         for what in ("position", "orientation"):
             pooled = math.sqrt((b[f"{what}_sd"] ** 2 + v[f"{what}_sd"] ** 2) / 2) / b[what]
             spreads.append((pooled, b["seeds"], v["seeds"]))
-            changes.append(v[f"{what}_change"])
-            z2 += (v[f"{what}_change"] / v[f"{what}_change_se"]) ** 2
+            change, se = v[f"{what}_change"], v[f"{what}_change_se"]
+            changes.append(change)
+            z2 += (change / se) ** 2 if se else (math.inf if change else 0.0)
 
     def no_change(times: int) -> tuple[float, float]:
+        # with no spread at all a variant that changes nothing moves nothing
         probs = [2 * (1 - _normal_cdf(margin / (sd * math.sqrt(1 / (times * na)
                                                                 + 1 / (times * nb)))))
-                 for sd, na, nb in spreads]
+                 if sd else 0.0 for sd, na, nb in spreads]
         return sum(probs), math.prod(1 - q for q in probs)
 
     mean = sum(changes) / len(changes)

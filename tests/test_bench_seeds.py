@@ -75,3 +75,11 @@ def test_margin_check_says_what_no_change_would_show(tmp_path, capsys):
 def test_chi2_percentile():
     for dof, q in ((3, 7.815), (10, 18.307), (20, 31.410), (40, 55.758)):
         assert seeds.chi2_95(dof) == pytest.approx(q, rel=0.01)
+
+
+def test_margin_check_with_no_spread(tmp_path):
+    files = {n: [_run(tmp_path / f"{n}{i}.json", 0.2, 0.1, 1.0) for i in range(2)]
+             for n in ("base", "var")}
+    m = seeds.margin_check(seeds.compare(files), "base", "var", 0.05)
+    assert m["expected_beyond_if_no_change"] == 0 and m["sum_z2"] == 0
+    assert m["all_within_if_no_change"][1] == 1
