@@ -131,6 +131,8 @@ def margin_check(table: dict[str, dict], base: str, name: str, margin: float) ->
                  if sd else 0.0 for sd, na, nb in spreads]
         return sum(probs), math.prod(1 - q for q in probs)
 
+    if not changes:
+        raise SystemExit(f"{name}: no scene in common with {base}")
     mean = sum(changes) / len(changes)
     sd = math.sqrt(sum((c - mean) ** 2 for c in changes) / (len(changes) - 1))
     expected = no_change(1)[0]
