@@ -133,13 +133,12 @@ def margin_check(table: dict[str, dict], base: str, name: str, margin: float) ->
 
     if not changes:
         raise SystemExit(f"{name}: no scene in common with {base}")
-    mean = sum(changes) / len(changes)
-    sd = math.sqrt(sum((c - mean) ** 2 for c in changes) / (len(changes) - 1))
-    expected = no_change(1)[0]
+    mean, sd = _mean_sd(changes)
+    chances = {t: no_change(t) for t in (1, 2, 4, 8)}
     return {"measures": len(changes), "beyond": sum(abs(c) > margin for c in changes),
             "worse_beyond": sum(c > margin for c in changes),
-            "expected_beyond_if_no_change": expected,
-            "all_within_if_no_change": {t: no_change(t)[1] for t in (1, 2, 4, 8)},
+            "expected_beyond_if_no_change": chances[1][0],
+            "all_within_if_no_change": {t: c[1] for t, c in chances.items()},
             "mean_change": mean, "mean_change_se": sd / math.sqrt(len(changes)),
             "sum_z2": z2, "sum_z2_95": chi2_95(len(changes))}
 
